@@ -1,0 +1,33 @@
+# poclab task runner. `make lab` installs and opens the notebooks; `make test` installs and runs every test.
+PYTHON ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+# Extra pip arguments, e.g. PIP_EXTRA="torch==2.13.0" to pin the CPU build of torch.
+PIP_EXTRA ?=
+
+.PHONY: install lab test test-fast bench clean
+
+$(BIN)/python:
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --upgrade pip
+
+install: $(BIN)/python
+	$(BIN)/python -m pip install -e ".[dev]" $(PIP_EXTRA)
+
+lab: install
+	$(BIN)/jupyter lab notebooks/00_quickstart.ipynb
+
+# Unit tests, then every notebook executed by nbval.
+test: install
+	$(BIN)/python -m pytest -n 2 tests
+	$(BIN)/python -m pytest --nbval notebooks
+
+test-fast: install
+	$(BIN)/python -m pytest -n 2 -x tests -m "not slow and not browser"
+
+bench: install
+	$(BIN)/poclab bench sdf
+	$(BIN)/poclab bench --json
+
+clean:
+	rm -rf $(VENV) build *.egg-info .pytest_cache

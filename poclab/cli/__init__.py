@@ -1,0 +1,64 @@
+"""The ``poclab`` command line.
+
+Each sub-command lives in its own module of this package and exposes ``register(subparsers)``, which adds its parser
+and sets ``func`` to a function taking the parsed arguments and returning an exit status. Errors the user can fix
+(:class:`poclab.errors.PoclabError`) print one line, ``poclab: error: ...``, and exit with status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# Sub-command modules, in the order `poclab --help` lists them.
+COMMAND_MODULES = (
+    "sdf_cmd",
+    "mesh_cmd",
+    "metrics_cmd",
+    "dataset_cmd",
+    "train_cmd",
+    "complete_cmd",
+    "evaluate_cmd",
+    "refine_cmd",
+    "bench_cmd",
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="poclab",
+        description="Partial object completion with SDF latent transformers: SDFs, tiles, P-VAE, SLT, metrics.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMAND_MODULES:
+        try:
+            module = importlib.import_module(f"poclab.cli.{name}")
+        except ModuleNotFoundError as exc:
+            if exc.name == f"poclab.cli.{name}":
+                continue  # a command not written yet
+            raise
+        module.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    from poclab.errors import PoclabError
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 1
+    try:
+        return int(args.func(args) or 0)
+    except PoclabError as exc:
+        print(f"poclab: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("poclab: interrupted; work written so far is kept (rerun to resume)", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,5 @@
+import sys
+
+from poclab.cli import main
+
+sys.exit(main())

@@ -1,0 +1,1 @@
+"""Geometry layer: grids, meshes, SDFs, tiles, marching cubes and metrics. Imports numpy-side libraries only."""
