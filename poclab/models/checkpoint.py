@@ -1,0 +1,197 @@
+"""Checkpoints of P-VAE and SLT models: one self-describing file that carries the model's config.
+
+A checkpoint is a ``torch.save`` dict (loaded back with ``weights_only=True``, so opening one never runs code)::
+
+    format          "poclab-checkpoint"        tells our files from any other .pt file
+    format_version  FORMAT_VERSION             files from a newer poclab are refused, not misread
+    kind            "pvae" | "slt"
+    preset, resolution, tile_size              copied out of the config for quick checks
+    config          the ModelConfig as a plain dict
+    step            optimizer steps done when it was written
+    model           the state dict (BatchNorm buffers included)
+    optimizer       the optimizer's state dict, or None (shipped weights leave it out)
+    extra           a dict of plain values (training config, data set identity, P-VAE hash, ...)
+
+Files are written atomically (a temporary file in the same directory, then ``os.replace``), so a crash while saving
+leaves the previous checkpoint intact. Every way a file can be wrong raises :class:`~poclab.errors.CheckpointError`
+with a message that says what to do.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from poclab.errors import CheckpointError
+from poclab.models.config import ModelConfig
+
+FORMAT = "poclab-checkpoint"
+FORMAT_VERSION = 1
+KINDS = ("pvae", "slt")
+WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
+
+
+@dataclass(frozen=True)
+class Checkpoint:
+    """A loaded checkpoint: the model (built from its config, in eval mode) and what came with it."""
+
+    model: torch.nn.Module
+    config: ModelConfig
+    kind: str
+    step: int
+    path: Path
+    optimizer_state: dict | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def default_checkpoint(kind: str) -> Path:
+    """Path of the tiny model shipped inside the package: ``poclab/weights/tiny_pvae.pt`` or ``tiny_slt.pt``."""
+    _check_kind(kind)
+    return WEIGHTS_DIR / f"tiny_{kind}.pt"
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """Hex SHA-256 of a file's bytes (names caches of latents computed with a given P-VAE)."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def build_model(kind: str, config: ModelConfig) -> torch.nn.Module:
+    """A freshly initialised model of ``kind`` for ``config``."""
+    _check_kind(kind)
+    if kind == "pvae":
+        from poclab.models.pvae import PVAE
+
+        return PVAE(config)
+    from poclab.models.slt import SLT
+
+    return SLT(config)
+
+
+def save_checkpoint(
+    path: str | os.PathLike,
+    model: torch.nn.Module,
+    config: ModelConfig,
+    kind: str,
+    step: int = 0,
+    optimizer_state: dict | None = None,
+    extra: dict[str, Any] | None = None,
+) -> Path:
+    """Write a checkpoint atomically; returns its path. ``model`` may be wrapped in DistributedDataParallel."""
+    _check_kind(kind)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    module = getattr(model, "module", model)
+    payload = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "kind": kind,
+        "preset": config.name,
+        "resolution": int(config.resolution),
+        "tile_size": int(config.tile_size),
+        "config": config.to_dict(),
+        "step": int(step),
+        "model": {k: v.detach().cpu() for k, v in module.state_dict().items()},
+        "optimizer": optimizer_state,
+        "extra": dict(extra or {}),
+    }
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(payload, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)  # mkstemp makes the file private; a checkpoint is an ordinary shareable file
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
+    """The raw payload of a checkpoint file after format checks (no model is built)."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint {path} does not exist; train one with `poclab train` or pass another path")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises RuntimeError, EOFError, UnpicklingError... for damaged files
+        raise CheckpointError(
+            f"checkpoint {path} is truncated or not a torch file ({type(exc).__name__}); "
+            "re-download it or resume training from an earlier checkpoint"
+        ) from None
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        raise CheckpointError(f"{path} is not a poclab checkpoint (no '{FORMAT}' header); pass a file saved by poclab")
+    version = payload.get("format_version")
+    if not isinstance(version, int) or version > FORMAT_VERSION:
+        raise CheckpointError(
+            f"checkpoint {path} has format version {version!r}, this poclab reads up to {FORMAT_VERSION}; upgrade poclab"
+        )
+    missing = [k for k in ("kind", "config", "model", "step") if k not in payload]
+    if missing:
+        raise CheckpointError(f"checkpoint {path} lacks {', '.join(missing)}; it is damaged, save it again")
+    return payload
+
+
+def load_checkpoint(
+    path: str | os.PathLike,
+    kind: str,
+    expect_preset: str | None = None,
+    expect_resolution: int | None = None,
+) -> Checkpoint:
+    """Load a checkpoint of ``kind`` and rebuild its model (in eval mode, on the CPU).
+
+    Raises CheckpointError when the file is missing, truncated, foreign, of the other kind, of a newer format, or was
+    trained for another preset (``expect_preset``) or grid resolution (``expect_resolution``).
+    """
+    _check_kind(kind)
+    payload = read_checkpoint(path)
+    if payload["kind"] != kind:
+        raise CheckpointError(
+            f"{path} holds a {payload['kind']} checkpoint but a {kind} one is needed; pass the {kind} checkpoint"
+        )
+    if expect_preset is not None and payload.get("preset") != expect_preset:
+        raise CheckpointError(
+            f"{path} was trained for preset {payload.get('preset')!r}, not {expect_preset!r}; "
+            f"use a checkpoint of preset {expect_preset!r} or switch the preset"
+        )
+    if expect_resolution is not None and payload.get("resolution") != int(expect_resolution):
+        raise CheckpointError(
+            f"{path} was trained at resolution {payload.get('resolution')}^3, not {expect_resolution}^3; "
+            "use a checkpoint trained at that resolution"
+        )
+    try:
+        config = ModelConfig.from_dict(payload["config"])
+    except (TypeError, ValueError, KeyError) as exc:
+        raise CheckpointError(f"checkpoint {path} carries an unreadable config ({exc}); it is damaged") from None
+    model = build_model(kind, config)
+    try:
+        model.load_state_dict(payload["model"])
+    except RuntimeError as exc:
+        first = str(exc).strip().splitlines()[0]
+        raise CheckpointError(f"weights in {path} do not fit a {kind} of its own config ({first})") from None
+    model.eval()
+    return Checkpoint(
+        model=model,
+        config=config,
+        kind=kind,
+        step=int(payload["step"]),
+        path=Path(path),
+        optimizer_state=payload.get("optimizer"),
+        extra=dict(payload.get("extra") or {}),
+    )
+
+
+def _check_kind(kind: str) -> None:
+    if kind not in KINDS:
+        raise CheckpointError(f"unknown checkpoint kind {kind!r}; use one of {', '.join(KINDS)}")

@@ -1,0 +1,92 @@
+"""A training run's directory: where its checkpoints go, and the checks that make ``--resume`` safe.
+
+``checkpoint.pt`` holds the model, the optimizer state and the run's settings; it is rewritten atomically as the
+run goes. When every step is done, ``<kind>.pt`` gets the weights alone (no optimizer state), the file to ship or to
+pass to the next stage. A run only resumes with the model config and the training settings it was started with,
+except for the settings listed in :data:`RESUMABLE_CHANGES` (a longer run, another time limit).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from poclab.errors import CheckpointError
+from poclab.models.checkpoint import read_checkpoint, save_checkpoint
+from poclab.models.config import ModelConfig
+
+CHECKPOINT_NAME = "checkpoint.pt"
+RESUMABLE_CHANGES = frozenset({"steps", "max_minutes", "log_every", "checkpoint_every", "val_shapes"})
+
+
+class RunDir:
+    """The directory of one run of ``kind`` ("pvae" or "slt"), opened fresh or for ``resume``."""
+
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        kind: str,
+        model_config: ModelConfig,
+        settings: dict[str, Any],
+        resume: bool,
+        extra: dict[str, Any] | None = None,
+    ):
+        self.path = Path(path)
+        self.kind = kind
+        self.model_config = model_config
+        self.settings = dict(settings)
+        self.extra = dict(extra or {})
+        self.checkpoint_path = self.path / CHECKPOINT_NAME
+        self._payload: dict[str, Any] | None = None
+        exists = self.checkpoint_path.is_file()
+        if resume and not exists:
+            raise CheckpointError(f"nothing to resume: {self.checkpoint_path} does not exist; drop --resume to start")
+        if not resume and exists:
+            raise CheckpointError(
+                f"{self.path} already holds a run ({CHECKPOINT_NAME}); pass --resume to continue it or pick another --out"
+            )
+        if resume:
+            self._payload = self._compatible(read_checkpoint(self.checkpoint_path))
+        self.path.mkdir(parents=True, exist_ok=True)
+
+    def _compatible(self, payload: dict[str, Any]) -> dict[str, Any]:
+        where = self.checkpoint_path
+        if payload["kind"] != self.kind:
+            raise CheckpointError(f"{where} is a {payload['kind']} run, not a {self.kind} one; pick the right --out")
+        if payload["config"] != self.model_config.to_dict():
+            raise CheckpointError(
+                f"{where} was trained with preset {payload.get('preset')!r} at {payload.get('resolution')}^3, "
+                f"not {self.model_config.name!r} at {self.model_config.resolution}^3; resume with the same preset"
+            )
+        saved = dict(payload.get("extra", {}).get("train", {}))
+        changed = sorted(k for k in set(saved) | set(self.settings) if saved.get(k) != self.settings.get(k))
+        fixed = [k for k in changed if k not in RESUMABLE_CHANGES]
+        if fixed:
+            diff = ", ".join(f"{k}: {saved.get(k)!r} -> {self.settings.get(k)!r}" for k in fixed)
+            raise CheckpointError(f"cannot resume {where} with other settings ({diff}); rerun with the original ones")
+        return payload
+
+    def restore(self, model: torch.nn.Module, optimizer: torch.optim.Optimizer) -> int:
+        """Load the saved weights and optimizer state (when resuming); returns the step to start from."""
+        if self._payload is None:
+            return 0
+        model.load_state_dict(self._payload["model"])
+        if self._payload.get("optimizer") is not None:
+            optimizer.load_state_dict(self._payload["optimizer"])
+        return int(self._payload["step"])
+
+    def save(self, model: torch.nn.Module, optimizer: torch.optim.Optimizer, step: int, finished: bool) -> None:
+        """Write ``checkpoint.pt`` (and ``<kind>.pt`` once ``finished``)."""
+        extra = {**self.extra, "train": self.settings, "finished": finished}
+        save_checkpoint(
+            self.checkpoint_path, model, self.model_config, self.kind, step, optimizer.state_dict(), extra
+        )
+        if finished:
+            save_checkpoint(self.final_path, model, self.model_config, self.kind, step, None, extra)
+
+    @property
+    def final_path(self) -> Path:
+        return self.path / f"{self.kind}.pt"

@@ -1,0 +1,169 @@
+"""Training the P-VAE on a tile bank (SPEC section 5), one process or many (torchrun).
+
+The loss is the L1 error of clamped tile SDFs weighted toward the surface, plus ``kl_weight`` times the KL term::
+
+    w = 1 + surface_weight * exp(-|target| / (surface_band / p))        (target in tile units, a voxel is 1/p)
+
+Clamping (``PVAEConfig.clamp``, a few voxels) leaves the far field a constant; the weight spends the remaining
+capacity on the voxels that decide where marching cubes puts the surface. Tiles that hold no surface within the clamp
+are drawn ``far_weight`` times as often as the others (they only have to come out as one constant sign).
+
+A run directory holds ``checkpoint.pt`` (model + optimizer, written every ``checkpoint_every`` steps and when
+``max_minutes`` runs out), ``log.csv`` (step, lr, loss, l1, kl), ``val.csv`` (reconstruction IoU / F1 of a few
+validation shapes at every checkpoint) and, once all steps are done, ``pvae.pt`` (weights only, the file to ship).
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+import trimesh
+from skimage.measure import marching_cubes
+
+from poclab.geometry.metrics import MetricConfig, compute_metrics, iou
+from poclab.geometry.tile_sampling import denormalize_grid_tiles, normalize_grid_tiles
+from poclab.geometry.tiles import grid_to_tiles, tiles_to_grid
+from poclab.models.config import ModelConfig
+from poclab.models.pvae import PVAE, pvae_loss
+from poclab.pipelines.engine import Distributed, LoopConfig, LoopResult, LossLog, run_loop, step_batches
+from poclab.pipelines.run_dir import RunDir
+from poclab.pipelines.tile_bank import TileBank, TileBankConfig, build_tile_bank, shape_mesh
+
+
+@dataclass(frozen=True)
+class VAETrainConfig:
+    """Settings of a P-VAE run. ``batch`` and ``lr`` default to the preset's ``vae.batch_size`` and ``vae.lr``."""
+
+    steps: int = 20_000
+    batch: int | None = None
+    lr: float | None = None
+    seed: int = 0
+    warmup: int = 200
+    surface_tiles: int = 64
+    surface_weight: float = 4.0
+    surface_band: float = 1.0  # voxels
+    far_weight: float = 0.1
+    log_every: int = 10
+    checkpoint_every: int = 500
+    max_minutes: float | None = None
+    val_shapes: int = 4
+
+
+def surface_weights(target: torch.Tensor, tile_size: int, strength: float, band_voxels: float) -> torch.Tensor:
+    """Per-voxel loss weights ``1 + strength * exp(-|target| / band)``, ``band`` in voxels (1 voxel = 1/p)."""
+    return 1.0 + strength * torch.exp(-target.abs() * (tile_size / band_voxels))
+
+
+def reconstruct_sdf(model: PVAE, sdf: np.ndarray, config: ModelConfig) -> np.ndarray:
+    """Encode every grid tile of ``sdf`` (N, N, N, cube units), decode the means, reassemble: (N, N, N) float32.
+
+    Outside the clamp band the reconstruction saturates at +-clamp (in tile units); its zero level set is the surface.
+    """
+    tiles = normalize_grid_tiles(grid_to_tiles(np.asarray(sdf, np.float32), config.tile_size), config.resolution)
+    decoded = model.decode_tokens(model.encode_tiles(tiles)).numpy()
+    return tiles_to_grid(denormalize_grid_tiles(decoded, config.resolution)).astype(np.float32)
+
+
+def grid_mesh(sdf: np.ndarray):
+    """Marching-cubes mesh of the zero level of a cell-centred (N, N, N) grid, in cube coordinates (or None)."""
+    n = sdf.shape[0]
+    if not (sdf.min() < 0 < sdf.max()):
+        return None
+    vertices, faces, _, _ = marching_cubes(sdf, 0.0, spacing=(2.0 / n,) * 3)
+    return trimesh.Trimesh(vertices - 1.0 + 1.0 / n, faces, process=False)
+
+
+def reconstruction_scores(model: PVAE, records: Sequence, config: ModelConfig, points: int = 20_000) -> dict:
+    """Mean reconstruction IoU and F1 over ``records`` (P-VAE in eval mode; F1 on ``points`` surface samples)."""
+    ious, f1s = [], []
+    for record in records:
+        recon = reconstruct_sdf(model, record.sdf, config)
+        ious.append(iou(recon, record.sdf))
+        mesh = grid_mesh(recon)
+        if mesh is None:
+            f1s.append(0.0)
+            continue
+        scores = compute_metrics(mesh, shape_mesh(record), config=MetricConfig(points=points, seed=0))
+        f1s.append(float(scores["f1"]))
+    return {"iou": float(np.mean(ious)), "f1": float(np.mean(f1s))}
+
+
+def train_vae(
+    model_config: ModelConfig,
+    train_records: Sequence,
+    run_dir: str | os.PathLike,
+    train: VAETrainConfig = VAETrainConfig(),
+    val_records: Sequence = (),
+    cache_dir: str | os.PathLike | None = None,
+    resume: bool = False,
+    progress: bool = True,
+) -> LoopResult:
+    """Train a P-VAE of ``model_config`` on tiles of ``train_records``; returns how the run ended.
+
+    Records need ``id``, ``sdf`` (N, N, N) and ``vertices``/``faces`` in cube coordinates. The tile bank is cached in
+    ``cache_dir`` (default: ``<run_dir>/cache``). With ``resume`` the run continues from ``run_dir/checkpoint.pt``
+    and replays exactly what an uninterrupted run would have done.
+    """
+    train = replace(train, batch=train.batch or model_config.vae.batch_size, lr=train.lr or model_config.vae.lr)
+    dist = Distributed.from_env()
+    run = RunDir(run_dir, "pvae", model_config, asdict(train), resume)
+    bank_config = TileBankConfig(
+        model_config.tile_size, model_config.resolution, train.surface_tiles, seed=train.seed
+    )
+    cache = Path(cache_dir) if cache_dir is not None else run.path / "cache"
+    if dist.is_main:
+        build_tile_bank(train_records, bank_config, cache, progress=progress)
+    dist.barrier()
+    bank: TileBank = build_tile_bank(train_records, bank_config, cache, progress=False)
+
+    torch.manual_seed(train.seed)  # the initial weights
+    model = PVAE(model_config.vae).to(dist.device)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=train.lr, weight_decay=0.0)
+    start = run.restore(model, optimizer)
+
+    vae_config = model_config.vae
+    weights = bank.sampling_weights(vae_config.clamp, train.far_weight)
+    batches = step_batches(len(bank), train.batch, train.seed, start, dist, weights)
+
+    def loss_fn(module: torch.nn.Module, step: int, indices: np.ndarray):
+        x = torch.from_numpy(bank.batch(indices)).to(dist.device)
+        target = model.clip(x)
+        recon, posterior = module(x)
+        w = surface_weights(target, vae_config.tile_size, train.surface_weight, train.surface_band)
+        loss, logs = pvae_loss(recon, target, posterior, vae_config.kl_weight, weights=w)
+        return loss, {"l1": logs["l1"], "kl": logs["kl"]}
+
+    val = list(val_records)[: train.val_shapes]
+
+    def save(step: int, finished: bool) -> None:
+        run.save(model, optimizer, step, finished)
+        if val:
+            scores = reconstruction_scores(model, val, model_config)
+            _append_row(run.path / "val.csv", {"step": step, **scores})
+
+    loop = LoopConfig(
+        steps=train.steps,
+        lr=train.lr,
+        seed=train.seed,
+        warmup=train.warmup,
+        log_every=train.log_every,
+        checkpoint_every=train.checkpoint_every,
+        max_minutes=train.max_minutes,
+    )
+    log = LossLog(run.path / "log.csv", resume_step=start) if dist.is_main else None
+    return run_loop(model, optimizer, loop, batches, loss_fn, save, log, dist, start, desc="train pvae")
+
+
+def _append_row(path: Path, row: dict) -> None:
+    new = not path.exists()
+    with path.open("a", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(row))
+        if new:
+            writer.writeheader()
+        writer.writerow(row)
