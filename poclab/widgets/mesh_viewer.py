@@ -53,6 +53,7 @@ class MeshViewer(Viewer):
         self.renderer = three.Renderer(
             camera=self.camera, scene=self.scene, controls=[self.controls], width=width, height=height, antialias=True
         )
+        self.camera_links: list[ipywidgets.Link] = []  # browser-side links made by link_camera
         self.title = ipywidgets.HTML(f"<b>{title}</b>")
         self.widget = ipywidgets.VBox([self.title, self.renderer]) if title else self.renderer
         if mesh is not None:
@@ -73,10 +74,10 @@ class MeshViewer(Viewer):
 
     def link_camera(self, other: "MeshViewer") -> None:
         """Make both viewers share one viewpoint: orbiting either moves the other (linked in the browser)."""
-        for trait in ("position", "quaternion"):
-            ipywidgets.jslink((self.camera, trait), (other.camera, trait))
+        pairs = [(self.camera, other.camera, trait) for trait in ("position", "quaternion")]
         # Both orbit around the same point, else the linked camera would jump on the next drag.
-        ipywidgets.jslink((self.controls, "target"), (other.controls, "target"))
+        pairs.append((self.controls, other.controls, "target"))
+        self.camera_links.extend(ipywidgets.jslink((a, trait), (b, trait)) for a, b, trait in pairs)
 
     def __repr__(self) -> str:
         return f"MeshViewer({self.buffers.vertex_count} vertices, {self.buffers.face_count} faces)"
