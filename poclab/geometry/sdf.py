@@ -1,30 +1,250 @@
-"""Signed distance fields of triangle meshes on the cell-centred grid (SPEC section 3).
+"""Signed distance fields of triangle meshes on the cell-centred grid (SPEC section 3), and their .npz files.
 
-PRELIMINARY version (winding sign only); to be completed with the `shell` method, validation and tests.
+Conventions: values in cube units, negative inside, positive outside; grids are (N, N, N) float32 indexed [x, y, z]
+at the cell centres of :func:`poclab.geometry.grid.grid_points`. Meshes are expected in cube coordinates already
+(see :func:`poclab.geometry.mesh_io.normalize_mesh`).
+
+Two sign methods:
+
+``winding``
+    |sdf| is the exact distance to the triangles (libigl's AABB tree); the sign is negative where the generalized
+    winding number (libigl's fast winding number) exceeds 1/2. Magnitude and sign are computed separately: libigl's
+    one-call winding-number signed distance returns magnitudes off by up to 0.1. On a watertight mesh the winding
+    number is constant on every connected region of grid points farther than one voxel from the surface (two
+    neighbouring such points are joined by a segment that cannot cross the surface), so it is evaluated at every
+    point of that one-voxel band but only at every fourth point (per axis) of the regions beyond it; a region whose
+    samples do not agree clearly (or that holds no sample) is evaluated point by point. Open meshes are evaluated at
+    every point.
+
+``shell`` (the paper's behaviour, robust to open and self-intersecting meshes)
+    With d the unsigned distance and h the shell half-width (default one voxel, 2/N), the shell is {d <= h}.
+    Grid points with d > h that connect (6-neighbourhood) to the grid border form the outside; every other point is
+    inside, so thin parts and open surfaces become solids dilated by h. Outside, sdf = d - h, the exact distance to
+    the set {d <= h}. Inside, sdf = min(d - h, -(|p - q| - sdf(q))) where q is the grid point of the outside nearest
+    to p: d - h is a bound the true value cannot exceed, and |p - q| - sdf(q) estimates the distance from p to the
+    boundary crossed on the way to q. Both are <= 0, so the zero level set is exactly {d = h} on the outside.
 """
 
 from __future__ import annotations
 
+import os
+import tempfile
+from pathlib import Path
+
 import igl
 import numpy as np
 import trimesh
+from scipy import ndimage
+from tqdm.auto import tqdm
 
-from poclab.geometry.grid import check_resolution, grid_points
+from poclab.errors import SDFError
+from poclab.geometry.grid import Normalization, check_resolution, grid_points, voxel_size
+from poclab.geometry.mesh_io import validate_mesh
 
 SIGN_METHODS = ("winding", "shell")
 
-
-def sdf_at_points(mesh: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
-    """(M,) float32 signed distance at ``points`` (M, 3): exact unsigned distance, sign from the fast winding number."""
-    v = np.ascontiguousarray(mesh.vertices, dtype=np.float64)
-    f = np.ascontiguousarray(mesh.faces, dtype=np.int64)
-    q = np.ascontiguousarray(points, dtype=np.float64)
-    d2, _, _ = igl.point_mesh_squared_distance(q, v, f)
-    w = igl.fast_winding_number(v, f, q)
-    return (np.sqrt(d2) * np.where(w > 0.5, -1.0, 1.0)).astype(np.float32)
+# Points per libigl call: large enough that call overhead vanishes, small enough for a smooth progress bar.
+_CHUNK = 1 << 17
+# A far region takes its sign from samples only if every sample's winding number is this far from 1/2.
+_WINDING_MARGIN = 0.25
+_SAMPLE_STRIDE = 4
 
 
-def mesh_to_sdf(mesh: trimesh.Trimesh, resolution: int, sign: str = "winding") -> np.ndarray:
-    """(N, N, N) float32 SDF of a mesh already in cube coordinates, sampled at cell centres, negative inside."""
+class MeshDistance:
+    """Exact unsigned distance and fast winding number of one mesh, with both search trees built once.
+
+    Build it once and query it many times (e.g. for thousands of random training tiles); building costs about as
+    much as 50k point queries. Coordinates are whatever the mesh uses (cube units after normalization).
+    """
+
+    def __init__(self, mesh: trimesh.Trimesh):
+        validate_mesh(mesh)
+        self.vertices = np.ascontiguousarray(mesh.vertices, dtype=np.float64)
+        self.faces = np.ascontiguousarray(mesh.faces, dtype=np.int64)
+        # A watertight, consistently wound mesh has an integer winding number, which the grid sign method exploits.
+        self.watertight = bool(mesh.is_watertight and mesh.is_winding_consistent)
+        self._tree = igl.AABB()
+        self._tree.init(self.vertices, self.faces)
+        self._winding_tree = igl.FastWindingNumberBVH()
+        self._winding_tree.init(self.vertices, self.faces)
+
+    def unsigned(self, points: np.ndarray, progress: bool = False) -> np.ndarray:
+        """(M,) float64 exact Euclidean distance from each of ``points`` (M, 3) to the nearest triangle."""
+        points = _check_points(points)
+        out = np.empty(len(points))
+        chunks = range(0, len(points), _CHUNK)
+        for start in tqdm(chunks, desc="distance", unit="chunk", disable=not progress or len(chunks) < 2):
+            block = np.ascontiguousarray(points[start : start + _CHUNK])
+            squared, _, _ = self._tree.squared_distance(self.vertices, self.faces, block)
+            out[start : start + _CHUNK] = squared
+        return np.sqrt(out)
+
+    def winding(self, points: np.ndarray) -> np.ndarray:
+        """(M,) float64 generalized winding number at ``points`` (M, 3): about 1 inside, 0 outside a closed mesh."""
+        points = _check_points(points)
+        if len(points) == 0:
+            return np.empty(0)
+        return np.asarray(self._winding_tree.winding_number(np.ascontiguousarray(points)))
+
+    def signed(self, points: np.ndarray) -> np.ndarray:
+        """(M,) float64 signed distance: exact magnitude, negative where the winding number exceeds 1/2."""
+        return self.unsigned(points) * np.where(self.winding(points) > 0.5, -1.0, 1.0)
+
+
+def _check_points(points: np.ndarray) -> np.ndarray:
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise SDFError(f"query points must have shape (M, 3), got {points.shape}; reshape them to rows of x, y, z")
+    if not np.isfinite(points).all():
+        raise SDFError("query points contain NaN or infinite values; remove them before computing distances")
+    return points
+
+
+def _as_distance(mesh: trimesh.Trimesh | MeshDistance) -> MeshDistance:
+    return mesh if isinstance(mesh, MeshDistance) else MeshDistance(mesh)
+
+
+def sdf_at_points(mesh: trimesh.Trimesh | MeshDistance, points: np.ndarray) -> np.ndarray:
+    """(M,) float32 signed distance (``winding`` sign) at ``points`` (M, 3), in the mesh's units.
+
+    Pass a :class:`MeshDistance` instead of a mesh to reuse its search trees across calls.
+    """
+    return _as_distance(mesh).signed(points).astype(np.float32)
+
+
+def mesh_to_sdf(
+    mesh: trimesh.Trimesh | MeshDistance,
+    resolution: int,
+    sign: str = "winding",
+    shell_width: float | None = None,
+    progress: bool = False,
+) -> np.ndarray:
+    """(N, N, N) float32 SDF of a mesh in cube coordinates at the cell centres of the N^3 grid, negative inside.
+
+    ``sign`` is ``"winding"`` or ``"shell"`` (module docstring); ``shell_width`` is the shell half-width h in cube
+    units for ``"shell"`` (default one voxel, 2/N). ``progress`` shows a bar over the distance queries.
+    """
+    if sign not in SIGN_METHODS:
+        raise SDFError(f"unknown sign method {sign!r}; use one of {', '.join(SIGN_METHODS)}")
     n = check_resolution(resolution)
-    return sdf_at_points(mesh, grid_points(n)).reshape(n, n, n)
+    distance = _as_distance(mesh)
+    points = grid_points(n)
+    unsigned = distance.unsigned(points, progress=progress).reshape(n, n, n)
+    if sign == "winding":
+        inside = _winding_inside(distance, points, unsigned)
+        return np.where(inside, -unsigned, unsigned).astype(np.float32)
+    h = voxel_size(n) if shell_width is None else float(shell_width)
+    if not h > 0:
+        raise SDFError(f"shell width {shell_width!r} must be positive; use about one voxel, 2/N = {voxel_size(n):g}")
+    return _shell_sdf(unsigned, h)
+
+
+def _winding_inside(distance: MeshDistance, points: np.ndarray, unsigned: np.ndarray) -> np.ndarray:
+    """(N, N, N) bool: winding number > 1/2, evaluated sparsely on watertight meshes (module docstring)."""
+    n = unsigned.shape[0]
+    if not distance.watertight:
+        return (distance.winding(points) > 0.5).reshape(unsigned.shape)
+    far = unsigned > voxel_size(n)
+    labels, _ = ndimage.label(far)  # default structure: 6-connected neighbours
+    labels = labels.ravel()
+    strided = np.zeros(unsigned.shape, dtype=bool)
+    strided[::_SAMPLE_STRIDE, ::_SAMPLE_STRIDE, ::_SAMPLE_STRIDE] = True
+    sampled = np.flatnonzero(far.ravel() & strided.ravel())
+    winding_sampled = distance.winding(points[sampled])
+    count = labels.max() + 1
+    votes = np.bincount(labels[sampled], minlength=count)
+    inside_votes = np.bincount(labels[sampled], weights=winding_sampled > 0.5, minlength=count)
+    clear_votes = np.bincount(labels[sampled], weights=np.abs(winding_sampled - 0.5) > _WINDING_MARGIN, minlength=count)
+    decided = (votes > 0) & (clear_votes == votes) & ((inside_votes == 0) | (inside_votes == votes))
+    region_inside = decided & (inside_votes == votes)
+    inside = region_inside[labels]
+    inside[sampled] = winding_sampled > 0.5
+    exact = np.flatnonzero(~far.ravel() | ~decided[labels])
+    inside[exact] = distance.winding(points[exact]) > 0.5
+    return inside.reshape(unsigned.shape)
+
+
+def _shell_sdf(unsigned: np.ndarray, h: float) -> np.ndarray:
+    """(N, N, N) float32 shell-method SDF from the unsigned distance grid (module docstring)."""
+    n = unsigned.shape[0]
+    labels, _ = ndimage.label(unsigned > h)
+    border = np.concatenate(
+        [labels[[0, -1]].ravel(), labels[:, [0, -1]].ravel(), labels[:, :, [0, -1]].ravel()]
+    )
+    outside_labels = np.unique(border[border > 0])
+    outside = np.isin(labels, outside_labels)
+    if not outside.any():
+        raise SDFError(
+            f"the shell of half-width {h:g} fills the grid border, so no outside remains; "
+            "normalize the mesh with a pad (normalize_mesh) or use a smaller shell width"
+        )
+    sdf = unsigned - h
+    # Index of the nearest outside grid point for every point (distances in voxels, converted below).
+    edt, nearest = ndimage.distance_transform_edt(~outside, return_indices=True)
+    to_boundary = edt * voxel_size(n) - sdf[tuple(nearest)]
+    inside_values = np.minimum(sdf, -to_boundary)
+    return np.where(outside, sdf, inside_values).astype(np.float32)
+
+
+def save_sdf_npz(
+    path: str | os.PathLike, sdf: np.ndarray, normalization: Normalization | None = None, sign: str = "winding"
+) -> Path:
+    """Write an SDF grid atomically to ``path`` (.npz): keys ``sdf`` (N^3 float32), ``resolution``, ``sign`` and,
+    when a normalization is given, ``center`` (3,) and ``scale`` with x_cube = (x_mesh - center) * scale."""
+    path = Path(path)
+    grid = check_sdf_grid(np.asarray(sdf), str(path))
+    arrays = {"sdf": grid.astype(np.float32), "resolution": np.int64(grid.shape[0]), "sign": np.str_(sign)}
+    if normalization is not None:
+        arrays["center"] = np.asarray(normalization.center, dtype=np.float64)
+        arrays["scale"] = np.float64(normalization.scale)
+    if not path.parent.exists():
+        raise SDFError(f"{path}: directory {path.parent} does not exist; create it first")
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            np.savez_compressed(handle, **arrays)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def load_sdf_npz(path: str | os.PathLike) -> tuple[np.ndarray, Normalization | None]:
+    """Read an SDF file written by :func:`save_sdf_npz`: returns ((N, N, N) float32 grid, Normalization or None).
+
+    The normalization is None when the file stores no ``center``/``scale`` (a grid that lives in cube coordinates
+    only). Raises SDFError for a missing, unreadable or malformed file.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise SDFError(f"{path}: no such SDF file; create one with `poclab sdf MESH -o {path.name}`")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {key: data[key] for key in data.files}
+    except Exception as exc:  # zipfile, pickle and format errors all mean "not an SDF .npz"
+        raise SDFError(f"{path}: not a readable .npz file ({type(exc).__name__}); write it with `poclab sdf`") from None
+    if "sdf" not in arrays:
+        raise SDFError(f"{path}: has no 'sdf' array (keys: {', '.join(arrays) or 'none'}); write it with `poclab sdf`")
+    grid = check_sdf_grid(arrays["sdf"], str(path))
+    if "resolution" in arrays and int(arrays["resolution"]) != grid.shape[0]:
+        raise SDFError(f"{path}: 'resolution' {int(arrays['resolution'])} does not match the grid {grid.shape}")
+    if ("center" in arrays) != ("scale" in arrays):
+        raise SDFError(f"{path}: stores only one of 'center' and 'scale'; store both or neither")
+    if "center" not in arrays:
+        return grid, None
+    center, scale = np.asarray(arrays["center"], dtype=np.float64), np.asarray(arrays["scale"], dtype=np.float64)
+    if center.shape != (3,) or scale.size != 1 or not np.isfinite(center).all() or not float(scale) > 0:
+        raise SDFError(f"{path}: 'center' must be 3 finite numbers and 'scale' one positive number")
+    return grid, Normalization(center=tuple(float(c) for c in center), scale=float(scale))
+
+
+def check_sdf_grid(grid: np.ndarray, name: str = "sdf") -> np.ndarray:
+    """Return ``grid`` as float32, or raise SDFError unless it is a finite, cubic (N, N, N) floating-point grid."""
+    if grid.ndim != 3 or len(set(grid.shape)) != 1 or grid.shape[0] == 0:
+        raise SDFError(f"{name}: the SDF must be a cubic (N, N, N) grid, got shape {grid.shape}")
+    if not np.issubdtype(grid.dtype, np.floating):
+        raise SDFError(f"{name}: the SDF must hold floating-point values, got {grid.dtype}")
+    if not np.isfinite(grid).all():
+        raise SDFError(f"{name}: the SDF contains NaN or infinite values; recompute it")
+    return grid.astype(np.float32, copy=False)
