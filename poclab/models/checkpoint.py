@@ -71,10 +71,10 @@ def build_model(kind: str, config: ModelConfig) -> torch.nn.Module:
     if kind == "pvae":
         from poclab.models.pvae import PVAE
 
-        return PVAE(config)
+        return PVAE(config.vae)
     from poclab.models.slt import SLT
 
-    return SLT(config)
+    return SLT(config.slt)
 
 
 def save_checkpoint(

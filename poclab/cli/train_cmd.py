@@ -1,0 +1,133 @@
+"""``poclab train vae|slt``: train the P-VAE or the SDF-Latent-Transformer of a preset.
+
+Examples::
+
+    poclab train vae --preset tiny --out runs/tiny_pvae --max-minutes 240
+    poclab train vae --preset tiny --out runs/tiny_pvae --resume          # continue where it stopped
+    poclab train slt --preset tiny --vae runs/tiny_pvae/pvae.pt --out runs/tiny_slt
+    torchrun --nproc_per_node=2 -m poclab train vae --preset tiny --out runs/ddp   # data parallel
+
+Without ``--data`` the embedded synthetic data set is used (built on first use). ``--data DIR`` takes a data set
+directory written by ``poclab dataset`` (from procedural shapes, a folder of meshes or of SDF .npz files).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from poclab.errors import DatasetError, PoclabError
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser("train", help="train the P-VAE or the SLT", description=__doc__,
+                                   formatter_class=argparse.RawDescriptionHelpFormatter)
+    models = parser.add_subparsers(dest="model", metavar="MODEL", required=True)
+    for name, helptext in (("vae", "the tile autoencoder (P-VAE)"), ("slt", "the SDF-Latent-Transformer")):
+        p = models.add_parser(name, help=f"train {helptext}")
+        p.add_argument("--preset", default="tiny", help="model preset: tiny or paper (default tiny)")
+        p.add_argument("--data", type=Path, help="data set directory (default: the embedded set, built if missing)")
+        p.add_argument("--out", type=Path, help=f"run directory (default runs/<preset>_{name})")
+        p.add_argument("--steps", type=int, help="optimizer steps (default: the preset's or 20000 for the P-VAE)")
+        p.add_argument("--batch", type=int, help="global batch size, split over processes (default: the preset's)")
+        p.add_argument("--lr", type=float, help="peak learning rate (default: the preset's)")
+        p.add_argument("--seed", type=int, default=0, help="seed of initial weights, data order and noise")
+        p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+        p.add_argument("--max-minutes", type=float, help="stop cleanly with a checkpoint after this long")
+        p.add_argument("--checkpoint-every", type=int, default=500, help="steps between checkpoints (default 500)")
+        p.add_argument("--threads", type=int, help="torch CPU threads per process (default: torch's choice)")
+        p.add_argument("--quiet", action="store_true", help="no progress bars")
+        if name == "vae":
+            p.add_argument("--surface-tiles", type=int, default=64, help="random surface tiles per shape (default 64)")
+        else:
+            p.add_argument("--vae", type=Path, help="trained P-VAE checkpoint (default: the shipped tiny one)")
+        p.set_defaults(func=run_vae if name == "vae" else run_slt)
+
+
+def _setup(args):
+    import torch
+
+    from poclab.models.config import ModelConfig
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    config = ModelConfig.preset(args.preset)
+    for flag in ("steps", "batch", "checkpoint_every", "threads"):
+        value = getattr(args, flag)
+        if value is not None and value <= 0:
+            raise PoclabError(f"--{flag.replace('_', '-')} must be positive, got {value}")
+    return config
+
+
+def _records(args, config):
+    """(train, val) record lists of the data set, checked against the preset's resolution."""
+    from poclab.data.dataset import ShapeDataset, default_dataset_dir, ensure_dataset
+
+    if args.data is None:
+        root = ensure_dataset(default_dataset_dir(), resolution=config.resolution)
+    else:
+        root = args.data
+        if not Path(root).is_dir():
+            raise DatasetError(f"data set directory {root} does not exist; build one with `poclab dataset`")
+    train, val = list(ShapeDataset(root, "train")), list(ShapeDataset(root, "val"))
+    if train and train[0].sdf.shape != (config.resolution,) * 3:
+        raise DatasetError(
+            f"{root} holds {train[0].sdf.shape[0]}^3 SDFs but preset {config.name!r} needs {config.resolution}^3; "
+            "rebuild the data set at that resolution or pick the matching preset"
+        )
+    return Path(root), train, val
+
+
+def run_vae(args) -> int:
+    from poclab.pipelines.train_vae import VAETrainConfig, train_vae
+
+    config = _setup(args)
+    root, train, val = _records(args, config)
+    settings = VAETrainConfig(
+        steps=args.steps or VAETrainConfig.steps,
+        batch=args.batch,
+        lr=args.lr,
+        seed=args.seed,
+        surface_tiles=args.surface_tiles,
+        checkpoint_every=args.checkpoint_every,
+        max_minutes=args.max_minutes,
+    )
+    out = args.out or Path("runs") / f"{config.name}_vae"
+    result = train_vae(config, train, out, settings, val_records=val, cache_dir=root / "cache",
+                       resume=args.resume, progress=not args.quiet)
+    _report(out, result, "pvae")
+    return 0
+
+
+def run_slt(args) -> int:
+    from poclab.models.checkpoint import default_checkpoint
+    from poclab.pipelines.train_slt import SLTTrainConfig, train_slt
+
+    config = _setup(args)
+    root, train, _ = _records(args, config)
+    settings = SLTTrainConfig(
+        steps=args.steps,
+        batch=args.batch,
+        lr=args.lr,
+        seed=args.seed,
+        checkpoint_every=args.checkpoint_every,
+        max_minutes=args.max_minutes,
+    )
+    out = args.out or Path("runs") / f"{config.name}_slt"
+    vae = args.vae or default_checkpoint("pvae")
+    result = train_slt(config, train, vae, out, settings, cache_dir=root / "cache", resume=args.resume,
+                       progress=not args.quiet)
+    _report(out, result, "slt")
+    return 0
+
+
+def _report(out: Path, result, kind: str) -> None:
+    import os
+
+    if int(os.environ.get("RANK", "0")) != 0:
+        return
+    losses = ", ".join(f"{k} {v:.4g}" for k, v in result.last_logs.items())
+    if result.finished:
+        print(f"trained {kind}: {result.step} steps ({losses}); weights in {out / (kind + '.pt')}")
+    else:
+        print(f"stopped at step {result.step} ({losses}); continue with --resume --out {out}")

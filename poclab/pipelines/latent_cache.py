@@ -1,0 +1,87 @@
+"""Frozen P-VAE means of every shape's grid tiles, computed once and cached on disk for SLT training.
+
+The SLT learns to predict the encoder means of complete shapes (SPEC section 6); the P-VAE is frozen, so encoding
+every shape again at every step would only burn time. ``<cache>/latents-<key>.npy`` holds an (S, T, D) float32 array:
+S shapes in the order given, T = (N/p)^3 tokens in row-major tile order, D = token size. ``key`` hashes the P-VAE
+checkpoint's bytes and the data set's contents, so retraining either gives a new cache instead of a stale one.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from poclab.errors import CheckpointError
+from poclab.geometry.tile_sampling import normalize_grid_tiles
+from poclab.geometry.tiles import grid_to_tiles
+from poclab.models.checkpoint import file_sha256, load_checkpoint
+from poclab.models.config import ModelConfig
+from poclab.pipelines.tile_bank import dataset_fingerprint
+
+CHUNK_SHAPES = 32  # shapes per resumable part file
+
+
+def load_frozen_pvae(vae_checkpoint: str | os.PathLike, config: ModelConfig):
+    """The P-VAE of a checkpoint, checked to be the P-VAE of ``config`` (same preset, resolution and architecture)."""
+    loaded = load_checkpoint(vae_checkpoint, "pvae", expect_preset=config.name, expect_resolution=config.resolution)
+    if loaded.config.vae != config.vae:
+        raise CheckpointError(
+            f"{vae_checkpoint} holds a P-VAE of another architecture than preset {config.name!r}; "
+            "train the P-VAE with the same preset"
+        )
+    model = loaded.model
+    for parameter in model.parameters():
+        parameter.requires_grad_(False)
+    return model
+
+
+def shape_latents(model, sdf: np.ndarray, config: ModelConfig) -> np.ndarray:
+    """(T, D) float32 posterior means of the grid tiles of one (N, N, N) SDF (cube units)."""
+    tiles = normalize_grid_tiles(grid_to_tiles(np.asarray(sdf, np.float32), config.tile_size), config.resolution)
+    return model.encode_tiles(tiles, batch_size=config.n_tokens).numpy()
+
+
+def build_latent_cache(
+    records: Sequence,
+    vae_checkpoint: str | os.PathLike,
+    config: ModelConfig,
+    cache_dir: str | os.PathLike,
+    progress: bool = True,
+) -> np.ndarray:
+    """(S, T, D) float32 latents of ``records`` from the cache, computing (resumably, atomically) what is missing."""
+    key_source = json.dumps({"pvae": file_sha256(vae_checkpoint), "data": dataset_fingerprint(records)})
+    key = hashlib.sha256(key_source.encode()).hexdigest()[:16]
+    cache_dir = Path(cache_dir)
+    final = cache_dir / f"latents-{key}.npy"
+    if final.is_file():
+        return np.load(final)
+    parts = cache_dir / f"latents-{key}.parts"
+    parts.mkdir(parents=True, exist_ok=True)
+    model = load_frozen_pvae(vae_checkpoint, config)
+    chunks = range(0, len(records), CHUNK_SHAPES)
+    for start in tqdm(chunks, desc="encode shapes", unit="chunk", disable=not progress):
+        part = parts / f"{start:06d}.npy"
+        if part.is_file():
+            continue
+        with torch.no_grad():
+            latents = np.stack([shape_latents(model, r.sdf, config) for r in records[start : start + CHUNK_SHAPES]])
+        _atomic_save(part, latents)
+    latents = np.concatenate([np.load(parts / f"{start:06d}.npy") for start in chunks])
+    _atomic_save(final, latents)
+    for start in chunks:
+        (parts / f"{start:06d}.npy").unlink()
+    parts.rmdir()
+    return latents
+
+
+def _atomic_save(path: Path, array: np.ndarray) -> None:
+    tmp = path.with_name(f".{path.name}.tmp.npy")
+    np.save(tmp, array)
+    os.replace(tmp, path)

@@ -1,0 +1,109 @@
+"""Training the SDF-Latent-Transformer on cached P-VAE means of complete shapes (SPEC sections 6 and 7).
+
+Every example is one shape's T tokens with a mask drawn by :func:`~poclab.models.masks.sample_training_mask`
+(Random / Octant / Half / Slice, seeded by step, rank and position in the batch); the target is the same tokens, and
+the loss is :func:`~poclab.models.slt.slt_loss` (masked and known tokens weighted M/N and (N-M)/N). AdamW with the
+preset's betas and weight decay, cosine schedule with warm-up. The P-VAE is frozen and never run during training:
+its means come from :mod:`poclab.pipelines.latent_cache`.
+
+The run directory has ``checkpoint.pt``, ``log.csv`` (step, lr, loss, l1_masked, l1_known) and, when done,
+``slt.pt``; its ``extra`` records the SHA-256 of the P-VAE the latents came from.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from poclab.models.checkpoint import file_sha256
+from poclab.models.config import ModelConfig
+from poclab.models.masks import sample_training_masks
+from poclab.models.slt import SLT, slt_loss
+from poclab.pipelines.engine import Distributed, LoopConfig, LoopResult, LossLog, run_loop, step_batches, step_seed
+from poclab.pipelines.latent_cache import build_latent_cache
+from poclab.pipelines.run_dir import RunDir
+
+
+@dataclass(frozen=True)
+class SLTTrainConfig:
+    """Settings of an SLT run; ``None`` takes the preset's ``slt`` value (steps, batch_size, lr, warmup_steps)."""
+
+    steps: int | None = None
+    batch: int | None = None
+    lr: float | None = None
+    warmup: int | None = None
+    seed: int = 0
+    log_every: int = 10
+    checkpoint_every: int = 500
+    max_minutes: float | None = None
+
+
+def training_masks(
+    batch: int, tiles_per_axis: int, ratio: float, seed: int, step: int, rank: int
+) -> torch.Tensor:
+    """[batch, T] bool masks (True = unknown) for one step on one rank, reproducible from (seed, step, rank)."""
+    rng = np.random.default_rng(step_seed(seed, step, rank))
+    return torch.from_numpy(sample_training_masks(batch, tiles_per_axis, rng, ratio))
+
+
+def train_slt(
+    model_config: ModelConfig,
+    train_records: Sequence,
+    vae_checkpoint: str | os.PathLike,
+    run_dir: str | os.PathLike,
+    train: SLTTrainConfig = SLTTrainConfig(),
+    cache_dir: str | os.PathLike | None = None,
+    resume: bool = False,
+    progress: bool = True,
+) -> LoopResult:
+    """Train an SLT of ``model_config`` on latents of ``train_records`` encoded by the frozen ``vae_checkpoint``."""
+    slt_config = model_config.slt
+    train = replace(
+        train,
+        steps=train.steps or slt_config.steps,
+        batch=train.batch or slt_config.batch_size,
+        lr=train.lr or slt_config.lr,
+        warmup=slt_config.warmup_steps if train.warmup is None else train.warmup,
+    )
+    dist = Distributed.from_env()
+    vae_hash = file_sha256(vae_checkpoint) if Path(vae_checkpoint).is_file() else None
+    run = RunDir(run_dir, "slt", model_config, asdict(train), resume, extra={"pvae_sha256": vae_hash})
+    cache = Path(cache_dir) if cache_dir is not None else run.path / "cache"
+    if dist.is_main:
+        build_latent_cache(train_records, vae_checkpoint, model_config, cache, progress=progress)
+    dist.barrier()
+    latents = torch.from_numpy(build_latent_cache(train_records, vae_checkpoint, model_config, cache, progress=False))
+
+    torch.manual_seed(train.seed)  # the initial weights
+    model = SLT(slt_config).to(dist.device)
+    optimizer = torch.optim.AdamW(
+        model.parameters(), lr=train.lr, betas=slt_config.betas, weight_decay=slt_config.weight_decay
+    )
+    start = run.restore(model, optimizer)
+    batches = step_batches(len(latents), train.batch, train.seed, start, dist)
+
+    def loss_fn(module: torch.nn.Module, step: int, indices: np.ndarray):
+        tokens = latents[torch.from_numpy(indices)].to(dist.device)  # [b, T, D]
+        mask = training_masks(
+            len(indices), model_config.tiles_per_axis, slt_config.random_mask_ratio, train.seed, step, dist.rank
+        ).to(dist.device)
+        loss, logs = slt_loss(module(tokens, mask), tokens, mask)
+        return loss, {"l1_masked": logs["l1_masked"], "l1_known": logs["l1_known"]}
+
+    loop = LoopConfig(
+        steps=train.steps,
+        lr=train.lr,
+        seed=train.seed,
+        warmup=train.warmup,
+        log_every=train.log_every,
+        checkpoint_every=train.checkpoint_every,
+        max_minutes=train.max_minutes,
+    )
+    log = LossLog(run.path / "log.csv", resume_step=start) if dist.is_main else None
+    save = lambda step, finished: run.save(model, optimizer, step, finished)  # noqa: E731
+    return run_loop(model, optimizer, loop, batches, loss_fn, save, log, dist, start, desc="train slt")
