@@ -1,0 +1,276 @@
+"""The procedural shape data set on disk: build it once (resumably), then load shapes by split.
+
+Layout (documented in ``FORMAT.md`` next to this file)::
+
+    root/index.json           settings, generator version and one entry per shape (id, category, split, file, ...)
+    root/shapes/<id>.npz      sdf (N, N, N) float32, vertices (V, 3) float32, faces (F, 3) int32, category, meta
+
+Shape ``i`` is drawn from ``SeedSequence(seed, spawn_key=(i,))`` and has category ``categories[i % len(categories)]``
+(round-robin, so categories stay balanced); its split depends only on (seed, category, its rank in the category).
+None of that depends on ``count``: a data set of 400 shapes is the first 400 of one of 800, and growing a directory
+keeps every shape already built. Every file is written atomically (temporary file, then ``os.replace``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import zlib
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import trimesh
+from tqdm.auto import tqdm
+
+from poclab.data.shapes import CATEGORIES, GENERATOR_VERSION, check_categories, make_shape
+from poclab.errors import DatasetError
+from poclab.geometry.grid import check_resolution
+from poclab.geometry.sdf import mesh_to_sdf
+
+FORMAT_NAME = "poclab-shapes"
+FORMAT_VERSION = 1
+INDEX_FILE = "index.json"
+SHAPES_DIR = "shapes"
+SPLITS = ("train", "val", "test")
+SIGN_METHOD = "winding"
+# 80 shapes per category: enough for the tiny CPU models to learn shape rather than memorize a template.
+DEFAULT_COUNT = 640
+# Splits are dealt per category in shuffled blocks of this many shapes, so every block has exact proportions.
+SPLIT_BLOCK = 20
+# Rewrite the partial index after this many new shapes, so an interrupted build shows its progress.
+INDEX_EVERY = 25
+
+
+@dataclass(frozen=True)
+class ShapeRecord:
+    """One stored shape: ``sdf`` (N, N, N) float32 negative inside, and its mesh in cube coordinates."""
+
+    id: str
+    category: str
+    split: str
+    sdf: np.ndarray
+    vertices: np.ndarray
+    faces: np.ndarray
+
+    def mesh(self) -> trimesh.Trimesh:
+        """The watertight source mesh as a trimesh (float64 vertices in cube coordinates)."""
+        return trimesh.Trimesh(np.asarray(self.vertices, np.float64), np.asarray(self.faces, np.int64), process=False)
+
+
+def shape_seed(seed: int, index: int) -> np.random.SeedSequence:
+    """The seed of shape ``index`` of a data set built with ``seed``."""
+    return np.random.SeedSequence(seed, spawn_key=(index,))
+
+
+def shape_id(index: int, category: str) -> str:
+    return f"{index:06d}-{category}"
+
+
+def split_pattern(splits: Sequence[float]) -> list[str]:
+    """SPLIT_BLOCK split names in the given proportions (largest-remainder rounding)."""
+    quotas = np.asarray(splits, dtype=float) * SPLIT_BLOCK
+    counts = np.floor(quotas).astype(int)
+    for k in np.argsort(-(quotas - counts), kind="stable")[: SPLIT_BLOCK - counts.sum()]:
+        counts[k] += 1
+    return [name for name, n in zip(SPLITS, counts) for _ in range(n)]
+
+
+def shape_split(seed: int, category: str, rank: int, splits: Sequence[float]) -> str:
+    """Split of the ``rank``-th shape of ``category``: a seeded shuffle of :func:`split_pattern` per block."""
+    block, position = divmod(rank, SPLIT_BLOCK)
+    # A spawn key of length 3 never collides with the shapes' own keys (length 1).
+    rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(1, zlib.crc32(category.encode()), block)))
+    return split_pattern(splits)[rng.permutation(SPLIT_BLOCK)[position]]
+
+
+def _check_splits(splits: Sequence[float]) -> tuple[float, float, float]:
+    values = tuple(float(s) for s in splits)
+    if len(values) != 3 or min(values) < 0 or abs(sum(values) - 1.0) > 1e-6 or values[0] <= 0:
+        raise DatasetError(f"splits {splits!r} must be three fractions (train, val, test) >= 0 summing to 1, e.g. 0.8,0.1,0.1")
+    return values
+
+
+def _settings(resolution: int, seed: int, categories: tuple[str, ...], splits: tuple[float, ...]) -> dict:
+    """What a directory's shapes depend on; a rebuild must match it exactly (``count`` may differ)."""
+    return {"format": FORMAT_NAME, "format_version": FORMAT_VERSION, "generator_version": GENERATOR_VERSION,
+            "sdf_sign": SIGN_METHOD, "resolution": resolution, "seed": seed, "categories": list(categories),
+            "splits": dict(zip(SPLITS, splits))}
+
+
+def _atomic_write(path: Path, write) -> None:
+    """Call ``write(file)`` on a temporary file beside ``path``, then move it into place (removed on failure)."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with open(tmp, "wb") as handle:
+            write(handle)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def _write_index(root: Path, settings: dict, count: int, entries: list[dict], complete: bool) -> None:
+    index = {**settings, "count": count, "complete": complete, "shapes": entries}
+    _atomic_write(root / INDEX_FILE, lambda f: f.write(json.dumps(index, indent=1).encode()))
+
+
+def read_index(root: str | os.PathLike) -> dict:
+    """The parsed ``index.json`` of a data set directory; DatasetError if missing, corrupt or foreign."""
+    path = Path(root) / INDEX_FILE
+    if not path.is_file():
+        raise DatasetError(f"{root} holds no data set ({INDEX_FILE} missing); build one with "
+                           f"`poclab dataset synthetic --out {root}`")
+    try:
+        index = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise DatasetError(f"{path} is unreadable ({exc}); delete {root} and rebuild it") from None
+    if not isinstance(index, dict) or index.get("format") != FORMAT_NAME:
+        raise DatasetError(f"{path} is not a poclab shape data set index; pick another directory")
+    if index.get("format_version") != FORMAT_VERSION:
+        raise DatasetError(f"{root} uses data set format {index.get('format_version')}, this poclab reads "
+                           f"{FORMAT_VERSION}; delete it and rebuild")
+    return index
+
+
+def _claim(root: Path, settings: dict) -> None:
+    """Make sure ``root`` is new, empty, or a (partial) build with the same settings; raise DatasetError if not."""
+    if root.exists() and not root.is_dir():
+        raise DatasetError(f"{root} is a file, not a directory; choose another --out")
+    if (root / INDEX_FILE).is_file():
+        index = read_index(root)
+        differing = [k for k, v in settings.items() if index.get(k) != v]
+        if differing:
+            found = ", ".join(f"{k}={index.get(k)!r}" for k in differing)
+            raise DatasetError(f"{root} holds a data set built with other settings ({found}); "
+                               "pick another --out or delete that directory")
+    elif root.is_dir() and any(p.name != SHAPES_DIR for p in root.iterdir()):
+        raise DatasetError(f"{root} is not empty and is not a poclab data set; choose a new or empty --out")
+
+
+def _stored_faces(path: Path, meta: dict) -> int | None:
+    """Face count of a valid existing shape file written with exactly ``meta``; None if missing or not valid."""
+    try:
+        with np.load(path) as data:
+            if json.loads(str(data["meta"])) != meta or data["sdf"].shape != (meta["resolution"],) * 3:
+                return None
+            return int(data["faces"].shape[0])
+    except (OSError, KeyError, ValueError, zlib.error, EOFError):
+        return None  # absent, truncated or foreign: build it again
+
+
+def build_dataset(out_dir: str | os.PathLike, count: int, resolution: int = 64, seed: int = 0,
+                  categories: Sequence[str] = CATEGORIES, splits: Sequence[float] = (0.8, 0.1, 0.1),
+                  progress: bool = True) -> Path:
+    """Build (or finish, or grow) the data set of ``count`` shapes in ``out_dir`` and return its path.
+
+    Existing valid shape files are kept, so an interrupted build resumes where it stopped. A directory holding a
+    data set with other settings (resolution, seed, categories, splits, generator version) raises DatasetError.
+    """
+    if not isinstance(count, (int, np.integer)) or count <= 0:
+        raise DatasetError(f"count must be a positive integer, got {count!r}")
+    resolution = check_resolution(resolution)
+    categories = check_categories(categories)
+    fractions = _check_splits(splits)
+    settings = _settings(resolution, int(seed), categories, fractions)
+    root = Path(out_dir)
+    _claim(root, settings)
+    (root / SHAPES_DIR).mkdir(parents=True, exist_ok=True)
+    for stale in [*root.glob(".*.tmp"), *(root / SHAPES_DIR).glob(".*.tmp")]:
+        stale.unlink()  # left by a killed process (a Python exception removes its own)
+    if not (root / INDEX_FILE).is_file():
+        _write_index(root, settings, int(count), [], complete=False)
+
+    entries: list[dict] = []
+    built = 0
+    for index in tqdm(range(int(count)), desc=f"shapes {resolution}^3", unit="shape", disable=not progress):
+        category = categories[index % len(categories)]
+        sid = shape_id(index, category)
+        split = shape_split(seed, category, index // len(categories), fractions)
+        entry = {"id": sid, "category": category, "split": split, "file": f"{SHAPES_DIR}/{sid}.npz"}
+        meta = {"index": index, "seed": int(seed), "resolution": resolution, "category": category,
+                "generator_version": GENERATOR_VERSION, "sdf_sign": SIGN_METHOD}
+        n_faces = _stored_faces(root / entry["file"], meta)
+        if n_faces is None:
+            mesh = make_shape(category, shape_seed(seed, index))
+            n_faces = _write_shape(root / entry["file"], mesh, resolution, meta)
+            built += 1
+            if built % INDEX_EVERY == 0:
+                _write_index(root, settings, int(count), entries, complete=False)
+        entries.append({**entry, "n_faces": n_faces})
+    _write_index(root, settings, int(count), entries, complete=True)
+    return root
+
+
+def _write_shape(path: Path, mesh: trimesh.Trimesh, resolution: int, meta: dict) -> int:
+    sdf = mesh_to_sdf(mesh, resolution, sign=SIGN_METHOD).astype(np.float32)
+    arrays = {"sdf": sdf, "vertices": np.asarray(mesh.vertices, np.float32), "faces": np.asarray(mesh.faces, np.int32),
+              "category": np.array(meta["category"]), "variant": np.array(mesh.metadata["variant"]),
+              "meta": np.array(json.dumps(meta, sort_keys=True))}
+    _atomic_write(path, lambda f: np.savez_compressed(f, **arrays))
+    return len(mesh.faces)
+
+
+def default_dataset_dir(resolution: int = 64, seed: int = 0) -> Path:
+    """``$POCLAB_CACHE/shapes-r<resolution>-s<seed>`` (default cache: ``~/.cache/poclab``)."""
+    cache = Path(os.environ.get("POCLAB_CACHE") or Path.home() / ".cache" / "poclab")
+    return cache / f"shapes-r{check_resolution(resolution)}-s{int(seed)}"
+
+
+def ensure_dataset(root: str | os.PathLike | None = None, count: int = DEFAULT_COUNT, resolution: int = 64,
+                   seed: int = 0, progress: bool = True) -> Path:
+    """Path of a complete data set of ``count`` shapes, building (or finishing) it first if needed.
+
+    ``root`` defaults to :func:`default_dataset_dir`; a complete build is found in a fraction of a second.
+    """
+    path = Path(root) if root is not None else default_dataset_dir(resolution, seed)
+    if (path / INDEX_FILE).is_file():
+        index = read_index(path)
+        wanted = _settings(check_resolution(resolution), int(seed), CATEGORIES, (0.8, 0.1, 0.1))
+        if index.get("complete") and index.get("count") == count and all(index.get(k) == v for k, v in wanted.items()):
+            return path
+    return build_dataset(path, count, resolution=resolution, seed=seed, progress=progress)
+
+
+class ShapeDataset(Sequence[ShapeRecord]):
+    """The shapes of one split (``"train"``, ``"val"``, ``"test"`` or ``"all"``) of a built data set.
+
+    ``categories`` (names, or None for all) filters further. Indexing loads one shape file: a ShapeRecord.
+    """
+
+    def __init__(self, root: str | os.PathLike, split: str = "train", categories: Sequence[str] | None = None):
+        if split not in (*SPLITS, "all"):
+            raise DatasetError(f"unknown split {split!r}; use one of {', '.join(SPLITS)} or all")
+        self.root = Path(root)
+        self.index = read_index(self.root)
+        if not self.index.get("complete"):
+            raise DatasetError(f"{root} is an interrupted build; finish it with "
+                               f"`poclab dataset synthetic --out {root} ...` using the same settings")
+        wanted = tuple(self.index["categories"]) if categories is None else check_categories(categories)
+        missing = [c for c in wanted if c not in self.index["categories"]]
+        if missing:
+            raise DatasetError(f"{root} has no shapes of {missing}; it holds {', '.join(self.index['categories'])}")
+        self.split = split
+        self.entries = [e for e in self.index["shapes"]
+                        if e["category"] in wanted and (split == "all" or e["split"] == split)]
+
+    @property
+    def resolution(self) -> int:
+        return int(self.index["resolution"])
+
+    def __len__(self) -> int:
+        return len(self.entries)
+
+    def __getitem__(self, i: int) -> ShapeRecord:  # type: ignore[override]
+        entry = self.entries[i]
+        path = self.root / entry["file"]
+        try:
+            with np.load(path) as data:
+                return ShapeRecord(id=entry["id"], category=entry["category"], split=entry["split"],
+                                   sdf=data["sdf"], vertices=data["vertices"], faces=data["faces"])
+        except (OSError, KeyError, ValueError, zlib.error, EOFError) as exc:
+            raise DatasetError(f"shape file {path} is missing or damaged ({exc}); rerun "
+                               f"`poclab dataset synthetic --out {self.root}` to rebuild it") from None
+
+    def __iter__(self) -> Iterator[ShapeRecord]:
+        return (self[i] for i in range(len(self)))
