@@ -1,0 +1,106 @@
+"""``poclab complete MESH_OR_SDF --task TASK -o OUT.obj``: complete a shape from part of its tiles.
+
+The input (a mesh, normalized into the cube, or an SDF ``.npz`` at the model's resolution) is the whole shape; the
+task's mask hides some of its tiles (known-empty tiles count as given) and the SLT completes them. Because the whole
+shape is at hand, it is also the ground truth: the metrics of the completion are reported unless ``--no-metrics``.
+The mesh is written in cube coordinates, or in the input mesh's coordinates with ``--world``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+from poclab.errors import SDFError
+from poclab.geometry.metrics import MetricConfig, compute_metrics
+from poclab.geometry.surface_sampling import DEFAULT_POINTS
+SIGNS = ("winding", "shell")
+TASK_NAMES = ("half", "oct", "r25", "r50", "r75")  # poclab.models.masks.TASKS, lower-cased
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "complete",
+        help="complete a shape from the tiles of an evaluation task (half, oct, r25, r50, r75)",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("input", type=Path, help="the shape: a mesh file or an SDF .npz at the model's resolution")
+    parser.add_argument("--task", required=True, type=str.lower, choices=TASK_NAMES, help="which tiles are given")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the random tasks r25/r50/r75 (default 0)")
+    parser.add_argument("-o", "--out", type=Path, required=True, help="output mesh (.obj, .ply, .stl, .off, .glb)")
+    parser.add_argument("--checkpoint", type=Path, help="SLT checkpoint (default: the shipped tiny model)")
+    parser.add_argument("--vae", type=Path, help="P-VAE checkpoint (default: the shipped tiny model)")
+    parser.add_argument("--sign", choices=SIGNS, default="winding", help="SDF sign method for mesh inputs")
+    parser.add_argument("--world", action="store_true", help="write the mesh in the input mesh's coordinates")
+    parser.add_argument("--points", type=int, default=DEFAULT_POINTS, help="surface samples per mesh for metrics")
+    parser.add_argument("--no-metrics", action="store_true", help="skip scoring against the input shape")
+    parser.add_argument("--json", action="store_true", help="print one JSON object instead of a summary")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    # Imported here so that `poclab --help` does not load torch.
+    from poclab.geometry.mesh_io import save_mesh
+    from poclab.models.masks import task_mask
+    from poclab.pipelines.complete import Completer
+    from poclab.pipelines.shape_input import load_shape_grid, partial_mesh, surface_mesh
+
+    completer = Completer.from_checkpoints(args.vae, args.checkpoint)
+    shape = load_shape_grid(args.input, completer.config.resolution, sign=args.sign)
+    result = completer.complete(shape.sdf, task_mask(args.task, completer.tiles_per_axis, args.seed))
+
+    metrics = None
+    if not args.no_metrics:
+        gt_mesh = surface_mesh(shape.sdf)
+        partial = partial_mesh(gt_mesh, result.mask, completer.tiles_per_axis)
+        config = MetricConfig(points=args.points, seed=args.seed)
+        metrics = compute_metrics(result.mesh, gt_mesh, partial, result.sdf, shape.sdf, config)
+
+    mesh = result.mesh
+    if len(mesh.faces) == 0:
+        raise SDFError(
+            f"the completion of {args.input} has no surface (its SDF has no zero crossing), so there is no mesh to "
+            "write; check that the checkpoints are trained"
+        )
+    if args.world and shape.normalization is not None:
+        mesh = mesh.copy()
+        mesh.vertices = shape.normalization.invert(mesh.vertices)
+    save_mesh(mesh, args.out)
+
+    report = {
+        "input": str(args.input),
+        "output": str(args.out),
+        "task": args.task,
+        "seed": args.seed,
+        "preset": completer.config.name,
+        "resolution": completer.config.resolution,
+        "tiles": completer.config.n_tokens,
+        "given_tiles": list(result.given),
+        "timings_ms": result.timings,
+        "warnings": list(result.warnings),
+        "metrics": None if metrics is None else {k: _finite_or_none(v) for k, v in metrics.items()},
+        "faces": int(len(mesh.faces)),
+    }
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return 0
+    print(
+        f"completed {args.input} ({args.task}: {len(result.given)} of {completer.config.n_tokens} tiles given) "
+        f"-> {args.out}, {len(mesh.faces)} faces, {result.timings['total']:.0f} ms"
+    )
+    for note in result.warnings:
+        print(f"warning: {note}")
+    if metrics is not None:
+        print("  ".join(f"{k.upper()} {_format(v)}" for k, v in metrics.items() if v is not None))
+    return 0
+
+
+def _finite_or_none(value: float | None) -> float | None:
+    return None if value is None or not math.isfinite(value) else value
+
+
+def _format(value: float) -> str:
+    return "inf" if math.isinf(value) else f"{value:.4f}"

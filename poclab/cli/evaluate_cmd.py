@@ -1,0 +1,80 @@
+"""``poclab evaluate``: the paper's completion table on a split of the data set, with baselines and the paper's rows.
+
+Rows per task: the SLT, "input only" (the given tiles, nothing completed) and "retrieval" (the training shape with
+the nearest latents at the given tiles, pasted into the unknown tiles), each followed by the paper's numbers; plus
+the P-VAE reconstruction row. Every number is the mean over categories of the per-category means. Surface metrics
+use ``--points`` samples per mesh (default 20k, not the paper's 1M, so that a split runs in minutes on a CPU).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import tempfile
+from pathlib import Path
+
+DEFAULT_TASKS = "half,oct,r25,r50,r75"
+DEFAULT_POINTS = 20_000
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "evaluate",
+        help="the completion table (IoU, F1, CD, HD, NC, IN, CMP, UHD) with baselines and the paper's numbers",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--checkpoint", type=Path, help="SLT checkpoint (default: the shipped tiny model)")
+    parser.add_argument("--vae", type=Path, help="P-VAE checkpoint (default: the shipped tiny model)")
+    parser.add_argument("--data", type=Path, help="data set directory (default: the embedded set, built if missing)")
+    parser.add_argument("--split", default="test", choices=("train", "val", "test", "all"), help="default: test")
+    parser.add_argument("--tasks", default=DEFAULT_TASKS, help=f"comma-separated tasks (default {DEFAULT_TASKS})")
+    parser.add_argument("--points", type=int, default=DEFAULT_POINTS, help="surface samples per mesh (default 20000)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the random masks and surface samples")
+    parser.add_argument("--limit", type=int, help="evaluate only the first LIMIT shapes of the split")
+    parser.add_argument("--vae-only", action="store_true", help="only the P-VAE reconstruction row")
+    parser.add_argument("--no-baselines", action="store_true", help="leave out the input-only and retrieval rows")
+    parser.add_argument("--json", action="store_true", help="print the report as JSON instead of a table")
+    parser.add_argument("-o", "--out", type=Path, help="also write the JSON report to this file")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from poclab.data.dataset import ShapeDataset, ensure_dataset
+    from poclab.errors import DatasetError
+    from poclab.pipelines.baselines import RetrievalIndex
+    from poclab.pipelines.complete import Completer
+    from poclab.pipelines.evaluate import EvaluationConfig, evaluate
+
+    tasks = () if args.vae_only else tuple(t.strip().lower() for t in args.tasks.split(",") if t.strip())
+    config = EvaluationConfig(
+        tasks=tasks, points=args.points, seed=args.seed, slt=not args.vae_only,
+        baselines=not (args.vae_only or args.no_baselines),
+    )
+    completer = Completer.from_checkpoints(args.vae, args.checkpoint)
+    root = args.data if args.data is not None else ensure_dataset(resolution=completer.config.resolution)
+    shapes = ShapeDataset(root, split=args.split)
+    records = [shapes[i] for i in range(len(shapes) if args.limit is None else min(args.limit, len(shapes)))]
+    if not records:
+        raise DatasetError(f"the {args.split} split of {root} holds no shapes; pick another --split or --data")
+
+    index = None
+    if config.baselines:
+        train = ShapeDataset(root, split="train")
+        index = RetrievalIndex.from_grids(completer, ((r.id, r.sdf) for r in (train[i] for i in range(len(train)))))
+    report = evaluate(completer, records, config, retrieval_index=index)
+
+    payload = report.to_json() | {"split": args.split, "data": str(root), "preset": completer.config.name}
+    if args.out is not None:
+        _write_json_atomic(args.out, payload)
+    print(json.dumps(payload, indent=2) if args.json else report.format_table())
+    return 0
+
+
+def _write_json_atomic(path: Path, payload: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    with os.fdopen(fd, "w") as f:
+        json.dump(payload, f, indent=2)
+    os.replace(tmp, path)

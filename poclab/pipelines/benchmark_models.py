@@ -1,0 +1,148 @@
+"""``poclab bench`` (model): latency of the completion pipeline, the SLT against an autoregressive baseline, and the
+paper-size SLT on the CPU.
+
+What is timed (median over ``repeats`` runs, milliseconds, one shape at a time, batch 1, ``torch.no_grad``):
+
+- the tiny preset's stages on the Half task of an analytic shape (a sphere with a box on top, an N^3 grid):
+  P-VAE encode of the given tiles, one SLT forward pass, P-VAE decode of all tiles, marching cubes, and the whole
+  :meth:`Completer.complete` call end to end;
+- the autoregressive baseline of the same size (:mod:`poclab.models.autoregressive`), which generates the tokens one
+  by one (one forward per token), and its ratio to the SLT's single pass;
+- the paper preset's SLT forward pass (64 tokens of 4096 numbers, width 2048, 20 layers). Its weights are random:
+  latency does not depend on the values of the weights, and the output says so.
+
+Targets for the tiny preset on 2 CPU cores: SLT forward <= 5 ms, encode + SLT + decode <= 150 ms per shape.
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import torch
+
+from poclab.geometry.grid import cell_centers
+from poclab.models.autoregressive import AutoregressiveTransformer
+from poclab.models.checkpoint import default_checkpoint
+from poclab.models.config import ModelConfig
+from poclab.models.masks import task_mask
+from poclab.models.slt import SLT
+from poclab.pipelines.complete import Completer
+from poclab.pipelines.shape_input import surface_mesh
+
+TARGET_SLT_MS = 5.0
+TARGET_ENCODE_SLT_DECODE_MS = 150.0
+
+
+def median_ms(fn: Callable[[], Any], repeats: int, warmup: int = 1) -> float:
+    """Median wall-clock time of ``fn()`` in milliseconds over ``repeats`` runs after ``warmup`` untimed runs."""
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(max(1, repeats)):
+        start = time.perf_counter()
+        fn()
+        times.append(1000.0 * (time.perf_counter() - start))
+    return round(statistics.median(times), 3)
+
+
+def benchmark_shape(resolution: int) -> np.ndarray:
+    """(N, N, N) float32 SDF of a sphere of radius 0.5 united with a box on top: a deterministic test shape."""
+    c = cell_centers(resolution)
+    x, y, z = np.meshgrid(c, c, c, indexing="ij")
+    sphere = np.sqrt(x**2 + (y + 0.2) ** 2 + z**2) - 0.5
+    q = np.abs(np.stack([x, y - 0.45, z])) - np.array([0.3, 0.2, 0.3])[:, None, None, None]
+    box = np.linalg.norm(np.maximum(q, 0.0), axis=0) + np.minimum(q.max(axis=0), 0.0)
+    return np.minimum(sphere, box).astype(np.float32)
+
+
+def bench_tiny(completer: Completer, repeats: int) -> dict[str, Any]:
+    """Stage latencies of one completion (Half task) and the autoregressive comparison, in milliseconds."""
+    config = completer.config
+    sdf = benchmark_shape(config.resolution)
+    mask = task_mask("half", config.tiles_per_axis)
+    tokens = completer.encode_grid(sdf, which=~mask)
+    predicted = completer.predict_tokens(tokens, mask)
+    completed = completer.decode_tokens(predicted)
+    stages = {
+        "encode": median_ms(lambda: completer.encode_grid(sdf, which=~mask), repeats),
+        "slt": median_ms(lambda: completer.predict_tokens(tokens, mask), repeats * 5),
+        "decode": median_ms(lambda: completer.decode_tokens(predicted), repeats),
+        "marching_cubes": median_ms(lambda: surface_mesh(completed), repeats),
+        "end_to_end": median_ms(lambda: completer.complete(sdf, mask), repeats),
+    }
+    stages["encode_slt_decode"] = round(stages["encode"] + stages["slt"] + stages["decode"], 3)
+
+    autoregressive = AutoregressiveTransformer(config.slt).eval()
+    with torch.no_grad():
+        ar_ms = median_ms(lambda: autoregressive.generate(config.n_tokens), max(1, repeats // 2))
+    return {
+        "preset": config.name,
+        "resolution": config.resolution,
+        "given_tiles": int((~mask).sum()),
+        "median_ms": stages,
+        "targets_ms": {"slt": TARGET_SLT_MS, "encode_slt_decode": TARGET_ENCODE_SLT_DECODE_MS},
+        "meets_targets": {
+            "slt": stages["slt"] <= TARGET_SLT_MS,
+            "encode_slt_decode": stages["encode_slt_decode"] <= TARGET_ENCODE_SLT_DECODE_MS,
+        },
+        "autoregressive_ms": ar_ms,
+        "autoregressive_over_slt": round(ar_ms / stages["slt"], 1),
+    }
+
+
+def bench_paper_slt(repeats: int) -> dict[str, Any]:
+    """One paper-size SLT forward pass (random weights) on 64 random tokens, in milliseconds."""
+    config = ModelConfig.preset("paper")
+    torch.manual_seed(0)
+    slt = SLT(config.slt).eval()
+    generator = torch.Generator().manual_seed(0)
+    tokens = torch.randn(1, config.n_tokens, config.slt.token_dim, generator=generator)
+    mask = torch.from_numpy(task_mask("half", config.tiles_per_axis))[None]
+    with torch.no_grad():
+        forward_ms = median_ms(lambda: slt(tokens, mask), repeats)
+    return {
+        "preset": "paper",
+        "weights": "random (latency does not depend on weight values)",
+        "parameters": sum(p.numel() for p in slt.parameters()),
+        "slt_forward_ms": forward_ms,
+        "paper_gpu_ms": 8.6,
+    }
+
+
+def run_benchmark(args) -> int:
+    """Entry point of ``poclab bench`` (model): ``args.checkpoint`` (an SLT checkpoint, its P-VAE from
+    ``args.vae`` or the shipped one), ``args.repeats``, ``args.json``. Prints a summary or JSON; returns 0."""
+    repeats = max(1, int(getattr(args, "repeats", None) or 10))
+    slt_path = getattr(args, "checkpoint", None)
+    if slt_path is None and not default_checkpoint("slt").is_file():
+        completer, weights = Completer.random("tiny"), "random (no shipped tiny weights found)"
+    else:
+        completer = Completer.from_checkpoints(getattr(args, "vae", None), slt_path)
+        weights = "trained"
+    report = {"tiny": bench_tiny(completer, repeats) | {"weights": weights}, "threads": torch.get_num_threads()}
+    report["paper"] = bench_paper_slt(max(1, min(repeats, 3)))
+    if getattr(args, "json", False):
+        print(json.dumps(report, indent=2))
+    else:
+        print(format_report(report))
+    return 0
+
+
+def format_report(report: dict[str, Any]) -> str:
+    """A few aligned lines for a terminal."""
+    tiny, paper = report["tiny"], report["paper"]
+    lines = [f"tiny preset ({tiny['weights']} weights, {report['threads']} threads), Half task, median ms per shape:"]
+    for name, value in tiny["median_ms"].items():
+        target = tiny["targets_ms"].get(name)
+        verdict = "" if target is None else f"  (target <= {target:g}: {'ok' if value <= target else 'MISSED'})"
+        lines.append(f"  {name:<18}{value:>10.3f}{verdict}")
+    lines.append(f"  {'autoregressive':<18}{tiny['autoregressive_ms']:>10.3f}  "
+                 f"({tiny['autoregressive_over_slt']}x the SLT's single pass)")
+    lines.append(f"paper preset SLT forward ({paper['weights']}): {paper['slt_forward_ms']:.1f} ms on CPU "
+                 f"(paper: {paper['paper_gpu_ms']} ms on a GPU)")
+    return "\n".join(lines)

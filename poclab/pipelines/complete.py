@@ -1,0 +1,196 @@
+"""Shape completion with a trained P-VAE and SDF-Latent-Transformer (paper section 3.2, SPEC sections 1 and 7).
+
+The pipeline, for one shape given as an N^3 SDF grid (cube coordinates, negative inside):
+
+1. cut the grid into T^3 tiles of p^3 samples (token order: row-major [x, y, z] tile coordinates);
+2. divide each tile by its side 2p/N (the training-time normalization) and encode the *given* tiles with the P-VAE
+   (posterior means; unknown tiles are replaced by the SLT's mask token, so they are never encoded);
+3. one SLT forward pass predicts all T^3 tokens;
+4. the P-VAE decoder turns every predicted token back into a tile, which is multiplied back to cube units; the
+   tiles are reassembled into the completed grid and marching cubes gives the completed mesh.
+
+Masks follow the MAE convention: ``mask[t] = True`` means tile t is unknown. Known-empty tiles count as given
+(paper section 3.2, :mod:`poclab.models.masks`): every tile of the given region is encoded and passed to the SLT,
+whether or not it holds surface, because an empty tile still carries the distances to the surface around it. The
+masks of the evaluation tasks and tiles picked by a user are such regions, so the mask is used exactly as given.
+A mask with no given tile at all is unconditional generation: it still completes, and the result says so in its
+``warnings``.
+
+Everything runs on the CPU in eval mode under ``torch.no_grad``, so the same input gives the same output, bit for bit.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import trimesh
+
+from poclab.errors import CheckpointError, MaskError
+from poclab.geometry.tile_sampling import denormalize_grid_tiles, normalize_grid_tiles
+from poclab.geometry.tiles import grid_to_tiles, tiles_to_grid
+from poclab.models.checkpoint import default_checkpoint, load_checkpoint
+from poclab.models.config import ModelConfig
+from poclab.models.masks import task_mask
+from poclab.models.pvae import PVAE
+from poclab.models.slt import SLT
+from poclab.pipelines.shape_input import check_grid, surface_mesh
+
+UNCONDITIONAL_WARNING = "no tile is given: this is unconditional generation, not completion"
+
+
+@dataclass(frozen=True)
+class CompletionResult:
+    """One completed shape.
+
+    Attributes:
+        sdf: (N, N, N) float32 completed SDF in cube units (decoded from the SLT's tokens for every tile).
+        mesh: marching cubes of ``sdf`` in cube coordinates (empty when the completion has no zero crossing).
+        mask: (T^3,) bool, True = unknown: the mask the SLT saw.
+        given: indices of the given tiles (``~mask``), in token order.
+        timings: milliseconds per stage: ``encode``, ``slt``, ``decode``, ``marching_cubes``, ``total``.
+        warnings: human-readable notes (unconditional generation, empty surface).
+    """
+
+    sdf: np.ndarray
+    mesh: trimesh.Trimesh
+    mask: np.ndarray
+    given: tuple[int, ...]
+    timings: dict[str, float]
+    warnings: tuple[str, ...] = field(default_factory=tuple)
+
+
+class Completer:
+    """A loaded P-VAE and SLT of one :class:`ModelConfig`, ready to complete N^3 grids.
+
+    Args:
+        pvae: the P-VAE of ``config.vae``.
+        slt: the SLT of ``config.slt``.
+        config: the shared model configuration (resolution N, tile size p, token size).
+    """
+
+    def __init__(self, pvae: PVAE, slt: SLT, config: ModelConfig) -> None:
+        self.pvae = pvae.eval()
+        self.slt = slt.eval()
+        self.config = config
+
+    @classmethod
+    def from_checkpoints(
+        cls, pvae_path: str | Path | None = None, slt_path: str | Path | None = None, preset: str | None = None
+    ) -> "Completer":
+        """Load both models (the shipped tiny weights when a path is None).
+
+        Raises:
+            CheckpointError: a file is missing, truncated or foreign, is of another preset than ``preset``, or the
+                two checkpoints were trained for different presets or resolutions.
+        """
+        pvae_ckpt = load_checkpoint(pvae_path or default_checkpoint("pvae"), "pvae", expect_preset=preset)
+        slt_ckpt = load_checkpoint(
+            slt_path or default_checkpoint("slt"),
+            "slt",
+            expect_preset=pvae_ckpt.config.name,
+            expect_resolution=pvae_ckpt.config.resolution,
+        )
+        if slt_ckpt.config.vae != pvae_ckpt.config.vae:
+            raise CheckpointError(
+                f"the SLT {slt_ckpt.path} was trained on latents of another P-VAE configuration than "
+                f"{pvae_ckpt.path}; pass the P-VAE checkpoint it was trained with"
+            )
+        return cls(pvae_ckpt.model, slt_ckpt.model, pvae_ckpt.config)
+
+    @property
+    def tiles_per_axis(self) -> int:
+        return self.config.tiles_per_axis
+
+    def encode_grid(self, sdf: np.ndarray, which: np.ndarray | None = None) -> torch.Tensor:
+        """(N, N, N) SDF in cube units -> tokens [T^3, D] float32 (P-VAE posterior means).
+
+        ``which`` (T^3,) bool selects the tiles to encode; the others are left as zero tokens (they are unknown and
+        the SLT replaces them by its mask token). All tiles are encoded when it is None.
+        """
+        sdf = check_grid(sdf, self.config.resolution)
+        tiles = normalize_grid_tiles(grid_to_tiles(sdf, self.config.tile_size), self.config.resolution)
+        tokens = torch.zeros(self.config.n_tokens, self.config.vae.token_dim, dtype=torch.float32)
+        selected = np.ones(self.config.n_tokens, bool) if which is None else np.asarray(which, bool)
+        if selected.any():
+            tokens[torch.from_numpy(selected)] = self.pvae.encode_tiles(tiles[selected].astype(np.float32))
+        return tokens
+
+    def decode_tokens(self, tokens: torch.Tensor) -> np.ndarray:
+        """Tokens [T^3, D] -> the (N, N, N) float32 SDF grid in cube units."""
+        tiles = self.pvae.decode_tokens(tokens).numpy()  # [T^3, p, p, p], tile-normalized
+        return tiles_to_grid(denormalize_grid_tiles(tiles, self.config.resolution)).astype(np.float32)
+
+    @torch.no_grad()
+    def predict_tokens(self, tokens: torch.Tensor, mask: np.ndarray) -> torch.Tensor:
+        """One SLT forward pass: tokens [T^3, D] and mask (T^3,) bool (True = unknown) -> tokens [T^3, D]."""
+        mask_t = torch.from_numpy(np.asarray(mask, bool))[None]  # [1, T^3]
+        return self.slt(tokens[None], mask_t)[0]
+
+    def complete(self, sdf: np.ndarray, mask: np.ndarray) -> CompletionResult:
+        """Complete ``sdf`` from its given tiles.
+
+        Args:
+            sdf: (N, N, N) SDF in cube units; only the tiles with ``mask == False`` are read.
+            mask: (T^3,) bool in token order, True = unknown (or (T, T, T), indexed [i, j, k]).
+
+        Raises:
+            ResolutionError: the grid is not N^3 for this model's N.
+            MaskError: the mask has the wrong size.
+        """
+        start = time.perf_counter()
+        sdf = check_grid(sdf, self.config.resolution)
+        mask = self.check_mask(mask)
+        notes = [] if (~mask).any() else [UNCONDITIONAL_WARNING]
+        timings: dict[str, float] = {}
+
+        t0 = time.perf_counter()
+        tokens = self.encode_grid(sdf, which=~mask)
+        t1 = time.perf_counter()
+        predicted = self.predict_tokens(tokens, mask)
+        t2 = time.perf_counter()
+        completed = self.decode_tokens(predicted)
+        t3 = time.perf_counter()
+        mesh = surface_mesh(completed)
+        t4 = time.perf_counter()
+        if len(mesh.faces) == 0:
+            notes.append("the completed SDF has no zero crossing: the mesh is empty")
+        timings.update(
+            encode=_ms(t1 - t0), slt=_ms(t2 - t1), decode=_ms(t3 - t2), marching_cubes=_ms(t4 - t3),
+            total=_ms(t4 - start),
+        )
+        given = tuple(int(i) for i in np.flatnonzero(~mask))
+        return CompletionResult(completed, mesh, mask, given, timings, tuple(notes))
+
+    @classmethod
+    def random(cls, preset: str = "tiny", seed: int = 0) -> "Completer":
+        """A completer of ``preset`` with randomly initialized weights (seeded): for timing and plumbing only."""
+        config = ModelConfig.preset(preset)
+        torch.manual_seed(seed)
+        return cls(PVAE(config.vae), SLT(config.slt), config)
+
+    def complete_task(self, sdf: np.ndarray, task: str, seed: int = 0) -> CompletionResult:
+        """Complete ``sdf`` for an evaluation task (``half``, ``oct``, ``r25``, ``r50``, ``r75``; seeded)."""
+        return self.complete(sdf, task_mask(task, self.tiles_per_axis, seed))
+
+    def reconstruct(self, sdf: np.ndarray) -> np.ndarray:
+        """P-VAE encode-decode of every tile (no SLT): the (N, N, N) reconstruction of ``sdf``."""
+        return self.decode_tokens(self.encode_grid(sdf))
+
+    def check_mask(self, mask: np.ndarray) -> np.ndarray:
+        """``mask`` as a flat (T^3,) bool array, or MaskError if it has the wrong size."""
+        mask = np.asarray(mask)
+        if mask.size != self.config.n_tokens or mask.dtype.kind not in "bui":
+            raise MaskError(
+                f"a tile mask for this model needs {self.config.n_tokens} boolean entries "
+                f"({self.tiles_per_axis}^3 tiles, True = unknown), got shape {mask.shape} of {mask.dtype}"
+            )
+        return mask.reshape(-1).astype(bool)
+
+
+def _ms(seconds: float) -> float:
+    return round(1000.0 * seconds, 3)
+

@@ -1,0 +1,227 @@
+"""The paper's completion table (Table "Shape Completion") and P-VAE reconstruction table, with our baselines.
+
+For every shape of a split and every task, the SLT completion and the two baselines of
+:mod:`poclab.pipelines.baselines` ("input only", "retrieval") are scored with
+:func:`poclab.geometry.metrics.compute_metrics` against the ground truth:
+
+- meshes are marching cubes of the completed grid and of the ground-truth grid (SPEC section 8), in cube units;
+- the partial input for UHD is the ground-truth surface inside the given tiles
+  (:func:`poclab.pipelines.shape_input.partial_mesh`);
+- the masks are :func:`poclab.models.masks.task_mask`; every tile of the given region is given, empty or not (the
+  known-empty rule of :mod:`poclab.models.masks`), to the SLT and to both baselines; R25/R50/R75 masks are drawn per shape
+  with a seed derived from (``seed``, shape index), so every shape gets its own random mask and the table is
+  reproducible;
+- a row's numbers are the **mean over categories of the per-category means** (as the paper reports "the mean over
+  all categories"), so a category with many shapes weighs as much as one with few.
+
+IN is returned in percent by ``compute_metrics``; the table shows it as a fraction (0-1), the unit of the paper's
+numbers (0.4196 for Half), so that ours and the paper's sit side by side. An empty completion (no zero crossing)
+scores CD = HD = UHD = inf, which then shows in its row's mean: a failure is not averaged away.
+
+Surface metrics use ``points`` samples per mesh (default 20k rather than the paper's 1M, so a split evaluates in
+minutes on a CPU; the nearest-sample spacing is then about 0.01 on a unit-area surface, below the F1 threshold 0.02).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from poclab.errors import MaskError
+from poclab.geometry.metrics import MetricConfig, compute_metrics
+from poclab.models.masks import TASKS, task_mask
+from poclab.pipelines.baselines import RetrievalIndex, input_only, retrieval
+from poclab.pipelines.complete import Completer
+from poclab.pipelines.shape_input import partial_mesh, surface_mesh
+
+TASK_NAMES = tuple(t.lower() for t in TASKS)  # half, oct, r25, r50, r75
+TABLE_METRICS = ("iou", "f1", "cd", "hd", "nc", "in", "cmp", "uhd")
+RECON_METRICS = ("iou", "f1", "cd", "hd")
+DEFAULT_POINTS = 20_000
+SLT, INPUT_ONLY, RETRIEVAL, PVAE_RECON, PAPER = "SLT", "input only", "retrieval", "P-VAE recon", "paper"
+
+# Paper, Table "Shape Completion" (ShapeNet, 55 categories, 128^3) and Table "P-VAE encode-decode performance".
+PAPER_COMPLETION: dict[str, dict[str, float]] = {
+    "half": dict(iou=0.7466, f1=0.8468, cd=1.0221, hd=0.0765, nc=0.9200, **{"in": 0.4196}, cmp=0.9067),
+    "oct": dict(iou=0.5884, f1=0.7336, cd=1.2467, hd=0.0966, nc=0.8589, **{"in": 0.6034}, cmp=0.8404),
+    "r75": dict(iou=0.9153, f1=0.9792, cd=0.2258, hd=0.0452, nc=0.9677, **{"in": 0.2862}, cmp=0.9905),
+    "r50": dict(iou=0.8650, f1=0.9495, cd=0.4829, hd=0.0595, nc=0.9504, **{"in": 0.3512}, cmp=0.9751),
+    "r25": dict(iou=0.7645, f1=0.8677, cd=0.8567, hd=0.0789, nc=0.9183, **{"in": 0.4512}, cmp=0.9329),
+}
+PAPER_PVAE: dict[str, float] = dict(iou=0.9482, f1=0.9931, cd=0.0001, hd=0.0264)
+
+
+class ShapeLike(Protocol):
+    """What the evaluation reads of a shape (a :class:`poclab.data.dataset.ShapeRecord` fits)."""
+
+    id: str
+    category: str
+    sdf: np.ndarray
+
+
+@dataclass(frozen=True)
+class EvaluationConfig:
+    """What to evaluate: ``tasks``, ``points`` per surface, the ``seed`` of masks and surface samples, and which rows
+    (``slt``: the SLT completions; ``baselines``: input only and, given an index, retrieval; ``vae_recon``)."""
+
+    tasks: tuple[str, ...] = TASK_NAMES
+    points: int = DEFAULT_POINTS
+    seed: int = 0
+    slt: bool = True
+    baselines: bool = True
+    vae_recon: bool = True
+
+    def __post_init__(self) -> None:
+        unknown = [t for t in self.tasks if t not in TASK_NAMES]
+        if unknown:
+            raise MaskError(f"unknown task(s) {', '.join(unknown)}; choose from {', '.join(TASK_NAMES)}")
+
+
+@dataclass(frozen=True)
+class TableRow:
+    """One row: ``method`` on ``task`` (``"recon"`` for the P-VAE row); ``metrics`` are means of category means."""
+
+    method: str
+    task: str
+    metrics: dict[str, float | None]
+    n_shapes: int
+    per_category: dict[str, dict[str, float | None]] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class EvaluationReport:
+    """The table's ``rows`` (paper rows included) and every per-shape score in ``shapes``."""
+
+    rows: tuple[TableRow, ...]
+    shapes: tuple[dict[str, Any], ...]
+    config: EvaluationConfig
+
+    def to_json(self) -> dict[str, Any]:
+        """Plain-JSON form (inf and NaN become strings so the file stays valid JSON)."""
+        return {
+            "aggregation": "mean over categories of per-category means",
+            "in_unit": "fraction (0-1) in rows; percent in per-shape scores",
+            "points": self.config.points,
+            "seed": self.config.seed,
+            "rows": [_json_clean(row.__dict__) for row in self.rows],
+            "shapes": [_json_clean(s) for s in self.shapes],
+        }
+
+    def format_table(self) -> str:
+        """An aligned text table, grouped by task, the paper's row under ours."""
+        head = ["task", "method", "n"] + [m.upper() for m in TABLE_METRICS]
+        lines = [head]
+        for row in self.rows:
+            cells = [row.task, row.method, str(row.n_shapes) if row.n_shapes else "-"]
+            lines.append(cells + [_format_value(row.metrics.get(m)) for m in TABLE_METRICS])
+        widths = [max(len(line[i]) for line in lines) for i in range(len(head))]
+        text = ["  ".join(c.ljust(w) if i < 2 else c.rjust(w) for i, (c, w) in enumerate(zip(line, widths)))
+                for line in lines]
+        text.insert(1, "-" * len(text[0]))
+        return "\n".join(text)
+
+
+def evaluate(
+    completer: Completer,
+    shapes: Sequence[ShapeLike],
+    config: EvaluationConfig = EvaluationConfig(),
+    retrieval_index: RetrievalIndex | None = None,
+    progress: bool = True,
+) -> EvaluationReport:
+    """Score every shape on every task (see the module docstring) and aggregate the table."""
+    metric_config = MetricConfig(points=config.points, seed=config.seed)
+    t = completer.tiles_per_axis
+    scores: list[dict[str, Any]] = []
+    for index, shape in enumerate(tqdm(shapes, desc="evaluate", disable=not progress)):
+        gt_sdf = shape.sdf
+        gt_mesh = surface_mesh(gt_sdf)
+
+        def score(method: str, task: str, pred_sdf: np.ndarray, pred_mesh, partial=None) -> None:
+            metrics = compute_metrics(pred_mesh, gt_mesh, partial, pred_sdf, gt_sdf, metric_config)
+            scores.append(dict(shape_id=shape.id, category=shape.category, method=method, task=task, metrics=metrics))
+
+        if config.vae_recon:
+            recon = completer.reconstruct(gt_sdf)
+            score(PVAE_RECON, "recon", recon, surface_mesh(recon))
+        for task in config.tasks:
+            mask = task_mask(task, t, shape_seed(config.seed, index))
+            partial = partial_mesh(gt_mesh, mask, t)
+            if config.slt:
+                result = completer.complete(gt_sdf, mask)
+                score(SLT, task, result.sdf, result.mesh, partial)
+            if config.baselines:
+                base = input_only(gt_sdf, mask, completer.config.tile_size)
+                score(INPUT_ONLY, task, base.sdf, base.mesh, partial)
+                if retrieval_index is not None:
+                    base = retrieval(completer, retrieval_index, gt_sdf, mask)
+                    score(RETRIEVAL, task, base.sdf, base.mesh, partial)
+    return EvaluationReport(tuple(aggregate(scores, config.tasks)), tuple(scores), config)
+
+
+def shape_seed(seed: int, index: int) -> int:
+    """The mask seed of shape ``index``: independent streams per shape, reproducible from ``seed``."""
+    return int(np.random.SeedSequence([seed, index]).generate_state(1)[0])
+
+
+def aggregate(scores: Sequence[dict[str, Any]], tasks: Sequence[str]) -> list[TableRow]:
+    """Rows of the table from per-shape scores: per (method, task), the mean over categories of category means.
+
+    The P-VAE row comes first, then each task's rows; every group ends with the paper's row.
+    """
+    groups: dict[tuple[str, str], dict[str, list[dict]]] = defaultdict(lambda: defaultdict(list))
+    for s in scores:
+        groups[(s["method"], s["task"])][s["category"]].append(_table_units(s["metrics"]))
+    rows = []
+    sections = [("recon", (PVAE_RECON,), PAPER_PVAE)]
+    sections += [(task, (SLT, INPUT_ONLY, RETRIEVAL), PAPER_COMPLETION[task]) for task in tasks]
+    for task, methods, paper in sections:
+        present = [m for m in methods if (m, task) in groups]
+        for method in present:
+            by_category = groups[(method, task)]
+            per_category = {c: _mean_metrics(ms) for c, ms in sorted(by_category.items())}
+            n = sum(len(ms) for ms in by_category.values())
+            rows.append(TableRow(method, task, _mean_metrics(list(per_category.values())), n, per_category))
+        if present:
+            rows.append(TableRow(PAPER, task, {m: paper.get(m) for m in TABLE_METRICS}, 0))
+    return rows
+
+
+def _table_units(metrics: dict[str, float | None]) -> dict[str, float | None]:
+    """Per-shape metrics in the table's units: IN from percent to a fraction, as the paper reports it."""
+    out = dict(metrics)
+    if out.get("in") is not None:
+        out["in"] = out["in"] / 100.0
+    return out
+
+
+def _mean_metrics(items: Sequence[dict[str, float | None]]) -> dict[str, float | None]:
+    """Per-metric mean over ``items``, skipping None (UHD without a partial input, IoU without grids)."""
+    out: dict[str, float | None] = {}
+    for name in TABLE_METRICS:
+        values = [float(d[name]) for d in items if d.get(name) is not None]
+        out[name] = float(np.mean(values)) if values else None
+    return out
+
+
+def _format_value(value: float | None) -> str:
+    if value is None:
+        return "-"
+    if math.isinf(value):
+        return "inf"
+    return f"{value:.4f}"
+
+
+def _json_clean(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _json_clean(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_clean(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return str(value)
+    return value

@@ -1,0 +1,61 @@
+"""Small randomly initialized models and analytic grids shared by the completion, baseline and evaluation tests.
+
+The models use the real code paths (P-VAE stages, SLT, checkpoints) at a size that runs in milliseconds:
+N = 32, p = 8, 4 x 4 x 4 tiles.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from poclab.geometry.grid import cell_centers
+from poclab.models.checkpoint import save_checkpoint
+from poclab.models.config import ModelConfig, PVAEConfig, SLTConfig
+from poclab.models.pvae import PVAE
+from poclab.models.slt import SLT
+from poclab.pipelines.complete import Completer
+
+
+def small_config(name: str = "small") -> ModelConfig:
+    vae = PVAEConfig(tile_size=8, encoder_channels=(4, 8, 8), latent_channels=4, decoder_channels=(8, 4),
+                     blocks_per_stage=1, clamp=0.5)
+    slt = SLTConfig(token_dim=vae.token_dim, width=32, heads=2, ff_dim=32, layers=1)
+    return ModelConfig(name=name, resolution=32, tile_size=8, vae=vae, slt=slt)
+
+
+def small_completer(seed: int = 0) -> Completer:
+    config = small_config()
+    torch.manual_seed(seed)
+    return Completer(PVAE(config.vae), SLT(config.slt), config)
+
+
+def save_small_models(directory: Path, seed: int = 0) -> tuple[Path, Path]:
+    """Write the P-VAE and SLT of :func:`small_completer` as checkpoints; -> (pvae path, slt path)."""
+    completer = small_completer(seed)
+    pvae = save_checkpoint(directory / "pvae.pt", completer.pvae, completer.config, kind="pvae")
+    slt = save_checkpoint(directory / "slt.pt", completer.slt, completer.config, kind="slt")
+    return pvae, slt
+
+
+def sphere_grid(resolution: int, radius: float, center=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """(N, N, N) float32 exact SDF of a sphere on the cell-centred grid."""
+    c = cell_centers(resolution)
+    x, y, z = np.meshgrid(c, c, c, indexing="ij")
+    d = np.sqrt((x - center[0]) ** 2 + (y - center[1]) ** 2 + (z - center[2]) ** 2) - radius
+    return d.astype(np.float32)
+
+
+def with_surface(completer: Completer, sdf: np.ndarray, mask: np.ndarray) -> Completer:
+    """Shift the decoder's output bias so that the completion of ``sdf`` under ``mask`` crosses zero.
+
+    Random weights decode to a nearly constant field of one sign; centring it on its median gives marching cubes a
+    surface, so the mesh paths run on untrained models too.
+    """
+    values = completer.complete(sdf, mask).sdf / completer.config.tile_side  # tile-normalized units
+    final = completer.pvae.decoder.layers[-1]
+    with torch.no_grad():
+        final.bias -= float(np.median(values))
+    return completer

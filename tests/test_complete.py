@@ -1,0 +1,165 @@
+"""Completion: the Completer against a slow tile-by-tile reference, determinism, masks, inputs and checkpoints."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from completion_helpers import save_small_models, small_completer, sphere_grid, with_surface
+from poclab.cli import main
+from poclab.errors import CheckpointError, MaskError, ResolutionError
+from poclab.geometry.sdf import save_sdf_npz
+from poclab.models.checkpoint import save_checkpoint
+from poclab.models.masks import TASKS, task_mask
+from poclab.pipelines.complete import UNCONDITIONAL_WARNING, Completer
+from poclab.pipelines.shape_input import FAR_OUTSIDE, load_shape_grid, partial_mesh, partial_sdf, surface_mesh
+from poclab.cli.complete_cmd import TASK_NAMES
+
+
+def reference_completion(completer: Completer, sdf: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """The obvious slow path: loop over tiles by (i, j, k), one model call per tile."""
+    cfg = completer.config
+    p, t, side = cfg.tile_size, cfg.tiles_per_axis, cfg.tile_side
+    tokens = torch.zeros(t**3, cfg.vae.token_dim)
+    with torch.no_grad():
+        for token, (i, j, k) in enumerate(np.ndindex(t, t, t)):
+            if not mask[token]:
+                tile = sdf[i * p:(i + 1) * p, j * p:(j + 1) * p, k * p:(k + 1) * p] / side
+                tokens[token] = completer.pvae.encode(torch.from_numpy(tile.copy())[None, None]).mode().flatten()
+        predicted = completer.slt(tokens[None], torch.from_numpy(mask)[None])[0]
+        out = np.zeros_like(sdf)
+        for token, (i, j, k) in enumerate(np.ndindex(t, t, t)):
+            z = predicted[token].reshape(1, cfg.vae.latent_channels, 2, 2, 2)
+            out[i * p:(i + 1) * p, j * p:(j + 1) * p, k * p:(k + 1) * p] = completer.pvae.decode(z)[0, 0].numpy() * side
+    return out
+
+
+@pytest.fixture(scope="module")
+def completer():
+    return small_completer()
+
+
+@pytest.fixture(scope="module")
+def sphere():
+    return sphere_grid(32, 0.6, center=(0.05, -0.1, 0.0))
+
+
+def test_completion_matches_tile_by_tile_reference(completer, sphere):
+    mask = task_mask("Half", 4)
+    result = completer.complete(sphere, mask)
+    np.testing.assert_allclose(result.sdf, reference_completion(completer, sphere, mask), atol=1e-5)
+    assert result.given == tuple(np.flatnonzero(~mask))
+    assert set(result.timings) == {"encode", "slt", "decode", "marching_cubes", "total"}
+
+
+def test_unknown_tiles_are_not_read(completer, sphere):
+    mask = task_mask("Oct", 4)
+    scrambled = sphere.copy()
+    scrambled[partial_sdf(sphere, mask, 8) == FAR_OUTSIDE] = 0.123  # change only the unknown tiles
+    assert np.array_equal(completer.complete(sphere, mask).sdf, completer.complete(scrambled, mask).sdf)
+
+
+def test_same_seed_same_output_bit_for_bit(tmp_path, sphere):
+    paths = save_small_models(tmp_path)
+    first = Completer.from_checkpoints(*paths).complete_task(sphere, "r50", seed=3)
+    second = Completer.from_checkpoints(*paths).complete_task(sphere, "r50", seed=3)
+    other = Completer.from_checkpoints(*paths).complete_task(sphere, "r50", seed=4)
+    assert np.array_equal(first.sdf, second.sdf) and first.given == second.given
+    assert first.given != other.given
+
+
+def test_no_given_tile_is_unconditional_generation(completer, sphere):
+    result = completer.complete(sphere, np.ones(64, bool))
+    assert result.given == () and UNCONDITIONAL_WARNING in result.warnings
+    assert result.sdf.shape == (32, 32, 32) and np.isfinite(result.sdf).all()
+    assert UNCONDITIONAL_WARNING not in completer.complete(sphere, task_mask("Half", 4)).warnings
+
+
+def test_bad_grid_and_mask_raise(completer, sphere):
+    with pytest.raises(ResolutionError, match="32\\^3"):
+        completer.complete(sphere_grid(16, 0.5), task_mask("Half", 4))
+    with pytest.raises(MaskError, match="64 boolean"):
+        completer.complete(sphere, np.ones(8, bool))
+
+
+def test_partial_sdf_and_mesh_keep_only_given_tiles(sphere):
+    mask = task_mask("Half", 4)  # given: low y
+    part = partial_sdf(sphere, mask, 8)
+    assert np.array_equal(part[:, :16], sphere[:, :16]) and np.all(part[:, 16:] == FAR_OUTSIDE)
+    full = surface_mesh(sphere)
+    kept = partial_mesh(full, mask, 4)
+    assert 0 < len(kept.faces) < len(full.faces)
+    assert kept.triangles_center[:, 1].max() <= 0.0 + 1e-9  # low-y tiles end at y = 0
+    # every face of the full mesh with its centroid below y = 0 is kept
+    assert len(kept.faces) == int((full.triangles_center[:, 1] < 0).sum())
+
+
+def test_load_shape_grid_from_npz_and_mesh(tmp_path, sphere):
+    save_sdf_npz(tmp_path / "s.npz", sphere)
+    assert np.array_equal(load_shape_grid(tmp_path / "s.npz", 32).sdf, sphere)
+    with pytest.raises(ResolutionError, match="-r 64"):
+        load_shape_grid(tmp_path / "s.npz", 64)
+    trimesh.creation.icosphere(subdivisions=3, radius=1.0).export(tmp_path / "ball.obj")
+    grid = load_shape_grid(tmp_path / "ball.obj", 32)
+    assert grid.sdf.shape == (32, 32, 32) and grid.normalization is not None
+    assert grid.sdf[16, 16, 16] < -0.8 and grid.sdf[0, 0, 0] > 0  # normalized to radius 0.95
+
+
+def test_checkpoint_problems_are_checkpoint_errors(tmp_path):
+    pvae, slt = save_small_models(tmp_path)
+    with pytest.raises(CheckpointError, match="does not exist"):
+        Completer.from_checkpoints(tmp_path / "missing.pt", slt)
+    (tmp_path / "cut.pt").write_bytes(slt.read_bytes()[:200])
+    with pytest.raises(CheckpointError, match="truncated"):
+        Completer.from_checkpoints(pvae, tmp_path / "cut.pt")
+    torch.save({"weights": 1}, tmp_path / "foreign.pt")
+    with pytest.raises(CheckpointError, match="not a poclab checkpoint"):
+        Completer.from_checkpoints(pvae, tmp_path / "foreign.pt")
+    with pytest.raises(CheckpointError, match="pvae checkpoint"):
+        Completer.from_checkpoints(pvae, pvae)
+    other = small_completer()
+    save_checkpoint(tmp_path / "other.pt", other.slt, other.config.__class__(
+        name="tiny", resolution=32, tile_size=8, vae=other.config.vae, slt=other.config.slt), kind="slt")
+    with pytest.raises(CheckpointError, match="preset"):
+        Completer.from_checkpoints(pvae, tmp_path / "other.pt")
+
+
+def test_cli_task_names_match_the_masks():
+    assert TASK_NAMES == tuple(t.lower() for t in TASKS)
+
+
+def test_cli_complete_writes_mesh_and_json(tmp_path, capsys, sphere):
+    model = with_surface(small_completer(), sphere, task_mask("Half", 4))
+    pvae = save_checkpoint(tmp_path / "pvae.pt", model.pvae, model.config, kind="pvae")
+    slt = save_checkpoint(tmp_path / "slt.pt", model.slt, model.config, kind="slt")
+    save_sdf_npz(tmp_path / "s.npz", sphere)
+    out = tmp_path / "out.obj"
+    code = main(["complete", str(tmp_path / "s.npz"), "--task", "Half", "-o", str(out), "--vae", str(pvae),
+                 "--checkpoint", str(slt), "--points", "500", "--json"])
+    assert code == 0 and out.is_file()
+    report = json.loads(capsys.readouterr().out)
+    assert report["task"] == "half" and report["given_tiles"] == list(np.flatnonzero(~task_mask("Half", 4)))
+    assert set(report["metrics"]) >= {"iou", "f1", "cd", "hd", "uhd"} and report["timings_ms"]["total"] > 0
+    assert report["faces"] == len(trimesh.load(out).faces) > 0
+
+
+def test_cli_complete_empty_completion_is_one_line(tmp_path, capsys, sphere):
+    pvae, slt = save_small_models(tmp_path)  # untrained: decodes to one sign, no surface
+    save_sdf_npz(tmp_path / "s.npz", sphere)
+    code = main(["complete", str(tmp_path / "s.npz"), "--task", "half", "-o", str(tmp_path / "o.obj"),
+                 "--vae", str(pvae), "--checkpoint", str(slt), "--no-metrics"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and "no surface" in err and "\n" not in err and not (tmp_path / "o.obj").exists()
+
+
+def test_cli_complete_bad_checkpoint_is_one_line(tmp_path, capsys, sphere):
+    save_sdf_npz(tmp_path / "s.npz", sphere)
+    (tmp_path / "bad.pt").write_text("not a checkpoint")
+    code = main(["complete", str(tmp_path / "s.npz"), "--task", "oct", "-o", str(tmp_path / "o.obj"),
+                 "--vae", str(tmp_path / "bad.pt"), "--checkpoint", str(tmp_path / "bad.pt")])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and err.startswith("poclab: error:") and "\n" not in err
