@@ -101,9 +101,12 @@ def run_vae(args) -> int:
 
 def run_slt(args) -> int:
     from poclab.models.checkpoint import default_checkpoint
+    from poclab.pipelines.latent_cache import load_frozen_pvae
     from poclab.pipelines.train_slt import SLTTrainConfig, train_slt
 
     config = _setup(args)
+    vae = args.vae or default_checkpoint("pvae")
+    load_frozen_pvae(vae, config)  # a bad --vae fails here, before any data set is built
     root, train, _ = _records(args, config)
     settings = SLTTrainConfig(
         steps=args.steps,
@@ -114,7 +117,6 @@ def run_slt(args) -> int:
         max_minutes=args.max_minutes,
     )
     out = args.out or Path("runs") / f"{config.name}_slt"
-    vae = args.vae or default_checkpoint("pvae")
     result = train_slt(config, train, vae, out, settings, cache_dir=root / "cache", resume=args.resume,
                        progress=not args.quiet)
     _report(out, result, "slt")
