@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import os
+import zipfile
 import zlib
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -39,6 +40,8 @@ SIGN_METHOD = "winding"
 DEFAULT_COUNT = 640
 # Splits are dealt per category in shuffled blocks of this many shapes, so every block has exact proportions.
 SPLIT_BLOCK = 20
+# What reading a missing, truncated or foreign .npz raises.
+_UNREADABLE = (OSError, KeyError, ValueError, EOFError, zlib.error, zipfile.BadZipFile)
 # Rewrite the partial index after this many new shapes, so an interrupted build shows its progress.
 INDEX_EVERY = 25
 
@@ -155,7 +158,7 @@ def _stored_faces(path: Path, meta: dict) -> int | None:
             if json.loads(str(data["meta"])) != meta or data["sdf"].shape != (meta["resolution"],) * 3:
                 return None
             return int(data["faces"].shape[0])
-    except (OSError, KeyError, ValueError, zlib.error, EOFError):
+    except _UNREADABLE:
         return None  # absent, truncated or foreign: build it again
 
 
@@ -268,7 +271,7 @@ class ShapeDataset(Sequence[ShapeRecord]):
             with np.load(path) as data:
                 return ShapeRecord(id=entry["id"], category=entry["category"], split=entry["split"],
                                    sdf=data["sdf"], vertices=data["vertices"], faces=data["faces"])
-        except (OSError, KeyError, ValueError, zlib.error, EOFError) as exc:
+        except _UNREADABLE as exc:
             raise DatasetError(f"shape file {path} is missing or damaged ({exc}); rerun "
                                f"`poclab dataset synthetic --out {self.root}` to rebuild it") from None
 

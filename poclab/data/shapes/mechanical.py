@@ -8,7 +8,7 @@ so a hub meets its flange in a true circular fillet. Units: about 1 = 10 cm.
 from __future__ import annotations
 
 import numpy as np
-from manifold3d import CrossSection, JoinType, Manifold
+from manifold3d import CrossSection, Manifold
 
 from poclab.data.shapes.primitives import (box, difference, extrude_xy, extrude_xz, revolve_profile, rod,
                                           round_corners, union, vertical_cylinder)
@@ -55,9 +55,10 @@ def _bracket(rng: np.random.Generator) -> Manifold:
     part = extrude_xy(outline, -width / 2, width / 2)
     parts = [part]
     if rng.random() < 0.6:  # a triangular stiffening rib in the middle
-        rib = CrossSection([np.array([(t, t), (t + 0.6 * (base_l - t), t), (t, t + 0.6 * (wall_h - t))])])
+        # Its corners sit inside the base and the wall, so the union fuses the rib along both edges.
+        rib = CrossSection([np.array([(t / 2, t / 2), (t + 0.6 * (base_l - t), t / 2), (t / 2, t + 0.6 * (wall_h - t))])])
         rib_t = t * 0.7
-        parts.append(extrude_xy(rib.offset(-0.01, JoinType.Round), -rib_t / 2, rib_t / 2))
+        parts.append(extrude_xy(rib, -rib_t / 2, rib_t / 2))
     hole_r = rng.uniform(0.04, 0.08)
     holes = []
     for sz in (-1, 1):
@@ -101,8 +102,7 @@ def _boss_plate(rng: np.random.Generator) -> Manifold:
     """A rounded rectangular plate with cylindrical bosses (each with a hole) and corner mounting holes."""
     length, width, t = rng.uniform(1.0, 1.8), rng.uniform(0.6, 1.1), rng.uniform(0.08, 0.16)
     corner = rng.uniform(0.05, 0.2)
-    outline = CrossSection.square((length, width), center=True).offset(-corner, JoinType.Round).offset(
-        corner, JoinType.Round)
+    outline = round_corners(CrossSection.square((length, width), center=True), corner)
     plate = extrude_xz(outline, 0.0, t)
     n_bosses = int(rng.integers(1, 4))
     xs = np.linspace(-length / 4, length / 4, n_bosses) if n_bosses > 1 else np.array([0.0])

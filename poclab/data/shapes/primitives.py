@@ -118,9 +118,13 @@ def round_corners(section: CrossSection, radius: float, convex: bool = True) -> 
 
     Opening also removes any part thinner than 2r, so keep ``radius`` below half the thinnest wall.
     """
-    section = section.offset(radius, JoinType.Round).offset(-radius, JoinType.Round)
+    # Pass the segment count: manifold3d's default circle quality gives a 3-gon for radii under about 0.5.
+    def offset(s: CrossSection, delta: float) -> CrossSection:
+        return s.offset(delta, JoinType.Round, circular_segments=SEGMENTS)
+
+    section = offset(offset(section, radius), -radius)
     if convex:
-        section = section.offset(-radius, JoinType.Round).offset(radius, JoinType.Round)
+        section = offset(offset(section, -radius), radius)
     return section
 
 
