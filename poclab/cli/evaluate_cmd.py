@@ -55,14 +55,19 @@ def run(args: argparse.Namespace) -> int:
     completer = Completer.from_checkpoints(args.vae, args.checkpoint)
     root = args.data if args.data is not None else ensure_dataset(resolution=completer.config.resolution)
     shapes = ShapeDataset(root, split=args.split)
-    records = [shapes[i] for i in range(len(shapes) if args.limit is None else min(args.limit, len(shapes)))]
+    if shapes.resolution != completer.config.resolution:
+        raise DatasetError(
+            f"the data set {root} is at {shapes.resolution}^3 but the model works at {completer.config.resolution}^3; "
+            f"build one with `poclab dataset synthetic -r {completer.config.resolution}`"
+        )
+    records = list(shapes)[: args.limit]
     if not records:
         raise DatasetError(f"the {args.split} split of {root} holds no shapes; pick another --split or --data")
 
     index = None
     if config.baselines:
-        train = ShapeDataset(root, split="train")
-        index = RetrievalIndex.from_grids(completer, ((r.id, r.sdf) for r in (train[i] for i in range(len(train)))))
+        # The same cache directory as `poclab train slt`, so the latents the SLT trained on are reused.
+        index = RetrievalIndex.from_latent_cache(completer, list(ShapeDataset(root, split="train")), root / "cache")
     report = evaluate(completer, records, config, retrieval_index=index)
 
     payload = report.to_json() | {"split": args.split, "data": str(root), "preset": completer.config.name}

@@ -11,7 +11,8 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+import os
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -19,8 +20,9 @@ import torch
 import trimesh
 from tqdm.auto import tqdm
 
-from poclab.errors import DatasetError, ResolutionError
+from poclab.errors import CheckpointError, DatasetError, ResolutionError
 from poclab.pipelines.complete import Completer
+from poclab.pipelines.latent_cache import build_latent_cache
 from poclab.pipelines.shape_input import partial_sdf, surface_mesh
 
 
@@ -55,6 +57,17 @@ class RetrievalIndex:
             )
         if len(self.shape_ids) == 0:
             raise DatasetError("the retrieval index is empty; build it from a split that holds shapes")
+
+    @classmethod
+    def from_latent_cache(
+        cls, completer: Completer, records: Sequence, cache_dir: str | os.PathLike, progress: bool = True
+    ) -> "RetrievalIndex":
+        """The cached P-VAE latents of ``records`` (the training split; :mod:`poclab.pipelines.latent_cache`, the
+        cache the SLT trained on), encoding only what the cache lacks. Needs a completer loaded from checkpoints."""
+        if completer.pvae_path is None:
+            raise CheckpointError("the latent cache is keyed by a P-VAE checkpoint file; load the completer from one")
+        tokens = build_latent_cache(records, completer.pvae_path, completer.config, cache_dir, progress=progress)
+        return cls(np.asarray(tokens, np.float32), tuple(str(r.id) for r in records))
 
     @classmethod
     def from_grids(

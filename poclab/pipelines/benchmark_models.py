@@ -17,6 +17,7 @@ Targets for the tiny preset on 2 CPU cores: SLT forward <= 5 ms, encode + SLT + 
 from __future__ import annotations
 
 import json
+import os
 import statistics
 import time
 from collections.abc import Callable
@@ -124,7 +125,11 @@ def run_benchmark(args) -> int:
     else:
         completer = Completer.from_checkpoints(getattr(args, "vae", None), slt_path)
         weights = "trained"
-    report = {"tiny": bench_tiny(completer, repeats) | {"weights": weights}, "threads": torch.get_num_threads()}
+    report = {
+        "tiny": bench_tiny(completer, repeats) | {"weights": weights},
+        "threads": torch.get_num_threads(),
+        "load_average_1min": round(os.getloadavg()[0], 2),  # other work on the machine slows every number
+    }
     report["paper"] = bench_paper_slt(max(1, min(repeats, 3)))
     if getattr(args, "json", False):
         print(json.dumps(report, indent=2))
@@ -136,7 +141,8 @@ def run_benchmark(args) -> int:
 def format_report(report: dict[str, Any]) -> str:
     """A few aligned lines for a terminal."""
     tiny, paper = report["tiny"], report["paper"]
-    lines = [f"tiny preset ({tiny['weights']} weights, {report['threads']} threads), Half task, median ms per shape:"]
+    lines = [f"tiny preset ({tiny['weights']} weights, {report['threads']} threads, load {report.get('load_average_1min')}),"
+             " Half task, median ms per shape:"]
     for name, value in tiny["median_ms"].items():
         target = tiny["targets_ms"].get(name)
         verdict = "" if target is None else f"  (target <= {target:g}: {'ok' if value <= target else 'MISSED'})"

@@ -32,7 +32,7 @@ import trimesh
 from poclab.errors import CheckpointError, MaskError
 from poclab.geometry.tile_sampling import denormalize_grid_tiles, normalize_grid_tiles
 from poclab.geometry.tiles import grid_to_tiles, tiles_to_grid
-from poclab.models.checkpoint import default_checkpoint, load_checkpoint
+from poclab.models.checkpoint import default_checkpoint, file_sha256, load_checkpoint
 from poclab.models.config import ModelConfig
 from poclab.models.masks import task_mask
 from poclab.models.pvae import PVAE
@@ -72,10 +72,11 @@ class Completer:
         config: the shared model configuration (resolution N, tile size p, token size).
     """
 
-    def __init__(self, pvae: PVAE, slt: SLT, config: ModelConfig) -> None:
+    def __init__(self, pvae: PVAE, slt: SLT, config: ModelConfig, pvae_path: Path | None = None) -> None:
         self.pvae = pvae.eval()
         self.slt = slt.eval()
         self.config = config
+        self.pvae_path = pvae_path  # the P-VAE's checkpoint file, which names caches of its latents
 
     @classmethod
     def from_checkpoints(
@@ -85,9 +86,11 @@ class Completer:
 
         Raises:
             CheckpointError: a file is missing, truncated or foreign, is of another preset than ``preset``, or the
-                two checkpoints were trained for different presets or resolutions.
+                SLT was trained on the latents of another P-VAE (preset, resolution, architecture or, when the SLT
+                checkpoint records it, the P-VAE file's SHA-256).
         """
-        pvae_ckpt = load_checkpoint(pvae_path or default_checkpoint("pvae"), "pvae", expect_preset=preset)
+        pvae_path = Path(pvae_path or default_checkpoint("pvae"))
+        pvae_ckpt = load_checkpoint(pvae_path, "pvae", expect_preset=preset)
         slt_ckpt = load_checkpoint(
             slt_path or default_checkpoint("slt"),
             "slt",
@@ -99,7 +102,13 @@ class Completer:
                 f"the SLT {slt_ckpt.path} was trained on latents of another P-VAE configuration than "
                 f"{pvae_ckpt.path}; pass the P-VAE checkpoint it was trained with"
             )
-        return cls(pvae_ckpt.model, slt_ckpt.model, pvae_ckpt.config)
+        recorded = slt_ckpt.extra.get("pvae_sha256")
+        if recorded is not None and recorded != file_sha256(pvae_path):
+            raise CheckpointError(
+                f"the SLT {slt_ckpt.path} was trained on latents of another P-VAE file than {pvae_path}; "
+                "pass the P-VAE checkpoint it was trained with (--vae)"
+            )
+        return cls(pvae_ckpt.model, slt_ckpt.model, pvae_ckpt.config, pvae_path)
 
     @property
     def tiles_per_axis(self) -> int:

@@ -1,0 +1,51 @@
+"""Model benchmark plumbing (no timing asserts): stage names, the report's shape, the printed summary."""
+
+from __future__ import annotations
+
+import json
+import types
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from completion_helpers import small_completer
+from poclab.geometry.grid import cell_centers
+from poclab.pipelines import benchmark_models
+from poclab.pipelines.benchmark_models import bench_tiny, benchmark_shape, format_report, median_ms
+
+
+def test_benchmark_shape_is_a_sphere_with_a_box():
+    sdf = benchmark_shape(32)
+    c = cell_centers(32)
+    assert sdf.shape == (32, 32, 32) and sdf.dtype == np.float32
+    i = int(np.argmin(np.abs(c)))
+    assert sdf[i, int(np.argmin(np.abs(c + 0.2))), i] < -0.45  # sphere centre at y = -0.2, radius 0.5
+    assert sdf[0, 0, 0] > 0 and sdf[i, int(np.argmin(np.abs(c - 0.6))), i] < 0  # inside the box on top
+
+
+def test_median_ms_calls_the_function_repeats_plus_warmup():
+    calls = []
+    assert median_ms(lambda: calls.append(1), repeats=4, warmup=2) >= 0 and len(calls) == 6
+
+
+def test_bench_tiny_report_and_summary():
+    report = bench_tiny(small_completer(), repeats=1)
+    assert set(report["median_ms"]) == {"encode", "slt", "decode", "marching_cubes", "end_to_end",
+                                        "encode_slt_decode"}
+    assert report["given_tiles"] == 32 and report["autoregressive_ms"] > 0
+    assert report["median_ms"]["encode_slt_decode"] == pytest.approx(
+        report["median_ms"]["encode"] + report["median_ms"]["slt"] + report["median_ms"]["decode"], abs=1e-2)
+    paper = {"weights": "random", "slt_forward_ms": 1.0, "paper_gpu_ms": 8.6}
+    text = format_report({"tiny": report | {"weights": "random"}, "paper": paper, "threads": 2})
+    assert "slt" in text and "autoregressive" in text and "random" in text
+
+
+def test_run_benchmark_prints_json(monkeypatch, capsys):
+    monkeypatch.setattr(benchmark_models.Completer, "random", staticmethod(lambda preset="tiny": small_completer()))
+    monkeypatch.setattr(benchmark_models, "default_checkpoint", lambda kind: Path("/nonexistent/tiny.pt"))
+    monkeypatch.setattr(benchmark_models, "bench_paper_slt", lambda repeats: {"slt_forward_ms": 1.0})
+    args = types.SimpleNamespace(json=True, checkpoint=None, vae=None, repeats=1)
+    assert benchmark_models.run_benchmark(args) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["tiny"]["weights"].startswith("random") and report["paper"] == {"slt_forward_ms": 1.0}

@@ -1,0 +1,83 @@
+"""Evaluation: aggregation (mean of category means), the paper rows, the table, and a small end-to-end run."""
+
+from __future__ import annotations
+
+import json
+import types
+
+import numpy as np
+import pytest
+
+from completion_helpers import small_completer, sphere_grid, with_surface
+from poclab.errors import MaskError
+from poclab.geometry.metrics import iou
+from poclab.models.masks import task_mask
+from poclab.pipelines.baselines import RetrievalIndex
+from poclab.pipelines.evaluate import (
+    PAPER_COMPLETION, TABLE_METRICS, EvaluationConfig, aggregate, evaluate, shape_seed,
+)
+from poclab.pipelines.shape_input import partial_sdf
+
+
+def _score(category, value):
+    metrics = {m: value for m in TABLE_METRICS}
+    metrics["in"] = 100.0 * value  # compute_metrics reports IN in percent
+    return dict(shape_id="x", category=category, method="SLT", task="half", metrics=metrics)
+
+
+def test_rows_are_means_of_category_means_and_in_is_a_fraction():
+    scores = [_score("a", 0.1), _score("a", 0.2), _score("a", 0.3), _score("b", 0.9)]
+    rows = aggregate(scores, ["half"])
+    slt, paper = rows
+    assert slt.method == "SLT" and slt.n_shapes == 4 and paper.method == "paper"
+    for name in TABLE_METRICS:
+        assert slt.metrics[name] == pytest.approx((0.2 + 0.9) / 2)  # not the plain mean 0.375
+    assert slt.per_category["a"]["f1"] == pytest.approx(0.2)
+    assert paper.metrics["f1"] == PAPER_COMPLETION["half"]["f1"] and paper.metrics["uhd"] is None
+
+
+def test_paper_numbers_have_every_task_and_metric():
+    assert set(PAPER_COMPLETION) == {"half", "oct", "r25", "r50", "r75"}
+    assert all(set(row) == set(TABLE_METRICS) - {"uhd"} for row in PAPER_COMPLETION.values())
+    # F1 falls as less is given (R75 > R50 > R25), as in the paper's table
+    assert PAPER_COMPLETION["r75"]["f1"] > PAPER_COMPLETION["r50"]["f1"] > PAPER_COMPLETION["r25"]["f1"]
+
+
+def test_unknown_task_is_a_mask_error():
+    with pytest.raises(MaskError, match="half"):
+        EvaluationConfig(tasks=("quarter",))
+
+
+def test_shape_seeds_differ_per_shape_and_repeat():
+    assert shape_seed(0, 1) == shape_seed(0, 1) != shape_seed(0, 2)
+
+
+def test_evaluate_end_to_end_small():
+    shapes = [types.SimpleNamespace(id=f"s{i}", category=cat, sdf=sphere_grid(32, r, (0.0, 0.1 * i, 0.0)))
+              for i, (cat, r) in enumerate((("ball", 0.5), ("ball", 0.6), ("blob", 0.45)))]
+    completer = with_surface(small_completer(), shapes[0].sdf, task_mask("Half", 4))
+    index = RetrievalIndex.from_grids(completer, [(s.id, s.sdf) for s in shapes], progress=False)
+    config = EvaluationConfig(tasks=("half", "r50"), points=400)
+    report = evaluate(completer, shapes, config, retrieval_index=index, progress=False)
+
+    methods = [(r.method, r.task) for r in report.rows]
+    assert methods == [("P-VAE recon", "recon"), ("paper", "recon"),
+                       ("SLT", "half"), ("input only", "half"), ("retrieval", "half"), ("paper", "half"),
+                       ("SLT", "r50"), ("input only", "r50"), ("retrieval", "r50"), ("paper", "r50")]
+    assert len(report.shapes) == 3 * (1 + 2 * 3)
+    # the input-only IoU of each shape is the IoU of its partial grid, computed directly
+    for s in shapes:
+        row = next(x for x in report.shapes if x["shape_id"] == s.id and x["method"] == "input only"
+                   and x["task"] == "half")
+        assert row["metrics"]["iou"] == pytest.approx(iou(partial_sdf(s.sdf, task_mask("Half", 4), 8), s.sdf))
+    input_half = next(r for r in report.rows if r.method == "input only" and r.task == "half")
+    per_shape = {s.id: next(x["metrics"]["iou"] for x in report.shapes if x["shape_id"] == s.id
+                            and x["method"] == "input only" and x["task"] == "half") for s in shapes}
+    assert input_half.metrics["iou"] == pytest.approx(((per_shape["s0"] + per_shape["s1"]) / 2 + per_shape["s2"]) / 2)
+    assert input_half.metrics["uhd"] is not None and 0 <= input_half.metrics["iou"] < 1
+
+    table = report.format_table()
+    assert "paper" in table and "0.8468" in table and "P-VAE recon" in table
+    assert json.loads(json.dumps(report.to_json()))["rows"][0]["method"] == "P-VAE recon"
+    again = evaluate(completer, shapes, config, retrieval_index=index, progress=False)
+    assert again.to_json() == report.to_json()
