@@ -1,0 +1,91 @@
+"""Mesh reading, validation, normalization and writing."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from poclab.errors import MeshError
+from poclab.geometry.mesh_io import MESH_FORMATS, load_mesh, normalize_mesh, save_mesh
+
+
+@pytest.mark.parametrize("suffix", MESH_FORMATS)
+def test_save_then_load_keeps_the_shape(box_mesh, tmp_path, suffix):
+    path = save_mesh(box_mesh, tmp_path / f"box{suffix}")
+    loaded = load_mesh(path)
+    assert len(loaded.faces) == 12
+    assert loaded.is_watertight  # STL stores loose triangles: vertices must have been merged
+    assert loaded.volume == pytest.approx(box_mesh.volume, rel=1e-5)
+    np.testing.assert_allclose(loaded.bounds, box_mesh.bounds, atol=1e-5)
+
+
+def test_save_is_atomic_and_replaces(box_mesh, sphere_mesh, tmp_path):
+    path = tmp_path / "shape.ply"
+    save_mesh(box_mesh, path)
+    save_mesh(sphere_mesh, path)
+    assert len(load_mesh(path).faces) == len(sphere_mesh.faces)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["shape.ply"]  # no temporary file left behind
+
+
+def test_glb_scene_is_merged_with_transforms(tmp_path):
+    scene = trimesh.Scene()
+    scene.add_geometry(trimesh.creation.box(extents=(1, 1, 1)), transform=trimesh.transformations.translation_matrix([3, 0, 0]))
+    scene.add_geometry(trimesh.creation.box(extents=(1, 1, 1)), transform=trimesh.transformations.translation_matrix([-3, 0, 0]))
+    path = tmp_path / "scene.glb"
+    scene.export(path)
+    mesh = load_mesh(path)
+    assert len(mesh.faces) == 24
+    np.testing.assert_allclose(mesh.bounds, [[-3.5, -0.5, -0.5], [3.5, 0.5, 0.5]], atol=1e-6)
+
+
+def test_normalize_mesh_fills_the_padded_cube(box_mesh):
+    shifted = box_mesh.copy()
+    shifted.apply_scale(7.0)
+    shifted.apply_translation([10.0, -4.0, 2.0])
+    cube, normalization = normalize_mesh(shifted, pad=0.05)
+    lo, hi = cube.bounds
+    np.testing.assert_allclose((lo + hi) / 2, 0.0, atol=1e-12)
+    assert (hi - lo).max() == pytest.approx(1.9)
+    # The box's proportions survive (uniform scale) and the normalization maps back exactly.
+    np.testing.assert_allclose((hi - lo) / (hi - lo).max(), np.array([1.2, 0.8, 1.0]) / 1.2)
+    np.testing.assert_allclose(normalization.invert(cube.vertices), shifted.vertices, atol=1e-9)
+
+
+def _write(tmp_path, name, text):
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+@pytest.mark.parametrize(
+    "name, text, expected",
+    [
+        ("empty.obj", "", "empty"),
+        ("garbage.ply", "this is not a ply file\n\x00\x01", "not a readable"),
+        ("nan.obj", "v 0 0 0\nv 1 0 0\nv nan 1 0\nf 1 2 3\n", "NaN"),
+        ("inf.off", "OFF\n3 1 0\n0 0 0\n1 0 0\ninf 1 0\n3 0 1 2\n", "NaN or infinite"),
+        ("cloud.ply", "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+         "property float z\nend_header\n0 0 0\n1 0 0\n0 1 0\n", "point cloud"),
+        ("point.obj", "v 1 1 1\nv 1 1 1\nv 1 1 1\nf 1 2 3\n", "zero extent"),
+    ],
+)
+def test_bad_files_raise_one_line_mesh_errors(tmp_path, name, text, expected):
+    with pytest.raises(MeshError, match=expected) as info:
+        load_mesh(_write(tmp_path, name, text))
+    assert "\n" not in str(info.value)
+    assert name in str(info.value)
+
+
+def test_missing_path_and_unknown_extension(tmp_path):
+    with pytest.raises(MeshError, match="no such file"):
+        load_mesh(tmp_path / "absent.obj")
+    with pytest.raises(MeshError, match="unknown mesh extension '.xyz'.*use one of"):
+        load_mesh(_write(tmp_path, "points.xyz", "0 0 0\n"))
+    with pytest.raises(MeshError, match="unknown mesh extension"):
+        save_mesh(trimesh.creation.box(), tmp_path / "box.dae")
+
+
+def test_normalize_rejects_bad_pad(box_mesh):
+    with pytest.raises(MeshError, match="pad"):
+        normalize_mesh(box_mesh, pad=1.5)
