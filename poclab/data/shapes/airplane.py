@@ -32,7 +32,7 @@ def make_airplane(rng: np.random.Generator) -> tuple[Manifold, str]:
     for sx in (-1, 1):
         parts.append(slab([(0, wing_y, wing_z), (0, wing_y, wing_z - root),
                            (sx * span, wing_y, wing_z - sweep - tip), (sx * span, wing_y, wing_z - sweep)], thick))
-    for frac in np.linspace(0.3, 0.7, n_engines // 2) if n_engines else []:
+    for frac in np.linspace(0.3, 0.7, n_engines // 2):
         for sx in (-1, 1):
             x = sx * frac * span
             lead = wing_z - sweep * frac + 0.05
