@@ -196,11 +196,12 @@ class LoopConfig:
 
 @dataclass(frozen=True)
 class LoopResult:
-    """How a run ended: the step reached, whether it completed all steps, and the last logged losses."""
+    """How a run ended: the step reached, whether it completed all steps, the last logged losses, the model."""
 
     step: int
     finished: bool
     last_logs: dict[str, float]
+    model: torch.nn.Module
 
 
 def run_loop(
@@ -258,7 +259,7 @@ def run_loop(
                 if dist.is_main:
                     save_fn(done, False)
                 dist.barrier()
-                return LoopResult(step=done, finished=False, last_logs=last_logs)
+                return LoopResult(step=done, finished=False, last_logs=last_logs, model=model)
             if done % loop.checkpoint_every == 0 and done < loop.steps:
                 dist.sync_buffers(model)
                 if dist.is_main:
@@ -270,4 +271,4 @@ def run_loop(
     if dist.is_main:
         save_fn(loop.steps, True)
     dist.barrier()
-    return LoopResult(step=loop.steps, finished=True, last_logs=last_logs)
+    return LoopResult(step=loop.steps, finished=True, last_logs=last_logs, model=model)

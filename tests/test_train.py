@@ -1,0 +1,170 @@
+"""Training: loss goes down, resume replays an uninterrupted run bit for bit, two gloo processes agree, bad input."""
+
+from __future__ import annotations
+
+import os
+import socket
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import torch.multiprocessing as mp
+import trimesh
+
+from poclab.cli import main as cli_main
+from poclab.errors import CheckpointError
+from poclab.geometry.sdf import mesh_to_sdf
+from poclab.geometry.tile_sampling import normalize_grid_tiles
+from poclab.geometry.tiles import grid_to_tiles
+from poclab.models.checkpoint import load_checkpoint
+from poclab.pipelines.engine import LossLog, cosine_lr
+from poclab.pipelines.tile_bank import SOURCE_GRID, TileBankConfig, bank_manifest, build_tile_bank
+from poclab.pipelines.train_slt import SLTTrainConfig, train_slt
+from poclab.pipelines.train_vae import VAETrainConfig, train_vae
+from test_checkpoint import small_config
+
+RESOLUTION = 32
+
+
+@dataclass(frozen=True)
+class Record:
+    id: str
+    sdf: np.ndarray
+    vertices: np.ndarray
+    faces: np.ndarray
+
+
+@pytest.fixture(scope="module")
+def records() -> list[Record]:
+    meshes = [trimesh.creation.icosphere(2, radius=0.6), trimesh.creation.box((1.2, 0.6, 0.9))]
+    return [Record(f"shape{i}", mesh_to_sdf(m, RESOLUTION), np.asarray(m.vertices), np.asarray(m.faces))
+            for i, m in enumerate(meshes)]
+
+
+def vae_settings(**changes) -> VAETrainConfig:
+    base = dict(steps=6, batch=4, lr=3e-3, warmup=1, surface_tiles=4, log_every=1, checkpoint_every=100)
+    return VAETrainConfig(**{**base, **changes})
+
+
+def weights(path: Path, kind: str) -> dict[str, torch.Tensor]:
+    return load_checkpoint(path, kind).model.state_dict()
+
+
+def test_cosine_schedule_warms_up_then_decays():
+    lrs = [cosine_lr(s, 1.0, warmup=4, total=20) for s in range(20)]
+    assert lrs[:4] == [0.25, 0.5, 0.75, 1.0]
+    assert all(a >= b for a, b in zip(lrs[3:], lrs[4:])) and lrs[-1] < 0.01
+
+
+def test_tile_bank_holds_normalized_grid_tiles_and_is_reused(records, tmp_path):
+    config = TileBankConfig(tile_size=8, resolution=RESOLUTION, surface_tiles=5, seed=1)
+    bank = build_tile_bank(records, config, tmp_path)
+    assert len(bank) == len(records) * (64 + 5)
+    grid = bank.values[(bank.shape == 1) & (bank.source == SOURCE_GRID)].astype(np.float32)
+    expected = normalize_grid_tiles(grid_to_tiles(records[1].sdf, 8), RESOLUTION)
+    np.testing.assert_allclose(grid, expected, atol=4e-3)  # float16 storage
+    assert bank_manifest(bank)["float16_max_error_near_surface"] < 1e-3
+    again = build_tile_bank(records, config, tmp_path)  # found in the cache, not rebuilt
+    assert again.directory == bank.directory and np.array_equal(again.values, bank.values)
+    other = build_tile_bank(records, TileBankConfig(8, RESOLUTION, 5, seed=2), tmp_path)
+    assert other.directory != bank.directory
+
+
+def test_vae_loss_decreases_when_overfitting(records, tmp_path):
+    train_vae(small_config(), records[:1], tmp_path / "run", vae_settings(steps=20, lr=1e-2), progress=False)
+    losses = [row["loss"] for row in LossLog.read(tmp_path / "run" / "log.csv")]
+    assert len(losses) == 20 and np.isfinite(losses).all()
+    assert np.mean(losses[-5:]) < 0.7 * np.mean(losses[:5])
+
+
+def test_resume_replays_the_uninterrupted_run_bit_for_bit(records, tmp_path):
+    config, cache = small_config(), tmp_path / "cache"
+    full = train_vae(config, records, tmp_path / "full", vae_settings(), cache_dir=cache, progress=False)
+    stopped = train_vae(config, records, tmp_path / "part", vae_settings(max_minutes=0.0), cache_dir=cache,
+                        progress=False)
+    assert full.finished and not stopped.finished and stopped.step == 1
+    assert not (tmp_path / "part" / "pvae.pt").exists()
+    train_vae(config, records, tmp_path / "part", vae_settings(), cache_dir=cache, resume=True, progress=False)
+    assert LossLog.read(tmp_path / "part" / "log.csv") == LossLog.read(tmp_path / "full" / "log.csv")
+    a, b = weights(tmp_path / "full" / "pvae.pt", "pvae"), weights(tmp_path / "part" / "pvae.pt", "pvae")
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    reseeded = train_vae(config, records, tmp_path / "seed1", vae_settings(seed=1), cache_dir=cache, progress=False)
+    assert reseeded.last_logs["loss"] != full.last_logs["loss"]
+
+
+def test_resume_refuses_another_config_or_missing_run(records, tmp_path):
+    train_vae(small_config(), records, tmp_path / "run", vae_settings(steps=1), progress=False)
+    with pytest.raises(CheckpointError, match="already holds a run"):
+        train_vae(small_config(), records, tmp_path / "run", vae_settings(steps=1), progress=False)
+    with pytest.raises(CheckpointError, match="same preset"):
+        train_vae(small_config("other"), records, tmp_path / "run", vae_settings(steps=1), resume=True)
+    with pytest.raises(CheckpointError, match="other settings"):
+        train_vae(small_config(), records, tmp_path / "run", vae_settings(steps=1, lr=1.0), resume=True)
+    with pytest.raises(CheckpointError, match="nothing to resume"):
+        train_vae(small_config(), records, tmp_path / "none", vae_settings(), resume=True)
+
+
+def test_slt_trains_on_cached_latents_and_resumes_exactly(records, tmp_path):
+    config = small_config()
+    train_vae(config, records, tmp_path / "vae", vae_settings(steps=2), progress=False)
+    vae = tmp_path / "vae" / "pvae.pt"
+    settings = SLTTrainConfig(steps=30, batch=2, lr=3e-3, warmup=2, log_every=1)
+    train_slt(config, records, vae, tmp_path / "slt", settings, cache_dir=tmp_path / "cache", progress=False)
+    losses = [row["loss"] for row in LossLog.read(tmp_path / "slt" / "log.csv")]
+    assert np.isfinite(losses).all() and np.mean(losses[-5:]) < 0.7 * np.mean(losses[:5])
+    assert len(list((tmp_path / "cache").glob("latents-*.npy"))) == 1
+
+    short = SLTTrainConfig(steps=4, batch=2, lr=3e-3, warmup=2, log_every=1)
+    train_slt(config, records, vae, tmp_path / "a", short, cache_dir=tmp_path / "cache", progress=False)
+    train_slt(config, records, vae, tmp_path / "b", replace(short, max_minutes=0.0), cache_dir=tmp_path / "cache",
+              progress=False)
+    train_slt(config, records, vae, tmp_path / "b", short, cache_dir=tmp_path / "cache", resume=True, progress=False)
+    a, b = weights(tmp_path / "a" / "slt.pt", "slt"), weights(tmp_path / "b" / "slt.pt", "slt")
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert load_checkpoint(tmp_path / "a" / "slt.pt", "slt").extra["pvae_sha256"]
+
+
+def _ddp_worker(rank: int, port: int, run_dir: str, records: list[Record]) -> None:
+    os.environ.update(WORLD_SIZE="2", RANK=str(rank), LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1",
+                      MASTER_PORT=str(port))
+    torch.set_num_threads(1)
+    result = train_vae(small_config(), records, run_dir, vae_settings(steps=3), progress=False)
+    torch.save(result.model.state_dict(), Path(run_dir) / f"rank{rank}.weights")
+    torch.distributed.destroy_process_group()
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_gloo_processes_end_with_identical_weights(records, tmp_path):
+    run_dir = tmp_path / "ddp"
+    context = mp.start_processes(_ddp_worker, args=(_free_port(), str(run_dir), records), nprocs=2, join=False,
+                                 start_method="spawn")
+    for _ in range(120):  # at most 2 minutes, then fail instead of hanging
+        if context.join(timeout=1):
+            break
+    else:
+        for process in context.processes:
+            process.kill()
+        pytest.fail("the two training processes did not finish in time")
+    a = torch.load(run_dir / "rank0.weights", weights_only=True)
+    b = torch.load(run_dir / "rank1.weights", weights_only=True)
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    shipped = weights(run_dir / "pvae.pt", "pvae")
+    assert all(torch.equal(shipped[k], a[k]) for k in a)
+    assert len(LossLog.read(run_dir / "log.csv")) == 3
+
+
+def test_cli_reports_bad_input_in_one_line(tmp_path, capsys):
+    (tmp_path / "junk.pt").write_text("junk")
+    assert cli_main(["train", "slt", "--vae", str(tmp_path / "junk.pt")]) == 2
+    assert cli_main(["train", "vae", "--data", str(tmp_path / "missing")]) == 2
+    assert cli_main(["train", "vae", "--preset", "huge"]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 3 and all(line.startswith("poclab: error: ") for line in lines)
+    assert "truncated or not a torch file" in lines[0] and "does not exist" in lines[1] and "huge" in lines[2]
