@@ -6,7 +6,8 @@ volume) for the poclab sign convention, negative inside.
 
 Where the inside reaches the grid border (a cut-open partial shape, a completion that touches the cube), the grid
 is padded with one layer that mirrors each border value about the level, so the surface closes with flat caps that
-lie exactly on the faces of the cube [-1, 1]^3 and the output is always watertight.
+lie exactly on the faces of the cube [-1, 1]^3 (bevelled by half a voxel where two caps meet) and the output is
+always watertight.
 """
 
 from __future__ import annotations
