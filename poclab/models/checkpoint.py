@@ -135,7 +135,8 @@ def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     version = payload.get("format_version")
     if not isinstance(version, int) or version > FORMAT_VERSION:
         raise CheckpointError(
-            f"checkpoint {path} has format version {version!r}, this poclab reads up to {FORMAT_VERSION}; upgrade poclab"
+            f"checkpoint {path} has format version {version!r}, this poclab reads up to {FORMAT_VERSION}; "
+            "upgrade poclab"
         )
     missing = [k for k in ("kind", "config", "model", "step") if k not in payload]
     if missing:

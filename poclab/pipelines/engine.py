@@ -81,7 +81,7 @@ class Distributed:
         """The mean over ranks of a dict of floats (identity on one process); every rank must call it."""
         if self.world_size == 1 or not values:
             return values
-        keys = sorted(values)
+        keys = list(values)  # the same insertion order on every rank
         t = torch.tensor([float(values[k]) for k in keys], dtype=torch.float64, device=self.device)
         torch_dist.all_reduce(t)
         return {k: float(v) / self.world_size for k, v in zip(keys, t.tolist())}
@@ -215,6 +215,7 @@ def run_loop(
     dist: Distributed,
     start_step: int = 0,
     desc: str = "train",
+    progress: bool = True,
 ) -> LoopResult:
     """Run optimizer steps ``start_step .. loop.steps - 1``.
 
@@ -228,7 +229,8 @@ def run_loop(
     started = time.monotonic()
     last_logs: dict[str, float] = {}
     step = start_step
-    bar = tqdm(total=loop.steps, initial=start_step, desc=desc, disable=not dist.is_main, dynamic_ncols=True)
+    quiet = not (dist.is_main and progress)
+    bar = tqdm(total=loop.steps, initial=start_step, desc=desc, disable=quiet, dynamic_ncols=True)
     try:
         for step, indices in batches:
             if step >= loop.steps:

@@ -46,7 +46,8 @@ class RunDir:
             raise CheckpointError(f"nothing to resume: {self.checkpoint_path} does not exist; drop --resume to start")
         if not resume and exists:
             raise CheckpointError(
-                f"{self.path} already holds a run ({CHECKPOINT_NAME}); pass --resume to continue it or pick another --out"
+                f"{self.path} already holds a run ({CHECKPOINT_NAME}); "
+                "pass --resume to continue it or pick another --out"
             )
         if resume:
             self._payload = self._compatible(read_checkpoint(self.checkpoint_path))

@@ -51,7 +51,7 @@ class TileBankConfig:
 
 @dataclass(frozen=True)
 class TileBank:
-    """Training tiles: ``values`` (M, p, p, p) float16 (tile units), with per-tile ``shape``, ``source``, ``min_abs``."""
+    """Training tiles: ``values`` (M, p, p, p) float16 in tile units; per tile ``shape``, ``source``, ``min_abs``."""
 
     values: np.ndarray
     shape: np.ndarray

@@ -106,4 +106,6 @@ def train_slt(
     )
     log = LossLog(run.path / "log.csv", resume_step=start) if dist.is_main else None
     save = lambda step, finished: run.save(model, optimizer, step, finished)  # noqa: E731
-    return run_loop(model, optimizer, loop, batches, loss_fn, save, log, dist, start, desc="train slt")
+    return run_loop(
+        model, optimizer, loop, batches, loss_fn, save, log, dist, start, desc="train slt", progress=progress
+    )

@@ -157,7 +157,9 @@ def train_vae(
         max_minutes=train.max_minutes,
     )
     log = LossLog(run.path / "log.csv", resume_step=start) if dist.is_main else None
-    return run_loop(model, optimizer, loop, batches, loss_fn, save, log, dist, start, desc="train pvae")
+    return run_loop(
+        model, optimizer, loop, batches, loss_fn, save, log, dist, start, desc="train pvae", progress=progress
+    )
 
 
 def _append_row(path: Path, row: dict) -> None:
