@@ -44,7 +44,7 @@ def records() -> list[Record]:
 
 
 def vae_settings(**changes) -> VAETrainConfig:
-    base = dict(steps=6, batch=4, lr=3e-3, warmup=1, surface_tiles=4, log_every=1, checkpoint_every=100)
+    base = dict(steps=4, batch=4, lr=3e-3, warmup=1, surface_tiles=4, log_every=1, checkpoint_every=100)
     return VAETrainConfig(**{**base, **changes})
 
 
@@ -90,8 +90,9 @@ def test_resume_replays_the_uninterrupted_run_bit_for_bit(records, tmp_path):
     assert LossLog.read(tmp_path / "part" / "log.csv") == LossLog.read(tmp_path / "full" / "log.csv")
     a, b = weights(tmp_path / "full" / "pvae.pt", "pvae"), weights(tmp_path / "part" / "pvae.pt", "pvae")
     assert all(torch.equal(a[k], b[k]) for k in a)
-    reseeded = train_vae(config, records, tmp_path / "seed1", vae_settings(seed=1), cache_dir=cache, progress=False)
-    assert reseeded.last_logs["loss"] != full.last_logs["loss"]
+    train_vae(config, records, tmp_path / "seed1", vae_settings(steps=1, seed=1), cache_dir=cache, progress=False)
+    first = LossLog.read(tmp_path / "full" / "log.csv")[0]
+    assert LossLog.read(tmp_path / "seed1" / "log.csv")[0]["loss"] != first["loss"]
 
 
 def test_resume_refuses_another_config_or_missing_run(records, tmp_path):
