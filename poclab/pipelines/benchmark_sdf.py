@@ -8,7 +8,8 @@ sphere of 51,072 faces. Per resolution, the median over ``repeats`` runs of:
 - ``winding_everywhere_s``: the fast winding number at every grid point, for comparison with the sparse sign
   evaluation ``mesh_to_sdf`` does on watertight meshes (its cost is ``total_s - distance_s - build_s``).
 
-Wall-clock seconds; the machine's load average is reported too, since other processes skew the numbers.
+Wall-clock seconds; ``total_cpu_s`` adds the CPU seconds of all threads (libigl uses every core), which other
+processes on a busy machine do not inflate. The load average is reported too.
 """
 
 from __future__ import annotations
@@ -45,12 +46,18 @@ def benchmark_mesh() -> tuple[str, trimesh.Trimesh]:
 
 
 def _median_s(fn: Callable[[], Any], repeats: int) -> float:
-    times = []
+    return _median_wall_and_cpu_s(fn, repeats)[0]
+
+
+def _median_wall_and_cpu_s(fn: Callable[[], Any], repeats: int) -> tuple[float, float]:
+    """Median wall-clock and median process CPU seconds (all threads) of ``fn()`` over ``repeats`` runs."""
+    wall, cpu = [], []
     for _ in range(repeats):
-        start = time.perf_counter()
+        start_wall, start_cpu = time.perf_counter(), time.process_time()
         fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+        wall.append(time.perf_counter() - start_wall)
+        cpu.append(time.process_time() - start_cpu)
+    return statistics.median(wall), statistics.median(cpu)
 
 
 def run_sdf_benchmark(resolutions: tuple[int, ...] = (64, 128), repeats: int = 3) -> dict[str, Any]:
@@ -68,8 +75,10 @@ def run_sdf_benchmark(resolutions: tuple[int, ...] = (64, 128), repeats: int = 3
     }
     for n in resolutions:
         points = grid_points(n)
+        total_wall, total_cpu = _median_wall_and_cpu_s(lambda: mesh_to_sdf(mesh, n), repeats)
         report["resolutions"][str(n)] = {
-            "total_s": round(_median_s(lambda: mesh_to_sdf(mesh, n), repeats), 4),
+            "total_s": round(total_wall, 4),
+            "total_cpu_s": round(total_cpu, 4),
             "distance_s": round(_median_s(lambda: distance.unsigned(points), repeats), 4),
             "winding_everywhere_s": round(_median_s(lambda: distance.winding(points), repeats), 4),
             "target_s": TARGETS_S.get(n),
@@ -88,7 +97,7 @@ def format_report(report: dict[str, Any]) -> str:
     for n, row in report["resolutions"].items():
         target = f" (target {row['target_s']:g} s)" if row["target_s"] else ""
         lines.append(
-            f"  {n}^3: total {row['total_s']:.3f} s{target}; distance alone {row['distance_s']:.3f} s; "
+            f"  {n}^3: total {row['total_s']:.3f} s{target} ({row['total_cpu_s']:.3f} CPU s); distance alone {row['distance_s']:.3f} s; "
             f"winding at every point would cost {row['winding_everywhere_s']:.3f} s"
         )
     return "\n".join(lines)
