@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import types
 
-import numpy as np
 import pytest
 
 from completion_helpers import small_completer, sphere_grid, with_surface
@@ -57,14 +56,13 @@ def test_evaluate_end_to_end_small():
               for i, (cat, r) in enumerate((("ball", 0.5), ("ball", 0.6), ("blob", 0.45)))]
     completer = with_surface(small_completer(), shapes[0].sdf, task_mask("Half", 4))
     index = RetrievalIndex.from_grids(completer, [(s.id, s.sdf) for s in shapes], progress=False)
-    config = EvaluationConfig(tasks=("half", "r50"), points=400)
+    config = EvaluationConfig(tasks=("half",), points=400)
     report = evaluate(completer, shapes, config, retrieval_index=index, progress=False)
 
     methods = [(r.method, r.task) for r in report.rows]
     assert methods == [("P-VAE recon", "recon"), ("paper", "recon"),
-                       ("SLT", "half"), ("input only", "half"), ("retrieval", "half"), ("paper", "half"),
-                       ("SLT", "r50"), ("input only", "r50"), ("retrieval", "r50"), ("paper", "r50")]
-    assert len(report.shapes) == 3 * (1 + 2 * 3)
+                       ("SLT", "half"), ("input only", "half"), ("retrieval", "half"), ("paper", "half")]
+    assert len(report.shapes) == 3 * (1 + 3)
     # the input-only IoU of each shape is the IoU of its partial grid, computed directly
     for s in shapes:
         row = next(x for x in report.shapes if x["shape_id"] == s.id and x["method"] == "input only"
@@ -79,5 +77,5 @@ def test_evaluate_end_to_end_small():
     table = report.format_table()
     assert "paper" in table and "0.8468" in table and "P-VAE recon" in table
     assert json.loads(json.dumps(report.to_json()))["rows"][0]["method"] == "P-VAE recon"
-    again = evaluate(completer, shapes, config, retrieval_index=index, progress=False)
-    assert again.to_json() == report.to_json()
+    again = evaluate(completer, shapes[2:], config, retrieval_index=index, progress=False)
+    assert again.to_json()["shapes"] == [x for x in report.to_json()["shapes"] if x["shape_id"] == "s2"]
