@@ -33,6 +33,7 @@ def test_bench_tiny_report_and_summary():
     report = bench_tiny(small_completer(), repeats=1)
     assert set(report["median_ms"]) == {"encode", "slt", "decode", "marching_cubes", "end_to_end",
                                         "encode_slt_decode"}
+    assert set(report["median_cpu_ms"]) == set(report["median_ms"]) - {"encode_slt_decode"}
     assert report["given_tiles"] == 32 and report["autoregressive_ms"] > 0
     assert report["median_ms"]["encode_slt_decode"] == pytest.approx(
         report["median_ms"]["encode"] + report["median_ms"]["slt"] + report["median_ms"]["decode"], abs=1e-2)

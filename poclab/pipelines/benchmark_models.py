@@ -1,7 +1,8 @@
 """``poclab bench`` (model): latency of the completion pipeline, the SLT against an autoregressive baseline, and the
 paper-size SLT on the CPU.
 
-What is timed (median over ``repeats`` runs, milliseconds, one shape at a time, batch 1, ``torch.no_grad``):
+What is timed (median over ``repeats`` runs, milliseconds of wall clock, with the process CPU time beside it; one
+shape at a time, batch 1, ``torch.no_grad``):
 
 - the tiny preset's stages on the Half task of an analytic shape (a sphere with a box on top, an N^3 grid):
   P-VAE encode of the given tiles, one SLT forward pass, P-VAE decode of all tiles, marching cubes, and the whole
@@ -41,14 +42,24 @@ TARGET_ENCODE_SLT_DECODE_MS = 150.0
 
 def median_ms(fn: Callable[[], Any], repeats: int, warmup: int = 1) -> float:
     """Median wall-clock time of ``fn()`` in milliseconds over ``repeats`` runs after ``warmup`` untimed runs."""
+    return timed(fn, repeats, warmup)[0]
+
+
+def timed(fn: Callable[[], Any], repeats: int, warmup: int = 1) -> tuple[float, float]:
+    """Medians of wall-clock and process CPU time (all threads) of ``fn()``, in milliseconds.
+
+    On a machine shared with other work the wall time grows while the CPU time stays close to what the call costs,
+    so both are reported.
+    """
     for _ in range(warmup):
         fn()
-    times = []
+    wall, cpu = [], []
     for _ in range(max(1, repeats)):
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         fn()
-        times.append(1000.0 * (time.perf_counter() - start))
-    return round(statistics.median(times), 3)
+        wall.append(1000.0 * (time.perf_counter() - start))
+        cpu.append(1000.0 * (time.process_time() - start_cpu))
+    return round(statistics.median(wall), 3), round(statistics.median(cpu), 3)
 
 
 def benchmark_shape(resolution: int) -> np.ndarray:
@@ -69,13 +80,14 @@ def bench_tiny(completer: Completer, repeats: int) -> dict[str, Any]:
     tokens = completer.encode_grid(sdf, which=~mask)
     predicted = completer.predict_tokens(tokens, mask)
     completed = completer.decode_tokens(predicted)
-    stages = {
-        "encode": median_ms(lambda: completer.encode_grid(sdf, which=~mask), repeats),
-        "slt": median_ms(lambda: completer.predict_tokens(tokens, mask), repeats * 5),
-        "decode": median_ms(lambda: completer.decode_tokens(predicted), repeats),
-        "marching_cubes": median_ms(lambda: surface_mesh(completed), repeats),
-        "end_to_end": median_ms(lambda: completer.complete(sdf, mask), repeats),
+    measured = {
+        "encode": timed(lambda: completer.encode_grid(sdf, which=~mask), repeats),
+        "slt": timed(lambda: completer.predict_tokens(tokens, mask), repeats * 5),
+        "decode": timed(lambda: completer.decode_tokens(predicted), repeats),
+        "marching_cubes": timed(lambda: surface_mesh(completed), repeats),
+        "end_to_end": timed(lambda: completer.complete(sdf, mask), repeats),
     }
+    stages = {name: wall for name, (wall, _) in measured.items()}
     stages["encode_slt_decode"] = round(stages["encode"] + stages["slt"] + stages["decode"], 3)
 
     autoregressive = AutoregressiveTransformer(config.slt).eval()
@@ -86,6 +98,7 @@ def bench_tiny(completer: Completer, repeats: int) -> dict[str, Any]:
         "resolution": config.resolution,
         "given_tiles": int((~mask).sum()),
         "median_ms": stages,
+        "median_cpu_ms": {name: cpu for name, (_, cpu) in measured.items()},
         "targets_ms": {"slt": TARGET_SLT_MS, "encode_slt_decode": TARGET_ENCODE_SLT_DECODE_MS},
         "meets_targets": {
             "slt": stages["slt"] <= TARGET_SLT_MS,
@@ -145,8 +158,10 @@ def format_report(report: dict[str, Any]) -> str:
              " Half task, median ms per shape:"]
     for name, value in tiny["median_ms"].items():
         target = tiny["targets_ms"].get(name)
+        cpu = tiny["median_cpu_ms"].get(name)
+        cpu_text = "" if cpu is None else f"  cpu {cpu:10.3f}"
         verdict = "" if target is None else f"  (target <= {target:g}: {'ok' if value <= target else 'MISSED'})"
-        lines.append(f"  {name:<18}{value:>10.3f}{verdict}")
+        lines.append(f"  {name:<18}{value:>10.3f}{cpu_text}{verdict}")
     lines.append(f"  {'autoregressive':<18}{tiny['autoregressive_ms']:>10.3f}  "
                  f"({tiny['autoregressive_over_slt']}x the SLT's single pass)")
     lines.append(f"paper preset SLT forward ({paper['weights']}): {paper['slt_forward_ms']:.1f} ms on CPU "
