@@ -79,3 +79,26 @@ def test_evaluate_end_to_end_small():
     assert json.loads(json.dumps(report.to_json()))["rows"][0]["method"] == "P-VAE recon"
     again = evaluate(completer, shapes[2:], config, retrieval_index=index, progress=False)
     assert again.to_json()["shapes"] == [x for x in report.to_json()["shapes"] if x["shape_id"] == "s2"]
+
+
+def test_cli_evaluate_on_a_small_data_set(tmp_path, capsys):
+    from completion_helpers import save_small_models
+    from poclab.cli import main
+    from poclab.data.dataset import build_dataset
+
+    root = build_dataset(tmp_path / "ds", count=4, resolution=32, categories=("vase", "mug"),
+                         splits=(0.5, 0.0, 0.5), progress=False)
+    pvae, slt = save_small_models(tmp_path)
+    out = tmp_path / "table.json"
+    code = main(["evaluate", "--data", str(root), "--vae", str(pvae), "--checkpoint", str(slt), "--split", "test",
+                 "--tasks", "Half", "--points", "300", "--limit", "1", "-o", str(out)])
+    assert code == 0
+    table = capsys.readouterr().out
+    assert "input only" in table and "retrieval" in table and "0.7466" in table
+    report = json.loads(out.read_text())
+    assert [r["method"] for r in report["rows"]] == ["P-VAE recon", "paper", "SLT", "input only", "retrieval", "paper"]
+    assert (root / "cache").is_dir()  # the retrieval index went through the latent cache
+
+    assert main(["evaluate", "--data", str(root), "--vae", str(pvae), "--checkpoint", str(slt),
+                 "--tasks", "quarter"]) == 2
+    assert "unknown task" in capsys.readouterr().err

@@ -55,6 +55,9 @@ PAPER_COMPLETION: dict[str, dict[str, float]] = {
     "r25": dict(iou=0.7645, f1=0.8677, cd=0.8567, hd=0.0789, nc=0.9183, **{"in": 0.4512}, cmp=0.9329),
 }
 PAPER_PVAE: dict[str, float] = dict(iou=0.9482, f1=0.9931, cd=0.0001, hd=0.0264)
+# The paper reports UHD only on another benchmark (the 13-category ShapeNet subset of MPC, SLT on all 13 categories),
+# so it is kept apart from the rows above and printed as a note.
+PAPER_UHD_13_CATEGORIES: dict[str, float] = {"half": 0.0379, "oct": 0.0399}
 
 
 class ShapeLike(Protocol):
@@ -110,6 +113,7 @@ class EvaluationReport:
             "points": self.config.points,
             "seed": self.config.seed,
             "rows": [_json_clean(row.__dict__) for row in self.rows],
+            "paper_uhd_13_categories": PAPER_UHD_13_CATEGORIES,
             "shapes": [_json_clean(s) for s in self.shapes],
         }
 
@@ -124,6 +128,9 @@ class EvaluationReport:
         text = ["  ".join(c.ljust(w) if i < 2 else c.rjust(w) for i, (c, w) in enumerate(zip(line, widths)))
                 for line in lines]
         text.insert(1, "-" * len(text[0]))
+        text.append(f"Means over categories of per-category means; IN as a fraction; {self.config.points} points per "
+                    "surface. Paper UHD (13-category ShapeNet subset): "
+                    + ", ".join(f"{t} {v}" for t, v in PAPER_UHD_13_CATEGORIES.items()) + ".")
         return "\n".join(text)
 
 
