@@ -1,0 +1,120 @@
+"""`poclab metrics`: meshes and SDF files in, every metric out (table or JSON); bad input gives one line."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import trimesh
+
+from poclab.cli import main
+from poclab.geometry.grid import grid_points
+from poclab.geometry.metrics import METRIC_NAMES
+
+
+def write_sphere(path, radius, center=(0.0, 0.0, 0.0)):
+    mesh = trimesh.creation.icosphere(subdivisions=4, radius=radius)
+    mesh.apply_translation(center)
+    mesh.export(path)
+    return path
+
+
+def write_sphere_npz(path, resolution, radius, center=None, scale=None):
+    """An SDF file of a sphere of ``radius`` (cube units) at the cube's centre, optionally with a normalization."""
+    sdf = (np.linalg.norm(grid_points(resolution), axis=1) - radius).reshape((resolution,) * 3).astype(np.float32)
+    extra = {} if center is None else {"center": np.asarray(center, dtype=np.float64), "scale": np.float64(scale)}
+    np.savez(path, sdf=sdf, resolution=np.int64(resolution), **extra)
+    return path
+
+
+def run_json(capsys, *argv):
+    assert main(["metrics", *map(str, argv), "--points", "20000", "--json"]) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+def test_meshes_table_lists_every_metric(tmp_path, capsys):
+    pred, gt = write_sphere(tmp_path / "pred.obj", 0.5), write_sphere(tmp_path / "gt.ply", 0.6)
+    assert main(["metrics", str(pred), str(gt), "--points", "20000"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert [line.split()[0] for line in lines] == list(METRIC_NAMES)
+    iou_line = next(line for line in lines if line.startswith("iou"))
+    assert " - " in iou_line and "-r RES" in iou_line
+    # Values are right-aligned in one column: they all end at the same position.
+    ends = set()
+    for line in lines:
+        name, value, _ = line.split(None, 2)
+        ends.add(line.index(value, len(name)) + len(value))
+    assert len(ends) == 1
+
+
+def test_meshes_are_compared_in_the_ground_truths_frame(tmp_path, capsys):
+    # Both spheres far from the origin and large: only a common normalization makes them concentric in the cube.
+    pred = write_sphere(tmp_path / "pred.obj", 5.0, center=(10, 20, 30))
+    gt = write_sphere(tmp_path / "gt.obj", 6.0, center=(10, 20, 30))
+    m = run_json(capsys, pred, gt, "--partial", gt)  # the GT as "partial input": it lies one gap off
+    assert set(m) == set(METRIC_NAMES)
+    gap_over_diagonal = 1.0 / (12 * math.sqrt(3))  # scale-free: (6 - 5) / (2 * 6 * sqrt(3))
+    assert m["cd"] == pytest.approx(1000 * 2 * gap_over_diagonal**2, rel=0.03)
+    assert m["f1"] == 0.0 and m["iou"] is None
+    assert m["uhd"] == pytest.approx(gap_over_diagonal, rel=0.1)
+
+
+def test_resolution_voxelizes_meshes_for_iou(tmp_path, capsys):
+    pred, gt = write_sphere(tmp_path / "pred.obj", 0.4), write_sphere(tmp_path / "gt.obj", 0.6)
+    m = run_json(capsys, pred, gt, "-r", 32)
+    assert m["iou"] == pytest.approx((0.4 / 0.6) ** 3, abs=0.03)
+
+
+def test_sdf_files_give_iou_and_surface_metrics(tmp_path, capsys):
+    pred = write_sphere_npz(tmp_path / "pred.npz", 32, 0.4)
+    gt = write_sphere_npz(tmp_path / "gt.npz", 32, 0.6)
+    m = run_json(capsys, pred, gt)
+    assert m["iou"] == pytest.approx((0.4 / 0.6) ** 3, abs=0.03)
+    assert m["hd"] == pytest.approx(0.2 / (1.2 * math.sqrt(3)), rel=0.1)
+
+
+def test_mesh_against_sdf_file_uses_its_stored_normalization(tmp_path, capsys):
+    # x_cube = (x - center) * scale: a cube-radius 0.6 sphere is a radius 1.2 sphere around (1, 2, 3) in the mesh.
+    gt = write_sphere_npz(tmp_path / "gt.npz", 32, 0.6, center=(1.0, 2.0, 3.0), scale=0.5)
+    pred = write_sphere(tmp_path / "pred.obj", 1.2, center=(1.0, 2.0, 3.0))
+    m = run_json(capsys, pred, gt)
+    assert m["f1"] > 0.99 and m["nc"] > 0.95 and m["cd"] < 0.1
+
+
+@pytest.mark.parametrize(
+    "argv_tail, fragment",
+    [
+        (["--points", "0"], "points"),
+        (["-r", "0"], "resolution"),
+    ],
+)
+def test_bad_options_give_one_line(tmp_path, capsys, argv_tail, fragment):
+    pred, gt = write_sphere(tmp_path / "pred.obj", 0.5), write_sphere(tmp_path / "gt.obj", 0.6)
+    assert main(["metrics", str(pred), str(gt), *argv_tail]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("poclab: error:") and fragment in err and len(err.splitlines()) == 1
+
+
+def test_missing_file_gives_one_line(tmp_path, capsys):
+    gt = write_sphere(tmp_path / "gt.obj", 0.6)
+    assert main(["metrics", str(tmp_path / "nope.obj"), str(gt)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("poclab: error:") and "nope.obj" in err and len(err.splitlines()) == 1
+
+
+def test_grids_of_different_resolutions_give_one_line(tmp_path, capsys):
+    pred = write_sphere_npz(tmp_path / "pred.npz", 16, 0.4)
+    gt = write_sphere_npz(tmp_path / "gt.npz", 32, 0.6)
+    assert main(["metrics", str(pred), str(gt), "--points", "2000"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("poclab: error:") and "same shape" in err and len(err.splitlines()) == 1
+
+
+def test_prediction_without_surface_scores_worst(tmp_path, capsys):
+    pred = tmp_path / "empty.npz"
+    np.savez(pred, sdf=np.ones((16, 16, 16), dtype=np.float32), resolution=np.int64(16))
+    m = run_json(capsys, pred, write_sphere(tmp_path / "gt.obj", 0.6))
+    assert (m["f1"], m["cmp"], m["in"]) == (0.0, 0.0, 100.0)
+    assert m["cd"] is None and m["hd"] is None  # infinite distances print as null in strict JSON
