@@ -2,8 +2,8 @@
 
 The surface metrics of SPEC section 8 (Chamfer, Hausdorff, F-score, normal consistency) are estimated on such
 samples. The paper samples 1M points per surface; :data:`DEFAULT_POINTS` (100k) keeps an evaluation of one shape
-under a second on two cores, and the sampling noise it leaves is far below the differences the metrics are read for
-(the nearest-sample spacing on a unit-area surface is about 0.003 at 100k points).
+at about a second on two cores (nearest-neighbour queries grow costly, superlinearly in the number of points, when
+the two surfaces lie far apart), and the sample spacing it leaves on a unit-area surface is about 0.003.
 """
 
 from __future__ import annotations
