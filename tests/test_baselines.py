@@ -44,6 +44,9 @@ def test_no_given_tile_retrieves_the_first_shape_and_empty_index_fails():
     assert index.nearest(np.zeros((64, 2), np.float32), np.ones(64, bool)) == 0
     with pytest.raises(DatasetError):
         RetrievalIndex(np.zeros((0, 64, 2), np.float32), ())
+    single = RetrievalIndex(np.zeros((1, 64, 2), np.float32), ("only",))
+    with pytest.raises(DatasetError, match="no shape other"):
+        single.nearest(np.zeros((64, 2), np.float32), np.zeros(64, bool), exclude_id="only")
 
 
 def test_retrieving_the_query_itself_is_the_reconstruction():
@@ -54,6 +57,7 @@ def test_retrieving_the_query_itself_is_the_reconstruction():
     result = retrieval(completer, index, sdf, mask)
     assert result.retrieved_id == "s1"
     np.testing.assert_allclose(result.sdf, completer.reconstruct(sdf), atol=1e-6)
+    assert retrieval(completer, index, sdf, mask, exclude_id="s1").retrieved_id in {"s0", "s2"}
 
 
 def test_index_from_latent_cache_equals_encoding(tmp_path):

@@ -82,28 +82,38 @@ class RetrievalIndex:
             raise DatasetError("no shapes to build the retrieval index from; build the training split first")
         return cls(np.stack(tokens).astype(np.float32), tuple(ids))
 
-    def nearest(self, tokens: np.ndarray, mask: np.ndarray) -> int:
-        """Index of the shape whose latents at the given tiles (``mask`` False) are nearest to ``tokens`` [T^3, D]."""
+    def nearest(self, tokens: np.ndarray, mask: np.ndarray, exclude_id: str | None = None) -> int:
+        """Index of the shape whose latents at the given tiles (``mask`` False) are nearest to ``tokens`` [T^3, D].
+
+        ``exclude_id`` leaves that shape out (a query that is itself in the index must not retrieve itself).
+        """
         tokens, mask = np.asarray(tokens, np.float32), np.asarray(mask, bool).reshape(-1)
         if tokens.shape != self.tokens.shape[1:]:
             raise ResolutionError(f"query tokens {tokens.shape} do not match the index's {self.tokens.shape[1:]}")
         given = ~mask
         distances = np.square(self.tokens[:, given] - tokens[given]).sum(axis=(1, 2))  # [S]
+        if exclude_id is not None:
+            distances[np.asarray(self.shape_ids) == str(exclude_id)] = np.inf
+            if np.isinf(distances).all():
+                raise DatasetError(f"the retrieval index holds no shape other than {exclude_id!r}")
         return int(np.argmin(distances))  # first on ties
 
-    def paste(self, tokens: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, int]:
+    def paste(self, tokens: np.ndarray, mask: np.ndarray, exclude_id: str | None = None) -> tuple[np.ndarray, int]:
         """``tokens`` [T^3, D] with its unknown tiles replaced by the nearest shape's: -> (tokens, shape index)."""
         mask = np.asarray(mask, bool).reshape(-1)
-        j = self.nearest(tokens, mask)
+        j = self.nearest(tokens, mask, exclude_id)
         pasted = np.array(tokens, dtype=np.float32, copy=True)
         pasted[mask] = self.tokens[j][mask]
         return pasted, j
 
 
-def retrieval(completer: Completer, index: RetrievalIndex, sdf: np.ndarray, mask: np.ndarray) -> BaselineResult:
-    """The retrieval baseline for one shape: paste the nearest training shape's latents into the unknown tiles."""
+def retrieval(
+    completer: Completer, index: RetrievalIndex, sdf: np.ndarray, mask: np.ndarray, exclude_id: str | None = None
+) -> BaselineResult:
+    """The retrieval baseline for one shape: paste the nearest training shape's latents into the unknown tiles
+    (never those of ``exclude_id``, the query's own id when it may be in the index)."""
     mask = completer.check_mask(mask)
     tokens = completer.encode_grid(sdf, which=~mask).numpy()
-    pasted, j = index.paste(tokens, mask)
+    pasted, j = index.paste(tokens, mask, exclude_id)
     grid = completer.decode_tokens(torch.from_numpy(pasted))
     return BaselineResult(grid, surface_mesh(grid), index.shape_ids[j])

@@ -1,7 +1,8 @@
 """The paper's completion table (Table "Shape Completion") and P-VAE reconstruction table, with our baselines.
 
 For every shape of a split and every task, the SLT completion and the two baselines of
-:mod:`poclab.pipelines.baselines` ("input only", "retrieval") are scored with
+:mod:`poclab.pipelines.baselines` ("input only", "retrieval", which never retrieves the query's own id, so even
+an evaluation of the training split is fair) are scored with
 :func:`poclab.geometry.metrics.compute_metrics` against the ground truth:
 
 - meshes are marching cubes of the completed grid and of the ground-truth grid (SPEC section 8), in cube units;
@@ -166,7 +167,7 @@ def evaluate(
                 base = input_only(gt_sdf, mask, completer.config.tile_size)
                 score(INPUT_ONLY, task, base.sdf, base.mesh, partial)
                 if retrieval_index is not None:
-                    base = retrieval(completer, retrieval_index, gt_sdf, mask)
+                    base = retrieval(completer, retrieval_index, gt_sdf, mask, exclude_id=shape.id)
                     score(RETRIEVAL, task, base.sdf, base.mesh, partial)
     return EvaluationReport(tuple(aggregate(scores, config.tasks)), tuple(scores), config)
 
