@@ -163,3 +163,20 @@ def test_cli_complete_bad_checkpoint_is_one_line(tmp_path, capsys, sphere):
                  "--vae", str(tmp_path / "bad.pt"), "--checkpoint", str(tmp_path / "bad.pt")])
     err = capsys.readouterr().err.strip()
     assert code == 2 and err.startswith("poclab: error:") and "\n" not in err
+
+
+def test_cli_complete_world_coordinates(tmp_path, capsys):
+    ball = trimesh.creation.icosphere(subdivisions=2, radius=3.0)
+    ball.apply_translation([10.0, 0.0, 0.0])
+    ball.export(tmp_path / "ball.obj")
+    grid = load_shape_grid(tmp_path / "ball.obj", 32)
+    model = with_surface(small_completer(), grid.sdf, task_mask("Oct", 4))
+    pvae = save_checkpoint(tmp_path / "pvae.pt", model.pvae, model.config, kind="pvae")
+    slt = save_checkpoint(tmp_path / "slt.pt", model.slt, model.config, kind="slt")
+    out = tmp_path / "world.obj"
+    assert main(["complete", str(tmp_path / "ball.obj"), "--task", "oct", "-o", str(out), "--vae", str(pvae),
+                 "--checkpoint", str(slt), "--no-metrics", "--world"]) == 0
+    vertices = trimesh.load(out).vertices
+    # the cube [-1, 1]^3 maps back to the ball's frame: centre (10, 0, 0), half side 3 / 0.95
+    assert vertices[:, 0].min() >= 10 - 3.0 / 0.95 - 1e-6 and vertices[:, 0].max() <= 10 + 3.0 / 0.95 + 1e-6
+    assert "oct" in capsys.readouterr().out
