@@ -1,0 +1,146 @@
+"""SLT: shapes, no leak through the mask, the loss against a manual loop, configs, and the AR baseline."""
+
+import pytest
+import torch
+
+from poclab.errors import MaskError, PoclabError
+from poclab.geometry.tiles import tile_coords
+from poclab.models.autoregressive import AutoregressiveTransformer
+from poclab.models.config import ConfigError, ModelConfig, SLTConfig
+from poclab.models.positional import sinusoidal_encoding_3d
+from poclab.models.slt import SLT, slt_loss
+
+SMALL = SLTConfig(token_dim=24, width=32, heads=4, ff_dim=64, layers=2, dropout=0.0)
+
+
+def n_params(module):
+    return sum(p.numel() for p in module.parameters())
+
+
+def inputs(config, batch=2, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    tokens = torch.randn(batch, config.n_tokens, config.token_dim, generator=g)
+    mask = torch.rand(batch, config.n_tokens, generator=g) < 0.5
+    return tokens, mask
+
+
+def test_tiny_shapes_and_parameter_counts():
+    config = ModelConfig.preset("tiny").slt
+    torch.manual_seed(0)
+    model = SLT(config)
+    tokens, mask = inputs(config)
+    assert model(tokens, mask).shape == tokens.shape
+    with torch.device("meta"):  # the paper model's 0.5 B parameters, counted without allocating them
+        paper = SLT(ModelConfig.preset("paper").slt)
+    d, w = 4096, 2048
+    per_layer = 4 * w * w + 4 * w + 2 * w * 2048 + 2048 + w + 4 * w  # attention, feed-forward, two LayerNorms
+    expected = d + (d * d + d) + (2 * d * w + w) + 20 * per_layer + 2 * w + (w * d + d)
+    assert n_params(paper) == expected
+    print(f"SLT parameters: tiny {n_params(model):,}, paper {n_params(paper):,}")
+
+
+def test_masked_content_cannot_leak():
+    torch.manual_seed(0)
+    model = SLT(SMALL).eval()
+    tokens, mask = inputs(SMALL)
+    changed = torch.where(mask[..., None], torch.randn_like(tokens) * 100, tokens)
+    with torch.no_grad():
+        torch.testing.assert_close(model(tokens, mask), model(changed, mask), rtol=0, atol=0)
+        # ...while the given tokens do matter, everywhere
+        other = torch.where(mask[..., None], tokens, tokens + 1.0)
+        assert (model(tokens, mask) - model(other, mask)).abs().amax(dim=-1).min() > 0
+        # with everything masked the output is input-independent
+        full = torch.ones_like(mask)
+        torch.testing.assert_close(model(tokens, full), model(torch.zeros_like(tokens), full), rtol=0, atol=0)
+
+
+def test_positions_matter_and_mask_token_learns():
+    torch.manual_seed(0)
+    model = SLT(SMALL)
+    torch.testing.assert_close(model.embed.position, sinusoidal_encoding_3d(tile_coords(4), SMALL.token_dim))
+    tokens = torch.zeros(1, 64, SMALL.token_dim)
+    out = model.eval()(tokens, torch.ones(1, 64, dtype=torch.bool))
+    assert (out[0, 0] - out[0, 63]).abs().max() > 1e-4  # same input token, different tiles, different output
+    model.train()
+    pred = model(*inputs(SMALL))
+    pred.sum().backward()
+    assert model.mask_token.grad.abs().sum() > 0
+
+
+def test_bad_inputs():
+    model = SLT(SMALL)
+    tokens, mask = inputs(SMALL)
+    with pytest.raises(MaskError, match="bool"):
+        model(tokens, mask.float())
+    with pytest.raises(MaskError, match=r"\[B, 64, 24\]"):
+        model(tokens[:, :10], mask[:, :10])
+
+
+def manual_loss(pred, target, mask):
+    total = 0.0
+    for p, t, m in zip(pred, target, mask):
+        n, masked = len(m), int(m.sum())
+        err = [float((p[i] - t[i]).abs().mean()) for i in range(n)]
+        l_m = sum(e for e, x in zip(err, m) if x) / masked if masked else 0.0
+        l_n = sum(e for e, x in zip(err, m) if not x) / (n - masked) if masked < n else 0.0
+        total += masked / n * l_m + (n - masked) / n * l_n
+    return total / len(pred)
+
+
+def test_slt_loss_against_manual():
+    g = torch.Generator().manual_seed(4)
+    pred, target = torch.randn(4, 64, 24, generator=g), torch.randn(4, 64, 24, generator=g)
+    mask = torch.rand(4, 64, generator=g) < 0.3
+    mask[1] = True  # all masked
+    mask[2] = False  # none masked
+    loss, logs = slt_loss(pred, target, mask)
+    assert loss.item() == pytest.approx(manual_loss(pred, target, mask), rel=1e-5)
+    # alpha = M/N, beta = (N-M)/N make every tile weigh the same: the plain mean L1
+    assert loss.item() == pytest.approx((pred - target).abs().mean().item(), rel=1e-5)
+    assert logs["loss"] == pytest.approx(loss.item())
+    only_known = slt_loss(pred[2:3], target[2:3], mask[2:3])[1]
+    assert only_known["l1_masked"] == 0.0 and only_known["l1_known"] > 0
+
+
+def test_determinism_under_seed():
+    outs = []
+    for _ in range(2):
+        torch.manual_seed(3)
+        outs.append(SLT(SMALL).eval()(*inputs(SMALL)))
+    torch.testing.assert_close(outs[0], outs[1], rtol=0, atol=0)
+
+
+def test_model_config_presets():
+    tiny, paper = ModelConfig.preset("tiny"), ModelConfig.preset("paper")
+    assert (paper.resolution, paper.tile_size, paper.vae.token_dim, paper.slt.width) == (128, 32, 4096, 2048)
+    assert (paper.slt.heads, paper.slt.ff_dim, paper.slt.layers, paper.slt.lr) == (16, 2048, 20, 1e-5)
+    assert (paper.slt.weight_decay, paper.slt.warmup_steps, paper.slt.steps, paper.slt.batch_size) == (
+        0.05, 1400, 120_000, 64)
+    assert (paper.vae.lr, paper.vae.batch_size, paper.vae.kl_weight) == (1e-4, 128, 1e-6)
+    assert (tiny.resolution, tiny.tile_size, tiny.n_tokens, tiny.tile_side, paper.tile_side) == (64, 16, 64, 0.5, 0.5)
+    for config in (tiny, paper):
+        assert ModelConfig.from_dict(config.to_dict()) == config
+    with pytest.raises(ConfigError, match="tiny, paper") as info:
+        ModelConfig.preset("huge")
+    assert isinstance(info.value, PoclabError)
+    with pytest.raises(ConfigError, match="token_dim"):
+        ModelConfig(name="x", resolution=64, tile_size=16, vae=tiny.vae, slt=SMALL)
+    with pytest.raises(ConfigError, match="unknown fields"):
+        ModelConfig.from_dict({**tiny.to_dict(), "slt": {"width": 3}})
+
+
+def test_autoregressive_is_causal_and_generates():
+    torch.manual_seed(0)
+    model = AutoregressiveTransformer(SMALL).eval()
+    tokens, _ = inputs(SMALL, batch=1)
+    changed = tokens.clone()
+    changed[:, 10] += 5.0
+    with torch.no_grad():
+        a, b = model(tokens), model(changed)
+    torch.testing.assert_close(a[:, :11], b[:, :11])  # outputs up to 10 read tokens 0..9 only
+    assert (a[:, 11:] - b[:, 11:]).abs().amax(dim=-1).min() > 0
+    generated = model.generate(8, batch_size=2)
+    assert generated.shape == (2, 8, 24)
+    with torch.no_grad():  # each generated token is the teacher-forced prediction from the ones before it
+        torch.testing.assert_close(model(generated), generated, atol=1e-5, rtol=1e-5)
+    assert model.generate().shape == (1, 64, 24)
