@@ -34,12 +34,13 @@ def test_bench_tiny_report_and_summary():
     assert set(report["median_ms"]) == {"encode", "slt", "decode", "marching_cubes", "end_to_end",
                                         "encode_slt_decode"}
     assert set(report["median_cpu_ms"]) == set(report["median_ms"]) - {"encode_slt_decode"}
+    assert report["slt_one_thread_ms"] > 0
     assert report["given_tiles"] == 32 and report["autoregressive_ms"] > 0
     assert report["median_ms"]["encode_slt_decode"] == pytest.approx(
         report["median_ms"]["encode"] + report["median_ms"]["slt"] + report["median_ms"]["decode"], abs=1e-2)
     paper = {"weights": "random", "slt_forward_ms": 1.0, "paper_gpu_ms": 8.6}
     text = format_report({"tiny": report | {"weights": "random"}, "paper": paper, "threads": 2})
-    assert "slt" in text and "autoregressive" in text and "random" in text
+    assert "slt, 1 thread" in text and "autoregressive" in text and "random" in text
 
 
 def test_run_benchmark_prints_json(monkeypatch, capsys):

@@ -88,6 +88,13 @@ def bench_tiny(completer: Completer, repeats: int) -> dict[str, Any]:
         "end_to_end": timed(lambda: completer.complete(sdf, mask), repeats),
     }
     stages = {name: wall for name, (wall, _) in measured.items()}
+    # With two threads on a busy machine, each op waits for a descheduled worker thread; one thread shows the cost.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        slt_one_thread = median_ms(lambda: completer.predict_tokens(tokens, mask), repeats * 5)
+    finally:
+        torch.set_num_threads(threads)
     stages["encode_slt_decode"] = round(stages["encode"] + stages["slt"] + stages["decode"], 3)
 
     autoregressive = AutoregressiveTransformer(config.slt).eval()
@@ -99,6 +106,7 @@ def bench_tiny(completer: Completer, repeats: int) -> dict[str, Any]:
         "given_tiles": int((~mask).sum()),
         "median_ms": stages,
         "median_cpu_ms": {name: cpu for name, (_, cpu) in measured.items()},
+        "slt_one_thread_ms": slt_one_thread,
         "targets_ms": {"slt": TARGET_SLT_MS, "encode_slt_decode": TARGET_ENCODE_SLT_DECODE_MS},
         "meets_targets": {
             "slt": stages["slt"] <= TARGET_SLT_MS,
@@ -154,16 +162,17 @@ def run_benchmark(args) -> int:
 def format_report(report: dict[str, Any]) -> str:
     """A few aligned lines for a terminal."""
     tiny, paper = report["tiny"], report["paper"]
-    lines = [f"tiny preset ({tiny['weights']} weights, {report['threads']} threads, load {report.get('load_average_1min')}),"
-             " Half task, median ms per shape:"]
+    lines = [f"tiny preset, Half task, median ms per shape (weights: {tiny['weights']}; {report['threads']} threads; "
+             f"load average {report.get('load_average_1min')}):"]
     for name, value in tiny["median_ms"].items():
         target = tiny["targets_ms"].get(name)
         cpu = tiny["median_cpu_ms"].get(name)
         cpu_text = "" if cpu is None else f"  cpu {cpu:10.3f}"
         verdict = "" if target is None else f"  (target <= {target:g}: {'ok' if value <= target else 'MISSED'})"
         lines.append(f"  {name:<18}{value:>10.3f}{cpu_text}{verdict}")
+    lines.append(f"  {'slt, 1 thread':<18}{tiny['slt_one_thread_ms']:>10.3f}")
     lines.append(f"  {'autoregressive':<18}{tiny['autoregressive_ms']:>10.3f}  "
                  f"({tiny['autoregressive_over_slt']}x the SLT's single pass)")
-    lines.append(f"paper preset SLT forward ({paper['weights']}): {paper['slt_forward_ms']:.1f} ms on CPU "
+    lines.append(f"paper preset SLT forward, weights: {paper['weights']}: {paper['slt_forward_ms']:.1f} ms on CPU "
                  f"(paper: {paper['paper_gpu_ms']} ms on a GPU)")
     return "\n".join(lines)
