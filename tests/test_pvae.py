@@ -58,7 +58,8 @@ def test_tiny_preset_shapes_and_inference_helpers():
     with torch.no_grad():  # the helper is the batched eval-mode mean
         expected = tokens_from_latents(model.encode(torch.from_numpy(tiles)[:, None]).mean)
         torch.testing.assert_close(tokens, expected)
-        torch.testing.assert_close(model.decode_tokens(tokens, batch_size=4), model.decode(latents_from_tokens(tokens, c))[:, 0])
+        decoded = model.decode(latents_from_tokens(tokens, c))[:, 0]
+        torch.testing.assert_close(model.decode_tokens(tokens, batch_size=4), decoded)
     with pytest.raises(ResolutionError, match=r"\[B, 1, 16, 16, 16\]"):
         model.encode(torch.zeros(2, 1, 32, 32, 32))
 

@@ -65,7 +65,7 @@ class Downsample(nn.Module):
 
 
 class DecoderLayer(nn.Module):
-    """ConvTranspose3d(s2) branch + (Conv3d, BatchNorm3d, trilinear x2) branch, ReLU: [B, c_in, d^3] -> [B, c_out, (2d)^3]."""
+    """ConvTranspose3d(s2) + (Conv3d, BatchNorm3d, trilinear x2), added, ReLU: [B, c_in, d^3] -> [B, c_out, (2d)^3]."""
 
     def __init__(self, in_channels: int, out_channels: int) -> None:
         super().__init__()
