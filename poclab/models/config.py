@@ -171,7 +171,7 @@ def _paper() -> ModelConfig:
 
 
 def _tiny() -> ModelConfig:
-    # Sizes measured on 2 CPU cores (torch 2.13): a batch-64 P-VAE training step of about 0.54 s, an SLT forward of
+    # Sizes measured on 2 CPU cores (torch 2.13): a batch-64 P-VAE training step of about 0.3 s, an SLT forward of
     # one shape of about 4 ms. The latent keeps the paper's 8x compression (4096 samples -> 64 x 2^3 = 512 numbers);
     # 8 channels at 16^3 fall onto a slow convolution path, so the first stage keeps 16.
     vae = PVAEConfig(
@@ -179,6 +179,7 @@ def _tiny() -> ModelConfig:
         encoder_channels=(16, 32, 64, 128),
         latent_channels=64,
         decoder_channels=(64, 32, 16),
+        blocks_per_stage=2,  # the paper's 4 doubles the encoder's cost; 2 keeps encode + decode of a shape < 150 ms
         clamp=4.0 / 16,  # four voxels either side of the surface
         batch_size=64,
     )
@@ -188,7 +189,7 @@ def _tiny() -> ModelConfig:
         width=256,
         heads=8,
         ff_dim=512,
-        layers=6,
+        layers=4,  # keeps both shipped models within the 20 MB budget (P-VAE 1.4M + SLT 2.8M parameters)
         dropout=0.1,
         lr=3e-4,
         warmup_steps=200,
