@@ -86,6 +86,62 @@ def test_strategy_masks_are_complements():
         np.testing.assert_array_equal(sum((~slices[(axis, k)]).astype(int) for k in range(4)), 1)
 
 
+def test_explicit_choices_give_that_pattern():
+    rng = np.random.default_rng(4)
+    for axis in range(3):
+        for side in (0, 1):
+            mask = strategy_mask("half", 4, rng, axis=axis, side=side)
+            assert classify(mask) == ("half", axis, side)
+            np.testing.assert_array_equal(mask, (COORDS[:, axis] >= 2) == bool(side))  # side 1 masks the high half
+        for layer in range(4):
+            assert classify(strategy_mask("slice", 4, rng, axis=axis, layer=layer)) == ("slice", axis, layer)
+    for octant in range(8):
+        halves = ((octant >> 2) & 1, (octant >> 1) & 1, octant & 1)
+        assert classify(strategy_mask("octant", 4, rng, octant=octant)) == ("octant", halves)
+    np.testing.assert_array_equal(~strategy_mask("slice", 6, rng, axis=1, layer=5), tile_coords(6)[:, 1] == 5)
+
+
+def reference_draws(strategy, seed):
+    """What the strategy draws from the seed alone: (axis, side), (axis, layer) or the octant's halves."""
+    rng = np.random.default_rng(seed)
+    if strategy == "octant":
+        return tuple(int(h) for h in rng.integers(0, 2, size=3))
+    first, second = rng.integers(0, 3), rng.integers(0, 2 if strategy == "half" else 4)
+    return int(first), int(second)
+
+
+def test_unset_choices_keep_the_seeds_draws():
+    for seed in range(30):
+        for name in ("octant", "half", "slice"):
+            drawn = classify(strategy_mask(name, 4, np.random.default_rng(seed)))[1:]
+            expected = reference_draws(name, seed)
+            assert drawn == ((expected,) if name == "octant" else expected)
+        axis, side = reference_draws("half", seed)
+        # Fixing one choice leaves the other as the seed drew it, and the generator where it would be.
+        rng = np.random.default_rng(seed)
+        assert classify(strategy_mask("half", 4, rng, axis=(axis + 1) % 3)) == ("half", (axis + 1) % 3, side)
+        untouched = np.random.default_rng(seed)
+        strategy_mask("half", 4, untouched)
+        assert rng.random() == untouched.random()
+        axis, layer = reference_draws("slice", seed)
+        assert classify(strategy_mask("slice", 4, np.random.default_rng(seed), layer=3)) == ("slice", axis, 3)
+
+
+def test_bad_explicit_choices():
+    rng = np.random.default_rng(0)
+    with pytest.raises(MaskError, match="takes no layer"):
+        strategy_mask("half", 4, rng, layer=1)
+    with pytest.raises(MaskError, match="takes no axis, octant"):
+        strategy_mask("random", 4, rng, axis=0, octant=2)
+    for bad in ({"axis": 3}, {"axis": -1}, {"side": 2}, {"axis": 1.0}, {"side": True}):
+        with pytest.raises(MaskError, match="must be an integer"):
+            strategy_mask("half", 4, rng, **bad)
+    with pytest.raises(MaskError, match=r"layer must be an integer in 0\.\.3"):
+        strategy_mask("slice", 4, rng, layer=4)
+    with pytest.raises(MaskError, match=r"octant must be an integer in 0\.\.7"):
+        strategy_mask("octant", 4, rng, octant=8)
+
+
 def test_random_strategy_ratio():
     rng = np.random.default_rng(1)
     masks = np.stack([strategy_mask("random", 4, rng, ratio=0.4) for _ in range(2000)])

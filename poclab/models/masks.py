@@ -6,7 +6,8 @@ Up is +y, so "bottom" means low y (SPEC section 2).
 Training strategies (paper section 3.2, drawn per example with the paper's mixture): ``random`` (35%, every tile
 masked with probability ``ratio``, 0.4 in the paper), ``octant`` (21.7%, all but one octant of the tile grid masked),
 ``half`` (21.7%, one half along one axis masked), ``slice`` (21.7%, all but one axis-aligned layer of tiles masked).
-The octant, axis, side and layer are drawn uniformly.
+The octant, axis, side and layer are drawn uniformly, or fixed by
+:func:`strategy_mask`'s keyword arguments (for showing one of them).
 
 Evaluation tasks (paper section 4): ``Half`` gives the bottom half (j < T/2); ``Oct`` gives the bottom right front
 octant (i >= T/2, j < T/2, k >= T/2: "bottom right" in the paper, with +x to the right of a viewer on the +z side;
@@ -29,6 +30,8 @@ from poclab.geometry.tiles import tile_coords
 
 STRATEGIES = ("random", "octant", "half", "slice")
 STRATEGY_PROBABILITIES = (0.35, 0.65 / 3, 0.65 / 3, 0.65 / 3)
+# The choices each strategy draws, which strategy_mask also accepts as explicit arguments.
+STRATEGY_CHOICES = {"random": (), "octant": ("octant",), "half": ("axis", "side"), "slice": ("axis", "layer")}
 TASKS = ("Half", "Oct", "R25", "R50", "R75")
 GIVEN_FRACTION = {"R25": 0.25, "R50": 0.50, "R75": 0.75}
 OCT_GIVEN_HALVES = (1, 0, 1)  # the given octant: high x, low y, high z (1 = upper half of that axis)
@@ -41,23 +44,62 @@ def _coords(tiles_per_axis: int) -> np.ndarray:
     return tile_coords(t)  # [T^3, 3]
 
 
-def strategy_mask(strategy: str, tiles_per_axis: int, rng: np.random.Generator, ratio: float = 0.4) -> np.ndarray:
-    """One training mask [T^3] bool (True = masked) of the named strategy, its choices drawn from ``rng``."""
+def _chosen(name: str, value: int | None, drawn: int, count: int) -> int:
+    """``drawn`` when ``value`` is None, else ``value`` checked to be an integer in 0..count-1."""
+    if value is None:
+        return int(drawn)
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not 0 <= value < count:
+        raise MaskError(f"{name} must be an integer in 0..{count - 1}, got {value!r}")
+    return int(value)
+
+
+def strategy_mask(
+    strategy: str,
+    tiles_per_axis: int,
+    rng: np.random.Generator,
+    ratio: float = 0.4,
+    *,
+    axis: int | None = None,
+    side: int | None = None,
+    layer: int | None = None,
+    octant: int | None = None,
+) -> np.ndarray:
+    """One training mask [T^3] bool (True = masked) of the named strategy.
+
+    The strategy's choices are drawn from ``rng`` unless given (None = draw):
+        axis: 0, 1, 2 (x, y, z), for ``half`` and ``slice``.
+        side: for ``half``, the masked half along ``axis``: 0 the low half (i < T/2), 1 the high half.
+        layer: for ``slice``, the kept layer of tiles along ``axis``, 0..T-1.
+        octant: for ``octant``, the kept octant 0..7 = 4 * hx + 2 * hy + hz, where h is 1 for the high half of
+            that axis (the octants in row-major [x, y, z] order, like the tokens).
+    ``rng`` advances by the same draws whether or not a choice is given, so fixing one choice leaves the others,
+    and every later draw from ``rng``, as the seed alone would make them. A choice the strategy does not use
+    raises MaskError rather than being ignored.
+    """
+    if strategy not in STRATEGY_CHOICES:
+        raise MaskError(f"unknown masking strategy {strategy!r}; choose one of {', '.join(STRATEGIES)}")
+    given = {name for name, value in (("axis", axis), ("side", side), ("layer", layer), ("octant", octant))
+             if value is not None}
+    unused = sorted(given - set(STRATEGY_CHOICES[strategy]))
+    if unused:
+        uses = ", ".join(STRATEGY_CHOICES[strategy]) or "no choices besides ratio"
+        raise MaskError(f"the {strategy!r} strategy takes no {', '.join(unused)} (it uses {uses}); leave it None")
     coords = _coords(tiles_per_axis)
     t = int(tiles_per_axis)
     upper = coords >= t // 2  # [T^3, 3] which half of each axis a tile lies in
     if strategy == "random":
         return rng.random(len(coords)) < ratio
     if strategy == "octant":
-        kept = rng.integers(0, 2, size=3).astype(bool)  # the kept octant's half along x, y, z
-        return ~np.all(upper == kept, axis=1)
+        hx, hy, hz = rng.integers(0, 2, size=3)  # the kept octant's half along x, y, z
+        kept = _chosen("octant", octant, 4 * hx + 2 * hy + hz, 8)
+        return ~np.all(upper == np.array([kept >> 2 & 1, kept >> 1 & 1, kept & 1], dtype=bool), axis=1)
     if strategy == "half":
-        axis, side = rng.integers(0, 3), bool(rng.integers(0, 2))
-        return upper[:, axis] == side
-    if strategy == "slice":
-        axis, layer = rng.integers(0, 3), rng.integers(0, t)
-        return coords[:, axis] != layer
-    raise MaskError(f"unknown masking strategy {strategy!r}; choose one of {', '.join(STRATEGIES)}")
+        drawn_axis, drawn_side = rng.integers(0, 3), rng.integers(0, 2)
+        axis, side = _chosen("axis", axis, drawn_axis, 3), _chosen("side", side, drawn_side, 2)
+        return upper[:, axis] == bool(side)
+    drawn_axis, drawn_layer = rng.integers(0, 3), rng.integers(0, t)  # slice
+    axis, layer = _chosen("axis", axis, drawn_axis, 3), _chosen("layer", layer, drawn_layer, t)
+    return coords[:, axis] != layer
 
 
 def draw_strategy(rng: np.random.Generator) -> str:
