@@ -4,6 +4,12 @@ Rows per task: the SLT, "input only" (the given tiles, nothing completed) and "r
 the nearest latents at the given tiles, pasted into the unknown tiles), each followed by the paper's numbers; plus
 the P-VAE reconstruction row. Every number is the mean over categories of the per-category means. Surface metrics
 use ``--points`` samples per mesh (default 20k, not the paper's 1M, so that a split runs in minutes on a CPU).
+
+``--slt-ad CKPT`` (an SLT trained with ``poclab train slt --targets refined``) adds the paper's refined-latent
+experiment (appendix Table 10): rows SLT-AD, SLT + SLT-AD and SLT-AD + SLT-AD beside the SLT's, with the paper's
+numbers of each; its tasks default to Half and Oct, the two the paper ran::
+
+    poclab evaluate --vae runs/tiny_pvae/pvae.pt --checkpoint runs/tiny_slt/slt.pt --slt-ad runs/tiny_slt_ad/slt.pt
 """
 
 from __future__ import annotations
@@ -29,10 +35,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--vae", type=Path, help="P-VAE checkpoint (default: the shipped tiny model)")
     parser.add_argument("--data", type=Path, help="data set directory (default: the embedded set, built if missing)")
     parser.add_argument("--split", default="test", choices=("train", "val", "test", "all"), help="default: test")
-    parser.add_argument("--tasks", default=DEFAULT_TASKS, help=f"comma-separated tasks (default {DEFAULT_TASKS})")
+    parser.add_argument("--tasks", help=f"comma-separated tasks (default {DEFAULT_TASKS}; half,oct with --slt-ad)")
     parser.add_argument("--points", type=int, default=DEFAULT_POINTS, help="surface samples per mesh (default 20000)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the random masks and surface samples")
     parser.add_argument("--limit", type=int, help="evaluate only the first LIMIT shapes of the split")
+    parser.add_argument("--slt-ad", type=Path, help="SLT-AD checkpoint: add the rows of its chained variants")
     parser.add_argument("--vae-only", action="store_true", help="only the P-VAE reconstruction row")
     parser.add_argument("--no-baselines", action="store_true", help="leave out the input-only and retrieval rows")
     parser.add_argument("--json", action="store_true", help="print the report as JSON instead of a table")
@@ -46,13 +53,19 @@ def run(args: argparse.Namespace) -> int:
     from poclab.pipelines.baselines import RetrievalIndex
     from poclab.pipelines.complete import Completer
     from poclab.pipelines.evaluate import EvaluationConfig, evaluate
+    from poclab.pipelines.slt_ad import VariantCompleter
 
-    tasks = () if args.vae_only else tuple(t.strip().lower() for t in args.tasks.split(",") if t.strip())
+    task_list = args.tasks or ("half,oct" if args.slt_ad else DEFAULT_TASKS)
+    tasks = () if args.vae_only else tuple(t.strip().lower() for t in task_list.split(",") if t.strip())
     config = EvaluationConfig(
         tasks=tasks, points=args.points, seed=args.seed, slt=not args.vae_only,
         baselines=not (args.vae_only or args.no_baselines),
     )
     completer = Completer.from_checkpoints(args.vae, args.checkpoint)
+    variants = None
+    if args.slt_ad is not None and not args.vae_only:
+        variants = VariantCompleter.from_checkpoints(args.vae, args.checkpoint, args.slt_ad)
+        completer = variants.slt
     root = args.data if args.data is not None else ensure_dataset(resolution=completer.config.resolution)
     shapes = ShapeDataset(root, split=args.split)
     if shapes.resolution != completer.config.resolution:
@@ -68,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
     if config.baselines:
         # The same cache directory as `poclab train slt`, so the latents the SLT trained on are reused.
         index = RetrievalIndex.from_latent_cache(completer, list(ShapeDataset(root, split="train")), root / "cache")
-    report = evaluate(completer, records, config, retrieval_index=index)
+    report = evaluate(completer, records, config, retrieval_index=index, slt_ad=variants)
 
     payload = report.to_json() | {"split": args.split, "data": str(root), "preset": completer.config.name}
     if args.out is not None:

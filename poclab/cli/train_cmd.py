@@ -5,10 +5,14 @@ Examples::
     poclab train vae --preset tiny --out runs/tiny_pvae --max-minutes 240
     poclab train vae --preset tiny --out runs/tiny_pvae --resume          # continue where it stopped
     poclab train slt --preset tiny --vae runs/tiny_pvae/pvae.pt --out runs/tiny_slt
+    poclab train slt --preset tiny --vae runs/tiny_pvae/pvae.pt --targets refined --out runs/tiny_slt_ad   # SLT-AD
     torchrun --nproc_per_node=2 -m poclab train vae --preset tiny --out runs/ddp   # data parallel
 
 Without ``--data`` the embedded synthetic data set is used (built on first use). ``--data DIR`` takes a data set
 directory written by ``poclab dataset`` (from procedural shapes, a folder of meshes or of SDF .npz files).
+``--targets refined`` trains SLT-AD (paper appendix C.1): encoder means in, AutoDecoder-refined codes
+(``poclab refine``, ``--refine-steps`` Adam steps per shape) as targets, cached in the data set's cache directory
+like the means.
 """
 
 from __future__ import annotations
@@ -41,6 +45,11 @@ def register(subparsers) -> None:
             p.add_argument("--surface-tiles", type=int, default=64, help="random surface tiles per shape (default 64)")
         else:
             p.add_argument("--vae", type=Path, help="trained P-VAE checkpoint (default: the shipped tiny one)")
+            p.add_argument("--targets", choices=("means", "refined"), default="means",
+                           help="encoder means (the SLT, default) or refined codes (SLT-AD)")
+            p.add_argument("--refine-steps", type=int, default=200, help="SLT-AD: Adam steps per shape (default 200)")
+            p.add_argument("--refine-lr", type=float, default=5e-3, help="SLT-AD: refinement learning rate")
+            p.add_argument("--refine-noise", type=float, default=1e-2, help="SLT-AD: std of the start's noise")
         p.set_defaults(func=run_vae if name == "vae" else run_slt)
 
 
@@ -102,9 +111,12 @@ def run_vae(args) -> int:
 def run_slt(args) -> int:
     from poclab.models.checkpoint import default_checkpoint
     from poclab.pipelines.latent_cache import load_frozen_pvae
+    from poclab.pipelines.refine import RefineSettings
     from poclab.pipelines.train_slt import SLTTrainConfig, train_slt
 
     config = _setup(args)
+    refined = args.targets == "refined"
+    refine = RefineSettings(args.refine_steps, args.refine_lr, args.refine_noise, args.seed) if refined else None
     vae = args.vae or default_checkpoint("pvae")
     load_frozen_pvae(vae, config)  # a bad --vae fails here, before any data set is built
     root, train, _ = _records(args, config)
@@ -115,8 +127,10 @@ def run_slt(args) -> int:
         seed=args.seed,
         checkpoint_every=args.checkpoint_every,
         max_minutes=args.max_minutes,
+        targets=args.targets,
+        refine=refine,
     )
-    out = args.out or Path("runs") / f"{config.name}_slt"
+    out = args.out or Path("runs") / f"{config.name}_{'slt_ad' if refined else 'slt'}"
     result = train_slt(config, train, vae, out, settings, cache_dir=root / "cache", resume=args.resume,
                        progress=not args.quiet)
     _report(out, result, "slt")

@@ -19,6 +19,10 @@ IN is returned in percent by ``compute_metrics``; the table shows it as a fracti
 numbers (0.4196 for Half), so that ours and the paper's sit side by side. An empty completion (no zero crossing)
 scores CD = HD = UHD = inf, which then shows in its row's mean: a failure is not averaged away.
 
+Given an SLT-AD model, ``evaluate`` adds the three rows of the paper's refined-latent experiment per task
+(``SLT-AD``, ``SLT + SLT-AD``, ``SLT-AD + SLT-AD``, :mod:`poclab.pipelines.slt_ad`) next to the SLT's, and the paper's
+appendix Table 10 rows beside them (Half and Oct only: the paper ran no other task).
+
 Surface metrics use ``points`` samples per mesh (default 20k rather than the paper's 1M, so a split evaluates in
 minutes on a CPU; the nearest-sample spacing is then about 0.01 on a unit-area surface, below the F1 threshold 0.02).
 """
@@ -40,12 +44,14 @@ from poclab.models.masks import TASKS, task_mask
 from poclab.pipelines.baselines import RetrievalIndex, input_only, retrieval
 from poclab.pipelines.complete import Completer
 from poclab.pipelines.shape_input import partial_mesh, surface_mesh
+from poclab.pipelines.slt_ad import AD_PLUS_AD, PAPER_SLT_AD, SLT_AD, SLT_PLUS_AD, VariantCompleter
 
 TASK_NAMES = tuple(t.lower() for t in TASKS)  # half, oct, r25, r50, r75
 TABLE_METRICS = ("iou", "f1", "cd", "hd", "nc", "in", "cmp", "uhd")
 RECON_METRICS = ("iou", "f1", "cd", "hd")
 DEFAULT_POINTS = 20_000
 SLT, INPUT_ONLY, RETRIEVAL, PVAE_RECON, PAPER = "SLT", "input only", "retrieval", "P-VAE recon", "paper"
+AD_VARIANTS = (SLT_AD, SLT_PLUS_AD, AD_PLUS_AD)  # the SLT-AD rows of appendix Table 10 (the SLT row is SLT's)
 
 # Paper, Table "Shape Completion" (ShapeNet, 55 categories, 128^3) and Table "P-VAE encode-decode performance".
 PAPER_COMPLETION: dict[str, dict[str, float]] = {
@@ -141,8 +147,12 @@ def evaluate(
     config: EvaluationConfig = EvaluationConfig(),
     retrieval_index: RetrievalIndex | None = None,
     progress: bool = True,
+    slt_ad: VariantCompleter | None = None,
 ) -> EvaluationReport:
-    """Score every shape on every task (see the module docstring) and aggregate the table."""
+    """Score every shape on every task (see the module docstring) and aggregate the table.
+
+    ``slt_ad`` (over the same P-VAE and SLT as ``completer``) adds the rows of the SLT-AD variants.
+    """
     metric_config = MetricConfig(points=config.points, seed=config.seed)
     t = completer.tiles_per_axis
     scores: list[dict[str, Any]] = []
@@ -163,6 +173,9 @@ def evaluate(
             if config.slt:
                 result = completer.complete(gt_sdf, mask)
                 score(SLT, task, result.sdf, result.mesh, partial)
+            for variant in () if slt_ad is None else AD_VARIANTS:
+                result = slt_ad.complete(gt_sdf, mask, variant)
+                score(variant, task, result.sdf, result.mesh, partial)
             if config.baselines:
                 base = input_only(gt_sdf, mask, completer.config.tile_size)
                 score(INPUT_ONLY, task, base.sdf, base.mesh, partial)
@@ -180,14 +193,15 @@ def shape_seed(seed: int, index: int) -> int:
 def aggregate(scores: Sequence[dict[str, Any]], tasks: Sequence[str]) -> list[TableRow]:
     """Rows of the table from per-shape scores: per (method, task), the mean over categories of category means.
 
-    The P-VAE row comes first, then each task's rows; every group ends with the paper's row.
+    The P-VAE row comes first, then each task's rows; every group ends with the paper's row (the paper's SLT) and,
+    when SLT-AD variants were scored, the paper's rows of those variants (``paper SLT-AD``, ...).
     """
     groups: dict[tuple[str, str], dict[str, list[dict]]] = defaultdict(lambda: defaultdict(list))
     for s in scores:
         groups[(s["method"], s["task"])][s["category"]].append(_table_units(s["metrics"]))
     rows = []
     sections = [("recon", (PVAE_RECON,), PAPER_PVAE)]
-    sections += [(task, (SLT, INPUT_ONLY, RETRIEVAL), PAPER_COMPLETION[task]) for task in tasks]
+    sections += [(task, (SLT, *AD_VARIANTS, INPUT_ONLY, RETRIEVAL), PAPER_COMPLETION[task]) for task in tasks]
     for task, methods, paper in sections:
         present = [m for m in methods if (m, task) in groups]
         for method in present:
@@ -197,6 +211,9 @@ def aggregate(scores: Sequence[dict[str, Any]], tasks: Sequence[str]) -> list[Ta
             rows.append(TableRow(method, task, _mean_metrics(list(per_category.values())), n, per_category))
         if present:
             rows.append(TableRow(PAPER, task, {m: paper.get(m) for m in TABLE_METRICS}, 0))
+        for variant in (v for v in AD_VARIANTS if v in present and task in PAPER_SLT_AD[v]):
+            numbers = PAPER_SLT_AD[variant][task]
+            rows.append(TableRow(f"{PAPER} {variant}", task, {m: numbers.get(m) for m in TABLE_METRICS}, 0))
     return rows
 
 

@@ -4,6 +4,11 @@ The SLT learns to predict the encoder means of complete shapes (SPEC section 6);
 every shape again at every step would only burn time. ``<cache>/latents-<key>.npy`` holds an (S, T, D) float32 array:
 S shapes in the order given, T = (N/p)^3 tokens in row-major tile order, D = token size. ``key`` hashes the P-VAE
 checkpoint's bytes and the data set's contents, so retraining either gives a new cache instead of a stale one.
+
+SLT-AD trains towards *refined* codes instead (paper appendix C.1): with ``refine`` settings, the cache holds the
+codes of :func:`poclab.pipelines.refine.refine_codes` in ``<cache>/refined-<key>.npy``, the key also hashing the
+settings. Shape s is refined with the seed ``SeedSequence([settings.seed, s])``, so each shape gets its own noise and
+the cache is reproducible. Refinement takes seconds per shape, so every shape is its own resumable part.
 """
 
 from __future__ import annotations
@@ -11,6 +16,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+from dataclasses import asdict
 from pathlib import Path
 from typing import Sequence
 
@@ -23,6 +29,7 @@ from poclab.geometry.tile_sampling import normalize_grid_tiles
 from poclab.geometry.tiles import grid_to_tiles
 from poclab.models.checkpoint import file_sha256, load_checkpoint
 from poclab.models.config import ModelConfig
+from poclab.pipelines.refine import RefineSettings, refine_codes
 from poclab.pipelines.tile_bank import dataset_fingerprint
 
 CHUNK_SHAPES = 32  # shapes per resumable part file
@@ -48,30 +55,49 @@ def shape_latents(model, sdf: np.ndarray, config: ModelConfig) -> np.ndarray:
     return model.encode_tiles(tiles, batch_size=config.n_tokens).numpy()
 
 
+def refined_shape_latents(model, sdf: np.ndarray, config: ModelConfig, settings: RefineSettings, index: int):
+    """(T, D) float32 refined codes of shape ``index`` (its own noise seed, see the module docstring)."""
+    seed = int(np.random.SeedSequence([settings.seed, index]).generate_state(1)[0])
+    result = refine_codes(model, sdf, settings.steps, settings.lr, settings.noise, seed,
+                          resolution=config.resolution, record_every=settings.steps)
+    return result.codes.numpy()
+
+
 def build_latent_cache(
     records: Sequence,
     vae_checkpoint: str | os.PathLike,
     config: ModelConfig,
     cache_dir: str | os.PathLike,
     progress: bool = True,
+    refine: RefineSettings | None = None,
 ) -> np.ndarray:
-    """(S, T, D) float32 latents of ``records`` from the cache, computing (resumably, atomically) what is missing."""
-    key_source = json.dumps({"pvae": file_sha256(vae_checkpoint), "data": dataset_fingerprint(records)})
-    key = hashlib.sha256(key_source.encode()).hexdigest()[:16]
+    """(S, T, D) float32 latents of ``records`` from the cache, computing (resumably, atomically) what is missing.
+
+    The encoder means, or with ``refine`` the refined codes (see the module docstring).
+    """
+    identity = {"pvae": file_sha256(vae_checkpoint), "data": dataset_fingerprint(records)}
+    if refine is not None:
+        identity["refine"] = asdict(refine)
+    key = hashlib.sha256(json.dumps(identity).encode()).hexdigest()[:16]
+    prefix, chunk = ("latents", CHUNK_SHAPES) if refine is None else ("refined", 1)
     cache_dir = Path(cache_dir)
-    final = cache_dir / f"latents-{key}.npy"
+    final = cache_dir / f"{prefix}-{key}.npy"
     if final.is_file():
         return np.load(final)
-    parts = cache_dir / f"latents-{key}.parts"
+    parts = cache_dir / f"{prefix}-{key}.parts"
     parts.mkdir(parents=True, exist_ok=True)
     model = load_frozen_pvae(vae_checkpoint, config)
-    chunks = range(0, len(records), CHUNK_SHAPES)
-    for start in tqdm(chunks, desc="encode shapes", unit="chunk", disable=not progress):
+    chunks = range(0, len(records), chunk)
+    desc = "encode shapes" if refine is None else "refine shapes"
+    for start in tqdm(chunks, desc=desc, unit="chunk" if refine is None else "shape", disable=not progress):
         part = parts / f"{start:06d}.npy"
         if part.is_file():
             continue
-        with torch.no_grad():
-            latents = np.stack([shape_latents(model, r.sdf, config) for r in records[start : start + CHUNK_SHAPES]])
+        if refine is None:
+            with torch.no_grad():
+                latents = np.stack([shape_latents(model, r.sdf, config) for r in records[start : start + chunk]])
+        else:
+            latents = refined_shape_latents(model, records[start].sdf, config, refine, start)[None]
         _atomic_save(part, latents)
     latents = np.concatenate([np.load(parts / f"{start:06d}.npy") for start in chunks])
     _atomic_save(final, latents)

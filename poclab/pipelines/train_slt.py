@@ -6,8 +6,12 @@ the loss is :func:`~poclab.models.slt.slt_loss` (masked and known tokens weighte
 preset's betas and weight decay, cosine schedule with warm-up. The P-VAE is frozen and never run during training:
 its means come from :mod:`poclab.pipelines.latent_cache`.
 
+With ``targets="refined"`` the run trains **SLT-AD** (paper appendix C.1): the inputs stay the encoder means of the
+given tiles (what the SLT sees of a partial shape at completion time), but the targets of every tile, given or not,
+are the AutoDecoder-refined codes of the complete shape (:mod:`poclab.pipelines.refine`), cached beside the means.
+
 The run directory has ``checkpoint.pt``, ``log.csv`` (step, lr, loss, l1_masked, l1_known) and, when done,
-``slt.pt``; its ``extra`` records the SHA-256 of the P-VAE the latents came from.
+``slt.pt``; its ``extra`` records the SHA-256 of the P-VAE the latents came from and the ``targets``.
 """
 
 from __future__ import annotations
@@ -21,17 +25,22 @@ import numpy as np
 import torch
 
 from poclab.models.checkpoint import file_sha256
-from poclab.models.config import ModelConfig
+from poclab.models.config import ConfigError, ModelConfig
 from poclab.models.masks import sample_training_masks
 from poclab.models.slt import SLT, slt_loss
 from poclab.pipelines.engine import Distributed, LoopConfig, LoopResult, LossLog, run_loop, step_batches, step_seed
 from poclab.pipelines.latent_cache import build_latent_cache
+from poclab.pipelines.refine import RefineSettings
 from poclab.pipelines.run_dir import RunDir
 
 
 @dataclass(frozen=True)
 class SLTTrainConfig:
-    """Settings of an SLT run; ``None`` takes the preset's ``slt`` value (steps, batch_size, lr, warmup_steps)."""
+    """Settings of an SLT run; ``None`` takes the preset's ``slt`` value (steps, batch_size, lr, warmup_steps).
+
+    ``targets`` is ``"means"`` (the SLT) or ``"refined"`` (SLT-AD, refined with ``refine``, default
+    :class:`RefineSettings`).
+    """
 
     steps: int | None = None
     batch: int | None = None
@@ -41,6 +50,15 @@ class SLTTrainConfig:
     log_every: int = 10
     checkpoint_every: int = 500
     max_minutes: float | None = None
+    targets: str = "means"
+    refine: RefineSettings | None = None
+
+    def __post_init__(self) -> None:
+        if self.targets not in TARGETS:
+            raise ConfigError(f"unknown SLT targets {self.targets!r}; choose one of {', '.join(TARGETS)}")
+
+
+TARGETS = ("means", "refined")
 
 
 def training_masks(
@@ -69,15 +87,26 @@ def train_slt(
         batch=train.batch or slt_config.batch_size,
         lr=train.lr or slt_config.lr,
         warmup=slt_config.warmup_steps if train.warmup is None else train.warmup,
+        refine=(train.refine or RefineSettings()) if train.targets == "refined" else None,
     )
     dist = Distributed.from_env()
     vae_hash = file_sha256(vae_checkpoint) if Path(vae_checkpoint).is_file() else None
-    run = RunDir(run_dir, "slt", model_config, asdict(train), resume, extra={"pvae_sha256": vae_hash})
+    settings = asdict(train)
+    if train.targets == "means":
+        # runs of the plain SLT record exactly the settings they did before SLT-AD existed, so they still resume
+        del settings["targets"], settings["refine"]
+    extra = {"pvae_sha256": vae_hash, "targets": train.targets}
+    run = RunDir(run_dir, "slt", model_config, settings, resume, extra=extra)
     cache = Path(cache_dir) if cache_dir is not None else run.path / "cache"
     if dist.is_main:
         build_latent_cache(train_records, vae_checkpoint, model_config, cache, progress=progress)
+        if train.refine is not None:
+            build_latent_cache(train_records, vae_checkpoint, model_config, cache, progress, train.refine)
     dist.barrier()
     latents = torch.from_numpy(build_latent_cache(train_records, vae_checkpoint, model_config, cache, progress=False))
+    targets = latents if train.refine is None else torch.from_numpy(
+        build_latent_cache(train_records, vae_checkpoint, model_config, cache, False, train.refine)
+    )
 
     torch.manual_seed(train.seed)  # the initial weights
     model = SLT(slt_config).to(dist.device)
@@ -88,11 +117,12 @@ def train_slt(
     batches = step_batches(len(latents), train.batch, train.seed, start, dist)
 
     def loss_fn(module: torch.nn.Module, step: int, indices: np.ndarray):
-        tokens = latents[torch.from_numpy(indices)].to(dist.device)  # [b, T, D]
+        rows = torch.from_numpy(indices)
+        tokens = latents[rows].to(dist.device)  # [b, T, D]
         mask = training_masks(
             len(indices), model_config.tiles_per_axis, slt_config.random_mask_ratio, train.seed, step, dist.rank
         ).to(dist.device)
-        loss, logs = slt_loss(module(tokens, mask), tokens, mask)
+        loss, logs = slt_loss(module(tokens, mask), targets[rows].to(dist.device), mask)
         return loss, {"l1_masked": logs["l1_masked"], "l1_known": logs["l1_known"]}
 
     loop = LoopConfig(
