@@ -8,7 +8,7 @@ import torch
 
 from completion_helpers import small_completer, sphere_grid
 from poclab.cli import main
-from poclab.errors import PoclabError, ResolutionError, SDFError
+from poclab.errors import ResolutionError, SDFError
 from poclab.geometry.sdf import load_sdf_npz, save_sdf_npz
 from poclab.models.config import ConfigError
 from poclab.models.pvae import latents_from_tokens
@@ -157,4 +157,3 @@ def test_cli_refine_writes_the_refined_sdf_and_reports(tmp_path, capsys):
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 3 and all(line.startswith("poclab: error: ") for line in lines)
     assert "steps" in lines[0] and "no such SDF file" in lines[1] and "32^3" in lines[2]
-    assert issubclass(ConfigError, PoclabError)

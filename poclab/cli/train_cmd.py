@@ -12,7 +12,9 @@ Without ``--data`` the embedded synthetic data set is used (built on first use).
 directory written by ``poclab dataset`` (from procedural shapes, a folder of meshes or of SDF .npz files).
 ``--targets refined`` trains SLT-AD (paper appendix C.1): encoder means in, AutoDecoder-refined codes
 (``poclab refine``, ``--refine-steps`` Adam steps per shape) as targets, cached in the data set's cache directory
-like the means.
+like the means. The refinement dominates the cost: with the tiny preset one step over a shape's 64 tiles takes
+about 0.2-0.5 s on two CPU cores, so the paper's 200 steps for the 512 training shapes of the embedded set take
+hours (resumable, one cached part per shape); ``--refine-steps 50`` cuts that by four.
 """
 
 from __future__ import annotations
