@@ -73,14 +73,16 @@ def test_mesh_viewer_normals_are_unit_and_outward_on_sphere():
     assert np.min(np.sum(normals * positions / 0.8, axis=1)) > 0.99
 
 
-def test_mesh_viewer_grows_without_new_geometry():
+def test_mesh_viewer_grows_into_a_new_geometry_on_the_same_mesh():
     viewer = MeshViewer((np.eye(3), np.array([[0, 1, 2]])))
-    geometry = viewer.buffers.geometry
+    mesh, geometry = viewer.mesh, viewer.buffers.geometry
     big = trimesh.creation.icosphere(subdivisions=4)
     viewer.set_mesh(big)
-    assert viewer.mesh.geometry is geometry
+    # The browser cannot take new attributes on a geometry it has: growth builds a new one, set on the same mesh.
+    assert viewer.mesh is mesh and viewer.mesh.geometry is viewer.buffers.geometry is not geometry
     assert viewer.buffers.vertex_capacity == capacity_for(len(big.vertices)) >= len(big.vertices)
     assert viewer.buffers.vertex_count == len(big.vertices)
+    np.testing.assert_allclose(mesh.geometry.attributes["position"].array[: len(big.vertices)], big.vertices, atol=1e-6)
 
 
 def test_capacity_is_a_power_of_two_that_fits():

@@ -4,7 +4,8 @@ Browsers keep a GPU buffer per pythreejs ``BufferAttribute``; overwriting its co
 but growing it from Python is unreliable (the WebGL sub-buffer update of the bundled three.js does not resize).
 So every buffer here has a *capacity*: arrays are zero-padded up to it, padded triangles are degenerate (all three
 indices 0) and draw nothing. A new surface that fits reuses the same BufferAttribute objects with new contents;
-only when it outgrows the capacity are larger attributes swapped into the same geometry.
+only when it outgrows the capacity is a new, larger geometry built and set on the meshes that show it (the
+attributes of a geometry cannot be swapped once the browser has it).
 
 All arrays handed to pythreejs are plain float32 / uint32 numpy arrays (SPEC section 10: other dtypes make traittypes
 print a warning into the notebook).
@@ -60,15 +61,24 @@ def mesh_arrays(mesh) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 class IndexedBuffers:
     """Position, normal (and optional colour) attributes plus a triangle index, all of one shared capacity.
 
-    ``geometry`` is the pythreejs BufferGeometry to put into a Mesh; it keeps its identity for the viewer's life.
+    ``geometry`` is the pythreejs BufferGeometry that holds them. Put it into a scene through :meth:`make_mesh`:
+    pythreejs cannot swap the attributes of a geometry the browser already has (it warns "Cannot reassign buffer
+    geometry attribute" and keeps drawing the old ones), so outgrowing the capacity builds a new geometry and
+    hands it to every mesh made here.
     """
 
     def __init__(self, with_colors: bool = False):
         self.with_colors = with_colors
-        self.geometry = three.BufferGeometry()
+        self.meshes: list[three.Mesh] = []
         self.vertex_count = 0
         self.face_count = 0
         self._allocate(MIN_CAPACITY, MIN_CAPACITY)
+
+    def make_mesh(self, material: three.Material) -> three.Mesh:
+        """A pythreejs Mesh of this geometry (kept on the current geometry when it is replaced)."""
+        mesh = three.Mesh(self.geometry, material)
+        self.meshes.append(mesh)
+        return mesh
 
     def _allocate(self, vertex_capacity: int, face_capacity: int) -> None:
         self.vertex_capacity, self.face_capacity = vertex_capacity, face_capacity
@@ -76,8 +86,10 @@ class IndexedBuffers:
         attributes = {"position": three.BufferAttribute(rows), "normal": three.BufferAttribute(rows.copy())}
         if self.with_colors:
             attributes["color"] = three.BufferAttribute(rows.copy())
-        self.geometry.attributes = attributes
-        self.geometry.index = three.BufferAttribute(np.zeros(3 * face_capacity, dtype=np.uint32))
+        index = three.BufferAttribute(np.zeros(3 * face_capacity, dtype=np.uint32))
+        self.geometry = three.BufferGeometry(attributes=attributes, index=index)
+        for mesh in self.meshes:
+            mesh.geometry = self.geometry
 
     def reserve(self, vertex_count: int, face_count: int) -> None:
         """Make room for a surface of this size now, so later updates up to it keep the same attributes."""

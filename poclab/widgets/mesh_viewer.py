@@ -31,14 +31,14 @@ class MeshViewer(Viewer):
         color: CSS colour of the surface.
         title: optional caption shown above the canvas.
 
-    Attributes ``buffers.geometry``, ``mesh`` (the pythreejs Mesh), ``camera``, ``scene`` and ``renderer`` stay the
+    Attributes ``mesh`` (the pythreejs Mesh), ``camera``, ``scene`` and ``renderer`` stay the
     same objects for the viewer's life.
     """
 
     def __init__(self, mesh=None, *, width: int = 360, height: int = 360, color: str = "#8fa8c8", title: str = ""):
         self.buffers = IndexedBuffers()
         self.material = three.MeshStandardMaterial(color=color, side="DoubleSide", roughness=0.7, metalness=0.05)
-        self.mesh = three.Mesh(self.buffers.geometry, self.material)
+        self.mesh = self.buffers.make_mesh(self.material)
         self.camera = three.PerspectiveCamera(
             position=DEFAULT_CAMERA_POSITION,
             up=(0.0, 1.0, 0.0),

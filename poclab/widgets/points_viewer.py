@@ -64,9 +64,9 @@ class PointsViewer(Viewer):
         if len(points) > capacity:  # outgrown: swap in larger attributes (a resize in place would not redraw)
             capacity = capacity_for(len(points))
             zeros = np.zeros((capacity, 3), dtype=np.float32)
-            self.geometry.attributes = attributes = {
-                "position": three.BufferAttribute(zeros), "color": three.BufferAttribute(zeros.copy())
-            }
+            # A new geometry: pythreejs cannot swap the attributes of one the browser has (see buffers.py).
+            attributes = {"position": three.BufferAttribute(zeros), "color": three.BufferAttribute(zeros.copy())}
+            self.geometry = self.points.geometry = three.BufferGeometry(attributes=attributes)
         colors = diverging_colors(values)
         fill = max(capacity - len(points), 0)
         # Padding repeats the first point: it draws over itself, so no stray point appears at the origin.

@@ -57,9 +57,8 @@ class TileGridViewer(Viewer):
         self.viewer = MeshViewer(width=width, height=height, color=KNOWN_COLOR, title=title)
         self.known = self.viewer.buffers
         self.masked = IndexedBuffers()
-        self.masked_mesh = three.Mesh(
-            self.masked.geometry,
-            three.MeshStandardMaterial(color=MASKED_COLOR, transparent=True, opacity=0.18, depthWrite=False),
+        self.masked_mesh = self.masked.make_mesh(
+            three.MeshStandardMaterial(color=MASKED_COLOR, transparent=True, opacity=0.18, depthWrite=False)
         )
         self.viewer.add(self.masked_mesh)
         self.widget = self.viewer.widget

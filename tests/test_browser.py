@@ -1,0 +1,125 @@
+"""The notebooks in a real browser: JupyterLab on 127.0.0.1, headless Chromium, every cell run, the 3D views checked.
+
+What a user would see is checked on the page itself: a WebGL canvas with a shape in it (not only background
+pixels), sliders, no widget showing an error, and a moved slider changing the picture. Needs Debian's Chromium
+(``apt-get install chromium``) and the ``playwright`` Python package; it fails, never skips, when they are missing.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from browser_lab import CHROMIUM, CHROMIUM_ARGS, changed_fraction, content_fraction, copy_without_outputs, jupyter_lab
+
+pytestmark = pytest.mark.browser
+
+NOTEBOOKS_DIR = Path(__file__).resolve().parents[1] / "notebooks"
+REQUIRED = "03_masking.ipynb"
+# Notebooks with 3D widgets and sliders, and the label of the slider to move (None: the first one that is enabled).
+CANDIDATES = {REQUIRED: "kept layer", "04_completion.ipynb": None}
+NOTEBOOKS = [name for name in CANDIDATES if name == REQUIRED or (NOTEBOOKS_DIR / name).exists()]
+
+RUN_TIMEOUT_MS = 60_000
+# A rendered shape covers far more than this share of its canvas; an empty or blank view covers none.
+MIN_CONTENT = 0.01
+MIN_CHANGE = 0.002
+WIDGET_ERRORS = ("Error displaying widget", "Error rendering", "Failed to load model", "Could not create a view")
+
+# Run in the page: every cell done (no "[*]" prompt, every code cell numbered) and the kernel idle.
+ALL_CELLS_DONE = """() => {
+  const panel = window.jupyterapp.shell.currentWidget;
+  if (!panel || !panel.sessionContext || !panel.sessionContext.session) return false;
+  const kernel = panel.sessionContext.session.kernel;
+  if (!kernel || kernel.status !== 'idle') return false;
+  const prompts = [...document.querySelectorAll('.jp-CodeCell .jp-InputPrompt')].map(p => p.textContent.trim());
+  return prompts.length > 0 && prompts.every(p => /^\\[\\d+\\]:$/.test(p));
+}"""
+READOUT_VALUE = "el => el.value !== undefined ? el.value : el.textContent"  # an <input> in some ipywidgets versions
+WEBGL_AVAILABLE = "() => !!document.createElement('canvas').getContext('webgl')"
+
+
+def find_slider(page, label: str | None):
+    """The slider widget with this description label, or the first enabled slider."""
+    sliders = page.locator(".jp-OutputArea .widget-slider")
+    if label is not None:
+        sliders = sliders.filter(has=page.locator(".widget-label", has_text=label))
+    else:
+        sliders = sliders.filter(has_not=page.locator(".noUi-target[disabled]"))
+    assert sliders.count() >= 1, f"no enabled slider labelled {label!r} on the page" if label else "no enabled slider"
+    return sliders.first
+
+
+def canvas_pictures(page) -> list[bytes]:
+    """PNG screenshots of every canvas in the notebook's outputs, in page order."""
+    canvases = page.locator(".jp-OutputArea canvas")
+    return [canvases.nth(i).screenshot() for i in range(canvases.count())]
+
+
+@pytest.mark.parametrize("notebook", NOTEBOOKS)
+def test_notebook_renders_and_reacts_in_chromium(notebook, tmp_path):
+    source = NOTEBOOKS_DIR / notebook
+    assert source.exists(), f"{source} is missing; the browser test needs it"
+    assert CHROMIUM.exists(), f"{CHROMIUM} not found; install Debian's Chromium: apt-get install -y chromium"
+    from playwright.sync_api import sync_playwright
+
+    root = tmp_path / "lab"
+    root.mkdir()
+    copy_without_outputs(source, root)
+    with jupyter_lab(root) as url, sync_playwright() as playwright:
+        browser = playwright.chromium.launch_persistent_context(
+            str(tmp_path / "chromium-profile"), executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS,
+            viewport={"width": 1400, "height": 1000},
+        )  # fmt: skip
+        try:
+            page = browser.pages[0] if browser.pages else browser.new_page()
+            page.goto(f"{url}/lab/tree/{notebook}?reset", wait_until="domcontentloaded")
+            page.wait_for_function(
+                "() => window.jupyterapp && window.jupyterapp.shell.currentWidget"
+                " && window.jupyterapp.shell.currentWidget.sessionContext"
+                " && window.jupyterapp.shell.currentWidget.sessionContext.session"
+                " && window.jupyterapp.shell.currentWidget.sessionContext.session.kernel",
+                timeout=RUN_TIMEOUT_MS,
+            )
+            assert page.evaluate(WEBGL_AVAILABLE), "Chromium offers no WebGL context"
+            page.evaluate("() => window.jupyterapp.commands.execute('notebook:run-all-cells')")
+            page.wait_for_function(ALL_CELLS_DONE, timeout=RUN_TIMEOUT_MS, polling=500)
+            page.wait_for_function(
+                "() => document.querySelectorAll('.jp-OutputArea canvas').length > 0"
+                " && !document.body.innerText.includes('Loading widget')",
+                timeout=RUN_TIMEOUT_MS,
+            )
+            page.wait_for_timeout(1500)  # let three.js draw its first frames
+
+            text = page.locator(".jp-Notebook").inner_text()
+            for error in WIDGET_ERRORS:
+                assert error not in text, f"a widget shows {error!r}"
+            assert page.locator(".jp-OutputArea-output[data-mime-type='application/vnd.jupyter.stderr']").count() == 0
+            assert page.locator(".jp-OutputArea-output[data-mime-type='application/vnd.jupyter.error']").count() == 0
+            assert page.locator(".jp-OutputArea .widget-slider").count() >= 1, "no sliders on the page"
+
+            slider = find_slider(page, CANDIDATES[notebook])
+            handle, readout = slider.locator(".noUi-handle"), slider.locator(".widget-readout")
+            value_before = readout.evaluate(READOUT_VALUE)
+            before = canvas_pictures(page)
+            shown = [content_fraction(png) for png in before]
+            assert max(shown) > MIN_CONTENT, f"every canvas shows only background: content fractions {shown}"
+
+            handle.scroll_into_view_if_needed()  # the canvas screenshots scrolled the page elsewhere
+            box = handle.bounding_box()
+            page.mouse.move(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+            page.mouse.down()
+            page.mouse.move(box["x"] + box["width"] / 2 + 60, box["y"] + box["height"] / 2, steps=8)
+            page.mouse.up()
+            assert readout.evaluate(READOUT_VALUE) != value_before, "dragging the slider handle did not change its value"
+            page.wait_for_function(ALL_CELLS_DONE, timeout=RUN_TIMEOUT_MS, polling=300)
+            page.wait_for_timeout(1500)
+            after = canvas_pictures(page)
+            for i, (a, b) in enumerate(zip(before, after)):  # kept in pytest's tmp_path for a look when it fails
+                (tmp_path / f"canvas{i}_before.png").write_bytes(a)
+                (tmp_path / f"canvas{i}_after.png").write_bytes(b)
+            changes = [changed_fraction(a, b) for a, b in zip(before, after)]
+            assert len(after) == len(before) and max(changes) > MIN_CHANGE, f"no canvas changed: {changes}"
+        finally:
+            browser.close()
