@@ -128,7 +128,12 @@ def test_grid_without_surface_is_rejected():
 def test_named_shapes_synthetic_and_unknown():
     grid = named_shape_grid("chair", 32, seed=1)
     assert grid.sdf.shape == (32, 32, 32) and grid.sdf.min() < 0 < grid.sdf.max() and grid.normalization is None
-    assert "chair" in shape_names() and "bunny" in shape_names()
+    names = shape_names()
+    assert "chair" in names and "real:bunny" in names and len(set(names)) == len(names)
+    assert named_shape_grid("airplane", 32).source.name == "airplane-seed0"  # the category, not the real airplane
+    real = named_shape_grid("real:ant", 32)
+    np.testing.assert_array_equal(real.sdf, named_shape_grid("ant", 32).sdf)
+    assert real.source.name == "ant.ply" and real.normalization is not None
     with pytest.raises(MeshError, match="unknown shape 'teapot'"):
         named_shape_grid("teapot", 32)
 
@@ -140,9 +145,9 @@ def test_comparison_viewer_updates_in_place(sphere):
     first = compare(completer, sphere, task_mask("Half", 4), points=2000)
     second = compare(completer, sphere, task_mask("R75", 4), points=2000)
     viewer = ComparisonViewer(first, size=120)
-    panels, geometries = viewer.panels, [p.buffers.geometry for p in viewer.panels]
+    panels, meshes, box = viewer.panels, [p.mesh for p in viewer.panels], viewer.widget
     viewer.show(second)
-    assert viewer.panels is panels and [p.buffers.geometry for p in viewer.panels] == geometries
+    assert viewer.panels is panels and viewer.widget is box and all(p.mesh is m for p, m in zip(panels, meshes))
     counts = [p.buffers.face_count for p in viewer.panels]
     assert counts == [len(second.partial.faces), len(second.result.mesh.faces), len(second.ground_truth.faces)]
     assert f"{second.result.timings['slt']:.1f} ms" in viewer.latency.value

@@ -112,24 +112,31 @@ def compare(
     return Comparison(result, ground_truth, partial, metrics, normalization)
 
 
+REAL_PREFIX = "real:"  # real meshes are named "real:bunny", so that "airplane" (a synthetic category) stays unique
+
+
 def shape_names() -> tuple[str, ...]:
-    """Every name :func:`named_shape_grid` accepts: the synthetic categories, then the real meshes."""
-    return (*CATEGORIES, *(entry.name for entry in REAL_MESHES))
+    """Every name :func:`named_shape_grid` accepts: the synthetic categories, then ``real:<name>`` real meshes."""
+    return (*CATEGORIES, *(REAL_PREFIX + entry.name for entry in REAL_MESHES))
 
 
 def named_shape_grid(name: str, resolution: int, seed: int = 0, sign: str = "winding") -> ShapeGrid:
     """The N^3 SDF grid of a synthetic category (drawn with ``seed``) or of a real mesh (``seed`` unused).
 
+    A real mesh is named ``real:<name>`` (e.g. ``real:bunny``); a bare real-mesh name that is not also a category
+    (``cow``, but not ``airplane``) is accepted too.
+
     Raises:
-        MeshError: the name is neither (the message lists both), or a real mesh's package is not installed.
+        MeshError: the name is neither (the message lists all names), or a real mesh's package is not installed.
     """
     if name in CATEGORIES:
         mesh = make_shape(name, seed)  # already normalized into the cube
         sdf = mesh_to_sdf(mesh, resolution, sign=sign).astype(np.float32)
         return ShapeGrid(sdf, None, Path(f"{name}-seed{seed}"))
-    if name not in {entry.name for entry in REAL_MESHES}:
+    real = name[len(REAL_PREFIX):] if name.startswith(REAL_PREFIX) else name
+    if real not in {entry.name for entry in REAL_MESHES}:
         raise MeshError(f"unknown shape {name!r}; choose one of {', '.join(shape_names())}")
-    return load_shape_grid(real_mesh_path(name), resolution, sign=sign)
+    return load_shape_grid(real_mesh_path(real), resolution, sign=sign)
 
 
 def _format(value: float | None, digits: int) -> str:

@@ -58,7 +58,9 @@ class TilePicker(Viewer):
         """Press exactly the buttons of the hidden tiles of ``mask``."""
         flags, t = check_tile_mask(mask)
         if t != self.tiles_per_axis:
-            raise MaskError(f"the mask is for {t}^3 tiles but this picker has {self.tiles_per_axis}^3; pass one of that size")
+            raise MaskError(
+                f"the mask is for {t}^3 tiles but this picker has {self.tiles_per_axis}^3; pass one of that size"
+            )
         self._quiet = True
         try:
             for button, hidden in zip(self.buttons, flags):
