@@ -23,8 +23,6 @@ from typing import Sequence
 
 import numpy as np
 import torch
-import trimesh
-from skimage.measure import marching_cubes
 
 from poclab.geometry.metrics import MetricConfig, compute_metrics, iou
 from poclab.geometry.tile_sampling import denormalize_grid_tiles, normalize_grid_tiles
@@ -33,6 +31,7 @@ from poclab.models.config import ModelConfig
 from poclab.models.pvae import PVAE, pvae_loss
 from poclab.pipelines.engine import Distributed, LoopConfig, LoopResult, LossLog, run_loop, step_batches
 from poclab.pipelines.run_dir import RunDir
+from poclab.pipelines.shape_input import surface_mesh
 from poclab.pipelines.tile_bank import TileBank, TileBankConfig, build_tile_bank, shape_mesh
 
 
@@ -70,26 +69,14 @@ def reconstruct_sdf(model: PVAE, sdf: np.ndarray, config: ModelConfig) -> np.nda
     return tiles_to_grid(denormalize_grid_tiles(decoded, config.resolution)).astype(np.float32)
 
 
-def grid_mesh(sdf: np.ndarray):
-    """Marching-cubes mesh of the zero level of a cell-centred (N, N, N) grid, in cube coordinates (or None)."""
-    n = sdf.shape[0]
-    if not (sdf.min() < 0 < sdf.max()):
-        return None
-    vertices, faces, _, _ = marching_cubes(sdf, 0.0, spacing=(2.0 / n,) * 3)
-    return trimesh.Trimesh(vertices - 1.0 + 1.0 / n, faces, process=False)
-
-
 def reconstruction_scores(model: PVAE, records: Sequence, config: ModelConfig, points: int = 20_000) -> dict:
     """Mean reconstruction IoU and F1 over ``records`` (P-VAE in eval mode; F1 on ``points`` surface samples)."""
     ious, f1s = [], []
     for record in records:
         recon = reconstruct_sdf(model, record.sdf, config)
         ious.append(iou(recon, record.sdf))
-        mesh = grid_mesh(recon)
-        if mesh is None:
-            f1s.append(0.0)
-            continue
-        scores = compute_metrics(mesh, shape_mesh(record), config=MetricConfig(points=points, seed=0))
+        # An empty reconstruction scores the worst values (F1 = 0), see compute_metrics.
+        scores = compute_metrics(surface_mesh(recon), shape_mesh(record), config=MetricConfig(points=points, seed=0))
         f1s.append(float(scores["f1"]))
     return {"iou": float(np.mean(ious)), "f1": float(np.mean(f1s))}
 
