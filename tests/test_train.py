@@ -95,6 +95,20 @@ def test_resume_replays_the_uninterrupted_run_bit_for_bit(records, tmp_path):
     assert LossLog.read(tmp_path / "seed1" / "log.csv")[0]["loss"] != first["loss"]
 
 
+def test_stop_at_cuts_a_run_that_resumes_exactly_and_exports_to_weights(records, tmp_path):
+    config, cache = small_config(), tmp_path / "cache"
+    full = train_vae(config, records, tmp_path / "full", vae_settings(), cache_dir=cache, progress=False)
+    cut = train_vae(config, records, tmp_path / "cut", vae_settings(stop_at=2), cache_dir=cache, progress=False)
+    assert not cut.finished and cut.step == 2
+    exported = tmp_path / "cut.pt"
+    assert cli_main(["export", str(tmp_path / "cut" / "checkpoint.pt"), "-o", str(exported)]) == 0
+    shipped = load_checkpoint(exported, "pvae")
+    assert shipped.step == 2 and shipped.optimizer_state is None and shipped.extra["exported_from_step"] == 2
+    train_vae(config, records, tmp_path / "cut", vae_settings(), cache_dir=cache, resume=True, progress=False)
+    a, b = weights(tmp_path / "full" / "pvae.pt", "pvae"), weights(tmp_path / "cut" / "pvae.pt", "pvae")
+    assert full.finished and all(torch.equal(a[k], b[k]) for k in a)
+
+
 def test_resume_refuses_another_config_or_missing_run(records, tmp_path):
     train_vae(small_config(), records, tmp_path / "run", vae_settings(steps=1), progress=False)
     with pytest.raises(CheckpointError, match="already holds a run"):

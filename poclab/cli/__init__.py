@@ -22,6 +22,7 @@ COMMAND_MODULES = (
     "evaluate_cmd",
     "refine_cmd",
     "bench_cmd",
+    "export_cmd",
 )
 
 

@@ -40,6 +40,7 @@ def register(subparsers) -> None:
         p.add_argument("--seed", type=int, default=0, help="seed of initial weights, data order and noise")
         p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
         p.add_argument("--max-minutes", type=float, help="stop cleanly with a checkpoint after this long")
+        p.add_argument("--stop-at", type=int, help="stop cleanly with a checkpoint after this many steps of the schedule")
         p.add_argument("--checkpoint-every", type=int, default=500, help="steps between checkpoints (default 500)")
         p.add_argument("--threads", type=int, help="torch CPU threads per process (default: torch's choice)")
         p.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -102,6 +103,7 @@ def run_vae(args) -> int:
         surface_tiles=args.surface_tiles,
         checkpoint_every=args.checkpoint_every,
         max_minutes=args.max_minutes,
+        stop_at=args.stop_at,
     )
     out = args.out or Path("runs") / f"{config.name}_vae"
     result = train_vae(config, train, out, settings, val_records=val, cache_dir=root / "cache",
@@ -129,6 +131,7 @@ def run_slt(args) -> int:
         seed=args.seed,
         checkpoint_every=args.checkpoint_every,
         max_minutes=args.max_minutes,
+        stop_at=args.stop_at,
         targets=args.targets,
         refine=refine,
     )

@@ -191,6 +191,7 @@ class LoopConfig:
     log_every: int = 10
     checkpoint_every: int = 500
     max_minutes: float | None = None
+    stop_at: int | None = None  # stop with a checkpoint after this many steps of the ``steps`` schedule
     grad_clip: float | None = 1.0
 
 
@@ -221,8 +222,8 @@ def run_loop(
 
     ``loss_fn(module, step, indices)`` returns the scalar loss of this rank's share of the batch and floats to log;
     ``module`` is the (possibly DDP-wrapped) model. ``save_fn(step, finished)`` writes a checkpoint holding ``step``
-    completed steps; it is called on rank 0 every ``checkpoint_every`` steps, when ``max_minutes`` runs out, and at
-    the end.
+    completed steps; it is called on rank 0 every ``checkpoint_every`` steps, when ``max_minutes`` runs out, at
+    ``stop_at`` (a run cut short at a fixed step, so that it can be reproduced and resumed exactly), and at the end.
     """
     module = dist.wrap(model)
     module.train()
@@ -256,7 +257,8 @@ def run_loop(
                     if log is not None:
                         log.write({"step": step, "lr": lr, **last_logs})
             out_of_time = loop.max_minutes is not None and (time.monotonic() - started) / 60.0 >= loop.max_minutes
-            if dist.any(out_of_time) and done < loop.steps:
+            stop_here = loop.stop_at is not None and done >= loop.stop_at
+            if (dist.any(out_of_time) or stop_here) and done < loop.steps:
                 dist.sync_buffers(model)
                 if dist.is_main:
                     save_fn(done, False)

@@ -19,7 +19,7 @@ from poclab.models.checkpoint import read_checkpoint, save_checkpoint
 from poclab.models.config import ModelConfig
 
 CHECKPOINT_NAME = "checkpoint.pt"
-RESUMABLE_CHANGES = frozenset({"steps", "max_minutes", "log_every", "checkpoint_every", "val_shapes"})
+RESUMABLE_CHANGES = frozenset({"steps", "max_minutes", "stop_at", "log_every", "checkpoint_every", "val_shapes"})
 
 
 class RunDir:

@@ -50,6 +50,7 @@ class SLTTrainConfig:
     log_every: int = 10
     checkpoint_every: int = 500
     max_minutes: float | None = None
+    stop_at: int | None = None
     targets: str = "means"
     refine: RefineSettings | None = None
 
@@ -133,6 +134,7 @@ def train_slt(
         log_every=train.log_every,
         checkpoint_every=train.checkpoint_every,
         max_minutes=train.max_minutes,
+        stop_at=train.stop_at,
     )
     log = LossLog(run.path / "log.csv", resume_step=start) if dist.is_main else None
     save = lambda step, finished: run.save(model, optimizer, step, finished)  # noqa: E731

@@ -51,6 +51,7 @@ class VAETrainConfig:
     log_every: int = 10
     checkpoint_every: int = 500
     max_minutes: float | None = None
+    stop_at: int | None = None
     val_shapes: int = 4
 
 
@@ -142,6 +143,7 @@ def train_vae(
         log_every=train.log_every,
         checkpoint_every=train.checkpoint_every,
         max_minutes=train.max_minutes,
+        stop_at=train.stop_at,
     )
     log = LossLog(run.path / "log.csv", resume_step=start) if dist.is_main else None
     return run_loop(

@@ -1,0 +1,28 @@
+"""``poclab export``: turn a training checkpoint into a weights-only file to ship or share.
+
+The output keeps the model's config, kind, step and training settings (so it loads with ``--checkpoint`` like
+any other) and drops the optimizer state, which is most of a training checkpoint's size.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def register(sub) -> None:
+    p = sub.add_parser("export", help="write the weights of a training checkpoint without optimizer state")
+    p.add_argument("checkpoint", help="a checkpoint.pt written by `poclab train`")
+    p.add_argument("-o", "--out", required=True, help="output .pt file")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from poclab.models.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint
+
+    kind = read_checkpoint(args.checkpoint)["kind"]
+    ckpt = load_checkpoint(args.checkpoint, kind)  # rebuilds the model, so a damaged file fails here
+    extra = {**ckpt.extra, "exported_from_step": ckpt.step}
+    out = save_checkpoint(Path(args.out), ckpt.model, ckpt.config, kind, ckpt.step, None, extra)
+    size = out.stat().st_size / 1e6
+    print(f"{out}: {kind} of preset {ckpt.config.name!r} at step {ckpt.step}, {size:.1f} MB")
+    return 0
