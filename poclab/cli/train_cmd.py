@@ -20,6 +20,7 @@ hours (resumable, one cached part per shape); ``--refine-steps 50`` cuts that by
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
 from pathlib import Path
 
 from poclab.errors import DatasetError, PoclabError
@@ -46,6 +47,8 @@ def register(subparsers) -> None:
         p.add_argument("--quiet", action="store_true", help="no progress bars")
         if name == "vae":
             p.add_argument("--surface-tiles", type=int, default=64, help="random surface tiles per shape (default 64)")
+            p.add_argument("--kl-weight", type=float,
+                           help="weight of the KL term (default: the preset's, 1e-6); 0 trains a plain autoencoder")
         else:
             p.add_argument("--vae", type=Path, help="trained P-VAE checkpoint (default: the shipped tiny one)")
             p.add_argument("--targets", choices=("means", "refined"), default="means",
@@ -64,6 +67,11 @@ def _setup(args):
     if args.threads:
         torch.set_num_threads(args.threads)
     config = ModelConfig.preset(args.preset)
+    kl_weight = getattr(args, "kl_weight", None)
+    if kl_weight is not None:
+        if not kl_weight >= 0:
+            raise PoclabError(f"--kl-weight must be >= 0, got {kl_weight}")
+        config = replace(config, vae=replace(config.vae, kl_weight=kl_weight))
     for flag in ("steps", "batch", "checkpoint_every", "threads"):
         value = getattr(args, flag)
         if value is not None and value <= 0:
