@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 # Extra pip arguments, e.g. PIP_EXTRA="torch==2.13.0" to pin the CPU build of torch.
 PIP_EXTRA ?=
 
-.PHONY: install lab test test-fast bench clean
+.PHONY: install lab test test-fast bench notebooks clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -24,6 +24,10 @@ test: install
 
 test-fast: install
 	$(BIN)/python -m pytest -n 2 -x tests -m "not slow and not browser"
+
+# Re-execute every notebook in place (after a library or weights change), without the saved widget state.
+notebooks: install
+	$(BIN)/python tools/run_notebooks.py
 
 bench: install
 	$(BIN)/poclab bench sdf
