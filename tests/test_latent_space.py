@@ -9,6 +9,8 @@ import torch
 from completion_helpers import small_completer, sphere_grid
 from poclab.errors import PoclabError, ResolutionError, SDFError
 from poclab.pipelines.latent_space import (
+    blend_grids,
+    clip_limit,
     crossing_tiles,
     decode_path,
     eikonal_error,
@@ -16,6 +18,7 @@ from poclab.pipelines.latent_space import (
     interpolate_tokens,
     path_fractions,
     path_smoothness,
+    path_summary,
     roundtrip_error,
     surface_band,
 )
@@ -142,8 +145,31 @@ def test_roundtrip_error_equals_decode_encode_decode_by_hand(pvae, two_codes):
 
 def test_surface_band_is_half_the_clamp_in_either_unit(pvae):
     config = pvae.config  # clamp 0.5, tile 8
+    assert clip_limit(config) == pytest.approx(0.5)
+    assert clip_limit(config, RESOLUTION) == pytest.approx(0.5 * 2 * 8 / RESOLUTION)
     assert surface_band(config) == pytest.approx(0.25)
     assert surface_band(config, RESOLUTION) == pytest.approx(0.25 * 2 * 8 / RESOLUTION)
+
+
+def test_blending_two_spheres_is_the_pointwise_blend_and_clips_to_the_limit():
+    small, large = sphere_grid(RESOLUTION, 0.3), sphere_grid(RESOLUTION, 0.6)
+    blends = blend_grids(small, large, 3)
+    np.testing.assert_array_equal(blends[0], small)
+    np.testing.assert_allclose(blends[1], sphere_grid(RESOLUTION, 0.45), atol=1e-6)  # concentric: blend of radii
+    clipped = blend_grids(small, large, 3, limit=0.1)
+    assert clipped.max() == pytest.approx(0.1) and clipped.min() == pytest.approx(-0.1)
+    with pytest.raises(ResolutionError, match="same shape"):
+        blend_grids(small, large[:4], 3)
+
+
+def test_path_summary_reads_the_ends_and_the_inner_points():
+    report = path_smoothness(np.stack([sphere_grid(16, r) for r in (0.3, 0.4, 0.5, 0.6)]), 2 / 16, 0.25)
+    row = path_summary(report, np.array([1.0, 3.0, 5.0, 2.0]))
+    assert row["round trip ends"] == pytest.approx(1.5) and row["round trip between"] == pytest.approx(4.0)
+    assert row["eikonal ends"] == pytest.approx(np.mean(report.eikonal[[0, 3]]))
+    assert row["eikonal between"] == pytest.approx(np.mean(report.eikonal[1:3]))
+    assert row["unevenness"] == pytest.approx(report.unevenness)
+    assert path_summary(report)["round trip ends"] is None
 
 
 def test_crossing_tiles_finds_the_tiles_the_sphere_passes_through():

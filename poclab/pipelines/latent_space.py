@@ -11,7 +11,9 @@ reconstruct its training tiles as well but leaves gaps between them. These funct
   *eikonal error*, ``| |grad f| - 1 |`` near the surface, which is 0 for an exact SDF), and how evenly the decoded
   values change from one point to the next (a path that stalls and then jumps has *unevenness* well above 1);
 - :func:`roundtrip_error` asks the encoder whether a decoded point looks like data: decode, encode again, decode
-  again, and compare (codes off the data manifold come back changed).
+  again, and compare (codes off the data manifold come back changed);
+- :func:`blend_grids` is the baseline without any latent space: blend the two SDFs themselves;
+  :func:`path_summary` turns the scores of a path into one row of a table.
 
 Conventions: tokens are [..., D] (D = C * 8, :func:`~poclab.models.pvae.tokens_from_latents`); a path is [K, T, D]
 for K points on the way and T tiles (T = 1 for a single tile). Decoded tiles are tile-normalized (cube units divided
@@ -110,6 +112,13 @@ def decode_path(pvae: PVAE, path: torch.Tensor, resolution: int | None = None) -
     return np.stack([tokens_to_grid(pvae, tokens, int(resolution)) for tokens in path])
 
 
+def clip_limit(config: PVAEConfig, resolution: int | None = None) -> float:
+    """The P-VAE's clamp (the largest distance it reproduces; inf without a clamp), tile-normalized or, when
+    ``resolution`` N is given, in cube units (times the tile side 2p/N)."""
+    limit = float(config.clamp) if config.clamp is not None else float("inf")
+    return limit if resolution is None else limit * 2.0 * config.tile_size / int(resolution)
+
+
 def surface_band(config: PVAEConfig, resolution: int | None = None) -> float:
     """Half-width of the band around the surface where the decoded values are distances: half the clamp.
 
@@ -118,6 +127,20 @@ def surface_band(config: PVAEConfig, resolution: int | None = None) -> float:
     """
     band = 0.5 * config.clamp if config.clamp is not None else 1.0
     return band if resolution is None else band * 2.0 * config.tile_size / int(resolution)
+
+
+def blend_grids(start: np.ndarray, end: np.ndarray, count: int = 9, limit: float | None = None) -> np.ndarray:
+    """The baseline path without a latent space: [count, ...] blends ``(1 - s) * start + s * end`` of two SDFs.
+
+    ``limit`` clips the blends to ``+-limit`` (e.g. :func:`clip_limit`), so that they compare with decoded SDFs,
+    which are flat beyond the clamp. A blend of two SDFs is in general not an SDF itself.
+    """
+    start, end = np.asarray(start, dtype=np.float32), np.asarray(end, dtype=np.float32)
+    if start.shape != end.shape:
+        raise ResolutionError(f"both SDFs must have the same shape, got {start.shape} and {end.shape}")
+    s = path_fractions(count).astype(np.float32).reshape(-1, *([1] * start.ndim))
+    path = (1.0 - s) * start + s * end
+    return path if limit is None else np.clip(path, -limit, limit)
 
 
 def gradient_norm(values: np.ndarray, spacing: float) -> np.ndarray:
@@ -175,6 +198,23 @@ def roundtrip_error(pvae: PVAE, path: torch.Tensor) -> np.ndarray:
         again = pvae.decode_tokens(pvae.encode_tiles(tiles)).numpy()
         errors.append(float(np.abs(again - pvae.clip(torch.from_numpy(tiles)).numpy()).mean()))
     return np.asarray(errors)
+
+
+def path_summary(smoothness: PathSmoothness, roundtrip: np.ndarray | None = None) -> dict[str, float | None]:
+    """The scores of a path as one table row: eikonal error at the ends and between them, unevenness, and the
+    round-trip error at the ends and between them (None without ``roundtrip``, e.g. for a blend of SDFs)."""
+    row: dict[str, float | None] = {
+        "eikonal ends": smoothness.end_eikonal,
+        "eikonal between": smoothness.inner_eikonal,
+        "unevenness": smoothness.unevenness,
+        "round trip ends": None,
+        "round trip between": None,
+    }
+    if roundtrip is not None:
+        roundtrip = np.asarray(roundtrip, dtype=np.float64)
+        row["round trip ends"] = float(roundtrip[[0, -1]].mean())
+        row["round trip between"] = float(roundtrip[1:-1].mean())
+    return row
 
 
 def crossing_tiles(tiles: np.ndarray) -> np.ndarray:
