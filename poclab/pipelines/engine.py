@@ -217,6 +217,7 @@ def run_loop(
     start_step: int = 0,
     desc: str = "train",
     progress: bool = True,
+    on_log: Callable[[dict[str, float]], None] | None = None,
 ) -> LoopResult:
     """Run optimizer steps ``start_step .. loop.steps - 1``.
 
@@ -224,6 +225,8 @@ def run_loop(
     ``module`` is the (possibly DDP-wrapped) model. ``save_fn(step, finished)`` writes a checkpoint holding ``step``
     completed steps; it is called on rank 0 every ``checkpoint_every`` steps, when ``max_minutes`` runs out, at
     ``stop_at`` (a run cut short at a fixed step, so that it can be reproduced and resumed exactly), and at the end.
+    ``on_log(row)`` receives every logged row (``step``, ``lr`` and the losses, as written to ``log``) on rank 0, e.g.
+    to draw a live loss plot.
     """
     module = dist.wrap(model)
     module.train()
@@ -254,8 +257,11 @@ def run_loop(
                 last_logs = dist.mean({"loss": float(loss.detach()), **logs})
                 if dist.is_main:
                     bar.set_postfix(loss=f"{last_logs['loss']:.4g}")
+                    row = {"step": step, "lr": lr, **last_logs}
                     if log is not None:
-                        log.write({"step": step, "lr": lr, **last_logs})
+                        log.write(row)
+                    if on_log is not None:
+                        on_log(row)
             out_of_time = loop.max_minutes is not None and (time.monotonic() - started) / 60.0 >= loop.max_minutes
             stop_here = loop.stop_at is not None and done >= loop.stop_at
             if (dist.any(out_of_time) or stop_here) and done < loop.steps:

@@ -19,7 +19,7 @@ from __future__ import annotations
 import os
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 import torch
@@ -79,8 +79,12 @@ def train_slt(
     cache_dir: str | os.PathLike | None = None,
     resume: bool = False,
     progress: bool = True,
+    on_log: Callable[[dict[str, float]], None] | None = None,
 ) -> LoopResult:
-    """Train an SLT of ``model_config`` on latents of ``train_records`` encoded by the frozen ``vae_checkpoint``."""
+    """Train an SLT of ``model_config`` on latents of ``train_records`` encoded by the frozen ``vae_checkpoint``.
+
+    ``on_log(row)`` receives every row of ``log.csv`` as it is written (a live loss plot).
+    """
     slt_config = model_config.slt
     train = replace(
         train,
@@ -139,5 +143,6 @@ def train_slt(
     log = LossLog(run.path / "log.csv", resume_step=start) if dist.is_main else None
     save = lambda step, finished: run.save(model, optimizer, step, finished)  # noqa: E731
     return run_loop(
-        model, optimizer, loop, batches, loss_fn, save, log, dist, start, desc="train slt", progress=progress
+        model, optimizer, loop, batches, loss_fn, save, log, dist, start, desc="train slt", progress=progress,
+        on_log=on_log,
     )

@@ -19,7 +19,7 @@ import csv
 import os
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 import torch
@@ -91,12 +91,14 @@ def train_vae(
     cache_dir: str | os.PathLike | None = None,
     resume: bool = False,
     progress: bool = True,
+    on_log: Callable[[dict[str, float]], None] | None = None,
 ) -> LoopResult:
     """Train a P-VAE of ``model_config`` on tiles of ``train_records``; returns how the run ended.
 
     Records need ``id``, ``sdf`` (N, N, N) and ``vertices``/``faces`` in cube coordinates. The tile bank is cached in
     ``cache_dir`` (default: ``<run_dir>/cache``). With ``resume`` the run continues from ``run_dir/checkpoint.pt``
-    and replays exactly what an uninterrupted run would have done.
+    and replays exactly what an uninterrupted run would have done. ``on_log(row)`` receives every row of
+    ``log.csv`` as it is written (a live loss plot, :class:`poclab.widgets.training_plot.LossPlot`).
     """
     train = replace(train, batch=train.batch or model_config.vae.batch_size, lr=train.lr or model_config.vae.lr)
     dist = Distributed.from_env()
@@ -147,7 +149,8 @@ def train_vae(
     )
     log = LossLog(run.path / "log.csv", resume_step=start) if dist.is_main else None
     return run_loop(
-        model, optimizer, loop, batches, loss_fn, save, log, dist, start, desc="train pvae", progress=progress
+        model, optimizer, loop, batches, loss_fn, save, log, dist, start, desc="train pvae", progress=progress,
+        on_log=on_log,
     )
 
 
