@@ -104,6 +104,13 @@ def test_stop_at_cuts_a_run_that_resumes_exactly_and_exports_to_weights(records,
     assert cli_main(["export", str(tmp_path / "cut" / "checkpoint.pt"), "-o", str(exported)]) == 0
     shipped = load_checkpoint(exported, "pvae")
     assert shipped.step == 2 and shipped.optimizer_state is None and shipped.extra["exported_from_step"] == 2
+    half = tmp_path / "cut-half.pt"
+    assert cli_main(["export", str(tmp_path / "cut" / "checkpoint.pt"), "-o", str(half), "--half"]) == 0
+    assert half.stat().st_size < 0.6 * exported.stat().st_size
+    small = load_checkpoint(half, "pvae").model.state_dict()
+    for key, value in shipped.model.state_dict().items():
+        assert small[key].dtype == value.dtype  # loaded back into the float32 model
+        torch.testing.assert_close(small[key], value, rtol=1e-3, atol=1e-4)
     train_vae(config, records, tmp_path / "cut", vae_settings(), cache_dir=cache, resume=True, progress=False)
     a, b = weights(tmp_path / "full" / "pvae.pt", "pvae"), weights(tmp_path / "cut" / "pvae.pt", "pvae")
     assert full.finished and all(torch.equal(a[k], b[k]) for k in a)

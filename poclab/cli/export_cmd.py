@@ -1,7 +1,8 @@
 """``poclab export``: turn a training checkpoint into a weights-only file to ship or share.
 
 The output keeps the model's config, kind, step and training settings (so it loads with ``--checkpoint`` like
-any other) and drops the optimizer state, which is most of a training checkpoint's size.
+any other) and drops the optimizer state, which is most of a training checkpoint's size. ``--half`` stores the
+weights as float16; loading copies them into the float32 model, so inference still runs in float32.
 """
 
 from __future__ import annotations
@@ -13,6 +14,8 @@ def register(sub) -> None:
     p = sub.add_parser("export", help="write the weights of a training checkpoint without optimizer state")
     p.add_argument("checkpoint", help="a checkpoint.pt written by `poclab train`")
     p.add_argument("-o", "--out", required=True, help="output .pt file")
+    p.add_argument("--half", action="store_true",
+                   help="store floating-point weights as float16 (half the size; loaded back into float32)")
     p.set_defaults(func=run)
 
 
@@ -21,8 +24,9 @@ def run(args) -> int:
 
     kind = read_checkpoint(args.checkpoint)["kind"]
     ckpt = load_checkpoint(args.checkpoint, kind)  # rebuilds the model, so a damaged file fails here
-    extra = {**ckpt.extra, "exported_from_step": ckpt.step}
-    out = save_checkpoint(Path(args.out), ckpt.model, ckpt.config, kind, ckpt.step, None, extra)
+    extra = {**ckpt.extra, "exported_from_step": ckpt.step, "stored_dtype": "float16" if args.half else "float32"}
+    model = ckpt.model.half() if args.half else ckpt.model  # integer buffers (BatchNorm counters) stay as they are
+    out = save_checkpoint(Path(args.out), model, ckpt.config, kind, ckpt.step, None, extra)
     size = out.stat().st_size / 1e6
     print(f"{out}: {kind} of preset {ckpt.config.name!r} at step {ckpt.step}, {size:.1f} MB")
     return 0
