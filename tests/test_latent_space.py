@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 import torch
@@ -12,6 +14,7 @@ from poclab.pipelines.latent_space import (
     blend_grids,
     clip_limit,
     crossing_tiles,
+    surface_samples,
     decode_path,
     eikonal_error,
     gradient_norm,
@@ -172,6 +175,17 @@ def test_path_summary_reads_the_ends_and_the_inner_points():
     assert path_summary(report)["round trip ends"] is None
 
 
-def test_crossing_tiles_finds_the_tiles_the_sphere_passes_through():
+def test_crossing_tiles_and_surface_samples_tell_surface_tiles_from_empty_ones():
     tiles = np.stack([np.full((2, 2, 2), 1.0), np.full((2, 2, 2), -1.0), np.array([-1.0, 1.0] * 4).reshape(2, 2, 2)])
     assert crossing_tiles(tiles).tolist() == [False, False, True]
+    assert surface_samples(tiles, 1.5).tolist() == [8, 8, 8]
+    assert surface_samples(np.stack([tiles[0], tiles[1], 0.1 * tiles[2]]), 0.5).tolist() == [0, 0, 8]
+
+
+def test_scores_of_a_path_whose_inner_points_have_no_surface_are_nan_without_a_warning():
+    h = 2.0 / 16
+    path = np.stack([sphere_grid(16, 0.5), sphere_grid(16, 0.5) + 9.0, sphere_grid(16, 0.5)])
+    report = path_smoothness(path, h, band=2 * h)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert np.isnan(report.inner_eikonal) and report.end_eikonal < 0.05

@@ -55,12 +55,12 @@ class PathSmoothness:
     @property
     def inner_eikonal(self) -> float:
         """Mean eikonal error of the points strictly between the two ends (what the interpolation adds)."""
-        return float(np.nanmean(self.eikonal[1:-1]))
+        return _nanmean(self.eikonal[1:-1])
 
     @property
     def end_eikonal(self) -> float:
         """Mean eikonal error of the two ends (the decoder's error on the codes it was trained on)."""
-        return float(np.nanmean(self.eikonal[[0, -1]]))
+        return _nanmean(self.eikonal[[0, -1]])
 
     @property
     def unevenness(self) -> float:
@@ -219,6 +219,17 @@ def path_summary(smoothness: PathSmoothness, roundtrip: np.ndarray | None = None
 
 def crossing_tiles(tiles: np.ndarray) -> np.ndarray:
     """(T,) bool: which tiles [T, p, p, p] hold a piece of the surface (values of both signs)."""
-    tiles = np.asarray(tiles)
-    flat = tiles.reshape(len(tiles), -1)
+    flat = np.asarray(tiles).reshape(len(tiles), -1)
     return (flat.min(axis=1) < 0) & (flat.max(axis=1) > 0)
+
+
+def surface_samples(tiles: np.ndarray, band: float) -> np.ndarray:
+    """(T,) int: how many samples of each tile [T, p, p, p] lie within ``band`` of the surface (``|f| < band``),
+    a measure of how much surface a tile holds (e.g. to pick the most telling tile of a shape)."""
+    return (np.abs(np.asarray(tiles)) < band).reshape(len(tiles), -1).sum(axis=1)
+
+
+def _nanmean(values: np.ndarray) -> float:
+    """Mean of the finite entries; NaN (without numpy's empty-slice warning) when there are none."""
+    finite = values[np.isfinite(values)]
+    return float(finite.mean()) if len(finite) else float("nan")
