@@ -17,6 +17,7 @@ from collections.abc import Sequence
 import numpy as np
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
+from matplotlib.patches import Patch
 
 from poclab.errors import PoclabError
 from poclab.pipelines.evaluate import PAPER
@@ -48,12 +49,12 @@ def plot_metric_by_task(report, metric: str = "f1", *, ax: Axes | None = None) -
     tasks, methods = tasks_of(report), methods_of(report)
     values = {(row.method, row.task): row.metrics.get(metric) for row in report.rows}
     ax = ax or Figure(figsize=(6.4, 3.4), layout="constrained").add_subplot()
-    _grouped_bars(ax, tasks, methods, lambda method, task: values.get((method, task)))
+    handles = _grouped_bars(ax, tasks, methods, lambda method, task: values.get((method, task)))
     papers = [(i, values[(PAPER, task)]) for i, task in enumerate(tasks) if values.get((PAPER, task)) is not None]
     if papers:
         x, y = np.array(papers).T
-        ax.hlines(y, x - 0.4, x + 0.4, colors="black", linewidth=2.0, label=PAPER)
-    _finish(ax, metric, f"{metric.upper()} per task (mean over categories)")
+        handles.append(ax.hlines(y, x - 0.4, x + 0.4, colors="black", linewidth=2.0, label=PAPER))
+    _finish(ax, metric, f"{metric.upper()} per task (mean over categories)", handles)
     return ax.figure
 
 
@@ -66,8 +67,9 @@ def plot_metric_by_category(report, task: str, metric: str = "f1", *, ax: Axes |
     methods = methods_of(report, task)
     categories = sorted({c for row in rows.values() for c in row.per_category})
     ax = ax or Figure(figsize=(max(6.4, 0.8 * len(categories) + 1.5), 3.4), layout="constrained").add_subplot()
-    _grouped_bars(ax, categories, methods, lambda method, cat: rows[method].per_category.get(cat, {}).get(metric))
-    _finish(ax, metric, f"{metric.upper()} per category, {task} task")
+    handles = _grouped_bars(ax, categories, methods,
+                            lambda method, cat: rows[method].per_category.get(cat, {}).get(metric))
+    _finish(ax, metric, f"{metric.upper()} per category, {task} task", handles)
     return ax.figure
 
 
@@ -82,16 +84,18 @@ def plot_evaluation(report, metrics: Sequence[str] = ("iou", "f1", "cd")) -> Fig
 
 
 def _check_metric(report, metric: str) -> str:
-    known = set(HIGHER_IS_BETTER)
-    if metric not in known:
+    if metric not in HIGHER_IS_BETTER:
         raise PoclabError(f"unknown metric {metric!r}; choose one of {', '.join(HIGHER_IS_BETTER)}")
     if not tasks_of(report):
         raise PoclabError("the report has no completion rows to plot; evaluate at least one task")
     return metric
 
 
-def _grouped_bars(ax: Axes, groups: Sequence[str], methods: Sequence[str], value_of) -> None:
-    """Bars at x = group index + offset per method; non-finite or missing values get a text label instead."""
+def _grouped_bars(ax: Axes, groups: Sequence[str], methods: Sequence[str], value_of) -> list[Patch]:
+    """Bars at x = group index + offset per method; non-finite or missing values get a text label instead.
+
+    Returns one legend handle per method."""
+    handles = []
     width = 0.8 / max(1, len(methods))
     colors = [f"C{i}" for i in range(len(methods))]
     for m, method in enumerate(methods):
@@ -99,16 +103,19 @@ def _grouped_bars(ax: Axes, groups: Sequence[str], methods: Sequence[str], value
         heights = [value_of(method, g) for g in groups]
         finite = [h is not None and math.isfinite(h) for h in heights]
         ax.bar(x[finite], [h for h, ok in zip(heights, finite) if ok], width, color=colors[m], label=method)
+        handles.append(Patch(color=colors[m], label=method))  # a legend entry even when no bar is finite
         for xi, h, ok in zip(x, heights, finite):
             if not ok:
                 ax.text(xi, 0.0, "-" if h is None else "inf", ha="center", va="bottom", fontsize=7,
                         color=colors[m], rotation=90)
     ax.set_xticks(np.arange(len(groups)), list(groups))
+    return handles
 
 
-def _finish(ax: Axes, metric: str, title: str) -> None:
+def _finish(ax: Axes, metric: str, title: str, handles: list) -> None:
     better = "higher" if HIGHER_IS_BETTER[metric] else "lower"
     ax.set_ylabel(f"{metric.upper()} ({better} is better)")
     ax.set_title(title, fontsize=10)
     ax.grid(True, axis="y", alpha=0.3)
-    ax.legend(fontsize=8)
+    # below the axes, where it never hides a bar or the paper's tick
+    ax.legend(handles=handles, fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=4, frameon=False)
