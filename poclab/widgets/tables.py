@@ -18,7 +18,8 @@ def text_table(
     if not rows:
         raise PoclabError("a table needs at least one row")
     columns = list(columns if columns is not None else next(iter(rows.values())).keys())
-    lines = [["", *columns]] + [[name, *(_cell(values.get(c), digits) for c in columns)] for name, values in rows.items()]
+    lines = [["", *columns]]
+    lines += [[name, *(_cell(values.get(c), digits) for c in columns)] for name, values in rows.items()]
     widths = [max(len(line[i]) for line in lines) for i in range(len(lines[0]))]
     text = ["  ".join(cell.ljust(w) if i == 0 else cell.rjust(w) for i, (cell, w) in enumerate(zip(line, widths)))
             for line in lines]
