@@ -18,7 +18,7 @@ from poclab.errors import CheckpointError
 from poclab.geometry.sdf import mesh_to_sdf
 from poclab.geometry.tile_sampling import normalize_grid_tiles
 from poclab.geometry.tiles import grid_to_tiles
-from poclab.models.checkpoint import load_checkpoint
+from poclab.models.checkpoint import load_checkpoint, read_checkpoint
 from poclab.pipelines.engine import LossLog, cosine_lr
 from poclab.pipelines.tile_bank import SOURCE_GRID, TileBankConfig, bank_manifest, build_tile_bank
 from poclab.pipelines.train_slt import SLTTrainConfig, train_slt
@@ -106,7 +106,8 @@ def test_stop_at_cuts_a_run_that_resumes_exactly_and_exports_to_weights(records,
     assert shipped.step == 2 and shipped.optimizer_state is None and shipped.extra["exported_from_step"] == 2
     half = tmp_path / "cut-half.pt"
     assert cli_main(["export", str(tmp_path / "cut" / "checkpoint.pt"), "-o", str(half), "--half"]) == 0
-    assert half.stat().st_size < 0.6 * exported.stat().st_size
+    stored = read_checkpoint(half)["model"]
+    assert {v.dtype for v in stored.values() if v.is_floating_point()} == {torch.float16}
     small = load_checkpoint(half, "pvae").model.state_dict()
     for key, value in shipped.model.state_dict().items():
         assert small[key].dtype == value.dtype  # loaded back into the float32 model
