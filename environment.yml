@@ -22,6 +22,7 @@ dependencies:
   - nbval>=0.11
   - hypothesis>=6.80
   - pyyaml>=6.0
+  - rtree>=1.0
   - playwright>=1.40
   - pyvista>=0.42
   - pip:
