@@ -32,6 +32,19 @@ _LAZY = {
     "plot_mesh": "static",
     "plot_tile_mask": "static",
     "plot_tile_samples": "static",
+    "ComparisonViewer": "comparison",
+    "plot_comparison": "comparison",
+    "TilePicker": "tile_picker",
+    "PathViewer": "path_viewer",
+    "plot_path": "path_viewer",
+    "plot_path_scores": "path_viewer",
+    "LossPlot": "training_plot",
+    "plot_losses": "training_plot",
+    "plot_evaluation": "evaluation_plots",
+    "plot_metric_by_task": "evaluation_plots",
+    "plot_metric_by_category": "evaluation_plots",
+    "text_table": "tables",
+    "save_upload": "upload",
 }
 
 __all__ = ["ErrorLine", "show_errors", *_LAZY]
