@@ -102,3 +102,20 @@ def test_cli_evaluate_on_a_small_data_set(tmp_path, capsys):
     assert main(["evaluate", "--data", str(root), "--vae", str(pvae), "--checkpoint", str(slt),
                  "--tasks", "quarter"]) == 2
     assert "unknown task" in capsys.readouterr().err
+
+
+def test_cli_vae_only_needs_no_slt_checkpoint(tmp_path, capsys):
+    from completion_helpers import save_small_models
+    from poclab.cli import main
+    from poclab.data.dataset import build_dataset
+
+    root = build_dataset(tmp_path / "ds", count=2, resolution=32, categories=("vase",), splits=(0.5, 0.0, 0.5),
+                         progress=False)
+    pvae, _ = save_small_models(tmp_path)
+    out = tmp_path / "recon.json"
+    code = main(["evaluate", "--data", str(root), "--vae", str(pvae), "--checkpoint", str(tmp_path / "absent.pt"),
+                 "--vae-only", "--points", "300", "-o", str(out)])
+    assert code == 0
+    report = json.loads(out.read_text())
+    assert [r["method"] for r in report["rows"]][0] == "P-VAE recon"
+    assert "SLT" not in [r["method"] for r in report["rows"]]

@@ -61,7 +61,15 @@ def run(args: argparse.Namespace) -> int:
         tasks=tasks, points=args.points, seed=args.seed, slt=not args.vae_only,
         baselines=not (args.vae_only or args.no_baselines),
     )
-    completer = Completer.from_checkpoints(args.vae, args.checkpoint)
+    if args.vae_only:
+        from poclab.models.checkpoint import default_checkpoint, load_checkpoint
+        from poclab.models.slt import SLT
+
+        pvae = load_checkpoint(args.vae or default_checkpoint("pvae"), "pvae")
+        # The reconstruction row never runs the SLT, so none needs to be trained or shipped for it.
+        completer = Completer(pvae.model, SLT(pvae.config.slt), pvae.config, pvae.path)
+    else:
+        completer = Completer.from_checkpoints(args.vae, args.checkpoint)
     variants = None
     if args.slt_ad is not None and not args.vae_only:
         variants = VariantCompleter.from_checkpoints(args.vae, args.checkpoint, args.slt_ad)
