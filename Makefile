@@ -20,7 +20,7 @@ lab: install
 # Unit tests, then every notebook executed by nbval.
 test: install
 	$(BIN)/python -m pytest -n 2 tests
-	$(BIN)/python -m pytest --nbval notebooks
+	OMP_NUM_THREADS=1 $(BIN)/python -m pytest --nbval notebooks
 
 test-fast: install
 	$(BIN)/python -m pytest -n 2 -x tests -m "not slow and not browser"
