@@ -17,7 +17,7 @@ import csv
 import math
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Callable, Iterator
 
@@ -193,6 +193,11 @@ class LoopConfig:
     max_minutes: float | None = None
     stop_at: int | None = None  # stop with a checkpoint after this many steps of the ``steps`` schedule
     grad_clip: float | None = 1.0
+
+    @classmethod
+    def from_settings(cls, settings) -> "LoopConfig":
+        """The schedule of a run's settings (a dataclass such as VAETrainConfig): the fields both share."""
+        return cls(**{f.name: getattr(settings, f.name) for f in fields(cls) if hasattr(settings, f.name)})
 
 
 @dataclass(frozen=True)

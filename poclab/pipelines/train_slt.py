@@ -130,16 +130,7 @@ def train_slt(
         loss, logs = slt_loss(module(tokens, mask), targets[rows].to(dist.device), mask)
         return loss, {"l1_masked": logs["l1_masked"], "l1_known": logs["l1_known"]}
 
-    loop = LoopConfig(
-        steps=train.steps,
-        lr=train.lr,
-        seed=train.seed,
-        warmup=train.warmup,
-        log_every=train.log_every,
-        checkpoint_every=train.checkpoint_every,
-        max_minutes=train.max_minutes,
-        stop_at=train.stop_at,
-    )
+    loop = LoopConfig.from_settings(train)
     log = LossLog(run.path / "log.csv", resume_step=start) if dist.is_main else None
     save = lambda step, finished: run.save(model, optimizer, step, finished)  # noqa: E731
     return run_loop(

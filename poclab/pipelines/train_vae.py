@@ -137,16 +137,7 @@ def train_vae(
             scores = reconstruction_scores(model, val, model_config)
             _append_row(run.path / "val.csv", {"step": step, **scores})
 
-    loop = LoopConfig(
-        steps=train.steps,
-        lr=train.lr,
-        seed=train.seed,
-        warmup=train.warmup,
-        log_every=train.log_every,
-        checkpoint_every=train.checkpoint_every,
-        max_minutes=train.max_minutes,
-        stop_at=train.stop_at,
-    )
+    loop = LoopConfig.from_settings(train)
     log = LossLog(run.path / "log.csv", resume_step=start) if dist.is_main else None
     return run_loop(
         model, optimizer, loop, batches, loss_fn, save, log, dist, start, desc="train pvae", progress=progress,
