@@ -155,24 +155,33 @@ class Completer:
         mask = self.check_mask(mask)
         notes = [] if (~mask).any() else [UNCONDITIONAL_WARNING]
         timings: dict[str, float] = {}
-
-        t0 = time.perf_counter()
-        tokens = self.encode_grid(sdf, which=~mask)
-        t1 = time.perf_counter()
-        predicted = self.predict_tokens(tokens, mask)
-        t2 = time.perf_counter()
-        completed = self.decode_tokens(predicted)
+        completed = self.complete_grid(sdf, mask, timings)
         t3 = time.perf_counter()
         mesh = surface_mesh(completed)
         t4 = time.perf_counter()
         if len(mesh.faces) == 0:
             notes.append("the completed SDF has no zero crossing: the mesh is empty")
-        timings.update(
-            encode=_ms(t1 - t0), slt=_ms(t2 - t1), decode=_ms(t3 - t2), marching_cubes=_ms(t4 - t3),
-            total=_ms(t4 - start),
-        )
+        timings.update(marching_cubes=_ms(t4 - t3), total=_ms(t4 - start))
         given = tuple(int(i) for i in np.flatnonzero(~mask))
         return CompletionResult(completed, mesh, mask, given, timings, tuple(notes))
+
+    def complete_grid(self, sdf: np.ndarray, mask: np.ndarray, timings: dict[str, float] | None = None) -> np.ndarray:
+        """Encode the given tiles, one SLT pass, decode every tile: (N, N, N) grid, for a checked grid and mask.
+
+        Adds the milliseconds of each stage to ``timings["encode"|"slt"|"decode"]`` when given (summed, so chained
+        passes accumulate).
+        """
+        t0 = time.perf_counter()
+        tokens = self.encode_grid(sdf, which=~mask)
+        t1 = time.perf_counter()
+        predicted = self.predict_tokens(tokens, mask)
+        t2 = time.perf_counter()
+        grid = self.decode_tokens(predicted)
+        t3 = time.perf_counter()
+        if timings is not None:
+            for key, seconds in (("encode", t1 - t0), ("slt", t2 - t1), ("decode", t3 - t2)):
+                timings[key] = round(timings.get(key, 0.0) + _ms(seconds), 3)
+        return grid
 
     @classmethod
     def random(cls, preset: str = "tiny", seed: int = 0) -> "Completer":

@@ -108,9 +108,9 @@ class VariantCompleter:
         sdf = check_grid(sdf, self.slt.config.resolution)
         mask = self.slt.check_mask(mask)
         timings = dict(encode=0.0, slt=0.0, decode=0.0)
-        grid = _one_pass(getattr(self, first), sdf, mask, timings)
+        grid = getattr(self, first).complete_grid(sdf, mask, timings)
         if refine:
-            grid = _one_pass(self.slt_ad, grid, np.zeros_like(mask), timings)
+            grid = self.slt_ad.complete_grid(grid, np.zeros_like(mask), timings)
         t0 = time.perf_counter()
         mesh = surface_mesh(grid)
         timings["marching_cubes"] = _ms(time.perf_counter() - t0)
@@ -120,20 +120,6 @@ class VariantCompleter:
             notes.append("the completed SDF has no zero crossing: the mesh is empty")
         given = tuple(int(i) for i in np.flatnonzero(~mask))
         return CompletionResult(grid, mesh, mask, given, timings, tuple(notes))
-
-
-def _one_pass(completer: Completer, sdf: np.ndarray, mask: np.ndarray, timings: dict[str, float]) -> np.ndarray:
-    """Encode the given tiles, one transformer pass, decode every tile: -> (N, N, N) grid; adds ms to ``timings``."""
-    t0 = time.perf_counter()
-    tokens = completer.encode_grid(sdf, which=~mask)
-    t1 = time.perf_counter()
-    predicted = completer.predict_tokens(tokens, mask)
-    t2 = time.perf_counter()
-    grid = completer.decode_tokens(predicted)
-    t3 = time.perf_counter()
-    for key, seconds in (("encode", t1 - t0), ("slt", t2 - t1), ("decode", t3 - t2)):
-        timings[key] = round(timings[key] + _ms(seconds), 3)
-    return grid
 
 
 def _ms(seconds: float) -> float:
