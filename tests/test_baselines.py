@@ -11,7 +11,7 @@ from poclab.data.dataset import ShapeRecord
 from poclab.errors import DatasetError
 from poclab.models.masks import task_mask
 from poclab.pipelines.baselines import RetrievalIndex, input_only, retrieval
-from poclab.pipelines.complete import Completer
+from poclab.pipelines.complete import Completer, keep_given_tiles
 from poclab.pipelines.latent_cache import shape_latents
 from poclab.pipelines.shape_input import partial_sdf
 
@@ -56,7 +56,11 @@ def test_retrieving_the_query_itself_is_the_reconstruction():
     sdf, mask = shapes[1][1], task_mask("Half", 4)
     result = retrieval(completer, index, sdf, mask)
     assert result.retrieved_id == "s1"
-    np.testing.assert_allclose(result.sdf, completer.reconstruct(sdf), atol=1e-6)
+    # the given tiles keep the input's SDF (keep_given "sdf"), the unknown ones are the query's own reconstruction
+    expected = keep_given_tiles(completer.reconstruct(sdf), sdf, mask, completer.config.tile_size)
+    np.testing.assert_allclose(result.sdf, expected, atol=1e-6)
+    completer.keep_given = "latents"
+    np.testing.assert_allclose(retrieval(completer, index, sdf, mask).sdf, completer.reconstruct(sdf), atol=1e-6)
     assert retrieval(completer, index, sdf, mask, exclude_id="s1").retrieved_id in {"s0", "s2"}
 
 

@@ -15,13 +15,13 @@ from poclab.errors import CheckpointError, MaskError, ResolutionError
 from poclab.geometry.sdf import save_sdf_npz
 from poclab.models.checkpoint import save_checkpoint
 from poclab.models.masks import TASKS, task_mask
-from poclab.pipelines.complete import UNCONDITIONAL_WARNING, Completer
+from poclab.pipelines.complete import KEEP_GIVEN, UNCONDITIONAL_WARNING, Completer
 from poclab.pipelines.shape_input import FAR_OUTSIDE, load_shape_grid, partial_mesh, partial_sdf, surface_mesh
-from poclab.cli.complete_cmd import TASK_NAMES
+from poclab.cli.complete_cmd import KEEP_GIVEN as CLI_KEEP_GIVEN, TASK_NAMES
 
 
-def reference_completion(completer: Completer, sdf: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """The obvious slow path: loop over tiles by (i, j, k), one model call per tile."""
+def reference_completion(completer: Completer, sdf: np.ndarray, mask: np.ndarray, keep: str = "predicted") -> np.ndarray:
+    """The obvious slow path: loop over tiles by (i, j, k), one model call per tile; ``keep`` as KEEP_GIVEN."""
     cfg = completer.config
     p, t, side = cfg.tile_size, cfg.tiles_per_axis, cfg.tile_side
     tokens = torch.zeros(t**3, cfg.vae.token_dim)
@@ -33,8 +33,12 @@ def reference_completion(completer: Completer, sdf: np.ndarray, mask: np.ndarray
         predicted = completer.slt(tokens[None], torch.from_numpy(mask)[None])[0]
         out = np.zeros_like(sdf)
         for token, (i, j, k) in enumerate(np.ndindex(t, t, t)):
-            z = predicted[token].reshape(1, cfg.vae.latent_channels, 2, 2, 2)
-            out[i * p:(i + 1) * p, j * p:(j + 1) * p, k * p:(k + 1) * p] = completer.pvae.decode(z)[0, 0].numpy() * side
+            box = np.s_[i * p:(i + 1) * p, j * p:(j + 1) * p, k * p:(k + 1) * p]
+            if keep == "sdf" and not mask[token]:
+                out[box] = sdf[box]
+                continue
+            code = tokens[token] if keep == "latents" and not mask[token] else predicted[token]
+            out[box] = completer.pvae.decode(code.reshape(1, cfg.vae.latent_channels, 2, 2, 2))[0, 0].numpy() * side
     return out
 
 
@@ -48,10 +52,13 @@ def sphere():
     return sphere_grid(32, 0.6, center=(0.05, -0.1, 0.0))
 
 
-def test_completion_matches_tile_by_tile_reference(completer, sphere):
+@pytest.mark.parametrize("keep", KEEP_GIVEN)
+def test_completion_matches_tile_by_tile_reference(keep, sphere):
+    completer = small_completer()
+    completer.keep_given = keep
     mask = task_mask("Half", 4)
     result = completer.complete(sphere, mask)
-    np.testing.assert_allclose(result.sdf, reference_completion(completer, sphere, mask), atol=1e-5)
+    np.testing.assert_allclose(result.sdf, reference_completion(completer, sphere, mask, keep), atol=1e-5)
     assert result.given == tuple(np.flatnonzero(~mask))
     assert set(result.timings) == {"encode", "slt", "decode", "marching_cubes", "total"}
 
@@ -130,6 +137,26 @@ def test_checkpoint_problems_are_checkpoint_errors(tmp_path):
 
 def test_cli_task_names_match_the_masks():
     assert TASK_NAMES == tuple(t.lower() for t in TASKS)
+    assert CLI_KEEP_GIVEN == KEEP_GIVEN
+
+
+def test_given_tiles_kept_exactly_and_unknown_ones_decoded(sphere):
+    mask = task_mask("Half", 4)
+    kept = small_completer()
+    completed = kept.complete(sphere, mask).sdf
+    predicted = small_completer()
+    predicted.keep_given = "predicted"
+    everywhere = predicted.complete(sphere, mask).sdf
+    given = np.repeat(np.repeat(np.repeat(~mask.reshape(4, 4, 4), 8, 0), 8, 1), 8, 2)  # voxel mask of given tiles
+    np.testing.assert_array_equal(completed[given], sphere[given])
+    np.testing.assert_array_equal(completed[~given], everywhere[~given])
+    assert not np.allclose(everywhere[given], sphere[given], atol=1e-2)  # so the first check could fail
+
+
+def test_unknown_keep_given_is_a_clear_error():
+    c = small_completer()
+    with pytest.raises(MaskError, match="keep_given"):
+        Completer(c.pvae, c.slt, c.config, keep_given="everything")
 
 
 def test_cli_complete_writes_mesh_and_json(tmp_path, capsys, sphere):
@@ -151,7 +178,7 @@ def test_cli_complete_empty_completion_is_one_line(tmp_path, capsys, sphere):
     pvae, slt = save_small_models(tmp_path)  # untrained: decodes to one sign, no surface
     save_sdf_npz(tmp_path / "s.npz", sphere)
     code = main(["complete", str(tmp_path / "s.npz"), "--task", "half", "-o", str(tmp_path / "o.obj"),
-                 "--vae", str(pvae), "--checkpoint", str(slt), "--no-metrics"])
+                 "--vae", str(pvae), "--checkpoint", str(slt), "--no-metrics", "--keep-given", "predicted"])
     err = capsys.readouterr().err.strip()
     assert code == 2 and "no surface" in err and "\n" not in err and not (tmp_path / "o.obj").exists()
 

@@ -139,6 +139,15 @@ def test_mesh_against_itself():
     assert m["nc"] > 0.999 and m["in"] == 0.0
 
 
+def test_default_point_count_measures_the_shape_not_the_sampling():
+    """A shape against itself, sampled independently, must score F1 ~1 at the default count: at too few points the
+    nearest-sample spacing sqrt(area / points) nears the 0.02 threshold and F1 drops for a perfect prediction."""
+    mesh = sphere(0.9)  # area 10.2, about the largest surface of a normalized shape
+    assert compute_metrics(mesh, mesh)["f1"] > 0.999
+    sparse = compute_metrics(mesh, mesh, config=MetricConfig(points=10_000))["f1"]
+    assert sparse < 0.9  # the bias the default avoids, so the first check could fail
+
+
 def test_partial_far_from_completion_gives_its_distance():
     # A partial input 0.3 to the side of a sphere of radius 0.5: its far side is 0.3 from the completion.
     gt = sphere(0.5)

@@ -102,7 +102,9 @@ def test_comparison_scores_like_compute_metrics_and_shows_only_given_tiles(spher
 
 
 def test_empty_completion_shows_inf_in_the_table(sphere):
-    comparison = compare(small_completer(), sphere, task_mask("Half", 4), points=2000)
+    completer = small_completer()
+    completer.keep_given = "predicted"  # every tile decoded by the untrained model, none kept from the input
+    comparison = compare(completer, sphere, task_mask("Half", 4), points=2000)
     if len(comparison.result.mesh.faces):  # random weights decode to one sign; make sure that is what we test
         pytest.fail("expected the untrained model's completion to be empty")
     assert "inf" in comparison.metrics_table().splitlines()[2]

@@ -52,8 +52,9 @@ def test_each_variant_is_its_passes_run_by_hand(variants):
     expected = {
         "SLT": slt.complete(sdf, mask).sdf,
         "SLT-AD": ad.complete(sdf, mask).sdf,
-        "SLT + SLT-AD": ad.complete(slt.complete(sdf, mask).sdf, nothing_masked).sdf,
-        "SLT-AD + SLT-AD": ad.complete(ad.complete(sdf, mask).sdf, nothing_masked).sdf,
+        # the refining pass decodes the SLT-AD's output everywhere (keeping the given tiles would return its input)
+        "SLT + SLT-AD": ad.complete_grid(slt.complete(sdf, mask).sdf, nothing_masked, keep_given="predicted"),
+        "SLT-AD + SLT-AD": ad.complete_grid(ad.complete(sdf, mask).sdf, nothing_masked, keep_given="predicted"),
     }
     assert tuple(expected) == VARIANTS
     outputs = {}

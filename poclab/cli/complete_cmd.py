@@ -18,6 +18,7 @@ from poclab.geometry.metrics import MetricConfig, compute_metrics
 from poclab.geometry.surface_sampling import DEFAULT_POINTS
 SIGNS = ("winding", "shell")
 TASK_NAMES = ("half", "oct", "r25", "r50", "r75")  # poclab.models.masks.TASKS, lower-cased
+KEEP_GIVEN = ("sdf", "latents", "predicted")  # poclab.pipelines.complete.KEEP_GIVEN (a test keeps them equal)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -37,6 +38,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--world", action="store_true", help="write the mesh in the input mesh's coordinates")
     parser.add_argument("--points", type=int, default=DEFAULT_POINTS, help="surface samples per mesh for metrics")
     parser.add_argument("--no-metrics", action="store_true", help="skip scoring against the input shape")
+    parser.add_argument(
+        "--keep-given", choices=KEEP_GIVEN, default="sdf",
+        help="what the completion keeps of the given tiles: the input's SDF (default), its latents, or the SLT's output",
+    )
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of a summary")
     parser.set_defaults(func=run)
 
@@ -48,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
     from poclab.pipelines.complete import Completer
     from poclab.pipelines.shape_input import load_shape_grid, partial_mesh, surface_mesh
 
-    completer = Completer.from_checkpoints(args.vae, args.checkpoint)
+    completer = Completer.from_checkpoints(args.vae, args.checkpoint, keep_given=args.keep_given)
     shape = load_shape_grid(args.input, completer.config.resolution, sign=args.sign)
     result = completer.complete(shape.sdf, task_mask(args.task, completer.tiles_per_axis, args.seed))
 

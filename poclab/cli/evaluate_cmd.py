@@ -3,7 +3,10 @@
 Rows per task: the SLT, "input only" (the given tiles, nothing completed) and "retrieval" (the training shape with
 the nearest latents at the given tiles, pasted into the unknown tiles), each followed by the paper's numbers; plus
 the P-VAE reconstruction row. Every number is the mean over categories of the per-category means. Surface metrics
-use ``--points`` samples per mesh (default 20k, not the paper's 1M, so that a split runs in minutes on a CPU).
+use ``--points`` samples per mesh (default 100k, not the paper's 1M, so that a split runs in minutes on a CPU; at
+100k a shape compared with itself scores F1 0.9996 on the test split, while 20k gives only 0.90 and 10k 0.73, so
+fewer points measure the sampling, not the shape). ``--keep-given`` says what completions keep of the given tiles
+(:data:`poclab.pipelines.complete.KEEP_GIVEN`).
 
 ``--slt-ad CKPT`` (an SLT trained with ``poclab train slt --targets refined``) adds the paper's refined-latent
 experiment (appendix Table 10): rows SLT-AD, SLT + SLT-AD and SLT-AD + SLT-AD beside the SLT's, with the paper's
@@ -20,8 +23,10 @@ import os
 import tempfile
 from pathlib import Path
 
+from poclab.cli.complete_cmd import KEEP_GIVEN
+from poclab.geometry.surface_sampling import DEFAULT_POINTS
+
 DEFAULT_TASKS = "half,oct,r25,r50,r75"
-DEFAULT_POINTS = 20_000
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -36,7 +41,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--data", type=Path, help="data set directory (default: the embedded set, built if missing)")
     parser.add_argument("--split", default="test", choices=("train", "val", "test", "all"), help="default: test")
     parser.add_argument("--tasks", help=f"comma-separated tasks (default {DEFAULT_TASKS}; half,oct with --slt-ad)")
-    parser.add_argument("--points", type=int, default=DEFAULT_POINTS, help="surface samples per mesh (default 20000)")
+    parser.add_argument(
+        "--points", type=int, default=DEFAULT_POINTS, help=f"surface samples per mesh (default {DEFAULT_POINTS})"
+    )
+    parser.add_argument(
+        "--keep-given", choices=KEEP_GIVEN, default="sdf",
+        help="what completions keep of the given tiles: the input's SDF (default), its latents, or the SLT's output",
+    )
     parser.add_argument("--seed", type=int, default=0, help="seed of the random masks and surface samples")
     parser.add_argument("--limit", type=int, help="evaluate only the first LIMIT shapes of the split")
     parser.add_argument("--slt-ad", type=Path, help="SLT-AD checkpoint: add the rows of its chained variants")
@@ -69,10 +80,10 @@ def run(args: argparse.Namespace) -> int:
         # The reconstruction row never runs the SLT, so none needs to be trained or shipped for it.
         completer = Completer(pvae.model, SLT(pvae.config.slt), pvae.config, pvae.path)
     else:
-        completer = Completer.from_checkpoints(args.vae, args.checkpoint)
+        completer = Completer.from_checkpoints(args.vae, args.checkpoint, keep_given=args.keep_given)
     variants = None
     if args.slt_ad is not None and not args.vae_only:
-        variants = VariantCompleter.from_checkpoints(args.vae, args.checkpoint, args.slt_ad)
+        variants = VariantCompleter.from_checkpoints(args.vae, args.checkpoint, args.slt_ad, args.keep_given)
         completer = variants.slt
     root = args.data if args.data is not None else ensure_dataset(resolution=completer.config.resolution)
     shapes = ShapeDataset(root, split=args.split)
@@ -91,7 +102,9 @@ def run(args: argparse.Namespace) -> int:
         index = RetrievalIndex.from_latent_cache(completer, list(ShapeDataset(root, split="train")), root / "cache")
     report = evaluate(completer, records, config, retrieval_index=index, slt_ad=variants)
 
-    payload = report.to_json() | {"split": args.split, "data": str(root), "preset": completer.config.name}
+    payload = report.to_json() | {
+        "split": args.split, "data": str(root), "preset": completer.config.name, "keep_given": completer.keep_given,
+    }
     if args.out is not None:
         _write_json_atomic(args.out, payload)
     print(json.dumps(payload, indent=2) if args.json else report.format_table())

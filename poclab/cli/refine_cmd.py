@@ -15,6 +15,7 @@ import math
 from pathlib import Path
 
 from poclab.errors import SDFError
+from poclab.geometry.surface_sampling import DEFAULT_POINTS
 
 SIGNS = ("winding", "shell")
 RECON_METRICS = ("l1", "iou", "f1", "cd", "hd")
@@ -35,7 +36,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of the start's noise and the surface samples")
     parser.add_argument("--vae", type=Path, help="P-VAE checkpoint (default: the shipped tiny model)")
     parser.add_argument("--sign", choices=SIGNS, default="winding", help="SDF sign method for mesh inputs")
-    parser.add_argument("--points", type=int, default=20_000, help="surface samples per mesh for the metrics")
+    parser.add_argument(
+        "--points", type=int, default=DEFAULT_POINTS, help=f"surface samples per mesh (default {DEFAULT_POINTS})"
+    )
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of a summary")
     parser.set_defaults(func=run)
 

@@ -5,7 +5,9 @@
 - **Retrieval** pastes in a training shape: among the P-VAE latents of the training shapes, take the shape whose
   latents at the *given* tiles are nearest to the query's (sum of squared L2 distances over the given tokens), copy
   its latents into the unknown tiles, keep the query's own latents at the given tiles, and decode all of them with
-  the same P-VAE decoder as the SLT. Ties go to the first shape in the index; with no given tile every shape ties,
+  the same P-VAE decoder as the SLT. The given tiles are then kept as the completer keeps them
+  (:data:`~poclab.pipelines.complete.KEEP_GIVEN`: with ``"sdf"`` the input's own values), so retrieval and the SLT
+  differ only in what they put into the unknown tiles. Ties go to the first shape in the index; with no given tile every shape ties,
   so the first one is returned (unconditional "generation" by retrieval is just a fixed shape).
 """
 
@@ -21,7 +23,7 @@ import trimesh
 from tqdm.auto import tqdm
 
 from poclab.errors import CheckpointError, DatasetError, ResolutionError
-from poclab.pipelines.complete import Completer
+from poclab.pipelines.complete import Completer, keep_given_tiles
 from poclab.pipelines.latent_cache import build_latent_cache
 from poclab.pipelines.shape_input import partial_sdf, surface_mesh
 
@@ -116,4 +118,6 @@ def retrieval(
     tokens = completer.encode_grid(sdf, which=~mask).numpy()
     pasted, j = index.paste(tokens, mask, exclude_id)
     grid = completer.decode_tokens(torch.from_numpy(pasted))
+    if completer.keep_given == "sdf":
+        grid = keep_given_tiles(grid, sdf, mask, completer.config.tile_size)
     return BaselineResult(grid, surface_mesh(grid), index.shape_ids[j])

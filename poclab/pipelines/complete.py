@@ -9,6 +9,20 @@ The pipeline, for one shape given as an N^3 SDF grid (cube coordinates, negative
 4. the P-VAE decoder turns every predicted token back into a tile, which is multiplied back to cube units; the
    tiles are reassembled into the completed grid and marching cubes gives the completed mesh.
 
+What happens to the *given* tiles is a choice, :data:`KEEP_GIVEN` (the paper only says that the SLT "predicts proper
+latent codes for all masked tokens"):
+
+- ``"sdf"`` (default): the given tiles keep the input's own SDF values; only the unknown tiles are decoded. What
+  was observed is returned unchanged, so a completion differs from the "input only" baseline in the unknown
+  region alone.
+- ``"latents"``: the given tiles keep their encoder means instead of the SLT's outputs, and every tile is decoded
+  (the known region then carries the P-VAE's reconstruction error).
+- ``"predicted"``: the SLT's outputs are decoded for every tile, given ones included (its reconstruction of the
+  given tokens is not exact: about 15% relative L1 error for the shipped tiny SLT).
+
+On 16 test shapes with the first shipped tiny SLT (2500 steps, 100k points), Half F1 was 0.654 / 0.639 / 0.603 for
+``sdf`` / ``latents`` / ``predicted`` (input only: 0.633) and CD 22.9 / 23.2 / 23.6 (input only: 28.5).
+
 Masks follow the MAE convention: ``mask[t] = True`` means tile t is unknown. Known-empty tiles count as given
 (paper section 3.2, :mod:`poclab.models.masks`): every tile of the given region is encoded and passed to the SLT,
 whether or not it holds surface, because an empty tile still carries the distances to the surface around it. The
@@ -40,6 +54,7 @@ from poclab.models.slt import SLT
 from poclab.pipelines.shape_input import check_grid, surface_mesh
 
 UNCONDITIONAL_WARNING = "no tile is given: this is unconditional generation, not completion"
+KEEP_GIVEN = ("sdf", "latents", "predicted")  # what a completion keeps of the given tiles (module docstring)
 
 
 @dataclass(frozen=True)
@@ -47,7 +62,8 @@ class CompletionResult:
     """One completed shape.
 
     Attributes:
-        sdf: (N, N, N) float32 completed SDF in cube units (decoded from the SLT's tokens for every tile).
+        sdf: (N, N, N) float32 completed SDF in cube units (the unknown tiles decoded from the SLT's tokens, the
+            given ones as the completer's ``keep_given`` says).
         mesh: marching cubes of ``sdf`` in cube coordinates (empty when the completion has no zero crossing).
         mask: (T^3,) bool, True = unknown: the mask the SLT saw.
         given: indices of the given tiles (``~mask``), in token order.
@@ -70,19 +86,30 @@ class Completer:
         pvae: the P-VAE of ``config.vae``.
         slt: the SLT of ``config.slt``.
         config: the shared model configuration (resolution N, tile size p, token size).
+        pvae_path: the P-VAE's checkpoint file, which names caches of its latents (None for unsaved models).
+        keep_given: what the completion keeps of the given tiles, one of :data:`KEEP_GIVEN`.
     """
 
-    def __init__(self, pvae: PVAE, slt: SLT, config: ModelConfig, pvae_path: Path | None = None) -> None:
+    def __init__(
+        self, pvae: PVAE, slt: SLT, config: ModelConfig, pvae_path: Path | None = None, keep_given: str = "sdf"
+    ) -> None:
+        if keep_given not in KEEP_GIVEN:
+            raise MaskError(f"unknown keep_given {keep_given!r}; choose one of {', '.join(KEEP_GIVEN)}")
         self.pvae = pvae.eval()
         self.slt = slt.eval()
         self.config = config
-        self.pvae_path = pvae_path  # the P-VAE's checkpoint file, which names caches of its latents
+        self.pvae_path = pvae_path
+        self.keep_given = keep_given
 
     @classmethod
     def from_checkpoints(
-        cls, pvae_path: str | Path | None = None, slt_path: str | Path | None = None, preset: str | None = None
+        cls,
+        pvae_path: str | Path | None = None,
+        slt_path: str | Path | None = None,
+        preset: str | None = None,
+        keep_given: str = "sdf",
     ) -> "Completer":
-        """Load both models (the shipped tiny weights when a path is None).
+        """Load both models (the shipped tiny weights when a path is None); ``keep_given`` as in the constructor.
 
         Raises:
             CheckpointError: a file is missing, truncated or foreign, is of another preset than ``preset``, or the
@@ -108,7 +135,7 @@ class Completer:
                 f"the SLT {slt_ckpt.path} was trained on latents of another P-VAE file than {pvae_path}; "
                 "pass the P-VAE checkpoint it was trained with (--vae)"
             )
-        return cls(pvae_ckpt.model, slt_ckpt.model, pvae_ckpt.config, pvae_path)
+        return cls(pvae_ckpt.model, slt_ckpt.model, pvae_ckpt.config, pvae_path, keep_given)
 
     @property
     def tiles_per_axis(self) -> int:
@@ -165,18 +192,31 @@ class Completer:
         given = tuple(int(i) for i in np.flatnonzero(~mask))
         return CompletionResult(completed, mesh, mask, given, timings, tuple(notes))
 
-    def complete_grid(self, sdf: np.ndarray, mask: np.ndarray, timings: dict[str, float] | None = None) -> np.ndarray:
-        """Encode the given tiles, one SLT pass, decode every tile: (N, N, N) grid, for a checked grid and mask.
+    def complete_grid(
+        self,
+        sdf: np.ndarray,
+        mask: np.ndarray,
+        timings: dict[str, float] | None = None,
+        keep_given: str | None = None,
+    ) -> np.ndarray:
+        """Encode the given tiles, one SLT pass, decode: the (N, N, N) grid, for a checked grid and mask.
 
-        Adds the milliseconds of each stage to ``timings["encode"|"slt"|"decode"]`` when given (summed, so chained
-        passes accumulate).
+        ``keep_given`` overrides the completer's (a refinement pass with nothing masked needs ``"predicted"``, or it
+        would return its input). Adds the milliseconds of each stage to ``timings["encode"|"slt"|"decode"]`` when
+        given (summed, so chained passes accumulate).
         """
+        keep = self.keep_given if keep_given is None else keep_given
+        given = torch.from_numpy(~mask)
         t0 = time.perf_counter()
-        tokens = self.encode_grid(sdf, which=~mask)
+        tokens = self.encode_grid(sdf, which=~mask)  # [T^3, D], zeros at unknown tiles
         t1 = time.perf_counter()
-        predicted = self.predict_tokens(tokens, mask)
+        predicted = self.predict_tokens(tokens, mask)  # [T^3, D]
+        if keep == "latents":
+            predicted[given] = tokens[given]
         t2 = time.perf_counter()
         grid = self.decode_tokens(predicted)
+        if keep == "sdf":
+            grid = keep_given_tiles(grid, sdf, mask, self.config.tile_size)
         t3 = time.perf_counter()
         if timings is not None:
             for key, seconds in (("encode", t1 - t0), ("slt", t2 - t1), ("decode", t3 - t2)):
@@ -207,6 +247,14 @@ class Completer:
                 f"({self.tiles_per_axis}^3 tiles, True = unknown), got shape {mask.shape} of {mask.dtype}"
             )
         return mask.reshape(-1).astype(bool)
+
+
+def keep_given_tiles(completed: np.ndarray, sdf: np.ndarray, mask: np.ndarray, tile_size: int) -> np.ndarray:
+    """(N, N, N) float32: ``completed`` with every given tile (``mask`` (T^3,) False) replaced by ``sdf``'s."""
+    tiles = grid_to_tiles(np.asarray(completed, np.float32), tile_size).copy()  # [T^3, p, p, p]
+    given = ~np.asarray(mask, bool).reshape(-1)
+    tiles[given] = grid_to_tiles(np.asarray(sdf, np.float32), tile_size)[given]
+    return tiles_to_grid(tiles)
 
 
 def _ms(seconds: float) -> float:

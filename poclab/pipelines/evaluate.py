@@ -23,8 +23,10 @@ Given an SLT-AD model, ``evaluate`` adds the three rows of the paper's refined-l
 (``SLT-AD``, ``SLT + SLT-AD``, ``SLT-AD + SLT-AD``, :mod:`poclab.pipelines.slt_ad`) next to the SLT's, and the paper's
 appendix Table 10 rows beside them (Half and Oct only: the paper ran no other task).
 
-Surface metrics use ``points`` samples per mesh (default 20k rather than the paper's 1M, so a split evaluates in
-minutes on a CPU; the nearest-sample spacing is then about 0.01 on a unit-area surface, below the F1 threshold 0.02).
+Surface metrics use ``points`` samples per mesh (default 100k rather than the paper's 1M, so a split evaluates in
+minutes on a CPU). Fewer points bias F1 down by the sample spacing alone: on one test shape per category, a ground
+truth compared with an independent sampling of itself scores F1 0.733 at 10k points, 0.896 at 20k, 0.9996 at 100k
+and 1.0000 at 1M (the P-VAE reconstruction: 0.710, 0.881, 0.988, 0.990).
 """
 
 from __future__ import annotations
@@ -40,6 +42,7 @@ from tqdm.auto import tqdm
 
 from poclab.errors import MaskError
 from poclab.geometry.metrics import MetricConfig, compute_metrics
+from poclab.geometry.surface_sampling import DEFAULT_POINTS
 from poclab.models.masks import TASKS, task_mask
 from poclab.pipelines.baselines import RetrievalIndex, input_only, retrieval
 from poclab.pipelines.complete import Completer
@@ -49,7 +52,6 @@ from poclab.pipelines.slt_ad import AD_PLUS_AD, PAPER_SLT_AD, SLT_AD, SLT_PLUS_A
 TASK_NAMES = tuple(t.lower() for t in TASKS)  # half, oct, r25, r50, r75
 TABLE_METRICS = ("iou", "f1", "cd", "hd", "nc", "in", "cmp", "uhd")
 RECON_METRICS = ("iou", "f1", "cd", "hd")
-DEFAULT_POINTS = 20_000
 SLT, INPUT_ONLY, RETRIEVAL, PVAE_RECON, PAPER = "SLT", "input only", "retrieval", "P-VAE recon", "paper"
 AD_VARIANTS = (SLT_AD, SLT_PLUS_AD, AD_PLUS_AD)  # the SLT-AD rows of appendix Table 10 (the SLT row is SLT's)
 

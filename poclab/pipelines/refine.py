@@ -30,6 +30,7 @@ from tqdm.auto import tqdm
 
 from poclab.errors import ResolutionError, SDFError
 from poclab.geometry.metrics import MetricConfig, compute_metrics
+from poclab.geometry.surface_sampling import DEFAULT_POINTS
 from poclab.geometry.tile_sampling import denormalize_grid_tiles, normalize_grid_tiles
 from poclab.geometry.tiles import grid_to_tiles, tiles_to_grid
 from poclab.models.config import ConfigError
@@ -211,7 +212,7 @@ def tokens_to_grid(pvae: PVAE, tokens: torch.Tensor, resolution: int) -> np.ndar
 
 
 def reconstruction_metrics(
-    pvae: PVAE, sdf: np.ndarray, result: RefinementResult, resolution: int, points: int = 20_000, seed: int = 0
+    pvae: PVAE, sdf: np.ndarray, result: RefinementResult, resolution: int, points: int = DEFAULT_POINTS, seed: int = 0
 ) -> dict[str, dict[str, float | None]]:
     """The paper's P-VAE metrics (IoU, F1, CD, HD) and the mean L1 of the encoder's and the refined codes.
 

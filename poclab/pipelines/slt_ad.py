@@ -71,19 +71,24 @@ class VariantCompleter:
         if slt_ad.config != completer.config.slt:
             raise CheckpointError("SLT-AD must have the SLT configuration of the completer's model preset")
         self.slt = completer
-        self.slt_ad = Completer(completer.pvae, slt_ad, completer.config, completer.pvae_path)
+        self.slt_ad = Completer(completer.pvae, slt_ad, completer.config, completer.pvae_path, completer.keep_given)
 
     @classmethod
     def from_checkpoints(
-        cls, pvae_path: str | Path | None, slt_path: str | Path | None, slt_ad_path: str | Path
+        cls,
+        pvae_path: str | Path | None,
+        slt_path: str | Path | None,
+        slt_ad_path: str | Path,
+        keep_given: str = "sdf",
     ) -> "VariantCompleter":
-        """Load the P-VAE, the SLT (shipped tiny weights when a path is None) and SLT-AD.
+        """Load the P-VAE, the SLT (shipped tiny weights when a path is None) and SLT-AD; ``keep_given`` as in
+        :class:`~poclab.pipelines.complete.Completer`.
 
         Raises:
             CheckpointError: as :meth:`Completer.from_checkpoints` for either SLT, or SLT-AD's checkpoint was not
                 trained on refined targets.
         """
-        base = Completer.from_checkpoints(pvae_path, slt_path)
+        base = Completer.from_checkpoints(pvae_path, slt_path, keep_given=keep_given)
         targets = read_checkpoint(slt_ad_path).get("extra", {}).get("targets")
         if targets != "refined":
             raise CheckpointError(
@@ -110,7 +115,7 @@ class VariantCompleter:
         timings = dict(encode=0.0, slt=0.0, decode=0.0)
         grid = getattr(self, first).complete_grid(sdf, mask, timings)
         if refine:
-            grid = self.slt_ad.complete_grid(grid, np.zeros_like(mask), timings)
+            grid = self.slt_ad.complete_grid(grid, np.zeros_like(mask), timings, keep_given="predicted")
         t0 = time.perf_counter()
         mesh = surface_mesh(grid)
         timings["marching_cubes"] = _ms(time.perf_counter() - t0)

@@ -71,7 +71,11 @@ def reconstruct_sdf(model: PVAE, sdf: np.ndarray, config: ModelConfig) -> np.nda
 
 
 def reconstruction_scores(model: PVAE, records: Sequence, config: ModelConfig, points: int = 20_000) -> dict:
-    """Mean reconstruction IoU and F1 over ``records`` (P-VAE in eval mode; F1 on ``points`` surface samples)."""
+    """Mean reconstruction IoU and F1 over ``records`` (P-VAE in eval mode; F1 on ``points`` surface samples).
+
+    A progress signal during training: 20k points keep it cheap but bias F1 low by the sample spacing (a shape
+    against itself scores about 0.90), so compare it across steps, not with the evaluation's F1 at 100k points.
+    """
     ious, f1s = [], []
     for record in records:
         recon = reconstruct_sdf(model, record.sdf, config)
