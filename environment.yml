@@ -28,6 +28,7 @@ dependencies:
   - pip:
       # Not (or not reliably) on conda-forge under these names; pip takes the wheels.
       - libigl>=2.5
+      - fcpw>=1.2
       - manifold3d>=2.3
       - pymeshlab>=2022.2
       - -e .

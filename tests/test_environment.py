@@ -11,7 +11,7 @@ CONDA_NAMES = {"pytorch": "torch"}  # conda-forge name -> PyPI name
 
 
 def parse(spec: str) -> tuple[str, str]:
-    m = re.fullmatch(r"\s*([A-Za-z0-9_.\-]+)\s*(?:>=\s*([0-9][^,\s]*))?.*", spec)
+    m = re.fullmatch(r"\s*([A-Za-z0-9_.\-]+)\s*(?:>=\s*([0-9][^,;\s]*))?.*", spec)
     assert m, f"cannot parse requirement {spec!r}"
     return m.group(1).lower(), m.group(2) or ""
 

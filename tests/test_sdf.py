@@ -10,7 +10,8 @@ import trimesh
 from conftest import SPHERE_RADIUS, box_sdf
 from poclab.errors import MeshError, ResolutionError, SDFError
 from poclab.geometry.grid import Normalization, grid_points, voxel_size
-from poclab.geometry.sdf import MeshDistance, load_sdf_npz, mesh_to_sdf, save_sdf_npz, sdf_at_points
+from poclab.geometry import sdf as sdf_module
+from poclab.geometry.sdf import DISTANCE_BACKENDS, MeshDistance, load_sdf_npz, mesh_to_sdf, save_sdf_npz, sdf_at_points
 
 
 def _segment_distance(p, a, b):
@@ -54,16 +55,48 @@ SMALL_MESHES = {
 }
 
 
+INSTALLED_BACKENDS = [b for b in DISTANCE_BACKENDS if b != "fcpw" or sdf_module.fcpw is not None]
+
+
+@pytest.mark.parametrize("backend", INSTALLED_BACKENDS)
 @pytest.mark.parametrize("shape", sorted(SMALL_MESHES))
-def test_distances_match_brute_force(shape):
+def test_distances_match_brute_force(shape, backend):
     mesh = SMALL_MESHES[shape]()
     rng = np.random.default_rng(0)
     points = np.concatenate([grid_points(10), rng.uniform(-1.2, 1.2, (300, 3)),
                              mesh.sample(200, seed=1) + rng.normal(0, 0.01, (200, 3))])
     expected = brute_force_distance(points, mesh)
-    np.testing.assert_allclose(MeshDistance(mesh).unsigned(points), expected, atol=1e-6)
+    np.testing.assert_allclose(MeshDistance(mesh, backend).unsigned(points), expected, atol=1e-6)
     grid = mesh_to_sdf(mesh, 16)
     np.testing.assert_allclose(np.abs(grid).ravel(), brute_force_distance(grid_points(16), mesh), atol=1e-4)
+
+
+@pytest.mark.parametrize("backend", INSTALLED_BACKENDS)
+def test_distances_far_from_the_origin_stay_exact(backend):
+    """fcpw computes in float32: the shift to the mesh's centre keeps a mesh at x = 1000 as exact as one at 0."""
+    mesh = SMALL_MESHES["torus"]()
+    mesh.apply_translation((1000.0, -250.0, 40.0))
+    points = np.random.default_rng(1).uniform(-1.2, 1.2, (700, 3)) + mesh.bounds.mean(axis=0)
+    np.testing.assert_allclose(MeshDistance(mesh, backend).unsigned(points), brute_force_distance(points, mesh),
+                               atol=1e-5)
+
+
+def test_query_order_is_a_permutation_spread_over_threads():
+    points = np.random.default_rng(2).uniform(-1, 1, (5000, 3))
+    order = sdf_module._coherent_order(points)
+    assert np.array_equal(np.sort(order), np.arange(len(points)))
+    # every half of the reordered points spans the whole cube (each thread gets a like share of far points)
+    for half in np.array_split(points[order], 2):
+        assert (half.min(axis=0) < -0.95).all() and (half.max(axis=0) > 0.95).all()
+
+
+def test_unknown_or_missing_backend_is_a_clear_error(monkeypatch):
+    with pytest.raises(SDFError, match="unknown distance backend"):
+        MeshDistance(SMALL_MESHES["box"](), backend="embree")
+    monkeypatch.setattr(sdf_module, "fcpw", None)
+    with pytest.raises(SDFError, match="pip install fcpw"):
+        MeshDistance(SMALL_MESHES["box"](), backend="fcpw")
+    assert MeshDistance(SMALL_MESHES["box"]()).backend == "libigl"  # the fallback where fcpw has no wheel
 
 
 @pytest.mark.parametrize("shape", ["sphere_mesh", "box_mesh", "torus_mesh", "hollow_sphere_mesh"])

@@ -7,7 +7,8 @@ at the cell centres of :func:`poclab.geometry.grid.grid_points`. Meshes are expe
 Two sign methods:
 
 ``winding``
-    |sdf| is the exact distance to the triangles (libigl's AABB tree); the sign is negative where the generalized
+    |sdf| is the exact distance to the triangles (fcpw's vectorized BVH, or libigl's AABB tree where fcpw has no
+    wheel; see :class:`MeshDistance`); the sign is negative where the generalized
     winding number (libigl's fast winding number) exceeds 1/2. Magnitude and sign are computed separately: libigl's
     one-call winding-number signed distance returns magnitudes off by up to 0.1. On a watertight mesh the winding
     number is constant on every connected region of grid points farther than one voxel from the surface (two
@@ -33,6 +34,11 @@ from pathlib import Path
 
 import igl
 import numpy as np
+
+try:  # the faster closest-point backend; absent on platforms without wheels (Linux on ARM)
+    import fcpw
+except ImportError:  # pragma: no cover - exercised where fcpw is not installed
+    fcpw = None
 import trimesh
 from scipy import ndimage
 from tqdm.auto import tqdm
@@ -45,39 +51,78 @@ SIGN_METHODS = ("winding", "shell")
 
 # Points per libigl call: large enough that call overhead vanishes, small enough for a smooth progress bar.
 _CHUNK = 1 << 17
+# Query order (see _coherent_order): points are visited along a Morton curve in runs of this many points.
+_MORTON_BITS = 10
+_RUN = 512
 # A far region takes its sign from samples only if every sample's winding number is this far from 1/2.
 _WINDING_MARGIN = 0.25
 _SAMPLE_STRIDE = 4
 
 
+DISTANCE_BACKENDS = ("fcpw", "libigl")
+
+
 class MeshDistance:
-    """Exact unsigned distance and fast winding number of one mesh, with both search trees built once.
+    """Exact unsigned distance and fast winding number of one mesh, with the search trees built once.
 
     Build it once and query it many times (e.g. for thousands of random training tiles); building costs about as
     much as 50k point queries. Coordinates are whatever the mesh uses (cube units after normalization).
+
+    Distances come from ``backend``: ``"fcpw"`` (the default where installed; a vectorized BVH, 0.63 s instead of
+    0.96 s for the 262k points of a 64^3 grid around a 56k-face mesh on 2 cores) or ``"libigl"`` (its AABB tree, in
+    float64). fcpw works in float32, so points and vertices are shifted to the mesh's bounding-box centre first: the
+    rounding error then stays near 1e-7 of the mesh size wherever the mesh lies. Both are exact closest-point
+    searches (tests compare them with a brute-force point-triangle reference).
     """
 
-    def __init__(self, mesh: trimesh.Trimesh):
+    def __init__(self, mesh: trimesh.Trimesh, backend: str | None = None):
         validate_mesh(mesh)
+        backend = backend or ("fcpw" if fcpw is not None else "libigl")
+        if backend not in DISTANCE_BACKENDS:
+            raise SDFError(f"unknown distance backend {backend!r}; use one of {', '.join(DISTANCE_BACKENDS)}")
+        if backend == "fcpw" and fcpw is None:
+            raise SDFError("the fcpw backend is not installed (pip install fcpw); use backend='libigl'")
+        self.backend = backend
         self.vertices = np.ascontiguousarray(mesh.vertices, dtype=np.float64)
         self.faces = np.ascontiguousarray(mesh.faces, dtype=np.int64)
         # A watertight, consistently wound mesh has an integer winding number, which the grid sign method exploits.
         self.watertight = bool(mesh.is_watertight and mesh.is_winding_consistent)
-        self._tree = igl.AABB()
-        self._tree.init(self.vertices, self.faces)
+        self._center = (self.vertices.min(axis=0) + self.vertices.max(axis=0)) / 2
+        if backend == "fcpw":
+            self._scene = fcpw.scene_3D()
+            self._scene.set_object_count(1)
+            self._scene.set_object_vertices(np.asfortranarray(self.vertices - self._center, dtype=np.float32), 0)
+            self._scene.set_object_triangles(np.asfortranarray(self.faces, dtype=np.int32), 0)
+            self._scene.build(fcpw.aggregate_type.bvh_surface_area, True)  # True: vectorized (SIMD) traversal
+        else:
+            self._tree = igl.AABB()
+            self._tree.init(self.vertices, self.faces)
         self._winding_tree = igl.FastWindingNumberBVH()
         self._winding_tree.init(self.vertices, self.faces)
 
     def unsigned(self, points: np.ndarray, progress: bool = False) -> np.ndarray:
         """(M,) float64 exact Euclidean distance from each of ``points`` (M, 3) to the nearest triangle."""
         points = _check_points(points)
-        out = np.empty(len(points))
+        order = _coherent_order(points)
+        ordered = points[order]
+        distances = np.empty(len(points))
         chunks = range(0, len(points), _CHUNK)
         for start in tqdm(chunks, desc="distance", unit="chunk", disable=not progress or len(chunks) < 2):
-            block = np.ascontiguousarray(points[start : start + _CHUNK])
-            squared, _, _ = self._tree.squared_distance(self.vertices, self.faces, block)
-            out[start : start + _CHUNK] = squared
-        return np.sqrt(out)
+            distances[start : start + _CHUNK] = self._distances(ordered[start : start + _CHUNK])
+        out = np.empty(len(points))
+        out[order] = distances
+        return out
+
+    def _distances(self, block: np.ndarray) -> np.ndarray:
+        """(B,) float64 distances of the points ``block`` (B, 3) with this mesh's backend."""
+        if self.backend == "libigl":
+            squared, _, _ = self._tree.squared_distance(self.vertices, self.faces, np.ascontiguousarray(block))
+            return np.sqrt(squared)
+        queries = np.asfortranarray(block - self._center, dtype=np.float32)
+        found = fcpw.interaction_3D_list()
+        no_bound = np.full(len(block), np.inf, dtype=np.float32)  # search radius: unbounded, so the result is exact
+        self._scene.find_closest_points(queries, no_bound, found)
+        return np.fromiter((hit.d for hit in found), dtype=np.float64, count=len(block))
 
     def winding(self, points: np.ndarray) -> np.ndarray:
         """(M,) float64 generalized winding number at ``points`` (M, 3): about 1 inside, 0 outside a closed mesh."""
@@ -98,6 +143,36 @@ def _check_points(points: np.ndarray) -> np.ndarray:
     if not np.isfinite(points).all():
         raise SDFError("query points contain NaN or infinite values; remove them before computing distances")
     return points
+
+
+def _coherent_order(points: np.ndarray) -> np.ndarray:
+    """A permutation of ``points`` (M, 3) that makes the tree queries about 10% cheaper, with identical results.
+
+    Neighbouring queries descend the tree along nearly the same path, so visiting the points along a Morton
+    (Z-order) curve keeps that path in cache. A parallel backend hands each thread one contiguous slice of a call's
+    points (libigl does), so the curve is cut into runs of :data:`_RUN` points that are dealt round-robin to as many groups as there are
+    threads: every slice then covers the whole domain and holds a like share of the hard (far-field) queries.
+    """
+    if len(points) <= _RUN:
+        return np.arange(len(points))
+    low, high = points.min(axis=0), points.max(axis=0)
+    cells = (1 << _MORTON_BITS) - 1
+    q = ((points - low) * (cells / np.maximum(high - low, 1e-12))).astype(np.int64)  # (M, 3) in [0, 2^bits)
+    code = (_spread_bits(q[:, 0]) << 2) | (_spread_bits(q[:, 1]) << 1) | _spread_bits(q[:, 2])
+    curve = np.argsort(code.astype(np.int32), kind="stable")  # 30-bit codes; a stable int32 sort is fastest
+    threads = max(1, int(os.environ.get("IGL_NUM_THREADS", 0)) or os.cpu_count() or 1)
+    runs = -(-len(points) // _RUN)
+    dealt = np.concatenate([np.arange(group, runs, threads) for group in range(threads)])  # run indices
+    index = (dealt[:, None] * _RUN + np.arange(_RUN)).ravel()
+    return curve[index[index < len(points)]]
+
+
+def _spread_bits(v: np.ndarray) -> np.ndarray:
+    """Bit i of each 10-bit integer moved to bit 3i, the x, y or z share of a 30-bit Morton code."""
+    v = (v | (v << 16)) & 0x030000FF
+    v = (v | (v << 8)) & 0x0300F00F
+    v = (v | (v << 4)) & 0x030C30C3
+    return (v | (v << 2)) & 0x09249249
 
 
 def _as_distance(mesh: trimesh.Trimesh | MeshDistance) -> MeshDistance:

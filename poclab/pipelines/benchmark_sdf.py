@@ -4,7 +4,8 @@ The mesh is the Stanford bunny of the real-mesh set (56,172 faces) when pymeshla
 sphere of 51,072 faces. Per resolution, the median over ``repeats`` runs of:
 
 - ``total_s``: ``mesh_to_sdf`` from a plain mesh, search-tree construction included (what ``poclab sdf`` pays);
-- ``distance_s``: the exact unsigned distances alone, trees prebuilt;
+- ``distance_s``: the exact unsigned distances alone, trees prebuilt (``backend``: fcpw where installed, else
+  libigl; :class:`poclab.geometry.sdf.MeshDistance`);
 - ``winding_everywhere_s``: the fast winding number at every grid point, for comparison with the sparse sign
   evaluation ``mesh_to_sdf`` does on watertight meshes (its cost is ``total_s - distance_s - build_s``).
 
@@ -67,6 +68,7 @@ def run_sdf_benchmark(resolutions: tuple[int, ...] = (64, 128), repeats: int = 3
     report: dict[str, Any] = {
         "mesh": name,
         "faces": int(len(mesh.faces)),
+        "backend": distance.backend,
         "cpus": os.cpu_count(),
         "load_average_1min": round(os.getloadavg()[0], 2),
         "repeats": repeats,
@@ -90,7 +92,8 @@ def run_sdf_benchmark(resolutions: tuple[int, ...] = (64, 128), repeats: int = 3
 def format_report(report: dict[str, Any]) -> str:
     """Human-readable lines of a :func:`run_sdf_benchmark` report."""
     lines = [
-        f"mesh_to_sdf (winding) on {report['mesh']} ({report['faces']} faces), {report['cpus']} CPUs, "
+        f"mesh_to_sdf (winding, {report['backend']} distances) on {report['mesh']} ({report['faces']} faces), "
+        f"{report['cpus']} CPUs, "
         f"median of {report['repeats']}, load {report['load_average_1min']}->{report['load_average_1min_after']}",
         f"  build search trees: {report['build_s']:.3f} s",
     ]
