@@ -214,9 +214,14 @@ class Completer:
         if keep == "latents":
             predicted[given] = tokens[given]
         t2 = time.perf_counter()
-        grid = self.decode_tokens(predicted)
-        if keep == "sdf":
-            grid = keep_given_tiles(grid, sdf, mask, self.config.tile_size)
+        if keep == "sdf":  # only the unknown tiles need decoding: half the decoder's work on the Half task
+            tiles = grid_to_tiles(np.asarray(sdf, np.float32), self.config.tile_size).copy()  # [T^3, p, p, p]
+            if mask.any():
+                decoded = self.pvae.decode_tokens(predicted[torch.from_numpy(mask)]).numpy()  # tile-normalized
+                tiles[mask] = denormalize_grid_tiles(decoded, self.config.resolution)
+            grid = tiles_to_grid(tiles).astype(np.float32)
+        else:
+            grid = self.decode_tokens(predicted)
         t3 = time.perf_counter()
         if timings is not None:
             for key, seconds in (("encode", t1 - t0), ("slt", t2 - t1), ("decode", t3 - t2)):
