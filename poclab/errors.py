@@ -32,3 +32,7 @@ class CheckpointError(PoclabError):
 
 class MaskError(PoclabError):
     """A tile mask has the wrong shape or an unknown task/strategy name was asked for."""
+
+
+class ConfigError(PoclabError):
+    """An unknown preset name, or a configuration whose parts do not fit together."""

@@ -10,7 +10,7 @@ from completion_helpers import small_completer, sphere_grid
 from poclab.cli import main
 from poclab.errors import ResolutionError, SDFError
 from poclab.geometry.sdf import load_sdf_npz, save_sdf_npz
-from poclab.models.config import ConfigError
+from poclab.errors import ConfigError
 from poclab.models.pvae import latents_from_tokens
 from poclab.pipelines.refine import reconstruction_metrics, refine_codes, shape_tiles, tokens_to_grid
 

@@ -6,7 +6,8 @@ import torch
 from poclab.errors import MaskError, PoclabError
 from poclab.geometry.tiles import tile_coords
 from poclab.models.autoregressive import AutoregressiveTransformer
-from poclab.models.config import ConfigError, ModelConfig, SLTConfig
+from poclab.errors import ConfigError
+from poclab.models.config import ModelConfig, SLTConfig
 from poclab.models.positional import sinusoidal_encoding_3d
 from poclab.models.slt import SLT, slt_loss
 

@@ -15,7 +15,8 @@ from poclab.cli import main
 from poclab.errors import CheckpointError, MaskError
 from poclab.geometry.metrics import iou
 from poclab.models.checkpoint import load_checkpoint, save_checkpoint
-from poclab.models.config import ConfigError, ModelConfig
+from poclab.errors import ConfigError
+from poclab.models.config import ModelConfig
 from poclab.models.pvae import PVAE
 from poclab.models.masks import task_mask
 from poclab.models.slt import SLT

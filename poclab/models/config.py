@@ -18,12 +18,8 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
-from poclab.errors import PoclabError
+from poclab.errors import ConfigError
 from poclab.geometry.grid import check_resolution
-
-
-class ConfigError(PoclabError):
-    """An unknown preset name, or a configuration whose parts do not fit together."""
 
 
 LATENT_SIZE = 2  # every tile's latent is [C, 2, 2, 2], whatever the tile size

@@ -28,12 +28,11 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from poclab.errors import ResolutionError, SDFError
+from poclab.errors import ConfigError, ResolutionError, SDFError
 from poclab.geometry.metrics import MetricConfig, compute_metrics
 from poclab.geometry.surface_sampling import DEFAULT_POINTS
 from poclab.geometry.tile_sampling import denormalize_grid_tiles, normalize_grid_tiles
 from poclab.geometry.tiles import grid_to_tiles, tiles_to_grid
-from poclab.models.config import ConfigError
 from poclab.models.pvae import PVAE, tokens_from_latents
 from poclab.pipelines.shape_input import check_grid, surface_mesh
 

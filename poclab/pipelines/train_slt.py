@@ -25,7 +25,8 @@ import numpy as np
 import torch
 
 from poclab.models.checkpoint import file_sha256
-from poclab.models.config import ConfigError, ModelConfig
+from poclab.errors import ConfigError
+from poclab.models.config import ModelConfig
 from poclab.models.masks import sample_training_masks
 from poclab.models.slt import SLT, slt_loss
 from poclab.pipelines.engine import Distributed, LoopConfig, LoopResult, LossLog, run_loop, step_batches, step_seed
