@@ -23,6 +23,7 @@ from poclab.pipelines.latent_space import (
     path_smoothness,
     path_summary,
     roundtrip_error,
+    shape_path_scores,
     surface_band,
 )
 from poclab.pipelines.refine import tokens_to_grid
@@ -189,3 +190,17 @@ def test_scores_of_a_path_whose_inner_points_have_no_surface_are_nan_without_a_w
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert np.isnan(report.inner_eikonal) and report.end_eikonal < 0.05
+
+
+def test_shape_path_scores_are_the_steps_done_by_hand(pvae):
+    from poclab.pipelines.refine import shape_tiles
+
+    start, end = sphere_grid(RESOLUTION, 0.4), sphere_grid(RESOLUTION, 0.6, (0.1, 0.0, 0.0))
+    row = shape_path_scores(pvae, start, end, count=5)
+    codes = [pvae.encode_tiles(shape_tiles(pvae, g, RESOLUTION)) for g in (start, end)]
+    path = interpolate_tokens(codes[0], codes[1], 5)
+    scores = path_smoothness(decode_path(pvae, path, RESOLUTION), 2.0 / RESOLUTION, surface_band(pvae.config, RESOLUTION))
+    expected = path_summary(scores, roundtrip_error(pvae, path))
+    for key, value in expected.items():
+        assert row[key] == pytest.approx(value, nan_ok=True)
+    assert row["eikonal added"] == pytest.approx(scores.inner_eikonal - scores.end_eikonal, nan_ok=True)

@@ -13,7 +13,9 @@ reconstruct its training tiles as well but leaves gaps between them. These funct
 - :func:`roundtrip_error` asks the encoder whether a decoded point looks like data: decode, encode again, decode
   again, and compare (codes off the data manifold come back changed);
 - :func:`blend_grids` is the baseline without any latent space: blend the two SDFs themselves;
-  :func:`path_summary` turns the scores of a path into one row of a table.
+  :func:`path_summary` turns the scores of a path into one row of a table;
+- :func:`shape_path_scores` does all of it for the path between two whole shapes, so that many pairs can be
+  averaged (one pair is an anecdote, not a measurement).
 
 Conventions: tokens are [..., D] (D = C * 8, :func:`~poclab.models.pvae.tokens_from_latents`); a path is [K, T, D]
 for K points on the way and T tiles (T = 1 for a single tile). Decoded tiles are tile-normalized (cube units divided
@@ -34,7 +36,7 @@ import torch
 from poclab.errors import PoclabError, ResolutionError, SDFError
 from poclab.models.config import PVAEConfig
 from poclab.models.pvae import PVAE
-from poclab.pipelines.refine import tokens_to_grid
+from poclab.pipelines.refine import shape_tiles, tokens_to_grid
 
 
 @dataclass(frozen=True)
@@ -214,6 +216,22 @@ def path_summary(smoothness: PathSmoothness, roundtrip: np.ndarray | None = None
         roundtrip = np.asarray(roundtrip, dtype=np.float64)
         row["round trip ends"] = float(roundtrip[[0, -1]].mean())
         row["round trip between"] = float(roundtrip[1:-1].mean())
+    return row
+
+
+def shape_path_scores(pvae: PVAE, start: np.ndarray, end: np.ndarray, count: int = 7) -> dict[str, float | None]:
+    """The :func:`path_summary` row of the straight latent path between two whole shapes, plus ``eikonal added``.
+
+    ``start`` and ``end`` are (N, N, N) SDF grids in cube units; every tile of each is encoded (posterior means),
+    ``count`` points are decoded along the line between the two codes, and ``eikonal added`` is the eikonal error
+    between the ends minus the one at the ends: what the path adds to the decoder's own error on real codes.
+    """
+    n = int(np.asarray(start).shape[0])
+    codes = [pvae.encode_tiles(shape_tiles(pvae, sdf, n)) for sdf in (start, end)]  # 2 x [T, D]
+    path = interpolate_tokens(codes[0], codes[1], count)  # [count, T, D]
+    scores = path_smoothness(decode_path(pvae, path, n), 2.0 / n, surface_band(pvae.config, n))
+    row = path_summary(scores, roundtrip_error(pvae, path))
+    row["eikonal added"] = scores.inner_eikonal - scores.end_eikonal
     return row
 
 
