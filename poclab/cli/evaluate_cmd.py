@@ -12,6 +12,7 @@ fewer points measure the sampling, not the shape). ``--keep-given`` says what co
 experiment (appendix Table 10): rows SLT-AD, SLT + SLT-AD and SLT-AD + SLT-AD beside the SLT's, with the paper's
 numbers of each; its tasks default to Half and Oct, the two the paper ran::
 
+    poclab evaluate --slt-ad                   # the shipped tiny P-VAE, SLT and SLT-AD
     poclab evaluate --vae runs/tiny_pvae/pvae.pt --checkpoint runs/tiny_slt/slt.pt --slt-ad runs/tiny_slt_ad/slt.pt
 """
 
@@ -50,7 +51,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--seed", type=int, default=0, help="seed of the random masks and surface samples")
     parser.add_argument("--limit", type=int, help="evaluate only the first LIMIT shapes of the split")
-    parser.add_argument("--slt-ad", type=Path, help="SLT-AD checkpoint: add the rows of its chained variants")
+    parser.add_argument(
+        "--slt-ad", type=Path, nargs="?", const=Path("shipped"),
+        help="SLT-AD checkpoint (alone: the shipped tiny one): add the rows of its chained variants",
+    )
     parser.add_argument("--vae-only", action="store_true", help="only the P-VAE reconstruction row")
     parser.add_argument("--no-baselines", action="store_true", help="leave out the input-only and retrieval rows")
     parser.add_argument("--json", action="store_true", help="print the report as JSON instead of a table")
@@ -64,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
     from poclab.pipelines.baselines import RetrievalIndex
     from poclab.pipelines.complete import Completer
     from poclab.pipelines.evaluate import EvaluationConfig, evaluate
-    from poclab.pipelines.slt_ad import VariantCompleter
+    from poclab.pipelines.slt_ad import SHIPPED_SLT_AD, VariantCompleter
 
     task_list = args.tasks or ("half,oct" if args.slt_ad else DEFAULT_TASKS)
     tasks = () if args.vae_only else tuple(t.strip().lower() for t in task_list.split(",") if t.strip())
@@ -83,7 +87,8 @@ def run(args: argparse.Namespace) -> int:
         completer = Completer.from_checkpoints(args.vae, args.checkpoint, keep_given=args.keep_given)
     variants = None
     if args.slt_ad is not None and not args.vae_only:
-        variants = VariantCompleter.from_checkpoints(args.vae, args.checkpoint, args.slt_ad, args.keep_given)
+        slt_ad = SHIPPED_SLT_AD if args.slt_ad == Path("shipped") else args.slt_ad
+        variants = VariantCompleter.from_checkpoints(args.vae, args.checkpoint, slt_ad, args.keep_given)
         completer = variants.slt
     root = args.data if args.data is not None else ensure_dataset(resolution=completer.config.resolution)
     shapes = ShapeDataset(root, split=args.split)

@@ -27,10 +27,13 @@ from pathlib import Path
 import numpy as np
 
 from poclab.errors import CheckpointError, MaskError
-from poclab.models.checkpoint import read_checkpoint
+from poclab.models.checkpoint import WEIGHTS_DIR, read_checkpoint
 from poclab.models.slt import SLT as SLTModel
 from poclab.pipelines.complete import UNCONDITIONAL_WARNING, CompletionResult, Completer
 from poclab.pipelines.shape_input import check_grid, surface_mesh
+
+# The tiny SLT-AD shipped beside the tiny P-VAE and SLT (poclab/weights/MODEL_CARD.md).
+SHIPPED_SLT_AD = WEIGHTS_DIR / "tiny_slt_ad.pt"
 
 SLT, SLT_AD, SLT_PLUS_AD, AD_PLUS_AD = "SLT", "SLT-AD", "SLT + SLT-AD", "SLT-AD + SLT-AD"
 VARIANTS = (SLT, SLT_AD, SLT_PLUS_AD, AD_PLUS_AD)
