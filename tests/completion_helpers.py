@@ -12,6 +12,7 @@ import numpy as np
 import torch
 
 from poclab.geometry.grid import cell_centers
+from poclab.geometry.tiles import grid_to_tiles, tiles_to_grid
 from poclab.models.checkpoint import save_checkpoint
 from poclab.models.config import ModelConfig, PVAEConfig, SLTConfig
 from poclab.models.pvae import PVAE
@@ -59,3 +60,11 @@ def with_surface(completer: Completer, sdf: np.ndarray, mask: np.ndarray) -> Com
     with torch.no_grad():
         final.bias -= float(np.median(values))
     return completer
+
+
+def keep_given_tiles(completed: np.ndarray, sdf: np.ndarray, mask: np.ndarray, tile_size: int) -> np.ndarray:
+    """Reference: ``completed`` (N, N, N) with every given tile (``mask`` (T^3,) False) replaced by ``sdf``'s."""
+    tiles = grid_to_tiles(np.asarray(completed, np.float32), tile_size).copy()
+    given = ~np.asarray(mask, bool).reshape(-1)
+    tiles[given] = grid_to_tiles(np.asarray(sdf, np.float32), tile_size)[given]
+    return tiles_to_grid(tiles)

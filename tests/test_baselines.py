@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 import torch
 
-from completion_helpers import save_small_models, small_completer, sphere_grid
+from completion_helpers import keep_given_tiles, save_small_models, small_completer, sphere_grid
 from poclab.data.dataset import ShapeRecord
 from poclab.errors import DatasetError
 from poclab.models.masks import task_mask
 from poclab.pipelines.baselines import RetrievalIndex, input_only, retrieval
-from poclab.pipelines.complete import Completer, keep_given_tiles
+from poclab.pipelines.complete import Completer
 from poclab.pipelines.latent_cache import shape_latents
 from poclab.pipelines.shape_input import partial_sdf
 

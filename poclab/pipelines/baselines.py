@@ -23,7 +23,7 @@ import trimesh
 from tqdm.auto import tqdm
 
 from poclab.errors import CheckpointError, DatasetError, ResolutionError
-from poclab.pipelines.complete import Completer, keep_given_tiles
+from poclab.pipelines.complete import Completer
 from poclab.pipelines.latent_cache import build_latent_cache
 from poclab.pipelines.shape_input import partial_sdf, surface_mesh
 
@@ -117,7 +117,5 @@ def retrieval(
     mask = completer.check_mask(mask)
     tokens = completer.encode_grid(sdf, which=~mask).numpy()
     pasted, j = index.paste(tokens, mask, exclude_id)
-    grid = completer.decode_tokens(torch.from_numpy(pasted))
-    if completer.keep_given == "sdf":
-        grid = keep_given_tiles(grid, sdf, mask, completer.config.tile_size)
+    grid = completer.decode_keeping_given(torch.from_numpy(pasted), sdf, mask)
     return BaselineResult(grid, surface_mesh(grid), index.shape_ids[j])

@@ -214,19 +214,30 @@ class Completer:
         if keep == "latents":
             predicted[given] = tokens[given]
         t2 = time.perf_counter()
-        if keep == "sdf":  # only the unknown tiles need decoding: half the decoder's work on the Half task
-            tiles = grid_to_tiles(np.asarray(sdf, np.float32), self.config.tile_size).copy()  # [T^3, p, p, p]
-            if mask.any():
-                decoded = self.pvae.decode_tokens(predicted[torch.from_numpy(mask)]).numpy()  # tile-normalized
-                tiles[mask] = denormalize_grid_tiles(decoded, self.config.resolution)
-            grid = tiles_to_grid(tiles).astype(np.float32)
-        else:
-            grid = self.decode_tokens(predicted)
+        grid = self.decode_keeping_given(predicted, sdf, mask, keep)
         t3 = time.perf_counter()
         if timings is not None:
             for key, seconds in (("encode", t1 - t0), ("slt", t2 - t1), ("decode", t3 - t2)):
                 timings[key] = round(timings.get(key, 0.0) + _ms(seconds), 3)
         return grid
+
+    def decode_keeping_given(
+        self, tokens: torch.Tensor, sdf: np.ndarray, mask: np.ndarray, keep_given: str | None = None
+    ) -> np.ndarray:
+        """Tokens [T^3, D] -> the (N, N, N) float32 grid, the given tiles (``mask`` False) kept as ``keep_given``
+        (default: the completer's) says.
+
+        With ``"sdf"`` only the unknown tiles are decoded (half the decoder's work on the Half task) and the given
+        ones are ``sdf``'s; otherwise every token is decoded (``"latents"`` expects the given tiles' codes already
+        in ``tokens``).
+        """
+        if (self.keep_given if keep_given is None else keep_given) != "sdf":
+            return self.decode_tokens(tokens)
+        tiles = grid_to_tiles(np.asarray(sdf, np.float32), self.config.tile_size).copy()  # [T^3, p, p, p]
+        if mask.any():
+            decoded = self.pvae.decode_tokens(tokens[torch.from_numpy(mask)]).numpy()  # tile-normalized
+            tiles[mask] = denormalize_grid_tiles(decoded, self.config.resolution)
+        return tiles_to_grid(tiles).astype(np.float32)
 
     @classmethod
     def random(cls, preset: str = "tiny", seed: int = 0) -> "Completer":
@@ -252,14 +263,6 @@ class Completer:
                 f"({self.tiles_per_axis}^3 tiles, True = unknown), got shape {mask.shape} of {mask.dtype}"
             )
         return mask.reshape(-1).astype(bool)
-
-
-def keep_given_tiles(completed: np.ndarray, sdf: np.ndarray, mask: np.ndarray, tile_size: int) -> np.ndarray:
-    """(N, N, N) float32: ``completed`` with every given tile (``mask`` (T^3,) False) replaced by ``sdf``'s."""
-    tiles = grid_to_tiles(np.asarray(completed, np.float32), tile_size).copy()  # [T^3, p, p, p]
-    given = ~np.asarray(mask, bool).reshape(-1)
-    tiles[given] = grid_to_tiles(np.asarray(sdf, np.float32), tile_size)[given]
-    return tiles_to_grid(tiles)
 
 
 def _ms(seconds: float) -> float:
