@@ -19,6 +19,9 @@ NOTEBOOKS_DIR = Path(__file__).resolve().parents[1] / "notebooks"
 REQUIRED = "03_masking.ipynb"
 # Notebooks with 3D widgets and sliders, and the label of the slider to move (None: the first one that is enabled).
 CANDIDATES = {REQUIRED: "kept layer", "04_completion.ipynb": None}
+# How many canvases at the top of each notebook form one group of linked views (tile mask + partial shape;
+# input + completion + ground truth): orbiting the first must redraw them all.
+LINKED_GROUP = {REQUIRED: 2, "04_completion.ipynb": 3}
 NOTEBOOKS = [name for name in CANDIDATES if name == REQUIRED or (NOTEBOOKS_DIR / name).exists()]
 
 RUN_TIMEOUT_MS = 60_000
@@ -51,6 +54,17 @@ def find_slider(page, label: str | None):
     return sliders.first
 
 
+def drag(page, locator, dx: float, dy: float) -> None:
+    """Press the mouse in the middle of ``locator``'s element and move it by (dx, dy) pixels."""
+    locator.scroll_into_view_if_needed()
+    box = locator.bounding_box()
+    x, y = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+    page.mouse.move(x, y)
+    page.mouse.down()
+    page.mouse.move(x + dx, y + dy, steps=8)
+    page.mouse.up()
+
+
 def canvas_pictures(page) -> list[bytes]:
     """PNG screenshots of every canvas in the notebook's outputs, in page order."""
     canvases = page.locator(".jp-OutputArea canvas")
@@ -74,6 +88,8 @@ def test_notebook_renders_and_reacts_in_chromium(notebook, tmp_path):
         )  # fmt: skip
         try:
             page = browser.pages[0] if browser.pages else browser.new_page()
+            console_errors = []
+            page.on("console", lambda message: message.type == "error" and console_errors.append(message.text))
             page.goto(f"{url}/lab/tree/{notebook}?reset", wait_until="domcontentloaded")
             page.wait_for_function(
                 "() => window.jupyterapp && window.jupyterapp.shell.currentWidget"
@@ -106,12 +122,7 @@ def test_notebook_renders_and_reacts_in_chromium(notebook, tmp_path):
             shown = [content_fraction(png) for png in before]
             assert max(shown) > MIN_CONTENT, f"every canvas shows only background: content fractions {shown}"
 
-            handle.scroll_into_view_if_needed()  # the canvas screenshots scrolled the page elsewhere
-            box = handle.bounding_box()
-            page.mouse.move(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
-            page.mouse.down()
-            page.mouse.move(box["x"] + box["width"] / 2 + 60, box["y"] + box["height"] / 2, steps=8)
-            page.mouse.up()
+            drag(page, handle, 60, 0)  # scrolls back first: the canvas screenshots scrolled the page elsewhere
             assert readout.evaluate(READOUT_VALUE) != value_before, "dragging the slider handle did not change its value"
             page.wait_for_function(ALL_CELLS_DONE, timeout=RUN_TIMEOUT_MS, polling=300)
             page.wait_for_timeout(1500)
@@ -121,5 +132,14 @@ def test_notebook_renders_and_reacts_in_chromium(notebook, tmp_path):
                 (tmp_path / f"canvas{i}_after.png").write_bytes(b)
             changes = [changed_fraction(a, b) for a, b in zip(before, after)]
             assert len(after) == len(before) and max(changes) > MIN_CHANGE, f"no canvas changed: {changes}"
+
+            # Linked cameras: orbiting the first view redraws every view of its group from the new viewpoint.
+            group = LINKED_GROUP[notebook]
+            before = canvas_pictures(page)[:group]
+            drag(page, page.locator(".jp-OutputArea canvas").first, 80, 20)
+            page.wait_for_timeout(1500)
+            orbited = [changed_fraction(a, b) for a, b in zip(before, canvas_pictures(page)[:group])]
+            assert len(orbited) == group and min(orbited) > MIN_CHANGE, f"linked views did not all follow: {orbited}"
+            assert not console_errors, f"the browser console shows errors: {console_errors}"
         finally:
             browser.close()

@@ -154,7 +154,7 @@ def test_comparison_viewer_updates_in_place(sphere):
     assert counts == [len(second.partial.faces), len(second.result.mesh.faces), len(second.ground_truth.faces)]
     assert f"{second.result.timings['slt']:.1f} ms" in viewer.latency.value
     assert SLT_ROW in viewer.table.value and repr(viewer).startswith("ComparisonViewer(input (given tiles): ")
-    assert len(viewer.panels[0].camera_links) == 6  # position, quaternion, target to each of two others
+    assert viewer.panels[0].camera is viewer.panels[1].camera is viewer.panels[2].camera  # one shared camera
     figure = plot_comparison(second, title="R75")
     assert isinstance(figure, Figure) and len(figure.axes) == 3
 

@@ -98,14 +98,32 @@ def test_bad_meshes_raise_mesh_error():
         MeshViewer((np.zeros((3, 3)), np.array([[0, 1, 5]])))
 
 
-def test_linked_viewers_share_camera_links():
-    a, b = MeshViewer(), MeshViewer()
-    layout = linked_viewers(a, b)
-    assert layout.widget.children == (a.widget, b.widget)
+def test_linked_viewers_look_through_one_camera():
+    a, b, c = MeshViewer(), MeshViewer(), MeshViewer()
+    layout = linked_viewers(a, b, c)
+    assert layout.widget.children == (a.widget, b.widget, c.widget)
+    # One camera object for every renderer: linked views cannot drift apart.
+    assert a.camera is b.camera is c.camera
+    assert all(v.renderer.camera is a.camera and list(v.renderer.controls) == [v.controls] for v in (a, b, c))
+    assert all(v.controls.controlling is a.camera for v in (a, b, c))
+    # The camera is in no scene (an object has one parent), so each scene carries its own lights.
+    assert all(a.camera not in v.scene.children for v in (a, b, c))
     pairs = {(link.source[0], link.source[1], link.target[0], link.target[1]) for link in a.camera_links}
-    assert (a.camera, "position", b.camera, "position") in pairs
-    assert (a.camera, "quaternion", b.camera, "quaternion") in pairs
-    assert (a.controls, "target", b.controls, "target") in pairs
+    assert pairs == {(a.controls, "target", b.controls, "target"), (a.controls, "target", c.controls, "target")}
+
+
+def test_linked_viewers_need_one_size():
+    with pytest.raises(ValueError, match="one size"):
+        MeshViewer(width=300, height=300).link_camera(MeshViewer(width=200, height=300))
+
+
+def test_directional_lights_carry_their_target_and_shadow():
+    # Left "uninitialized", these two make the browser log "Error setting state: t.on is not a function".
+    import pythreejs as three
+
+    lights = [light for light in MeshViewer().scene.children if isinstance(light, three.DirectionalLight)]
+    assert len(lights) == 2
+    assert all(isinstance(light.target, three.Object3D) and isinstance(light.shadow, three.LightShadow) for light in lights)
 
 
 def test_slice_orientation_puts_plane_axes_on_the_page():

@@ -1,12 +1,14 @@
 """An interactive 3D mesh viewer (pythreejs) with orbit controls, in-place updates and optional linked cameras.
 
 The scene is set up for poclab's cube [-1, 1]^3 with +y up (SPEC section 2): the camera looks at the origin from
-the front-right-above, so "bottom" (low y) is at the bottom of the picture. A directional light rides on the camera,
-so the side you look at is always lit.
+the front-right-above, so "bottom" (low y) is at the bottom of the picture. A key light from the default viewpoint's
+side and a weaker fill light from the opposite side keep every side of a shape readable.
 
 Facts about the widget stack that shape this module (SPEC section 10): vertex normals are computed here and passed
-in (no ``computeVertexNormals`` round trip), and ``quaternion``/``position`` are what redraw a moved object, so
-cameras are linked through those two traits.
+in (no ``computeVertexNormals`` round trip). Linked viewers look through one shared camera rather than linking the
+cameras' ``position`` and ``quaternion`` with ``jslink``: a linked camera that receives its new position pushes its
+old quaternion back through the other link, so three or more linked views drifted apart (measured in headless
+Chromium). With one camera every renderer redraws from the same object whenever a drag ends.
 """
 
 from __future__ import annotations
@@ -21,6 +23,36 @@ from poclab.widgets.buffers import IndexedBuffers, mesh_arrays
 DEFAULT_CAMERA_POSITION = (2.6, 1.9, 3.2)
 
 
+def _directional_light(position: tuple[float, float, float], intensity: float) -> three.DirectionalLight:
+    """A white light shining from ``position`` towards the origin.
+
+    ``target`` and ``shadow`` are given explicitly: left unset, pythreejs sends them as "uninitialized" and the
+    browser logs "Error setting state: t.on is not a function" once per light (pythreejs issue #388). No shadows
+    are cast; the shadow camera only has to exist.
+    """
+    return three.DirectionalLight(
+        color="white",
+        intensity=intensity,
+        position=position,
+        target=three.Object3D(),
+        shadow=three.DirectionalLightShadow(camera=three.OrthographicCamera(-5, 5, 5, -5, 0.5, 500)),
+    )
+
+
+def scene_lights() -> list[three.Light]:
+    """Ambient light, a key light from above the default viewpoint and a fill light from behind and below."""
+    return [
+        three.AmbientLight(color="white", intensity=0.4),
+        _directional_light((4.0, 6.0, 5.0), 0.6),
+        _directional_light((-4.0, -2.0, -5.0), 0.3),
+    ]
+
+
+def make_camera(aspect: float) -> three.PerspectiveCamera:
+    """A camera at :data:`DEFAULT_CAMERA_POSITION`, +y up, framing the cube [-1, 1]^3."""
+    return three.PerspectiveCamera(position=DEFAULT_CAMERA_POSITION, up=(0.0, 1.0, 0.0), fov=40.0, aspect=aspect)
+
+
 class MeshViewer(Viewer):
     """A triangle mesh in a pythreejs scene; :meth:`set_mesh` swaps the surface without making a new widget.
 
@@ -31,31 +63,22 @@ class MeshViewer(Viewer):
         color: CSS colour of the surface.
         title: optional caption shown above the canvas.
 
-    Attributes ``mesh`` (the pythreejs Mesh), ``camera``, ``scene`` and ``renderer`` stay the
-    same objects for the viewer's life.
+    Attributes ``mesh`` (the pythreejs Mesh) and ``scene`` stay the same objects for the viewer's life; so do
+    ``camera``, ``controls``, ``renderer`` and ``widget``, except that :meth:`link_camera` (called before display)
+    gives the linked viewer the shared camera and a renderer for it.
     """
 
     def __init__(self, mesh=None, *, width: int = 360, height: int = 360, color: str = "#8fa8c8", title: str = ""):
         self.buffers = IndexedBuffers()
         self.material = three.MeshStandardMaterial(color=color, side="DoubleSide", roughness=0.7, metalness=0.05)
         self.mesh = self.buffers.make_mesh(self.material)
-        self.camera = three.PerspectiveCamera(
-            position=DEFAULT_CAMERA_POSITION,
-            up=(0.0, 1.0, 0.0),
-            fov=40.0,
-            aspect=width / height,
-            children=[three.DirectionalLight(color="white", intensity=0.7, position=(3.0, 5.0, 1.0))],
-        )
-        self.scene = three.Scene(
-            children=[self.mesh, self.camera, three.AmbientLight(color="white", intensity=0.45)], background="white"
-        )
-        self.controls = three.OrbitControls(controlling=self.camera, target=(0.0, 0.0, 0.0))
-        self.renderer = three.Renderer(
-            camera=self.camera, scene=self.scene, controls=[self.controls], width=width, height=height, antialias=True
-        )
-        self.camera_links: list[ipywidgets.Link] = []  # browser-side links made by link_camera
-        self.title = ipywidgets.HTML(f"<b>{title}</b>")
-        self.widget = ipywidgets.VBox([self.title, self.renderer]) if title else self.renderer
+        self.size = (width, height)
+        # The camera stays out of the scene so that linked viewers can share it (an object has one parent).
+        self.camera = make_camera(width / height)
+        self.scene = three.Scene(children=[self.mesh, *scene_lights()], background="white")
+        self.camera_links: list[ipywidgets.Link] = []  # browser-side links of the orbit centre made by link_camera
+        self.title = ipywidgets.HTML(f"<b>{title}</b>") if title else None
+        self._look_through(self.camera, target=(0.0, 0.0, 0.0))
         if mesh is not None:
             self.set_mesh(mesh)
 
@@ -72,12 +95,33 @@ class MeshViewer(Viewer):
         """Add pythreejs objects (e.g. a :class:`~poclab.widgets.tile_grid.TileOverlay` ``group``) to the scene."""
         self.scene.children = (*self.scene.children, *objects)
 
+    def _look_through(self, camera: three.PerspectiveCamera, target) -> None:
+        """(Re)build ``controls``, ``renderer`` and ``widget`` around ``camera``.
+
+        A pythreejs Renderer binds its redraw listener to the camera it was created with; assigning
+        ``renderer.camera`` later draws through the new camera but never redraws when that camera moves. So a
+        viewer that joins a shared camera gets a new renderer.
+        """
+        self.camera = camera
+        self.controls = three.OrbitControls(controlling=camera, target=target)
+        width, height = self.size
+        self.renderer = three.Renderer(
+            camera=camera, scene=self.scene, controls=[self.controls], width=width, height=height, antialias=True
+        )
+        self.widget = ipywidgets.VBox([self.title, self.renderer]) if self.title else self.renderer
+
     def link_camera(self, other: "MeshViewer") -> None:
-        """Make both viewers share one viewpoint: orbiting either moves the other (linked in the browser)."""
-        pairs = [(self.camera, other.camera, trait) for trait in ("position", "quaternion")]
-        # Both orbit around the same point, else the linked camera would jump on the next drag.
-        pairs.append((self.controls, other.controls, "target"))
-        self.camera_links.extend(ipywidgets.jslink((a, trait), (b, trait)) for a, b, trait in pairs)
+        """Make ``other`` look through this viewer's camera: orbiting either moves both.
+
+        Call it before ``other`` is displayed: ``other`` gets a new renderer and ``widget`` on the shared camera.
+        The orbit centres are linked in the browser, so panning one view moves the point the others orbit around.
+        """
+        if other.size != self.size:
+            raise ValueError(f"linked viewers share one camera and so need one size; got {self.size} and {other.size}")
+        old_renderer = other.renderer
+        other._look_through(self.camera, target=self.controls.target)
+        old_renderer.close()
+        self.camera_links.append(ipywidgets.jslink((self.controls, "target"), (other.controls, "target")))
 
     def __repr__(self) -> str:
         return f"MeshViewer({self.buffers.vertex_count} vertices, {self.buffers.face_count} faces)"
