@@ -13,7 +13,7 @@ from poclab.geometry.tile_sampling import (
     sample_surface_tiles,
     tile_offsets,
 )
-from poclab.geometry.tiles import grid_to_tiles, tile_bounds, tile_coords, tiles_to_grid
+from poclab.geometry.tiles import grid_to_tiles, replace_tiles, tile_bounds, tile_coords, tiles_to_grid
 
 
 def naive_tiles(grid, p):
@@ -25,6 +25,28 @@ def naive_tiles(grid, p):
             for k in range(t):
                 out.append(grid[i * p : (i + 1) * p, j * p : (j + 1) * p, k * p : (k + 1) * p])
     return np.stack(out)
+
+
+def test_replace_tiles_matches_slice_by_slice_reference():
+    rng = np.random.default_rng(3)
+    n, p = 12, 4
+    grid = rng.normal(size=(n, n, n))
+    mask = rng.random(27) < 0.4
+    blocks = rng.normal(size=(int(mask.sum()), p, p, p)).astype(np.float32)
+    expected = grid.astype(np.float32).copy()
+    expected_scalar = grid.astype(np.float32).copy()
+    selected = iter(blocks)
+    for token, (i, j, k) in enumerate(tile_coords(n // p)):
+        if mask[token]:
+            region = (slice(i * p, (i + 1) * p), slice(j * p, (j + 1) * p), slice(k * p, (k + 1) * p))
+            expected[region] = next(selected)
+            expected_scalar[region] = 7.0
+    out = replace_tiles(grid, mask, blocks, p)
+    assert out.dtype == np.float32
+    np.testing.assert_array_equal(out, expected)
+    np.testing.assert_array_equal(replace_tiles(grid, mask, 7.0, p), expected_scalar)
+    np.testing.assert_array_equal(replace_tiles(grid, np.zeros(27, bool), 7.0, p), grid.astype(np.float32))
+    assert not np.shares_memory(out, grid)
 
 
 @pytest.mark.parametrize("n,p", [(8, 2), (12, 4), (16, 16), (24, 8), (64, 16)])

@@ -49,6 +49,15 @@ def tiles_to_grid(tiles):
     return x.reshape(*batch, t * p, t * p, t * p)
 
 
+def replace_tiles(grid: np.ndarray, mask: np.ndarray, values, tile_size: int) -> np.ndarray:
+    """(N, N, N) float32 copy of ``grid`` whose tiles with ``mask`` True (flat (T^3,) bool, token order) hold
+    ``values``: a scalar, or one [p, p, p] block per selected tile ([M, p, p, p], M = mask.sum(), in token order).
+    """
+    tiles = grid_to_tiles(np.asarray(grid, dtype=np.float32), tile_size).copy()  # [T^3, p, p, p]
+    tiles[np.asarray(mask, dtype=bool).reshape(-1)] = values
+    return tiles_to_grid(tiles)
+
+
 def tile_coords(tiles_per_axis: int) -> np.ndarray:
     """(T^3, 3) int64 tile coordinates (i, j, k) of each token, in token order."""
     t = int(tiles_per_axis)

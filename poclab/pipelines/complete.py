@@ -45,7 +45,7 @@ import trimesh
 
 from poclab.errors import CheckpointError, MaskError
 from poclab.geometry.tile_sampling import denormalize_grid_tiles, normalize_grid_tiles
-from poclab.geometry.tiles import grid_to_tiles, tiles_to_grid
+from poclab.geometry.tiles import grid_to_tiles, replace_tiles, tiles_to_grid
 from poclab.models.checkpoint import default_checkpoint, file_sha256, load_checkpoint
 from poclab.models.config import ModelConfig
 from poclab.models.masks import task_mask
@@ -233,11 +233,10 @@ class Completer:
         """
         if (self.keep_given if keep_given is None else keep_given) != "sdf":
             return self.decode_tokens(tokens)
-        tiles = grid_to_tiles(np.asarray(sdf, np.float32), self.config.tile_size).copy()  # [T^3, p, p, p]
-        if mask.any():
-            decoded = self.pvae.decode_tokens(tokens[torch.from_numpy(mask)]).numpy()  # tile-normalized
-            tiles[mask] = denormalize_grid_tiles(decoded, self.config.resolution)
-        return tiles_to_grid(tiles).astype(np.float32)
+        if not mask.any():
+            return np.asarray(sdf, dtype=np.float32).copy()
+        decoded = self.pvae.decode_tokens(tokens[torch.from_numpy(mask)]).numpy()  # [M, p, p, p] tile-normalized
+        return replace_tiles(sdf, mask, denormalize_grid_tiles(decoded, self.config.resolution), self.config.tile_size)
 
     @classmethod
     def random(cls, preset: str = "tiny", seed: int = 0) -> "Completer":
