@@ -22,6 +22,9 @@ import nbformat
 from nbclient import NotebookClient
 
 ROOT = Path(__file__).resolve().parents[1]
+# The test command runs nbval with one thread, and the last digits of some printed metrics depend on the thread
+# count (the order of floating-point sums): execute with the same single thread so the stored outputs match.
+os.environ["OMP_NUM_THREADS"] = "1"
 
 
 def run_notebook(path: Path, timeout: int = 600) -> float:
