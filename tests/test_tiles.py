@@ -5,7 +5,7 @@ import pytest
 import torch
 import trimesh
 
-from poclab.errors import ResolutionError
+from poclab.errors import MaskError, ResolutionError
 from poclab.geometry.grid import cell_centers, grid_points
 from poclab.geometry.tile_sampling import (
     denormalize_grid_tiles,
@@ -47,6 +47,8 @@ def test_replace_tiles_matches_slice_by_slice_reference():
     np.testing.assert_array_equal(replace_tiles(grid, mask, 7.0, p), expected_scalar)
     np.testing.assert_array_equal(replace_tiles(grid, np.zeros(27, bool), 7.0, p), grid.astype(np.float32))
     assert not np.shares_memory(out, grid)
+    with pytest.raises(MaskError, match="26 entries but the grid has 27 tiles"):
+        replace_tiles(grid, mask[:-1], 7.0, p)
 
 
 @pytest.mark.parametrize("n,p", [(8, 2), (12, 4), (16, 16), (24, 8), (64, 16)])

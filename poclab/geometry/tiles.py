@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from poclab.errors import ResolutionError
+from poclab.errors import MaskError, ResolutionError
 
 
 def _permute(x, axes):
@@ -54,7 +54,10 @@ def replace_tiles(grid: np.ndarray, mask: np.ndarray, values, tile_size: int) ->
     ``values``: a scalar, or one [p, p, p] block per selected tile ([M, p, p, p], M = mask.sum(), in token order).
     """
     tiles = grid_to_tiles(np.asarray(grid, dtype=np.float32), tile_size).copy()  # [T^3, p, p, p]
-    tiles[np.asarray(mask, dtype=bool).reshape(-1)] = values
+    mask = np.asarray(mask).reshape(-1).astype(bool)
+    if mask.size != len(tiles):
+        raise MaskError(f"the tile mask has {mask.size} entries but the grid has {len(tiles)} tiles; pass one per tile")
+    tiles[mask] = values
     return tiles_to_grid(tiles)
 
 

@@ -27,7 +27,7 @@ from poclab.geometry.grid import Normalization
 from poclab.geometry.marching import sdf_to_mesh
 from poclab.geometry.mesh_io import load_mesh, normalize_mesh
 from poclab.geometry.sdf import load_sdf_npz, mesh_to_sdf
-from poclab.geometry.tiles import grid_to_tiles, replace_tiles
+from poclab.geometry.tiles import replace_tiles
 
 FAR_OUTSIDE = 2.0 * math.sqrt(3.0)  # the cube's diagonal: farther than any surface inside [-1, 1]^3
 
@@ -84,8 +84,7 @@ def surface_mesh(sdf: np.ndarray, normalization: Normalization | None = None) ->
 
 def partial_sdf(sdf: np.ndarray, mask: np.ndarray, tile_size: int) -> np.ndarray:
     """(N, N, N) copy of ``sdf`` with every unknown tile (``mask`` True) set to :data:`FAR_OUTSIDE`."""
-    n_tiles = grid_to_tiles(np.asarray(sdf), tile_size).shape[0]  # also checks that the grid cuts into tiles
-    return replace_tiles(sdf, _flat_mask(mask, n_tiles), FAR_OUTSIDE, tile_size)
+    return replace_tiles(sdf, mask, FAR_OUTSIDE, tile_size)
 
 
 def partial_mesh(mesh: trimesh.Trimesh, mask: np.ndarray, tiles_per_axis: int) -> trimesh.Trimesh:
