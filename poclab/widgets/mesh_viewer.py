@@ -73,12 +73,11 @@ class MeshViewer(Viewer):
         self.material = three.MeshStandardMaterial(color=color, side="DoubleSide", roughness=0.7, metalness=0.05)
         self.mesh = self.buffers.make_mesh(self.material)
         self.size = (width, height)
-        # The camera stays out of the scene so that linked viewers can share it (an object has one parent).
-        self.camera = make_camera(width / height)
         self.scene = three.Scene(children=[self.mesh, *scene_lights()], background="white")
         self.camera_links: list[ipywidgets.Link] = []  # browser-side links of the orbit centre made by link_camera
         self.title = ipywidgets.HTML(f"<b>{title}</b>") if title else None
-        self._look_through(self.camera, target=(0.0, 0.0, 0.0))
+        # The camera stays out of the scene so that linked viewers can share it (an object has one parent).
+        self._look_through(make_camera(width / height), target=(0.0, 0.0, 0.0))
         if mesh is not None:
             self.set_mesh(mesh)
 
