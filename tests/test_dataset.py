@@ -65,6 +65,18 @@ def test_build_is_deterministic(reference, tmp_path):
     _assert_same_build(reference, build_dataset(tmp_path / "again", COUNT, resolution=RES, seed=SEED, progress=False))
 
 
+def test_parallel_build_writes_the_same_files(reference, tmp_path):
+    # Two worker processes, and a directory already holding the first shapes: growing it in parallel must give
+    # exactly the serial build.
+    partial = build_dataset(tmp_path / "grown", 3, resolution=RES, seed=SEED, progress=False)
+    _assert_same_build(reference, build_dataset(partial, COUNT, resolution=RES, seed=SEED, progress=False, workers=2))
+
+
+def test_workers_must_be_a_positive_integer(tmp_path):
+    with pytest.raises(DatasetError, match="workers must be a positive integer"):
+        build_dataset(tmp_path / "ds", 2, resolution=RES, progress=False, workers=0)
+
+
 def test_shapes_do_not_depend_on_count(reference, tmp_path):
     small = build_dataset(tmp_path / "small", 5, resolution=RES, seed=SEED, progress=False)
     assert read_index(small)["shapes"] == read_index(reference)["shapes"][:5]

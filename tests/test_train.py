@@ -149,6 +149,31 @@ def test_slt_trains_on_cached_latents_and_resumes_exactly(records, tmp_path):
     assert load_checkpoint(tmp_path / "a" / "slt.pt", "slt").extra["pvae_sha256"]
 
 
+def test_slt_init_starts_from_another_run_and_refuses_other_architectures(records, tmp_path):
+    config = small_config(RESOLUTION)
+    train_vae(config, records, tmp_path / "vae", vae_settings(steps=2), progress=False)
+    vae, cache = tmp_path / "vae" / "pvae.pt", tmp_path / "cache"
+    first = SLTTrainConfig(steps=4, batch=2, lr=3e-3, warmup=2, log_every=1)
+    train_slt(config, records, vae, tmp_path / "a", first, cache_dir=cache, progress=False)
+    start = tmp_path / "a" / "slt.pt"
+    # With a vanishing learning rate the fine-tuned weights are the initial checkpoint's, and not a fresh start's.
+    still = SLTTrainConfig(steps=1, batch=2, lr=1e-12, warmup=0, log_every=1, seed=5)
+    train_slt(config, records, vae, tmp_path / "c", replace(still, init=str(start)), cache_dir=cache, progress=False)
+    train_slt(config, records, vae, tmp_path / "fresh", still, cache_dir=cache, progress=False)
+    a, c, fresh = (weights(tmp_path / d / "slt.pt", "slt") for d in ("a", "c", "fresh"))
+    assert all(torch.allclose(a[k], c[k], atol=1e-6) for k in a)
+    assert not all(torch.allclose(a[k], fresh[k], atol=1e-3) for k in a)
+    assert load_checkpoint(tmp_path / "c" / "slt.pt", "slt").extra["init_sha256"]
+
+    deeper = replace(config, slt=replace(config.slt, layers=config.slt.layers + 1))
+    with pytest.raises(CheckpointError, match="another architecture"):
+        train_slt(deeper, records, vae, tmp_path / "d", replace(still, init=str(start)), cache_dir=cache,
+                  progress=False)
+    with pytest.raises(CheckpointError, match="pvae checkpoint"):
+        train_slt(config, records, vae, tmp_path / "e", replace(still, init=str(vae)), cache_dir=cache,
+                  progress=False)
+
+
 def _ddp_worker(rank: int, port: int, run_dir: str, records: list[Record]) -> None:
     os.environ.update(WORLD_SIZE="2", RANK=str(rank), LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1",
                       MASTER_PORT=str(port))

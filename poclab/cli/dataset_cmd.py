@@ -18,6 +18,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     build.add_argument("--seed", type=int, default=0, help="data set seed (default: 0)")
     build.add_argument("--categories", default=None, help="comma-separated categories (default: all)")
     build.add_argument("--splits", default="0.8,0.1,0.1", help="train,val,test fractions (default: 0.8,0.1,0.1)")
+    build.add_argument("--workers", type=int, default=1,
+                       help="processes building shapes at once (default: 1); the files do not depend on it")
     build.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     build.set_defaults(func=_synthetic)
 
@@ -38,7 +40,7 @@ def _synthetic(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     root = build_dataset(args.out, DEFAULT_COUNT if args.count is None else args.count, resolution=args.resolution,
                          seed=args.seed, categories=args.categories or CATEGORIES, splits=splits,
-                         progress=not args.no_progress)
+                         progress=not args.no_progress, workers=args.workers)
     per_split = collections.Counter(entry["split"] for entry in read_index(root)["shapes"])
     summary = ", ".join(f"{per_split[s]} {s}" for s in ("train", "val", "test"))
     print(f"{root}: {sum(per_split.values())} shapes at {args.resolution}^3 ({summary}) "

@@ -55,6 +55,8 @@ def register(subparsers) -> None:
                            help="encoder means (the SLT, default) or refined codes (SLT-AD)")
             p.add_argument("--refine-steps", type=int, default=200, help="SLT-AD: Adam steps per shape (default 200)")
             p.add_argument("--refine-lr", type=float, default=5e-3, help="SLT-AD: refinement learning rate")
+            p.add_argument("--init", type=Path,
+                           help="start from the weights of this SLT checkpoint (fine-tuning; fresh optimizer)")
             p.add_argument("--refine-noise", type=float, default=1e-2, help="SLT-AD: std of the start's noise")
         p.set_defaults(func=run_vae if name == "vae" else run_slt)
 
@@ -142,6 +144,7 @@ def run_slt(args) -> int:
         stop_at=args.stop_at,
         targets=args.targets,
         refine=refine,
+        init=None if args.init is None else str(args.init),
     )
     out = args.out or Path("runs") / f"{config.name}_{'slt_ad' if refined else 'slt'}"
     result = train_slt(config, train, vae, out, settings, cache_dir=root / "cache", resume=args.resume,

@@ -18,7 +18,9 @@ import os
 import zipfile
 import zlib
 from collections.abc import Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
+from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
@@ -164,14 +166,18 @@ def _stored_faces(path: Path, meta: dict) -> int | None:
 
 def build_dataset(out_dir: str | os.PathLike, count: int, resolution: int = 64, seed: int = 0,
                   categories: Sequence[str] = CATEGORIES, splits: Sequence[float] = (0.8, 0.1, 0.1),
-                  progress: bool = True) -> Path:
+                  progress: bool = True, workers: int = 1) -> Path:
     """Build (or finish, or grow) the data set of ``count`` shapes in ``out_dir`` and return its path.
 
     Existing valid shape files are kept, so an interrupted build resumes where it stopped. A directory holding a
     data set with other settings (resolution, seed, categories, splits, generator version) raises DatasetError.
+    ``workers`` > 1 builds shapes in that many processes; every shape depends only on its own seed, so the files
+    are the same whatever the number of workers.
     """
     if not isinstance(count, (int, np.integer)) or count <= 0:
         raise DatasetError(f"count must be a positive integer, got {count!r}")
+    if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
+        raise DatasetError(f"workers must be a positive integer, got {workers!r}")
     resolution = check_resolution(resolution)
     categories = check_categories(categories)
     fractions = _check_splits(splits)
@@ -184,25 +190,47 @@ def build_dataset(out_dir: str | os.PathLike, count: int, resolution: int = 64, 
     if not (root / INDEX_FILE).is_file():
         _write_index(root, settings, int(count), [], complete=False)
 
-    entries: list[dict] = []
-    built = 0
-    for index in tqdm(range(int(count)), desc=f"shapes {resolution}^3", unit="shape", disable=not progress):
+    jobs = []  # (index entry, meta) of every shape, in index order
+    for index in range(int(count)):
         category = categories[index % len(categories)]
         sid = shape_id(index, category)
         split = shape_split(seed, category, index // len(categories), fractions)
         entry = {"id": sid, "category": category, "split": split, "file": f"{SHAPES_DIR}/{sid}.npz"}
         meta = {"index": index, "seed": int(seed), "resolution": resolution, "category": category,
                 "generator_version": GENERATOR_VERSION, "sdf_sign": SIGN_METHOD}
-        n_faces = _stored_faces(root / entry["file"], meta)
-        if n_faces is None:
-            mesh = make_shape(category, shape_seed(seed, index))
-            n_faces = _write_shape(root / entry["file"], mesh, resolution, meta)
-            built += 1
-            if built % INDEX_EVERY == 0:
-                _write_index(root, settings, int(count), entries, complete=False)
-        entries.append({**entry, "n_faces": n_faces})
+        jobs.append((entry, meta))
+
+    entries: list[dict] = []
+    built = 0
+    pool = ProcessPoolExecutor(int(workers), mp_context=get_context("spawn")) if workers > 1 else None
+    try:
+        # Files already valid are checked in this process; the rest are built here or in the pool, in index order.
+        stored = [_stored_faces(root / entry["file"], meta) for entry, meta in jobs]
+        missing = [(root / entry["file"], meta) for (entry, meta), n in zip(jobs, stored) if n is None]
+        fresh = pool.map(_build_shape, missing, chunksize=1) if pool else map(_build_shape, missing)
+        bar = tqdm(total=len(jobs), initial=len(jobs) - len(missing), desc=f"shapes {resolution}^3", unit="shape",
+                   disable=not progress)
+        for (entry, _), n_faces in zip(jobs, stored):
+            if n_faces is None:
+                n_faces = next(fresh)
+                built += 1
+                bar.update()
+                if built % INDEX_EVERY == 0:
+                    _write_index(root, settings, int(count), entries, complete=False)
+            entries.append({**entry, "n_faces": n_faces})
+        bar.close()
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
     _write_index(root, settings, int(count), entries, complete=True)
     return root
+
+
+def _build_shape(job: tuple[Path, dict]) -> int:
+    """Generate shape ``meta["index"]`` and write it to ``path``; its face count. Runs in a worker process too."""
+    path, meta = job
+    mesh = make_shape(meta["category"], shape_seed(meta["seed"], meta["index"]))
+    return _write_shape(path, mesh, meta["resolution"], meta)
 
 
 def _write_shape(path: Path, mesh: trimesh.Trimesh, resolution: int, meta: dict) -> int:

@@ -24,8 +24,8 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 
-from poclab.models.checkpoint import file_sha256
-from poclab.errors import ConfigError
+from poclab.models.checkpoint import file_sha256, load_checkpoint
+from poclab.errors import CheckpointError, ConfigError
 from poclab.models.config import ModelConfig
 from poclab.models.masks import sample_training_masks
 from poclab.models.slt import SLT, slt_loss
@@ -40,7 +40,8 @@ class SLTTrainConfig:
     """Settings of an SLT run; ``None`` takes the preset's ``slt`` value (steps, batch_size, lr, warmup_steps).
 
     ``targets`` is ``"means"`` (the SLT) or ``"refined"`` (SLT-AD, refined with ``refine``, default
-    :class:`RefineSettings`).
+    :class:`RefineSettings`). ``init`` starts the weights from another SLT checkpoint of the same preset instead of
+    from ``seed`` (fine-tuning, e.g. on a larger data set); the optimizer and the schedule start afresh.
     """
 
     steps: int | None = None
@@ -54,6 +55,7 @@ class SLTTrainConfig:
     stop_at: int | None = None
     targets: str = "means"
     refine: RefineSettings | None = None
+    init: str | None = None
 
     def __post_init__(self) -> None:
         if self.targets not in TARGETS:
@@ -101,7 +103,11 @@ def train_slt(
     if train.targets == "means":
         # runs of the plain SLT record exactly the settings they did before SLT-AD existed, so they still resume
         del settings["targets"], settings["refine"]
+    if train.init is None:
+        del settings["init"]  # likewise for runs that start from random weights
     extra = {"pvae_sha256": vae_hash, "targets": train.targets}
+    if train.init is not None:
+        extra["init_sha256"] = file_sha256(train.init) if Path(train.init).is_file() else None
     run = RunDir(run_dir, "slt", model_config, settings, resume, extra=extra)
     cache = Path(cache_dir) if cache_dir is not None else run.path / "cache"
     if dist.is_main:
@@ -115,7 +121,15 @@ def train_slt(
     )
 
     torch.manual_seed(train.seed)  # the initial weights
-    model = SLT(slt_config).to(dist.device)
+    model = SLT(slt_config)
+    if train.init is not None:
+        start_from = load_checkpoint(train.init, "slt", expect_preset=model_config.name,
+                                     expect_resolution=model_config.resolution)
+        if start_from.config.slt != slt_config:
+            raise CheckpointError(f"{train.init} is an SLT of another architecture than preset "
+                                  f"{model_config.name!r}'s; --init needs one of the same preset")
+        model.load_state_dict(start_from.model.state_dict())
+    model = model.to(dist.device)
     optimizer = torch.optim.AdamW(
         model.parameters(), lr=train.lr, betas=slt_config.betas, weight_decay=slt_config.weight_decay
     )
