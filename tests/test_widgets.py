@@ -117,6 +117,19 @@ def test_linked_viewers_need_one_size():
         MeshViewer(width=300, height=300).link_camera(MeshViewer(width=200, height=300))
 
 
+def test_linking_closes_the_replaced_models_and_links_each_viewer_once():
+    a, b, c = MeshViewer(), MeshViewer(), MeshViewer()
+    replaced = (b.renderer, b.controls, b.camera)
+    a.link_camera(b)
+    assert all(widget.comm is None for widget in replaced)  # closed: no browser-side model left behind
+    assert a.camera.comm is not None and b.renderer.comm is not None
+    for source, target in ((a, b), (c, b), (b, c), (a, a)):  # b twice, b's camera is a's, a with itself
+        with pytest.raises(ValueError, match="already linked"):
+            source.link_camera(target)
+    a.link_camera(c)  # a third viewer still joins
+    assert c.camera is a.camera
+
+
 def test_directional_lights_carry_their_target_and_shadow():
     # Left "uninitialized", these two make the browser log "Error setting state: t.on is not a function".
     import pythreejs as three

@@ -48,9 +48,11 @@ def scene_lights() -> list[three.Light]:
     ]
 
 
-def make_camera(aspect: float) -> three.PerspectiveCamera:
-    """A camera at :data:`DEFAULT_CAMERA_POSITION`, +y up, framing the cube [-1, 1]^3."""
-    return three.PerspectiveCamera(position=DEFAULT_CAMERA_POSITION, up=(0.0, 1.0, 0.0), fov=40.0, aspect=aspect)
+def make_camera(
+    aspect: float, position: tuple[float, float, float] = DEFAULT_CAMERA_POSITION
+) -> three.PerspectiveCamera:
+    """A camera with +y up and a 40-degree field of view; at the default ``position`` it frames the cube [-1, 1]^3."""
+    return three.PerspectiveCamera(position=tuple(position), up=(0.0, 1.0, 0.0), fov=40.0, aspect=aspect)
 
 
 class MeshViewer(Viewer):
@@ -75,6 +77,7 @@ class MeshViewer(Viewer):
         self.size = (width, height)
         self.scene = three.Scene(children=[self.mesh, *scene_lights()], background="white")
         self.camera_links: list[ipywidgets.Link] = []  # browser-side links of the orbit centre made by link_camera
+        self._linked = False  # True once this viewer looks through another's camera
         self.title = ipywidgets.HTML(f"<b>{title}</b>") if title else None
         # The camera stays out of the scene so that linked viewers can share it (an object has one parent).
         self._look_through(make_camera(width / height), target=(0.0, 0.0, 0.0))
@@ -117,9 +120,14 @@ class MeshViewer(Viewer):
         """
         if other.size != self.size:
             raise ValueError(f"linked viewers share one camera and so need one size; got {self.size} and {other.size}")
-        old_renderer = other.renderer
+        if other is self or self._linked or other._linked or other.camera_links:
+            raise ValueError("one of these viewers is already linked (or they are one viewer); link each viewer "
+                             "once, from the viewer whose camera is shared, e.g. with linked_viewers(a, b, c)")
+        replaced = (other.renderer, other.controls, other.camera)  # other's own, used by nothing else
         other._look_through(self.camera, target=self.controls.target)
-        old_renderer.close()
+        other._linked = True
+        for widget in replaced:
+            widget.close()  # free their browser-side models now, not when the kernel stops
         self.camera_links.append(ipywidgets.jslink((self.controls, "target"), (other.controls, "target")))
 
     def __repr__(self) -> str:
