@@ -104,6 +104,40 @@ def test_cli_evaluate_on_a_small_data_set(tmp_path, capsys):
     assert "unknown task" in capsys.readouterr().err
 
 
+def test_cli_retrieval_searches_the_data_set_it_is_given_and_notes_another(tmp_path, capsys):
+    from completion_helpers import small_completer
+    from poclab.cli import main
+    from poclab.data.dataset import ShapeDataset, build_dataset
+    from poclab.models.checkpoint import save_checkpoint
+    from poclab.pipelines.tile_bank import dataset_fingerprint
+
+    settings = dict(resolution=32, categories=("vase", "mug"), splits=(0.5, 0.0, 0.5), progress=False)
+    small, large = build_dataset(tmp_path / "small", count=4, **settings), build_dataset(tmp_path / "large", count=8,
+                                                                                          **settings)
+    learned = list(ShapeDataset(large, "train"))
+    completer = small_completer(0)
+    pvae = save_checkpoint(tmp_path / "pvae.pt", completer.pvae, completer.config, kind="pvae")
+    slt = save_checkpoint(tmp_path / "slt.pt", completer.slt, completer.config, kind="slt",
+                          extra={"train_shapes": len(learned), "train_data_sha256": dataset_fingerprint(learned)})
+    common = ["evaluate", "--data", str(small), "--vae", str(pvae), "--checkpoint", str(slt), "--split", "test",
+              "--tasks", "Half", "--points", "300", "--limit", "1", "--json"]
+
+    assert main(common) == 0
+    out = capsys.readouterr()
+    searched = len(ShapeDataset(small, "train"))
+    assert json.loads(out.out)["retrieval_shapes"] == searched and searched != len(learned)
+    assert f"the SLT learned from {len(learned)} training shapes, but retrieval searches the {searched}" in out.err
+
+    assert main([*common, "--retrieval-data", str(large)]) == 0
+    out = capsys.readouterr()
+    report = json.loads(out.out)
+    assert report["retrieval_shapes"] == len(learned) and report["retrieval_data"] == str(large)
+    assert "note:" not in out.err
+
+    assert main([*common, "--retrieval-data", str(tmp_path / "absent")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+
+
 def test_cli_vae_only_needs_no_slt_checkpoint(tmp_path, capsys):
     from completion_helpers import save_small_models
     from poclab.cli import main

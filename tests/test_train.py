@@ -20,7 +20,8 @@ from poclab.geometry.tile_sampling import normalize_grid_tiles
 from poclab.geometry.tiles import grid_to_tiles
 from poclab.models.checkpoint import load_checkpoint, read_checkpoint
 from poclab.pipelines.engine import LossLog, cosine_lr
-from poclab.pipelines.tile_bank import SOURCE_GRID, TileBankConfig, bank_manifest, build_tile_bank
+from poclab.pipelines.tile_bank import (SOURCE_GRID, TileBankConfig, bank_manifest, build_tile_bank,
+                                        dataset_fingerprint)
 from poclab.pipelines.train_slt import SLTTrainConfig, train_slt
 from poclab.pipelines.train_vae import VAETrainConfig, train_vae
 from test_checkpoint import small_config
@@ -163,7 +164,9 @@ def test_slt_init_starts_from_another_run_and_refuses_other_architectures(record
     a, c, fresh = (weights(tmp_path / d / "slt.pt", "slt") for d in ("a", "c", "fresh"))
     assert all(torch.allclose(a[k], c[k], atol=1e-6) for k in a)
     assert not all(torch.allclose(a[k], fresh[k], atol=1e-3) for k in a)
-    assert load_checkpoint(tmp_path / "c" / "slt.pt", "slt").extra["init_sha256"]
+    extra = load_checkpoint(tmp_path / "c" / "slt.pt", "slt").extra
+    assert extra["init_sha256"] and extra["train_shapes"] == len(records)
+    assert extra["train_data_sha256"] == dataset_fingerprint(records)  # what evaluate's retrieval note compares
 
     deeper = replace(config, slt=replace(config.slt, layers=config.slt.layers + 1))
     with pytest.raises(CheckpointError, match="another architecture"):

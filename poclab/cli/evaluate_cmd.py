@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import tempfile
 from pathlib import Path
 
@@ -40,6 +41,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--checkpoint", type=Path, help="SLT checkpoint (default: the shipped tiny model)")
     parser.add_argument("--vae", type=Path, help="P-VAE checkpoint (default: the shipped tiny model)")
     parser.add_argument("--data", type=Path, help="data set directory (default: the embedded set, built if missing)")
+    parser.add_argument("--retrieval-data", type=Path,
+                        help="data set whose train split the retrieval baseline searches (default: --data); give "
+                             "the SLT's own training set for a like-for-like baseline")
     parser.add_argument("--split", default="test", choices=("train", "val", "test", "all"), help="default: test")
     parser.add_argument("--tasks", help=f"comma-separated tasks (default {DEFAULT_TASKS}; half,oct with --slt-ad)")
     parser.add_argument(
@@ -63,7 +67,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from poclab.data.dataset import ShapeDataset, ensure_dataset
+    from poclab.data.dataset import ensure_dataset
     from poclab.errors import DatasetError
     from poclab.pipelines.baselines import RetrievalIndex
     from poclab.pipelines.complete import Completer
@@ -91,29 +95,55 @@ def run(args: argparse.Namespace) -> int:
         variants = VariantCompleter.from_checkpoints(args.vae, args.checkpoint, slt_ad, args.keep_given)
         completer = variants.slt
     root = args.data if args.data is not None else ensure_dataset(resolution=completer.config.resolution)
-    shapes = ShapeDataset(root, split=args.split)
-    if shapes.resolution != completer.config.resolution:
-        raise DatasetError(
-            f"the data set {root} is at {shapes.resolution}^3 but the model works at {completer.config.resolution}^3; "
-            f"build one with `poclab dataset synthetic -r {completer.config.resolution}`"
-        )
-    records = list(shapes)[: args.limit]
+    records = list(_checked_dataset(root, args.split, completer.config.resolution))[: args.limit]
     if not records:
         raise DatasetError(f"the {args.split} split of {root} holds no shapes; pick another --split or --data")
 
-    index = None
+    index, pool_root, pool = None, args.retrieval_data or root, []
     if config.baselines:
+        pool = list(_checked_dataset(pool_root, "train", completer.config.resolution))
+        _note_other_training_set(args.checkpoint, pool, pool_root)
         # The same cache directory as `poclab train slt`, so the latents the SLT trained on are reused.
-        index = RetrievalIndex.from_latent_cache(completer, list(ShapeDataset(root, split="train")), root / "cache")
+        index = RetrievalIndex.from_latent_cache(completer, pool, pool_root / "cache")
     report = evaluate(completer, records, config, retrieval_index=index, slt_ad=variants)
 
     payload = report.to_json() | {
         "split": args.split, "data": str(root), "preset": completer.config.name, "keep_given": completer.keep_given,
+        "retrieval_data": str(pool_root) if config.baselines else None, "retrieval_shapes": len(pool),
     }
     if args.out is not None:
         _write_json_atomic(args.out, payload)
     print(json.dumps(payload, indent=2) if args.json else report.format_table())
     return 0
+
+
+def _checked_dataset(root: Path, split: str, resolution: int):
+    """The ``split`` of the data set in ``root``; DatasetError unless it is at the model's ``resolution``."""
+    from poclab.data.dataset import ShapeDataset
+    from poclab.errors import DatasetError
+
+    if not Path(root).is_dir():
+        raise DatasetError(f"data set directory {root} does not exist; build one with `poclab dataset synthetic`")
+    shapes = ShapeDataset(root, split=split)
+    if shapes.resolution != resolution:
+        raise DatasetError(
+            f"the data set {root} is at {shapes.resolution}^3 but the model works at {resolution}^3; "
+            f"build one with `poclab dataset synthetic -r {resolution}`"
+        )
+    return shapes
+
+
+def _note_other_training_set(slt_checkpoint: Path | None, pool: list, pool_root: Path) -> None:
+    """Say so on stderr when the retrieval baseline searches other shapes than the SLT learned from."""
+    from poclab.models.checkpoint import default_checkpoint, read_checkpoint
+    from poclab.pipelines.tile_bank import dataset_fingerprint
+
+    extra = read_checkpoint(slt_checkpoint or default_checkpoint("slt")).get("extra") or {}
+    learned = extra.get("train_data_sha256")
+    if learned is not None and learned != dataset_fingerprint(pool):
+        print(f"note: the SLT learned from {extra.get('train_shapes')} training shapes, but retrieval searches "
+              f"the {len(pool)} of {pool_root}; pass --retrieval-data with the SLT's training set for a "
+              "like-for-like baseline", file=sys.stderr)
 
 
 def _write_json_atomic(path: Path, payload: dict) -> None:

@@ -32,6 +32,7 @@ from poclab.models.slt import SLT, slt_loss
 from poclab.pipelines.engine import Distributed, LoopConfig, LoopResult, LossLog, run_loop, step_batches, step_seed
 from poclab.pipelines.latent_cache import build_latent_cache
 from poclab.pipelines.refine import RefineSettings
+from poclab.pipelines.tile_bank import dataset_fingerprint
 from poclab.pipelines.run_dir import RunDir
 
 
@@ -105,7 +106,9 @@ def train_slt(
         del settings["targets"], settings["refine"]
     if train.init is None:
         del settings["init"]  # likewise for runs that start from random weights
-    extra = {"pvae_sha256": vae_hash, "targets": train.targets}
+    # What the SLT learned from, so that an evaluation can tell whether its retrieval baseline searches the same.
+    extra = {"pvae_sha256": vae_hash, "targets": train.targets, "train_shapes": len(train_records),
+             "train_data_sha256": dataset_fingerprint(train_records)}
     if train.init is not None:
         extra["init_sha256"] = file_sha256(train.init) if Path(train.init).is_file() else None
     run = RunDir(run_dir, "slt", model_config, settings, resume, extra=extra)
