@@ -6,6 +6,7 @@ Examples::
     poclab train vae --preset tiny --out runs/tiny_pvae --resume          # continue where it stopped
     poclab train slt --preset tiny --vae runs/tiny_pvae/pvae.pt --out runs/tiny_slt
     poclab train slt --preset tiny --vae runs/tiny_pvae/pvae.pt --targets refined --out runs/tiny_slt_ad   # SLT-AD
+    poclab train slt --preset tiny --data DIR --init runs/tiny_slt/slt.pt --out runs/tiny_slt_more   # fine-tune
     torchrun --nproc_per_node=2 -m poclab train vae --preset tiny --out runs/ddp   # data parallel
 
 Without ``--data`` the embedded synthetic data set is used (built on first use). ``--data DIR`` takes a data set
@@ -14,7 +15,9 @@ directory written by ``poclab dataset`` (from procedural shapes, a folder of mes
 (``poclab refine``, ``--refine-steps`` Adam steps per shape) as targets, cached in the data set's cache directory
 like the means. The refinement dominates the cost: with the tiny preset one step over a shape's 64 tiles takes
 about 0.2-0.5 s on two CPU cores, so the paper's 200 steps for the 512 training shapes of the embedded set take
-hours (resumable, one cached part per shape); ``--refine-steps 50`` cuts that by four.
+hours (resumable, one cached part per shape); ``--refine-steps 50`` cuts that by four. ``--init CKPT`` starts an
+SLT from another one's weights (same preset) with a fresh optimizer and schedule, e.g. to go on learning on a
+larger data set; the run records the checkpoint's SHA-256.
 """
 
 from __future__ import annotations
