@@ -67,12 +67,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from poclab.data.dataset import ensure_dataset
+    from poclab.data.dataset import ensure_dataset, open_split
     from poclab.errors import DatasetError
     from poclab.pipelines.baselines import RetrievalIndex
     from poclab.pipelines.complete import Completer
     from poclab.pipelines.evaluate import EvaluationConfig, evaluate
     from poclab.pipelines.slt_ad import SHIPPED_SLT_AD, VariantCompleter
+    from poclab.pipelines.tile_bank import dataset_fingerprint
 
     task_list = args.tasks or ("half,oct" if args.slt_ad else DEFAULT_TASKS)
     tasks = () if args.vae_only else tuple(t.strip().lower() for t in task_list.split(",") if t.strip())
@@ -95,16 +96,17 @@ def run(args: argparse.Namespace) -> int:
         variants = VariantCompleter.from_checkpoints(args.vae, args.checkpoint, slt_ad, args.keep_given)
         completer = variants.slt
     root = args.data if args.data is not None else ensure_dataset(resolution=completer.config.resolution)
-    records = list(_checked_dataset(root, args.split, completer.config.resolution))[: args.limit]
+    records = list(open_split(root, args.split, completer.config.resolution))[: args.limit]
     if not records:
         raise DatasetError(f"the {args.split} split of {root} holds no shapes; pick another --split or --data")
 
     index, pool_root, pool = None, args.retrieval_data or root, []
     if config.baselines:
-        pool = list(_checked_dataset(pool_root, "train", completer.config.resolution))
-        _note_other_training_set(args.checkpoint, pool, pool_root)
+        pool = list(open_split(pool_root, "train", completer.config.resolution))
+        fingerprint = dataset_fingerprint(pool)  # hashes every shape: once, for the note and the cache
+        _note_other_training_set(args.checkpoint, fingerprint, len(pool), pool_root)
         # The same cache directory as `poclab train slt`, so the latents the SLT trained on are reused.
-        index = RetrievalIndex.from_latent_cache(completer, pool, pool_root / "cache")
+        index = RetrievalIndex.from_latent_cache(completer, pool, pool_root / "cache", data_fingerprint=fingerprint)
     report = evaluate(completer, records, config, retrieval_index=index, slt_ad=variants)
 
     payload = report.to_json() | {
@@ -117,32 +119,15 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _checked_dataset(root: Path, split: str, resolution: int):
-    """The ``split`` of the data set in ``root``; DatasetError unless it is at the model's ``resolution``."""
-    from poclab.data.dataset import ShapeDataset
-    from poclab.errors import DatasetError
-
-    if not Path(root).is_dir():
-        raise DatasetError(f"data set directory {root} does not exist; build one with `poclab dataset synthetic`")
-    shapes = ShapeDataset(root, split=split)
-    if shapes.resolution != resolution:
-        raise DatasetError(
-            f"the data set {root} is at {shapes.resolution}^3 but the model works at {resolution}^3; "
-            f"build one with `poclab dataset synthetic -r {resolution}`"
-        )
-    return shapes
-
-
-def _note_other_training_set(slt_checkpoint: Path | None, pool: list, pool_root: Path) -> None:
-    """Say so on stderr when the retrieval baseline searches other shapes than the SLT learned from."""
+def _note_other_training_set(slt_checkpoint: Path | None, fingerprint: str, count: int, pool_root: Path) -> None:
+    """Say so on stderr when the retrieval pool (``fingerprint``, ``count`` shapes) is not what the SLT learned from."""
     from poclab.models.checkpoint import default_checkpoint, read_checkpoint
-    from poclab.pipelines.tile_bank import dataset_fingerprint
 
     extra = read_checkpoint(slt_checkpoint or default_checkpoint("slt")).get("extra") or {}
     learned = extra.get("train_data_sha256")
-    if learned is not None and learned != dataset_fingerprint(pool):
+    if learned is not None and learned != fingerprint:
         print(f"note: the SLT learned from {extra.get('train_shapes')} training shapes, but retrieval searches "
-              f"the {len(pool)} of {pool_root}; pass --retrieval-data with the SLT's training set for a "
+              f"the {count} of {pool_root}; pass --retrieval-data with the SLT's training set for a "
               "like-for-like baseline", file=sys.stderr)
 
 

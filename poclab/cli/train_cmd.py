@@ -26,7 +26,7 @@ import argparse
 from dataclasses import replace
 from pathlib import Path
 
-from poclab.errors import DatasetError, PoclabError
+from poclab.errors import PoclabError
 
 
 def register(subparsers) -> None:
@@ -86,20 +86,10 @@ def _setup(args):
 
 def _records(args, config):
     """(train, val) record lists of the data set, checked against the preset's resolution."""
-    from poclab.data.dataset import ShapeDataset, default_dataset_dir, ensure_dataset
+    from poclab.data.dataset import default_dataset_dir, ensure_dataset, open_split
 
-    if args.data is None:
-        root = ensure_dataset(default_dataset_dir(), resolution=config.resolution)
-    else:
-        root = args.data
-        if not Path(root).is_dir():
-            raise DatasetError(f"data set directory {root} does not exist; build one with `poclab dataset`")
-    train, val = list(ShapeDataset(root, "train")), list(ShapeDataset(root, "val"))
-    if train and train[0].sdf.shape != (config.resolution,) * 3:
-        raise DatasetError(
-            f"{root} holds {train[0].sdf.shape[0]}^3 SDFs but preset {config.name!r} needs {config.resolution}^3; "
-            "rebuild the data set at that resolution or pick the matching preset"
-        )
+    root = args.data if args.data is not None else ensure_dataset(default_dataset_dir(), resolution=config.resolution)
+    train, val = list(open_split(root, "train", config.resolution)), list(open_split(root, "val", config.resolution))
     return Path(root), train, val
 
 

@@ -263,6 +263,18 @@ def ensure_dataset(root: str | os.PathLike | None = None, count: int = DEFAULT_C
     return build_dataset(path, count, resolution=resolution, seed=seed, progress=progress)
 
 
+def open_split(root: str | os.PathLike, split: str, resolution: int) -> "ShapeDataset":
+    """The ``split`` of the data set in ``root``, checked to exist and to hold ``resolution``^3 SDFs (DatasetError)."""
+    if not Path(root).is_dir():
+        raise DatasetError(f"data set directory {root} does not exist; build one with `poclab dataset synthetic`")
+    shapes = ShapeDataset(root, split=split)
+    if shapes.resolution != resolution:
+        raise DatasetError(f"the data set {root} holds {shapes.resolution}^3 SDFs but the model works at "
+                           f"{resolution}^3; build one with `poclab dataset synthetic -r {resolution}` or pick the "
+                           "matching preset")
+    return shapes
+
+
 class ShapeDataset(Sequence[ShapeRecord]):
     """The shapes of one split (``"train"``, ``"val"``, ``"test"`` or ``"all"``) of a built data set.
 

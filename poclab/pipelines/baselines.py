@@ -62,13 +62,15 @@ class RetrievalIndex:
 
     @classmethod
     def from_latent_cache(
-        cls, completer: Completer, records: Sequence, cache_dir: str | os.PathLike, progress: bool = True
+        cls, completer: Completer, records: Sequence, cache_dir: str | os.PathLike, progress: bool = True,
+        data_fingerprint: str | None = None,
     ) -> "RetrievalIndex":
         """The cached P-VAE latents of ``records`` (the training split; :mod:`poclab.pipelines.latent_cache`, the
         cache the SLT trained on), encoding only what the cache lacks. Needs a completer loaded from checkpoints."""
         if completer.pvae_path is None:
             raise CheckpointError("the latent cache is keyed by a P-VAE checkpoint file; load the completer from one")
-        tokens = build_latent_cache(records, completer.pvae_path, completer.config, cache_dir, progress=progress)
+        tokens = build_latent_cache(records, completer.pvae_path, completer.config, cache_dir, progress=progress,
+                                    data_fingerprint=data_fingerprint)
         return cls(np.asarray(tokens, np.float32), tuple(str(r.id) for r in records))
 
     @classmethod

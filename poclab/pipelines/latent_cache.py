@@ -70,12 +70,14 @@ def build_latent_cache(
     cache_dir: str | os.PathLike,
     progress: bool = True,
     refine: RefineSettings | None = None,
+    data_fingerprint: str | None = None,
 ) -> np.ndarray:
     """(S, T, D) float32 latents of ``records`` from the cache, computing (resumably, atomically) what is missing.
 
-    The encoder means, or with ``refine`` the refined codes (see the module docstring).
+    The encoder means, or with ``refine`` the refined codes (see the module docstring). ``data_fingerprint`` is
+    ``dataset_fingerprint(records)`` when the caller has it already (it hashes every shape's arrays).
     """
-    identity = {"pvae": file_sha256(vae_checkpoint), "data": dataset_fingerprint(records)}
+    identity = {"pvae": file_sha256(vae_checkpoint), "data": data_fingerprint or dataset_fingerprint(records)}
     if refine is not None:
         identity["refine"] = asdict(refine)
     key = hashlib.sha256(json.dumps(identity).encode()).hexdigest()[:16]

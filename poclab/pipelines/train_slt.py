@@ -107,21 +107,25 @@ def train_slt(
     if train.init is None:
         del settings["init"]  # likewise for runs that start from random weights
     # What the SLT learned from, so that an evaluation can tell whether its retrieval baseline searches the same.
+    fingerprint = dataset_fingerprint(train_records)  # hashes every shape: once, for the checkpoint and the cache
     extra = {"pvae_sha256": vae_hash, "targets": train.targets, "train_shapes": len(train_records),
-             "train_data_sha256": dataset_fingerprint(train_records)}
+             "train_data_sha256": fingerprint}
     if train.init is not None:
         extra["init_sha256"] = file_sha256(train.init) if Path(train.init).is_file() else None
     run = RunDir(run_dir, "slt", model_config, settings, resume, extra=extra)
     cache = Path(cache_dir) if cache_dir is not None else run.path / "cache"
+
+    def cached(refine: RefineSettings | None, show_progress: bool) -> np.ndarray:
+        return build_latent_cache(train_records, vae_checkpoint, model_config, cache, show_progress, refine,
+                                  fingerprint)
+
     if dist.is_main:
-        build_latent_cache(train_records, vae_checkpoint, model_config, cache, progress=progress)
+        cached(None, progress)
         if train.refine is not None:
-            build_latent_cache(train_records, vae_checkpoint, model_config, cache, progress, train.refine)
+            cached(train.refine, progress)
     dist.barrier()
-    latents = torch.from_numpy(build_latent_cache(train_records, vae_checkpoint, model_config, cache, progress=False))
-    targets = latents if train.refine is None else torch.from_numpy(
-        build_latent_cache(train_records, vae_checkpoint, model_config, cache, False, train.refine)
-    )
+    latents = torch.from_numpy(cached(None, False))
+    targets = latents if train.refine is None else torch.from_numpy(cached(train.refine, False))
 
     torch.manual_seed(train.seed)  # the initial weights
     model = SLT(slt_config)
