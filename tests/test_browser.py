@@ -19,9 +19,10 @@ NOTEBOOKS_DIR = Path(__file__).resolve().parents[1] / "notebooks"
 REQUIRED = "03_masking.ipynb"
 # Notebooks with 3D widgets and sliders, and the label of the slider to move (None: the first one that is enabled).
 CANDIDATES = {REQUIRED: "kept layer", "04_completion.ipynb": None}
-# How many canvases at the top of each notebook form one group of linked views (tile mask + partial shape;
-# input + completion + ground truth): orbiting the first must redraw them all.
-LINKED_GROUP = {REQUIRED: 2, "04_completion.ipynb": 3}
+# The notebook's canvases in page order, cut into groups of linked views of these sizes (tile mask + partial shape,
+# twice in 03: the strategies and the evaluation tasks; input + completion + ground truth in 04): orbiting the first
+# view of a group must redraw every view of that group.
+LINKED_GROUPS = {REQUIRED: (2, 2), "04_completion.ipynb": (3,)}
 NOTEBOOKS = [name for name in CANDIDATES if name == REQUIRED or (NOTEBOOKS_DIR / name).exists()]
 
 RUN_TIMEOUT_MS = 60_000
@@ -133,13 +134,17 @@ def test_notebook_renders_and_reacts_in_chromium(notebook, tmp_path):
             changes = [changed_fraction(a, b) for a, b in zip(before, after)]
             assert len(after) == len(before) and max(changes) > MIN_CHANGE, f"no canvas changed: {changes}"
 
-            # Linked cameras: orbiting the first view redraws every view of its group from the new viewpoint.
-            group = LINKED_GROUP[notebook]
-            before = canvas_pictures(page)[:group]
-            drag(page, page.locator(".jp-OutputArea canvas").first, 80, 20)
-            page.wait_for_timeout(1500)
-            orbited = [changed_fraction(a, b) for a, b in zip(before, canvas_pictures(page)[:group])]
-            assert len(orbited) == group and min(orbited) > MIN_CHANGE, f"linked views did not all follow: {orbited}"
+            # Linked cameras: orbiting the first view of a group redraws every view of it from the new viewpoint.
+            sizes = LINKED_GROUPS[notebook]
+            assert len(after) == sum(sizes), f"{len(after)} canvases on the page; the linked groups {sizes} expect {sum(sizes)}"
+            start = 0
+            for size in sizes:
+                before = canvas_pictures(page)[start : start + size]
+                drag(page, page.locator(".jp-OutputArea canvas").nth(start), 80, 20)
+                page.wait_for_timeout(1500)
+                orbited = [changed_fraction(a, b) for a, b in zip(before, canvas_pictures(page)[start : start + size])]
+                assert min(orbited) > MIN_CHANGE, f"linked views {start}..{start + size - 1} did not all follow: {orbited}"
+                start += size
             assert not console_errors, f"the browser console shows errors: {console_errors}"
         finally:
             browser.close()
