@@ -136,14 +136,16 @@ def test_notebook_renders_and_reacts_in_chromium(notebook, tmp_path):
 
             # Linked cameras: orbiting the first view of a group redraws every view of it from the new viewpoint.
             sizes = LINKED_GROUPS[notebook]
-            assert len(after) == sum(sizes), f"{len(after)} canvases on the page; the linked groups {sizes} expect {sum(sizes)}"
+            expected = sum(sizes)
+            assert len(after) == expected, f"{len(after)} canvases on the page; the groups {sizes} expect {expected}"
             start = 0
             for size in sizes:
-                before = canvas_pictures(page)[start : start + size]
+                group = slice(start, start + size)
+                before = canvas_pictures(page)[group]
                 drag(page, page.locator(".jp-OutputArea canvas").nth(start), 80, 20)
                 page.wait_for_timeout(1500)
-                orbited = [changed_fraction(a, b) for a, b in zip(before, canvas_pictures(page)[start : start + size])]
-                assert min(orbited) > MIN_CHANGE, f"linked views {start}..{start + size - 1} did not all follow: {orbited}"
+                orbited = [changed_fraction(a, b) for a, b in zip(before, canvas_pictures(page)[group])]
+                assert min(orbited) > MIN_CHANGE, f"linked views {group} did not all follow: {orbited}"
                 start += size
             assert not console_errors, f"the browser console shows errors: {console_errors}"
         finally:
