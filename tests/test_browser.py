@@ -66,10 +66,10 @@ def drag(page, locator, dx: float, dy: float) -> None:
     page.mouse.up()
 
 
-def canvas_pictures(page) -> list[bytes]:
-    """PNG screenshots of every canvas in the notebook's outputs, in page order."""
+def canvas_pictures(page, which: slice = slice(None)) -> list[bytes]:
+    """PNG screenshots of the canvases in the notebook's outputs (``which`` of them, in page order; default all)."""
     canvases = page.locator(".jp-OutputArea canvas")
-    return [canvases.nth(i).screenshot() for i in range(canvases.count())]
+    return [canvases.nth(i).screenshot() for i in range(canvases.count())[which]]
 
 
 @pytest.mark.parametrize("notebook", NOTEBOOKS)
@@ -141,10 +141,10 @@ def test_notebook_renders_and_reacts_in_chromium(notebook, tmp_path):
             start = 0
             for size in sizes:
                 group = slice(start, start + size)
-                before = canvas_pictures(page)[group]
+                before = canvas_pictures(page, group)
                 drag(page, page.locator(".jp-OutputArea canvas").nth(start), 80, 20)
                 page.wait_for_timeout(1500)
-                orbited = [changed_fraction(a, b) for a, b in zip(before, canvas_pictures(page)[group])]
+                orbited = [changed_fraction(a, b) for a, b in zip(before, canvas_pictures(page, group))]
                 assert min(orbited) > MIN_CHANGE, f"linked views {group} did not all follow: {orbited}"
                 start += size
             assert not console_errors, f"the browser console shows errors: {console_errors}"
