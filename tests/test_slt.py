@@ -1,15 +1,16 @@
-"""SLT: shapes, no leak through the mask, the loss against a manual loop, configs, and the AR baseline."""
+"""SLT: shapes, no leak through the mask, the loss against a manual loop, configs, depth growth, the AR baseline."""
+
+from dataclasses import replace
 
 import pytest
 import torch
 
-from poclab.errors import MaskError, PoclabError
+from poclab.errors import ConfigError, MaskError, PoclabError
 from poclab.geometry.tiles import tile_coords
 from poclab.models.autoregressive import AutoregressiveTransformer
-from poclab.errors import ConfigError
 from poclab.models.config import ModelConfig, SLTConfig
 from poclab.models.positional import sinusoidal_encoding_3d
-from poclab.models.slt import SLT, slt_loss
+from poclab.models.slt import SLT, grow_depth, slt_loss
 
 SMALL = SLTConfig(token_dim=24, width=32, heads=4, ff_dim=64, layers=2, dropout=0.0)
 
@@ -145,3 +146,31 @@ def test_autoregressive_is_causal_and_generates():
     with torch.no_grad():  # each generated token is the teacher-forced prediction from the ones before it
         torch.testing.assert_close(model(generated), generated, atol=1e-5, rtol=1e-5)
     assert model.generate().shape == (1, 64, 24)
+
+
+def test_grow_depth_keeps_the_function_and_spreads_the_new_layers():
+    torch.manual_seed(0)
+    model = SLT(SMALL).eval()
+    tokens, mask = inputs(SMALL)
+    grown = grow_depth(model, 5).eval()  # 2 -> 5: old, new, old, new, new
+    assert len(grown.blocks.layers) == 5 and grown.config.layers == 5
+    with torch.no_grad():
+        torch.testing.assert_close(grown(tokens, mask), model(tokens, mask), rtol=0, atol=1e-6)
+    old = [model.blocks.layers[i].state_dict() for i in range(2)]
+    for position, source in ((0, 0), (2, 1)):
+        kept = grown.blocks.layers[position].state_dict()
+        assert all(torch.equal(kept[k], old[source][k]) for k in kept)
+    new = [grown.blocks.layers[i] for i in (1, 3, 4)]
+    assert all(torch.count_nonzero(layer.linear2.weight) == 0 for layer in new)
+    assert not torch.equal(new[0].linear1.weight, new[1].linear1.weight)  # each new layer has its own draw
+    # and it trains: the zeroed maps get gradients
+    loss, _ = slt_loss(grown.train()(tokens, mask), tokens, mask)
+    loss.backward()
+    assert all(layer.linear2.weight.grad.abs().sum() > 0 for layer in new)
+
+
+def test_grow_depth_refuses_to_shrink_or_grow_post_norm_stacks():
+    with pytest.raises(ConfigError, match="at least 2"):
+        grow_depth(SLT(SMALL), 1)
+    with pytest.raises(ConfigError, match="pre-LayerNorm"):
+        grow_depth(SLT(replace(SMALL, norm_first=False)), 3)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 import types
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import pytest
@@ -183,3 +183,12 @@ def test_cli_evaluates_the_four_rows(tmp_path, capsys):
                  "--slt-ad", str(slt)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--targets refined" in err[0]
+
+
+def test_slt_ad_may_differ_in_depth_but_not_in_tokens():
+    completer = small_completer(0)
+    config = completer.slt.config
+    deeper = SLT(replace(config, layers=config.layers + 1)).eval()
+    assert VariantCompleter(completer, deeper).slt_ad.slt is deeper
+    with pytest.raises(CheckpointError, match="same P-VAE"):
+        VariantCompleter(completer, SLT(replace(config, token_dim=config.token_dim * 2)).eval())

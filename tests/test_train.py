@@ -150,7 +150,7 @@ def test_slt_trains_on_cached_latents_and_resumes_exactly(records, tmp_path):
     assert load_checkpoint(tmp_path / "a" / "slt.pt", "slt").extra["pvae_sha256"]
 
 
-def test_slt_init_starts_from_another_run_and_refuses_other_architectures(records, tmp_path):
+def test_slt_init_starts_from_another_run_grows_shallower_ones_and_refuses_other_architectures(records, tmp_path):
     config = small_config(RESOLUTION)
     train_vae(config, records, tmp_path / "vae", vae_settings(steps=2), progress=False)
     vae, cache = tmp_path / "vae" / "pvae.pt", tmp_path / "cache"
@@ -168,10 +168,19 @@ def test_slt_init_starts_from_another_run_and_refuses_other_architectures(record
     assert extra["init_sha256"] and extra["train_shapes"] == len(records)
     assert extra["train_data_sha256"] == dataset_fingerprint(records)  # what evaluate's retrieval note compares
 
+    # A preset with more layers grows the initial SLT (grow_depth): the same function before any update.
     deeper = replace(config, slt=replace(config.slt, layers=config.slt.layers + 1))
-    with pytest.raises(CheckpointError, match="another architecture"):
-        train_slt(deeper, records, vae, tmp_path / "d", replace(still, init=str(start)), cache_dir=cache,
-                  progress=False)
+    train_slt(deeper, records, vae, tmp_path / "d", replace(still, init=str(start)), cache_dir=cache, progress=False)
+    shallow, grown = (load_checkpoint(tmp_path / d / "slt.pt", "slt").model.eval() for d in ("a", "d"))
+    assert len(grown.blocks.layers) == len(shallow.blocks.layers) + 1
+    tokens, mask = torch.randn(3, config.n_tokens, config.slt.token_dim), torch.rand(3, config.n_tokens) < 0.5
+    with torch.no_grad():
+        torch.testing.assert_close(grown(tokens, mask), shallow(tokens, mask), atol=1e-5, rtol=0)
+    wider = replace(config, slt=replace(config.slt, ff_dim=2 * config.slt.ff_dim))
+    for other, init in ((config, tmp_path / "d" / "slt.pt"), (wider, start)):  # fewer layers; another ff size
+        with pytest.raises(CheckpointError, match="another architecture"):
+            train_slt(other, records, vae, tmp_path / "x", replace(still, init=str(init)), cache_dir=cache,
+                      progress=False)
     with pytest.raises(CheckpointError, match="pvae checkpoint"):
         train_slt(config, records, vae, tmp_path / "e", replace(still, init=str(vae)), cache_dir=cache,
                   progress=False)

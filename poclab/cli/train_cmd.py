@@ -17,7 +17,9 @@ like the means. The refinement dominates the cost: with the tiny preset one step
 about 0.2-0.5 s on two CPU cores, so the paper's 200 steps for the 512 training shapes of the embedded set take
 hours (resumable, one cached part per shape); ``--refine-steps 50`` cuts that by four. ``--init CKPT`` starts an
 SLT from another one's weights (same preset) with a fresh optimizer and schedule, e.g. to go on learning on a
-larger data set; the run records the checkpoint's SHA-256.
+larger data set; the run records the checkpoint's SHA-256. A checkpoint with fewer layers than the preset but
+otherwise the same architecture is grown to the preset's depth first, its new layers starting as the identity
+(``poclab.models.slt.grow_depth``): that is how the shipped 6-layer tiny SLT started from the 4-layer one.
 """
 
 from __future__ import annotations
@@ -59,7 +61,8 @@ def register(subparsers) -> None:
             p.add_argument("--refine-steps", type=int, default=200, help="SLT-AD: Adam steps per shape (default 200)")
             p.add_argument("--refine-lr", type=float, default=5e-3, help="SLT-AD: refinement learning rate")
             p.add_argument("--init", type=Path,
-                           help="start from the weights of this SLT checkpoint (fine-tuning; fresh optimizer)")
+                           help="start from the weights of this SLT checkpoint (fine-tuning; fresh optimizer); "
+                                "a shallower one is grown to the preset's depth")
             p.add_argument("--refine-noise", type=float, default=1e-2, help="SLT-AD: std of the start's noise")
         p.set_defaults(func=run_vae if name == "vae" else run_slt)
 

@@ -20,7 +20,7 @@ from poclab.models.masks import (
 )
 from poclab.models.positional import sinusoidal_encoding_3d
 from poclab.models.pvae import PVAE, latents_from_tokens, pvae_loss, tokens_from_latents
-from poclab.models.slt import SLT, slt_loss
+from poclab.models.slt import SLT, grow_depth, slt_loss
 
 __all__ = [
     "AutoregressiveTransformer",
@@ -37,6 +37,7 @@ __all__ = [
     "TASKS",
     "apply_known_empty",
     "draw_strategy",
+    "grow_depth",
     "latents_from_tokens",
     "pvae_loss",
     "sample_training_mask",

@@ -185,7 +185,9 @@ def _tiny() -> ModelConfig:
         width=256,
         heads=8,
         ff_dim=512,
-        layers=4,  # keeps both shipped models within the 20 MB budget (P-VAE 1.4M + SLT 2.8M parameters)
+        # 6 layers (3.8M parameters, 7.7 MB at float16): a 4-layer SLT's masked L1 was the same on training and
+        # validation shapes (0.146 vs 0.151), so it lacked capacity rather than data; 6 keep the forward < 5 ms
+        layers=6,
         dropout=0.1,
         lr=3e-4,
         warmup_steps=200,

@@ -15,10 +15,13 @@ order of :func:`poclab.geometry.tiles.tile_coords`.
 
 from __future__ import annotations
 
+import copy
+from dataclasses import replace
+
 import torch
 from torch import nn
 
-from poclab.errors import MaskError
+from poclab.errors import ConfigError, MaskError
 from poclab.geometry.tiles import tile_coords
 from poclab.models.config import SLTConfig
 from poclab.models.positional import sinusoidal_encoding_3d
@@ -79,6 +82,48 @@ class SLT(nn.Module):
         x = self.embed(x)  # [B, T, width]
         x = self.norm(self.blocks(x))  # [B, T, width]
         return self.up(x)  # [B, T, D]
+
+
+def grow_depth(model: SLT, layers: int) -> SLT:
+    """A copy of ``model`` with ``layers`` encoder layers that computes exactly the same function (progressive stacking).
+
+    The old layers keep their weights and order; the new ones are spread evenly between them (4 -> 6 gives
+    old, old, new, old, old, new) and start as the identity: in a pre-LayerNorm layer, ``x + attn(norm(x))`` and
+    ``x + ff(norm(x))`` are ``x`` when the attention's output projection and the feed-forward's second linear map are
+    zero. Training then grows the new capacity from the function already learned, instead of from random weights.
+    """
+    config = model.config
+    old = len(model.blocks.layers)
+    if layers < old:
+        raise ConfigError(f"cannot grow an SLT of {old} layers to {layers}; give at least {old}")
+    if not config.norm_first:
+        raise ConfigError("only pre-LayerNorm SLTs (norm_first=True) can grow: a post-norm layer is never the identity")
+    grown = SLT(replace(config, layers=layers))
+    grown.mask_token.data.copy_(model.mask_token.data)
+    for name in ("embed", "norm", "up"):
+        getattr(grown, name).load_state_dict(getattr(model, name).state_dict())
+    stack: list[nn.Module] = []
+    extra = layers - old
+    for i, layer in enumerate(model.blocks.layers):
+        stack.append(copy.deepcopy(layer))
+        while len(stack) - (i + 1) < (i + 1) * extra // old:  # new layers placed so far < their even share
+            stack.append(_identity_layer(grown.blocks.layers[len(stack)]))
+    grown.blocks.layers = nn.ModuleList(stack)
+    return grown
+
+
+def _identity_layer(layer: nn.TransformerEncoderLayer) -> nn.TransformerEncoderLayer:
+    """``layer`` with fresh weights and zeroed residual branches (attention output projection, second feed-forward map).
+
+    Fresh, because ``nn.TransformerEncoder`` builds its layers as copies of one, and two new layers that start alike
+    would get alike updates.
+    """
+    layer.self_attn._reset_parameters()
+    layer.linear1.reset_parameters()
+    for linear in (layer.self_attn.out_proj, layer.linear2):
+        nn.init.zeros_(linear.weight)
+        nn.init.zeros_(linear.bias)
+    return layer
 
 
 def check_tokens_and_mask(tokens: torch.Tensor, mask: torch.Tensor, config: SLTConfig) -> None:

@@ -97,7 +97,7 @@ def bench_tiny(completer: Completer, repeats: int) -> dict[str, Any]:
         torch.set_num_threads(threads)
     stages["encode_slt_decode"] = round(stages["encode"] + stages["slt"] + stages["decode"], 3)
 
-    autoregressive = AutoregressiveTransformer(config.slt).eval()
+    autoregressive = AutoregressiveTransformer(completer.slt.config).eval()  # the size of the SLT timed
     with torch.no_grad():
         ar_ms = median_ms(lambda: autoregressive.generate(config.n_tokens), max(1, repeats // 2))
     return {

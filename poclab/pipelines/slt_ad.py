@@ -67,12 +67,17 @@ class VariantCompleter:
 
     Args:
         completer: the P-VAE and the plain SLT.
-        slt_ad: an SLT of the same configuration trained on refined targets.
+        slt_ad: an SLT over the same tokens (its depth and width may differ) trained on refined targets.
     """
 
     def __init__(self, completer: Completer, slt_ad: SLTModel) -> None:
-        if slt_ad.config != completer.config.slt:
-            raise CheckpointError("SLT-AD must have the SLT configuration of the completer's model preset")
+        # SLT-AD only has to speak the same tokens as the P-VAE; its depth and width may differ from the SLT's
+        ours, theirs = completer.slt.config, slt_ad.config
+        if (theirs.token_dim, theirs.tiles_per_axis) != (ours.token_dim, ours.tiles_per_axis):
+            raise CheckpointError(
+                f"SLT-AD reads {theirs.tiles_per_axis}^3 tokens of {theirs.token_dim} numbers but the P-VAE makes "
+                f"{ours.tiles_per_axis}^3 of {ours.token_dim}; train SLT-AD on latents of the same P-VAE"
+            )
         self.slt = completer
         self.slt_ad = Completer(completer.pvae, slt_ad, completer.config, completer.pvae_path, completer.keep_given)
 

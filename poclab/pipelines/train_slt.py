@@ -28,7 +28,7 @@ from poclab.models.checkpoint import file_sha256, load_checkpoint
 from poclab.errors import CheckpointError, ConfigError
 from poclab.models.config import ModelConfig
 from poclab.models.masks import sample_training_masks
-from poclab.models.slt import SLT, slt_loss
+from poclab.models.slt import SLT, grow_depth, slt_loss
 from poclab.pipelines.engine import Distributed, LoopConfig, LoopResult, LossLog, run_loop, step_batches, step_seed
 from poclab.pipelines.latent_cache import build_latent_cache
 from poclab.pipelines.refine import RefineSettings
@@ -42,7 +42,9 @@ class SLTTrainConfig:
 
     ``targets`` is ``"means"`` (the SLT) or ``"refined"`` (SLT-AD, refined with ``refine``, default
     :class:`RefineSettings`). ``init`` starts the weights from another SLT checkpoint of the same preset instead of
-    from ``seed`` (fine-tuning, e.g. on a larger data set); the optimizer and the schedule start afresh.
+    from ``seed`` (fine-tuning, e.g. on a larger data set); the optimizer and the schedule start afresh. An ``init``
+    with fewer layers than the preset, otherwise the same, is grown to the preset's depth by
+    :func:`~poclab.models.slt.grow_depth` (its new layers start as the identity).
     """
 
     steps: int | None = None
@@ -132,10 +134,16 @@ def train_slt(
     if train.init is not None:
         start_from = load_checkpoint(train.init, "slt", expect_preset=model_config.name,
                                      expect_resolution=model_config.resolution)
-        if start_from.config.slt != slt_config:
+        initial = start_from.model
+        shallower = start_from.config.slt.layers < slt_config.layers
+        if shallower and replace(start_from.config.slt, layers=slt_config.layers) == slt_config:
+            # the same SLT, or a shallower one grown to the preset's depth without changing what it computes
+            initial = grow_depth(initial, slt_config.layers)
+        if initial.config != slt_config:
             raise CheckpointError(f"{train.init} is an SLT of another architecture than preset "
-                                  f"{model_config.name!r}'s; --init needs one of the same preset")
-        model.load_state_dict(start_from.model.state_dict())
+                                  f"{model_config.name!r}'s; --init needs one of the same preset (or one that "
+                                  "differs only in having fewer layers)")
+        model.load_state_dict(initial.state_dict())
     model = model.to(dist.device)
     optimizer = torch.optim.AdamW(
         model.parameters(), lr=train.lr, betas=slt_config.betas, weight_decay=slt_config.weight_decay
