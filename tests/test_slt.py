@@ -152,10 +152,13 @@ def test_grow_depth_keeps_the_function_and_spreads_the_new_layers():
     torch.manual_seed(0)
     model = SLT(SMALL).eval()
     tokens, mask = inputs(SMALL)
-    grown = grow_depth(model, 5).eval()  # 2 -> 5: old, new, old, new, new
-    assert len(grown.blocks.layers) == 5 and grown.config.layers == 5
-    with torch.no_grad():
+    grown = grow_depth(model, 5)  # 2 -> 5: old, new, old, new, new
+    assert len(grown.blocks.layers) == 5 and grown.config.layers == 5 and not grown.training
+    with torch.no_grad():  # PyTorch's fused encoder-layer kernel
         torch.testing.assert_close(grown(tokens, mask), model(tokens, mask), rtol=0, atol=1e-6)
+    torch.testing.assert_close(grown(tokens, mask), model(tokens, mask), rtol=0, atol=1e-6)  # the Python path
+    same = grow_depth(model, 2)
+    assert same is not model and all(torch.equal(v, model.state_dict()[k]) for k, v in same.state_dict().items())
     old = [model.blocks.layers[i].state_dict() for i in range(2)]
     for position, source in ((0, 0), (2, 1)):
         kept = grown.blocks.layers[position].state_dict()
@@ -163,6 +166,7 @@ def test_grow_depth_keeps_the_function_and_spreads_the_new_layers():
     new = [grown.blocks.layers[i] for i in (1, 3, 4)]
     assert all(torch.count_nonzero(layer.linear2.weight) == 0 for layer in new)
     assert not torch.equal(new[0].linear1.weight, new[1].linear1.weight)  # each new layer has its own draw
+    assert grow_depth(model.train(), 3).training  # the copy keeps the mode, dropout included
     # and it trains: the zeroed maps get gradients
     loss, _ = slt_loss(grown.train()(tokens, mask), tokens, mask)
     loss.backward()
@@ -170,7 +174,7 @@ def test_grow_depth_keeps_the_function_and_spreads_the_new_layers():
 
 
 def test_grow_depth_refuses_to_shrink_or_grow_post_norm_stacks():
-    with pytest.raises(ConfigError, match="at least 2"):
+    with pytest.raises(ConfigError, match="at least 2"):  # 1 layer < 2
         grow_depth(SLT(SMALL), 1)
     with pytest.raises(ConfigError, match="pre-LayerNorm"):
         grow_depth(SLT(replace(SMALL, norm_first=False)), 3)

@@ -122,8 +122,15 @@ def test_resume_refuses_another_config_or_missing_run(records, tmp_path):
     train_vae(small_config(), records, tmp_path / "run", vae_settings(steps=1), progress=False)
     with pytest.raises(CheckpointError, match="already holds a run"):
         train_vae(small_config(), records, tmp_path / "run", vae_settings(steps=1), progress=False)
-    with pytest.raises(CheckpointError, match="same preset"):
+    with pytest.raises(CheckpointError, match="name: 'small' -> 'other'"):
         train_vae(small_config("other"), records, tmp_path / "run", vae_settings(steps=1), resume=True)
+    config = small_config()
+    with pytest.raises(CheckpointError, match=r"another configuration .*vae\.clamp: 0\.5 -> 0\.25"):
+        train_vae(replace(config, vae=replace(config.vae, clamp=0.25)), records, tmp_path / "run",
+                  vae_settings(steps=1), resume=True)
+    # the SLT section does not concern a P-VAE run: it resumes (here: finds its last step done)
+    deeper = replace(config, slt=replace(config.slt, layers=2))
+    train_vae(deeper, records, tmp_path / "run", vae_settings(steps=1), resume=True, progress=False)
     with pytest.raises(CheckpointError, match="other settings"):
         train_vae(small_config(), records, tmp_path / "run", vae_settings(steps=1, lr=1.0), resume=True)
     with pytest.raises(CheckpointError, match="nothing to resume"):
@@ -173,6 +180,7 @@ def test_slt_init_starts_from_another_run_grows_shallower_ones_and_refuses_other
     train_slt(deeper, records, vae, tmp_path / "d", replace(still, init=str(start)), cache_dir=cache, progress=False)
     shallow, grown = (load_checkpoint(tmp_path / d / "slt.pt", "slt").model.eval() for d in ("a", "d"))
     assert len(grown.blocks.layers) == len(shallow.blocks.layers) + 1
+    assert load_checkpoint(tmp_path / "d" / "slt.pt", "slt").extra["init_layers"] == config.slt.layers
     tokens, mask = torch.randn(3, config.n_tokens, config.slt.token_dim), torch.rand(3, config.n_tokens) < 0.5
     with torch.no_grad():
         torch.testing.assert_close(grown(tokens, mask), shallow(tokens, mask), atol=1e-5, rtol=0)

@@ -98,6 +98,12 @@ class SLTConfig:
     def n_tokens(self) -> int:
         return self.tiles_per_axis**3
 
+    ARCHITECTURE_FIELDS = ("token_dim", "tiles_per_axis", "width", "heads", "ff_dim", "layers", "norm_first")
+
+    def architecture(self) -> dict[str, Any]:
+        """The fields that shape the network's weights and function (not dropout or the training schedule)."""
+        return {name: getattr(self, name) for name in self.ARCHITECTURE_FIELDS}
+
 
 @dataclass(frozen=True)
 class ModelConfig:
@@ -167,8 +173,8 @@ def _paper() -> ModelConfig:
 
 
 def _tiny() -> ModelConfig:
-    # Sizes measured on 2 CPU cores (torch 2.13): a batch-64 P-VAE training step of about 0.3 s, an SLT forward of
-    # one shape of about 4 ms. The latent keeps the paper's 8x compression (4096 samples -> 64 x 2^3 = 512 numbers);
+    # Sizes measured on 2 CPU cores (torch 2.13): a batch-64 P-VAE training step of about 0.3 s (the SLT's forward
+    # time is below). The latent keeps the paper's 8x compression (4096 samples -> 64 x 2^3 = 512 numbers);
     # 8 channels at 16^3 fall onto a slow convolution path, so the first stage keeps 16.
     vae = PVAEConfig(
         tile_size=16,

@@ -85,38 +85,44 @@ class SLT(nn.Module):
 
 
 def grow_depth(model: SLT, layers: int) -> SLT:
-    """A copy of ``model`` with ``layers`` encoder layers that computes exactly the same function (progressive stacking).
+    """A copy of ``model`` with ``layers`` encoder layers that computes the same function (function-preserving growth).
 
-    The old layers keep their weights and order; the new ones are spread evenly between them (4 -> 6 gives
-    old, old, new, old, old, new) and start as the identity: in a pre-LayerNorm layer, ``x + attn(norm(x))`` and
-    ``x + ff(norm(x))`` are ``x`` when the attention's output projection and the feed-forward's second linear map are
-    zero. Training then grows the new capacity from the function already learned, instead of from random weights.
+    The old layers keep their weights and order. New layers go in after every ``old / new``-th old layer, so a new
+    one always comes last (4 -> 6: old, old, new, old, old, new), and start as the identity: in a pre-LayerNorm
+    layer, ``x + attn(norm(x))`` and ``x + ff(norm(x))`` are ``x`` when the attention's output projection and the
+    feed-forward's second linear map are zero (the zero-initialised residual branch of Net2Net's "deeper" step).
+    Training then grows the new capacity from the function already learned instead of from random weights.
+
+    Same outputs in eval mode; in train mode the same in distribution (the new layers draw their own dropout). The
+    copy is on ``model``'s device and dtype and in its training mode. Uses the global torch RNG for the new layers'
+    weights: seed it for a reproducible result.
     """
     config = model.config
     old = len(model.blocks.layers)
-    if layers < old:
-        raise ConfigError(f"cannot grow an SLT of {old} layers to {layers}; give at least {old}")
+    if old < 1 or layers < old:
+        raise ConfigError(f"cannot grow an SLT of {old} layers to {layers}; give at least {max(old, 1)}")
     if not config.norm_first:
         raise ConfigError("only pre-LayerNorm SLTs (norm_first=True) can grow: a post-norm layer is never the identity")
-    grown = SLT(replace(config, layers=layers))
-    grown.mask_token.data.copy_(model.mask_token.data)
-    for name in ("embed", "norm", "up"):
-        getattr(grown, name).load_state_dict(getattr(model, name).state_dict())
+    reference = next(model.parameters())
+    grown = SLT(replace(config, layers=layers)).to(device=reference.device, dtype=reference.dtype)
+    outside = {k: v for k, v in model.state_dict().items() if not k.startswith("blocks.")}
+    missing, unexpected = grown.load_state_dict(outside, strict=False)
+    assert not unexpected and all(k.startswith("blocks.") for k in missing), (missing, unexpected)
     stack: list[nn.Module] = []
     extra = layers - old
     for i, layer in enumerate(model.blocks.layers):
         stack.append(copy.deepcopy(layer))
-        while len(stack) - (i + 1) < (i + 1) * extra // old:  # new layers placed so far < their even share
+        while len(stack) - (i + 1) < (i + 1) * extra // old:  # new layers placed so far < their share by now
             stack.append(_identity_layer(grown.blocks.layers[len(stack)]))
     grown.blocks.layers = nn.ModuleList(stack)
-    return grown
+    return grown.train(model.training)
 
 
 def _identity_layer(layer: nn.TransformerEncoderLayer) -> nn.TransformerEncoderLayer:
     """``layer`` with fresh weights and zeroed residual branches (attention output projection, second feed-forward map).
 
-    Fresh, because ``nn.TransformerEncoder`` builds its layers as copies of one, and two new layers that start alike
-    would get alike updates.
+    Fresh, because ``nn.TransformerEncoder`` builds its layers as copies of one: each new layer gets its own draw so
+    that the new layers do not start correlated.
     """
     layer.self_attn._reset_parameters()
     layer.linear1.reset_parameters()

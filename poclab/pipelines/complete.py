@@ -36,7 +36,7 @@ Everything runs on the CPU in eval mode under ``torch.no_grad``, so the same inp
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -85,7 +85,7 @@ class Completer:
     Args:
         pvae: the P-VAE of ``config.vae``.
         slt: the SLT of ``config.slt``.
-        config: the shared model configuration (resolution N, tile size p, token size).
+        config: the shared model configuration (resolution N, tile size p, token size, the SLT's settings).
         pvae_path: the P-VAE's checkpoint file, which names caches of its latents (None for unsaved models).
         keep_given: what the completion keeps of the given tiles, one of :data:`KEEP_GIVEN`.
     """
@@ -135,7 +135,9 @@ class Completer:
                 f"the SLT {slt_ckpt.path} was trained on latents of another P-VAE file than {pvae_path}; "
                 "pass the P-VAE checkpoint it was trained with (--vae)"
             )
-        return cls(pvae_ckpt.model, slt_ckpt.model, pvae_ckpt.config, pvae_path, keep_given)
+        # the grid and the P-VAE from the P-VAE's checkpoint, the transformer's settings from the SLT's own
+        config = replace(pvae_ckpt.config, slt=slt_ckpt.config.slt)
+        return cls(pvae_ckpt.model, slt_ckpt.model, config, pvae_path, keep_given)
 
     @property
     def tiles_per_axis(self) -> int:

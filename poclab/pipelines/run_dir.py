@@ -57,10 +57,11 @@ class RunDir:
         where = self.checkpoint_path
         if payload["kind"] != self.kind:
             raise CheckpointError(f"{where} is a {payload['kind']} run, not a {self.kind} one; pick the right --out")
-        if payload["config"] != self.model_config.to_dict():
+        differences = config_differences(payload["config"], self.model_config.to_dict(), self.kind)
+        if differences:
             raise CheckpointError(
-                f"{where} was trained with preset {payload.get('preset')!r} at {payload.get('resolution')}^3, "
-                f"not {self.model_config.name!r} at {self.model_config.resolution}^3; resume with the same preset"
+                f"{where} was trained with another configuration of preset {payload.get('preset')!r} "
+                f"({', '.join(differences)}); resume with the preset (and poclab version) it was started with"
             )
         saved = dict(payload.get("extra", {}).get("train", {}))
         changed = sorted(k for k in set(saved) | set(self.settings) if saved.get(k) != self.settings.get(k))
@@ -91,3 +92,24 @@ class RunDir:
     @property
     def final_path(self) -> Path:
         return self.path / f"{self.kind}.pt"
+
+
+def config_differences(saved: dict[str, Any], current: dict[str, Any], kind: str) -> list[str]:
+    """``"section.field: saved -> current"`` for every field of two ``ModelConfig.to_dict()`` forms that differs.
+
+    A P-VAE run ignores the ``slt`` section: the transformer's settings do not touch the P-VAE's training.
+    """
+    def flat(config: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for key, value in config.items():
+            if isinstance(value, dict):
+                out.update(flat(value, f"{prefix}{key}."))
+            else:
+                out[f"{prefix}{key}"] = value
+        return out
+
+    a, b = flat(saved), flat(current)
+    keys = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+    if kind == "pvae":
+        keys = [k for k in keys if not k.startswith("slt.")]
+    return [f"{k}: {a.get(k)!r} -> {b.get(k)!r}" for k in keys]

@@ -22,6 +22,7 @@ the decoded grid of the last pass is the result for all tiles, given ones includ
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -71,15 +72,16 @@ class VariantCompleter:
     """
 
     def __init__(self, completer: Completer, slt_ad: SLTModel) -> None:
-        # SLT-AD only has to speak the same tokens as the P-VAE; its depth and width may differ from the SLT's
-        ours, theirs = completer.slt.config, slt_ad.config
-        if (theirs.token_dim, theirs.tiles_per_axis) != (ours.token_dim, ours.tiles_per_axis):
+        # SLT-AD only has to speak the P-VAE's tokens; its depth and width may differ from the SLT's
+        config, theirs = completer.config, slt_ad.config
+        if (theirs.token_dim, theirs.tiles_per_axis) != (config.vae.token_dim, config.tiles_per_axis):
             raise CheckpointError(
                 f"SLT-AD reads {theirs.tiles_per_axis}^3 tokens of {theirs.token_dim} numbers but the P-VAE makes "
-                f"{ours.tiles_per_axis}^3 of {ours.token_dim}; train SLT-AD on latents of the same P-VAE"
+                f"{config.tiles_per_axis}^3 of {config.vae.token_dim}; train SLT-AD on latents of the same P-VAE"
             )
         self.slt = completer
-        self.slt_ad = Completer(completer.pvae, slt_ad, completer.config, completer.pvae_path, completer.keep_given)
+        self.slt_ad = Completer(completer.pvae, slt_ad, replace(config, slt=theirs), completer.pvae_path,
+                                completer.keep_given)
 
     @classmethod
     def from_checkpoints(

@@ -24,7 +24,7 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 
-from poclab.models.checkpoint import file_sha256, load_checkpoint
+from poclab.models.checkpoint import file_sha256, load_checkpoint, read_checkpoint
 from poclab.errors import CheckpointError, ConfigError
 from poclab.models.config import ModelConfig
 from poclab.models.masks import sample_training_masks
@@ -76,6 +76,27 @@ def training_masks(
     return torch.from_numpy(sample_training_masks(batch, tiles_per_axis, rng, ratio))
 
 
+def initial_slt(path: str | os.PathLike, model_config: ModelConfig) -> SLT:
+    """The SLT of checkpoint ``path`` as a start for ``model_config``'s: as it is, or grown to the preset's depth.
+
+    Raises:
+        CheckpointError: not an SLT of this preset and resolution, or one of another architecture than the
+            preset's other than having fewer layers.
+    """
+    slt_config = model_config.slt
+    start_from = load_checkpoint(path, "slt", expect_preset=model_config.name,
+                                 expect_resolution=model_config.resolution)
+    ours, theirs = slt_config.architecture(), start_from.config.slt.architecture()
+    initial = start_from.model
+    if theirs["layers"] < ours["layers"] and {**theirs, "layers": ours["layers"]} == ours:
+        initial = grow_depth(initial, slt_config.layers)  # same function, more layers to learn with
+    elif theirs != ours:
+        diff = ", ".join(f"{k} {theirs[k]} (preset: {ours[k]})" for k in ours if theirs[k] != ours[k])
+        raise CheckpointError(f"{path} is an SLT of another architecture than preset {model_config.name!r}'s "
+                              f"({diff}); --init needs one of the same architecture, or one with fewer layers")
+    return initial
+
+
 def train_slt(
     model_config: ModelConfig,
     train_records: Sequence,
@@ -113,7 +134,11 @@ def train_slt(
     extra = {"pvae_sha256": vae_hash, "targets": train.targets, "train_shapes": len(train_records),
              "train_data_sha256": fingerprint}
     if train.init is not None:
-        extra["init_sha256"] = file_sha256(train.init) if Path(train.init).is_file() else None
+        # checked now, not after the latent cache (minutes); fork_rng keeps the seeded draws below as they were
+        with torch.random.fork_rng():
+            initial_slt(train.init, model_config)
+        extra["init_layers"] = read_checkpoint(train.init)["config"]["slt"]["layers"]  # before any growth
+        extra["init_sha256"] = file_sha256(train.init)
     run = RunDir(run_dir, "slt", model_config, settings, resume, extra=extra)
     cache = Path(cache_dir) if cache_dir is not None else run.path / "cache"
 
@@ -132,18 +157,7 @@ def train_slt(
     torch.manual_seed(train.seed)  # the initial weights
     model = SLT(slt_config)
     if train.init is not None:
-        start_from = load_checkpoint(train.init, "slt", expect_preset=model_config.name,
-                                     expect_resolution=model_config.resolution)
-        initial = start_from.model
-        shallower = start_from.config.slt.layers < slt_config.layers
-        if shallower and replace(start_from.config.slt, layers=slt_config.layers) == slt_config:
-            # the same SLT, or a shallower one grown to the preset's depth without changing what it computes
-            initial = grow_depth(initial, slt_config.layers)
-        if initial.config != slt_config:
-            raise CheckpointError(f"{train.init} is an SLT of another architecture than preset "
-                                  f"{model_config.name!r}'s; --init needs one of the same preset (or one that "
-                                  "differs only in having fewer layers)")
-        model.load_state_dict(initial.state_dict())
+        model.load_state_dict(initial_slt(train.init, model_config).state_dict())
     model = model.to(dist.device)
     optimizer = torch.optim.AdamW(
         model.parameters(), lr=train.lr, betas=slt_config.betas, weight_decay=slt_config.weight_decay
