@@ -148,14 +148,20 @@ def test_cli_trains_slt_ad_on_refined_targets(tmp_path, capsys):
                          splits=(1.0, 0.0, 0.0), progress=False)
     out = tmp_path / "slt_ad"
     assert main(["train", "slt", "--data", str(root), "--vae", str(pvae), "--targets", "refined",
-                 "--refine-steps", "1", "--steps", "1", "--batch", "2", "--out", str(out), "--quiet"]) == 0
+                 "--refine-steps", "1", "--steps", "1", "--batch", "2", "--out", str(out), "--quiet",
+                 "--layers", "2"]) == 0
     assert "trained slt" in capsys.readouterr().out
-    assert load_checkpoint(out / "slt.pt", "slt").extra["targets"] == "refined"
+    trained = load_checkpoint(out / "slt.pt", "slt")
+    assert trained.extra["targets"] == "refined" and trained.config.slt.layers == 2
+    assert trained.config.slt == replace(tiny.slt, layers=2)
     assert len(list((root / "cache").glob("refined-*.npy"))) == 1
 
     assert main(["train", "slt", "--vae", str(pvae), "--targets", "refined", "--refine-steps", "0"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("poclab: error: ") and "positive number of steps" in err[0]
+    assert main(["train", "slt", "--vae", str(pvae), "--layers", "0"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--layers must be positive" in err[0]
 
 
 def test_cli_evaluates_the_four_rows(tmp_path, capsys):

@@ -56,6 +56,9 @@ def register(subparsers) -> None:
                            help="weight of the KL term (default: the preset's, 1e-6); 0 trains a plain autoencoder")
         else:
             p.add_argument("--vae", type=Path, help="trained P-VAE checkpoint (default: the shipped tiny one)")
+            p.add_argument("--layers", type=int,
+                           help="SLT encoder layers (default: the preset's; tiny 6, paper 20); the 4-layer "
+                                "stages of the shipped tiny SLT and SLT-AD were trained with --layers 4")
             p.add_argument("--targets", choices=("means", "refined"), default="means",
                            help="encoder means (the SLT, default) or refined codes (SLT-AD)")
             p.add_argument("--refine-steps", type=int, default=200, help="SLT-AD: Adam steps per shape (default 200)")
@@ -80,6 +83,11 @@ def _setup(args):
         if not kl_weight >= 0:
             raise PoclabError(f"--kl-weight must be >= 0, got {kl_weight}")
         config = replace(config, vae=replace(config.vae, kl_weight=kl_weight))
+    layers = getattr(args, "layers", None)
+    if layers is not None:
+        if layers <= 0:
+            raise PoclabError(f"--layers must be positive, got {layers}")
+        config = replace(config, slt=replace(config.slt, layers=layers))
     for flag in ("steps", "batch", "checkpoint_every", "threads"):
         value = getattr(args, flag)
         if value is not None and value <= 0:
