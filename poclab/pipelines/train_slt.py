@@ -24,7 +24,7 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 
-from poclab.models.checkpoint import file_sha256, load_checkpoint, read_checkpoint
+from poclab.models.checkpoint import file_sha256, load_checkpoint
 from poclab.errors import CheckpointError, ConfigError
 from poclab.models.config import ModelConfig
 from poclab.models.masks import sample_training_masks
@@ -76,8 +76,10 @@ def training_masks(
     return torch.from_numpy(sample_training_masks(batch, tiles_per_axis, rng, ratio))
 
 
-def initial_slt(path: str | os.PathLike, model_config: ModelConfig) -> SLT:
+def initial_slt(path: str | os.PathLike, model_config: ModelConfig, grow: bool = True) -> SLT:
     """The SLT of checkpoint ``path`` as a start for ``model_config``'s: as it is, or grown to the preset's depth.
+
+    ``grow=False`` only checks it and returns it as stored (fewer layers, perhaps).
 
     Raises:
         CheckpointError: not an SLT of this preset and resolution, or one of another architecture than the
@@ -87,14 +89,14 @@ def initial_slt(path: str | os.PathLike, model_config: ModelConfig) -> SLT:
     start_from = load_checkpoint(path, "slt", expect_preset=model_config.name,
                                  expect_resolution=model_config.resolution)
     ours, theirs = slt_config.architecture(), start_from.config.slt.architecture()
-    initial = start_from.model
-    if theirs["layers"] < ours["layers"] and {**theirs, "layers": ours["layers"]} == ours:
-        initial = grow_depth(initial, slt_config.layers)  # same function, more layers to learn with
-    elif theirs != ours:
+    shallower = theirs["layers"] < ours["layers"] and {**theirs, "layers": ours["layers"]} == ours
+    if theirs != ours and not shallower:
         diff = ", ".join(f"{k} {theirs[k]} (preset: {ours[k]})" for k in ours if theirs[k] != ours[k])
         raise CheckpointError(f"{path} is an SLT of another architecture than preset {model_config.name!r}'s "
                               f"({diff}); --init needs one of the same architecture, or one with fewer layers")
-    return initial
+    if shallower and grow:
+        return grow_depth(start_from.model, slt_config.layers)  # same function, more layers to learn with
+    return start_from.model
 
 
 def train_slt(
@@ -134,10 +136,10 @@ def train_slt(
     extra = {"pvae_sha256": vae_hash, "targets": train.targets, "train_shapes": len(train_records),
              "train_data_sha256": fingerprint}
     if train.init is not None:
-        # checked now, not after the latent cache (minutes); fork_rng keeps the seeded draws below as they were
+        # checked now, not after the latent cache (minutes); loaded again below, after the seed, so that the
+        # new layers' draws are the ones a rerun of the same command makes (fork_rng leaves the RNG untouched)
         with torch.random.fork_rng():
-            initial_slt(train.init, model_config)
-        extra["init_layers"] = read_checkpoint(train.init)["config"]["slt"]["layers"]  # before any growth
+            extra["init_layers"] = initial_slt(train.init, model_config, grow=False).config.layers
         extra["init_sha256"] = file_sha256(train.init)
     run = RunDir(run_dir, "slt", model_config, settings, resume, extra=extra)
     cache = Path(cache_dir) if cache_dir is not None else run.path / "cache"
