@@ -192,6 +192,16 @@ def test_cli_complete_bad_checkpoint_is_one_line(tmp_path, capsys, sphere):
     assert code == 2 and err.startswith("poclab: error:") and "\n" not in err
 
 
+def test_cli_complete_checks_the_output_path_before_the_work(tmp_path, capsys, sphere):
+    save_sdf_npz(tmp_path / "s.npz", sphere)
+    (tmp_path / "bad.pt").write_text("not a checkpoint")  # never read: the output path is checked first
+    for out, expected in ((tmp_path / "o.vtk", "unknown mesh extension"), (tmp_path / "no" / "o.obj", "create it")):
+        code = main(["complete", str(tmp_path / "s.npz"), "--task", "half", "-o", str(out),
+                     "--vae", str(tmp_path / "bad.pt")])
+        err = capsys.readouterr().err.strip()
+        assert code == 2 and expected in err and "\n" not in err
+
+
 def test_cli_complete_world_coordinates(tmp_path, capsys):
     ball = trimesh.creation.icosphere(subdivisions=2, radius=3.0)
     ball.apply_translation([10.0, 0.0, 0.0])

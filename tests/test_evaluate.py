@@ -47,6 +47,16 @@ def test_unknown_task_is_a_mask_error():
         EvaluationConfig(tasks=("quarter",))
 
 
+def test_cli_checks_limit_and_output_before_the_work(tmp_path, capsys):
+    from poclab.cli import main
+
+    for argv, expected in ((["--limit", "0"], "--limit must be positive"),
+                           (["-o", str(tmp_path)], "is a directory; give a file name")):
+        assert main(["evaluate", "--vae", str(tmp_path / "absent.pt"), *argv]) == 2  # the P-VAE is never read
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("poclab: error: ") and expected in err and "\n" not in err
+
+
 def test_shape_seeds_differ_per_shape_and_repeat():
     assert shape_seed(0, 1) == shape_seed(0, 1) != shape_seed(0, 2)
 

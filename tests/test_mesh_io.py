@@ -7,7 +7,7 @@ import pytest
 import trimesh
 
 from poclab.errors import MeshError
-from poclab.geometry.mesh_io import MESH_FORMATS, load_mesh, normalize_mesh, save_mesh
+from poclab.geometry.mesh_io import MESH_FORMATS, check_mesh_path, load_mesh, normalize_mesh, save_mesh
 
 
 @pytest.mark.parametrize("suffix", MESH_FORMATS)
@@ -84,6 +84,12 @@ def test_missing_path_and_unknown_extension(tmp_path):
         load_mesh(_write(tmp_path, "points.xyz", "0 0 0\n"))
     with pytest.raises(MeshError, match="unknown mesh extension"):
         save_mesh(trimesh.creation.box(), tmp_path / "box.dae")
+    (tmp_path / "out.obj").mkdir()
+    with pytest.raises(MeshError, match="is a directory; give a file name"):
+        check_mesh_path(tmp_path / "out.obj")
+    with pytest.raises(MeshError, match="does not exist; create it first"):
+        check_mesh_path(tmp_path / "absent" / "box.obj")
+    assert check_mesh_path(tmp_path / "Box.PLY") == ".ply" and not list(tmp_path.glob("Box*"))
 
 
 def test_normalize_rejects_bad_pad(box_mesh):

@@ -135,6 +135,8 @@ def test_resume_refuses_another_config_or_missing_run(records, tmp_path):
         train_vae(small_config(), records, tmp_path / "run", vae_settings(steps=1, lr=1.0), resume=True)
     with pytest.raises(CheckpointError, match="nothing to resume"):
         train_vae(small_config(), records, tmp_path / "none", vae_settings(), resume=True)
+    with pytest.raises(CheckpointError, match=r"other inputs \(the training shapes \(--data\) differ"):
+        train_vae(small_config(), records[:1], tmp_path / "run", vae_settings(steps=1), resume=True)
 
 
 def test_slt_trains_on_cached_latents_and_resumes_exactly(records, tmp_path):
@@ -155,6 +157,14 @@ def test_slt_trains_on_cached_latents_and_resumes_exactly(records, tmp_path):
     a, b = weights(tmp_path / "a" / "slt.pt", "slt"), weights(tmp_path / "b" / "slt.pt", "slt")
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert load_checkpoint(tmp_path / "a" / "slt.pt", "slt").extra["pvae_sha256"]
+    # a resume reads the latents of the P-VAE and the shapes it started with, or says which input changed
+    train_vae(config, records, tmp_path / "vae2", vae_settings(steps=1), progress=False)
+    with pytest.raises(CheckpointError, match=r"other inputs \(the P-VAE \(--vae\) differ"):
+        train_slt(config, records, tmp_path / "vae2" / "pvae.pt", tmp_path / "b", replace(short, steps=6),
+                  cache_dir=tmp_path / "cache", resume=True, progress=False)
+    with pytest.raises(CheckpointError, match=r"the training shapes \(--data\)"):
+        train_slt(config, records[:1], vae, tmp_path / "b", replace(short, steps=6), cache_dir=tmp_path / "cache",
+                  resume=True, progress=False)
 
 
 def test_slt_init_starts_from_another_run_grows_shallower_ones_and_refuses_other_architectures(records, tmp_path):
@@ -236,3 +246,10 @@ def test_cli_reports_bad_input_in_one_line(tmp_path, capsys):
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 3 and all(line.startswith("poclab: error: ") for line in lines)
     assert "truncated or not a torch file" in lines[0] and "does not exist" in lines[1] and "huge" in lines[2]
+    # numbers checked before any work (and before torch sees them); 0 is no longer taken for "the preset's"
+    for flag, value in (("--threads", "-1"), ("--lr", "0"), ("--lr", "-1e-3"), ("--stop-at", "0"),
+                        ("--max-minutes", "-5"), ("--surface-tiles", "-1")):
+        assert cli_main(["train", "vae", "--data", str(tmp_path / "missing"), f"{flag}={value}"]) == 2
+        lines = capsys.readouterr().err.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith(f"poclab: error: {flag} must be"), (flag, lines)
+

@@ -56,6 +56,9 @@ def main(argv: list[str] | None = None) -> int:
     except PoclabError as exc:
         print(f"poclab: error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:  # a file that cannot be read or written (permissions, a full disk, a directory)
+        print(f"poclab: error: {exc}; check the path and its permissions", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("poclab: interrupted; work written so far is kept (rerun to resume)", file=sys.stderr)
         return 130

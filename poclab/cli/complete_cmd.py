@@ -48,10 +48,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     # Imported here so that `poclab --help` does not load torch.
-    from poclab.geometry.mesh_io import save_mesh
+    from poclab.geometry.mesh_io import check_mesh_path, save_mesh
     from poclab.models.masks import task_mask
     from poclab.pipelines.complete import Completer
     from poclab.pipelines.shape_input import load_shape_grid, partial_mesh, surface_mesh
+
+    check_mesh_path(args.out)  # before the work, not after it
 
     completer = Completer.from_checkpoints(args.vae, args.checkpoint, keep_given=args.keep_given)
     shape = load_shape_grid(args.input, completer.config.resolution, sign=args.sign)

@@ -26,6 +26,7 @@ import tempfile
 from pathlib import Path
 
 from poclab.cli.complete_cmd import KEEP_GIVEN
+from poclab.errors import PoclabError
 from poclab.geometry.surface_sampling import DEFAULT_POINTS
 
 DEFAULT_TASKS = "half,oct,r25,r50,r75"
@@ -75,6 +76,10 @@ def run(args: argparse.Namespace) -> int:
     from poclab.pipelines.slt_ad import SHIPPED_SLT_AD, VariantCompleter
     from poclab.pipelines.tile_bank import dataset_fingerprint
 
+    if args.limit is not None and args.limit <= 0:
+        raise PoclabError(f"--limit must be positive, got {args.limit}")
+    if args.out is not None and args.out.is_dir():
+        raise PoclabError(f"-o {args.out} is a directory; give a file name such as {args.out / 'eval.json'}")
     task_list = args.tasks or ("half,oct" if args.slt_ad else DEFAULT_TASKS)
     tasks = () if args.vae_only else tuple(t.strip().lower() for t in task_list.split(",") if t.strip())
     config = EvaluationConfig(
@@ -82,12 +87,17 @@ def run(args: argparse.Namespace) -> int:
         baselines=not (args.vae_only or args.no_baselines),
     )
     if args.vae_only:
+        import torch
+
         from poclab.models.checkpoint import default_checkpoint, load_checkpoint
         from poclab.models.slt import SLT
 
         pvae = load_checkpoint(args.vae or default_checkpoint("pvae"), "pvae")
-        # The reconstruction row never runs the SLT, so none needs to be trained or shipped for it.
-        completer = Completer(pvae.model, SLT(pvae.config.slt), pvae.config, pvae.path)
+        # The reconstruction row never runs the SLT, so none needs to be trained or shipped for it; on the meta
+        # device it holds no memory (the paper preset's would be 2 GB of random weights).
+        with torch.device("meta"):
+            placeholder = SLT(pvae.config.slt)
+        completer = Completer(pvae.model, placeholder, pvae.config, pvae.path)
     else:
         completer = Completer.from_checkpoints(args.vae, args.checkpoint, keep_given=args.keep_given)
     variants = None

@@ -45,13 +45,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     # Imported here so that `poclab --help` does not load torch.
-    from poclab.geometry.mesh_io import save_mesh
+    from poclab.geometry.mesh_io import check_mesh_path, save_mesh
     from poclab.geometry.sdf import save_sdf_npz
     from poclab.models.checkpoint import default_checkpoint, load_checkpoint
     from poclab.pipelines.refine import RefineSettings, reconstruction_metrics, refine_codes, tokens_to_grid
     from poclab.pipelines.shape_input import load_shape_grid, surface_mesh
 
     settings = RefineSettings(steps=args.steps, lr=args.lr, noise=args.noise, seed=args.seed)  # checks them first
+    if args.out.suffix.lower() != ".npz":
+        check_mesh_path(args.out)  # before the work, not after it
     checkpoint = load_checkpoint(args.vae or default_checkpoint("pvae"), "pvae")
     pvae, resolution = checkpoint.model, checkpoint.config.resolution
     shape = load_shape_grid(args.input, resolution, sign=args.sign)

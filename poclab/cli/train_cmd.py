@@ -75,6 +75,12 @@ def _setup(args):
 
     from poclab.models.config import ModelConfig
 
+    for flag in ("steps", "batch", "checkpoint_every", "threads", "lr", "max_minutes", "stop_at"):
+        value = getattr(args, flag, None)
+        if value is not None and not value > 0:
+            raise PoclabError(f"--{flag.replace('_', '-')} must be positive, got {value}")
+    if getattr(args, "surface_tiles", 0) < 0:
+        raise PoclabError(f"--surface-tiles must be >= 0, got {args.surface_tiles}")
     if args.threads:
         torch.set_num_threads(args.threads)
     config = ModelConfig.preset(args.preset)
@@ -88,18 +94,15 @@ def _setup(args):
         if layers <= 0:
             raise PoclabError(f"--layers must be positive, got {layers}")
         config = replace(config, slt=replace(config.slt, layers=layers))
-    for flag in ("steps", "batch", "checkpoint_every", "threads"):
-        value = getattr(args, flag)
-        if value is not None and value <= 0:
-            raise PoclabError(f"--{flag.replace('_', '-')} must be positive, got {value}")
     return config
 
 
 def _records(args, config):
     """(train, val) record lists of the data set, checked against the preset's resolution."""
-    from poclab.data.dataset import default_dataset_dir, ensure_dataset, open_split
+    from poclab.data.dataset import ensure_dataset, open_split
 
-    root = args.data if args.data is not None else ensure_dataset(default_dataset_dir(), resolution=config.resolution)
+    # the embedded set at the preset's resolution (its own directory per resolution)
+    root = args.data if args.data is not None else ensure_dataset(resolution=config.resolution)
     train, val = list(open_split(root, "train", config.resolution)), list(open_split(root, "val", config.resolution))
     return Path(root), train, val
 

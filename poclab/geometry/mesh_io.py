@@ -111,6 +111,21 @@ def normalize_mesh(mesh: trimesh.Trimesh, pad: float = 0.05) -> tuple[trimesh.Tr
     return normalized, normalization
 
 
+def check_mesh_path(path: str | os.PathLike) -> str:
+    """Check, before any work, that a mesh can be written to ``path``; returns its lower-case extension.
+
+    Raises:
+        MeshError: the extension names no mesh format, ``path`` is a directory, or its directory does not exist.
+    """
+    path = Path(path)
+    suffix = _check_extension(path)
+    if path.is_dir():
+        raise MeshError(f"{path} is a directory; give a file name such as {path / 'completed.obj'}")
+    if not path.parent.exists():
+        raise MeshError(f"{path}: directory {path.parent} does not exist; create it first")
+    return suffix
+
+
 def save_mesh(mesh: trimesh.Trimesh, path: str | os.PathLike) -> Path:
     """Write ``mesh`` to ``path`` in the format its extension names (OBJ, PLY, STL, OFF, GLB); returns the path.
 
@@ -118,10 +133,8 @@ def save_mesh(mesh: trimesh.Trimesh, path: str | os.PathLike) -> Path:
     half-written file and an interrupted write leaves any previous file intact.
     """
     path = Path(path)
-    suffix = _check_extension(path)
+    suffix = check_mesh_path(path)
     validate_mesh(mesh, str(path))
-    if not path.parent.exists():
-        raise MeshError(f"{path}: directory {path.parent} does not exist; create it first")
     data = mesh.export(file_type=suffix[1:])
     payload = data.encode() if isinstance(data, str) else data
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")

@@ -217,6 +217,10 @@ def pvae_loss(
     ``weights`` (broadcastable to ``recon``, non-negative) turn the L1 term into the weighted mean
     sum(w |recon - target|) / sum(w), e.g. to favour voxels near the surface without changing the loss scale.
     ``target`` should already be clipped with :meth:`PVAE.clip`.
+
+    This is the paper's loss (mean absolute error plus KL). The authors' code, following Stable Diffusion's
+    autoencoder, also learns a log-variance s on the reconstruction term (L1 / exp(s) + s); we leave it out, so the
+    KL weight acts on the plain L1 (with s = 0 the two agree; a learned s > 0 would shrink L1 against the KL).
     """
     error = (recon - target).abs()
     if weights is None:

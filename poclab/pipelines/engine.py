@@ -27,6 +27,8 @@ import torch.distributed as torch_dist
 from torch.utils.data import DistributedSampler
 from tqdm.auto import tqdm
 
+from poclab.errors import ConfigError
+
 
 def step_seed(seed: int, step: int, rank: int = 0) -> int:
     """A 63-bit seed for the random draws of one training step on one rank (independent streams per triple)."""
@@ -118,7 +120,10 @@ def step_batches(
     """
     per_rank = batch // dist.world_size
     if per_rank < 1 or per_rank * dist.world_size != batch:
-        raise ValueError(f"batch {batch} must be a positive multiple of the number of processes {dist.world_size}")
+        raise ConfigError(
+            f"--batch {batch} must be a positive multiple of the number of processes ({dist.world_size}); "
+            "pick a batch that the processes share evenly"
+        )
     per_epoch = max(1, length // batch)
     sampler = DistributedSampler(
         range(length), num_replicas=dist.world_size, rank=dist.rank, shuffle=True, seed=seed, drop_last=True
@@ -250,7 +255,7 @@ def run_loop(
             torch.manual_seed(step_seed(loop.seed, step, dist.rank))  # draws inside the model (dropout, VAE sampling)
             loss, logs = loss_fn(module, step, indices)
             if not torch.isfinite(loss):
-                raise FloatingPointError(f"loss became {loss.item()} at step {step}; lower the learning rate")
+                raise ConfigError(f"loss became {loss.item()} at step {step}; lower the learning rate (--lr) and start a new run")
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             if loop.grad_clip:

@@ -51,7 +51,6 @@ from poclab.pipelines.slt_ad import AD_PLUS_AD, PAPER_SLT_AD, SLT_AD, SLT_PLUS_A
 
 TASK_NAMES = tuple(t.lower() for t in TASKS)  # half, oct, r25, r50, r75
 TABLE_METRICS = ("iou", "f1", "cd", "hd", "nc", "in", "cmp", "uhd")
-RECON_METRICS = ("iou", "f1", "cd", "hd")
 SLT, INPUT_ONLY, RETRIEVAL, PVAE_RECON, PAPER = "SLT", "input only", "retrieval", "P-VAE recon", "paper"
 AD_VARIANTS = (SLT_AD, SLT_PLUS_AD, AD_PLUS_AD)  # the SLT-AD rows of appendix Table 10 (the SLT row is SLT's)
 

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from poclab.errors import CheckpointError
+from poclab.errors import CheckpointError, DatasetError
 from poclab.geometry.tile_sampling import normalize_grid_tiles
 from poclab.geometry.tiles import grid_to_tiles
 from poclab.models.checkpoint import file_sha256, load_checkpoint
@@ -76,7 +76,12 @@ def build_latent_cache(
 
     The encoder means, or with ``refine`` the refined codes (see the module docstring). ``data_fingerprint`` is
     ``dataset_fingerprint(records)`` when the caller has it already (it hashes every shape's arrays).
+
+    Raises:
+        DatasetError: ``records`` is empty.
     """
+    if len(records) == 0:
+        raise DatasetError("no shapes to encode: the split is empty; pass a data set whose split holds shapes (--data)")
     identity = {"pvae": file_sha256(vae_checkpoint), "data": data_fingerprint or dataset_fingerprint(records)}
     if refine is not None:
         identity["refine"] = asdict(refine)

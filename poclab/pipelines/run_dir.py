@@ -20,6 +20,14 @@ from poclab.models.config import ModelConfig
 
 CHECKPOINT_NAME = "checkpoint.pt"
 RESUMABLE_CHANGES = frozenset({"steps", "max_minutes", "stop_at", "log_every", "checkpoint_every", "val_shapes"})
+# What a run learns from, recorded in its ``extra``: a resume must read the same (another P-VAE's latents or another
+# data set would be trained on silently). A key that either side lacks (an older checkpoint) is not compared.
+IDENTITY_KEYS = {
+    "pvae_sha256": "the P-VAE (--vae)",
+    "train_data_sha256": "the training shapes (--data)",
+    "init_sha256": "the --init checkpoint",
+    "targets": "the targets (--targets)",
+}
 
 
 class RunDir:
@@ -69,6 +77,13 @@ class RunDir:
         if fixed:
             diff = ", ".join(f"{k}: {saved.get(k)!r} -> {self.settings.get(k)!r}" for k in fixed)
             raise CheckpointError(f"cannot resume {where} with other settings ({diff}); rerun with the original ones")
+        saved_extra = payload.get("extra", {})
+        other = [what for key, what in IDENTITY_KEYS.items()
+                 if saved_extra.get(key) is not None and self.extra.get(key) is not None
+                 and saved_extra[key] != self.extra[key]]
+        if other:
+            raise CheckpointError(f"cannot resume {where} from other inputs ({', '.join(other)} differ from the "
+                                  "run's); pass the ones it was started with, or pick another --out")
         return payload
 
     def restore(self, model: torch.nn.Module, optimizer: torch.optim.Optimizer) -> int:

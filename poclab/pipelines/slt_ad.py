@@ -15,8 +15,9 @@ The four variants of Table 10, for one shape and a task mask (True = unknown):
 - ``SLT-AD + SLT-AD``: SLT-AD completes the partial input, then refines its own decoded output unmasked as above.
 
 Our reading of two points the paper leaves open: the second pass re-encodes the decoded SDF rather than feeding the
-first pass's tokens straight in (the text says it runs "on the resulting SDF"), and, as in every completion here,
-the decoded grid of the last pass is the result for all tiles, given ones included.
+first pass's tokens straight in (the text says it runs "on the resulting SDF"), and the refining pass's decoded grid
+is the result for every tile, given ones included. The one-pass variants keep the given tiles as ``keep_given``
+says (by default the input's own SDF), like :class:`~poclab.pipelines.complete.Completer`.
 """
 
 from __future__ import annotations

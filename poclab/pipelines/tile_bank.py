@@ -120,11 +120,17 @@ def _atomic_save_npz(path: Path, **arrays: np.ndarray) -> None:
     os.replace(tmp, path)
 
 
-def build_tile_bank(records: Sequence, config: TileBankConfig, cache_dir: str | os.PathLike, progress: bool = True):
-    """Build (or reopen) the bank of ``records`` under ``cache_dir``; resumable shape by shape. Returns a TileBank."""
+def build_tile_bank(records: Sequence, config: TileBankConfig, cache_dir: str | os.PathLike, progress: bool = True,
+                    fingerprint: str | None = None):
+    """Build (or reopen) the bank of ``records`` under ``cache_dir``; resumable shape by shape. Returns a TileBank.
+
+    ``fingerprint`` is ``dataset_fingerprint(records)`` when the caller has it already (it hashes every shape).
+    """
     if len(records) == 0:
-        raise DatasetError("no training shapes to cut tiles from; build the data set first (`poclab dataset build`)")
-    fingerprint = dataset_fingerprint(records)
+        raise DatasetError(
+            "no training shapes to cut tiles from; build the data set first (`poclab dataset synthetic DIR`)"
+        )
+    fingerprint = fingerprint or dataset_fingerprint(records)
     settings = {"fingerprint": fingerprint, **asdict(config)}
     key = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
     directory = Path(cache_dir) / f"tiles-{key}"

@@ -119,7 +119,7 @@ def train_slt(
         train,
         steps=train.steps or slt_config.steps,
         batch=train.batch or slt_config.batch_size,
-        lr=train.lr or slt_config.lr,
+        lr=slt_config.lr if train.lr is None else train.lr,
         warmup=slt_config.warmup_steps if train.warmup is None else train.warmup,
         refine=(train.refine or RefineSettings()) if train.targets == "refined" else None,
     )

@@ -32,7 +32,7 @@ from poclab.models.pvae import PVAE, pvae_loss
 from poclab.pipelines.engine import Distributed, LoopConfig, LoopResult, LossLog, run_loop, step_batches
 from poclab.pipelines.run_dir import RunDir
 from poclab.pipelines.shape_input import surface_mesh
-from poclab.pipelines.tile_bank import TileBank, TileBankConfig, build_tile_bank, shape_mesh
+from poclab.pipelines.tile_bank import TileBank, TileBankConfig, build_tile_bank, dataset_fingerprint, shape_mesh
 
 
 @dataclass(frozen=True)
@@ -104,17 +104,20 @@ def train_vae(
     and replays exactly what an uninterrupted run would have done. ``on_log(row)`` receives every row of
     ``log.csv`` as it is written (a live loss plot, :class:`poclab.widgets.training_plot.LossPlot`).
     """
-    train = replace(train, batch=train.batch or model_config.vae.batch_size, lr=train.lr or model_config.vae.lr)
+    train = replace(train, batch=train.batch or model_config.vae.batch_size,
+                    lr=model_config.vae.lr if train.lr is None else train.lr)
     dist = Distributed.from_env()
-    run = RunDir(run_dir, "pvae", model_config, asdict(train), resume)
+    fingerprint = dataset_fingerprint(train_records)  # hashes every shape: once, for the checkpoint and the bank
+    extra = {"train_shapes": len(train_records), "train_data_sha256": fingerprint}
+    run = RunDir(run_dir, "pvae", model_config, asdict(train), resume, extra=extra)
     bank_config = TileBankConfig(
         model_config.tile_size, model_config.resolution, train.surface_tiles, seed=train.seed
     )
     cache = Path(cache_dir) if cache_dir is not None else run.path / "cache"
     if dist.is_main:
-        build_tile_bank(train_records, bank_config, cache, progress=progress)
+        build_tile_bank(train_records, bank_config, cache, progress=progress, fingerprint=fingerprint)
     dist.barrier()
-    bank: TileBank = build_tile_bank(train_records, bank_config, cache, progress=False)
+    bank: TileBank = build_tile_bank(train_records, bank_config, cache, progress=False, fingerprint=fingerprint)
 
     torch.manual_seed(train.seed)  # the initial weights
     model = PVAE(model_config.vae).to(dist.device)

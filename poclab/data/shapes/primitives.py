@@ -150,11 +150,6 @@ def slab(corners: Sequence[Sequence[float]], thickness: float, segments: int = 8
     return Manifold.batch_hull([sphere.translate(tuple(map(float, c))) for c in corners])
 
 
-def mirror_x(solid: Manifold) -> Manifold:
-    """The solid together with its mirror image across the plane x = 0 (left/right symmetric parts)."""
-    return union([solid, solid.mirror((1.0, 0.0, 0.0))])
-
-
 def to_trimesh(solid: Manifold, pad: float = 0.05) -> trimesh.Trimesh:
     """Convert to a trimesh normalized into the cube [-1 + pad, 1 - pad] with ``Normalization.fit``.
 
