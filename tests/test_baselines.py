@@ -12,7 +12,7 @@ from poclab.errors import DatasetError
 from poclab.models.masks import task_mask
 from poclab.pipelines.baselines import RetrievalIndex, input_only, retrieval
 from poclab.pipelines.complete import Completer
-from poclab.pipelines.latent_cache import shape_latents
+from poclab.models.grid_codes import encode_grid
 from poclab.pipelines.shape_input import partial_sdf
 
 
@@ -72,6 +72,6 @@ def test_index_from_latent_cache_equals_encoding(tmp_path):
     index = RetrievalIndex.from_latent_cache(completer, records, tmp_path / "cache", progress=False)
     assert index.shape_ids == ("s0", "s1")
     with torch.no_grad():
-        expected = np.stack([shape_latents(completer.pvae, r.sdf, completer.config) for r in records])
+        expected = np.stack([encode_grid(completer.pvae, r.sdf, completer.config.resolution).numpy() for r in records])
     np.testing.assert_allclose(index.tokens, expected, atol=1e-6)
     np.testing.assert_allclose(index.tokens[1], completer.encode_grid(records[1].sdf).numpy(), atol=1e-6)

@@ -26,7 +26,7 @@ from poclab.pipelines.latent_space import (
     shape_path_scores,
     surface_band,
 )
-from poclab.pipelines.refine import tokens_to_grid
+from poclab.models.grid_codes import decode_grid
 
 RESOLUTION = 32
 
@@ -87,7 +87,7 @@ def test_decoded_path_equals_decoding_each_point_on_its_own(pvae, two_codes):
     tiles = decode_path(pvae, path)
     assert grids.shape == (3, RESOLUTION, RESOLUTION, RESOLUTION) and tiles.shape == (3, 64, 8, 8, 8)
     for k in range(3):
-        np.testing.assert_allclose(grids[k], tokens_to_grid(pvae, path[k], RESOLUTION), atol=1e-6)
+        np.testing.assert_allclose(grids[k], decode_grid(pvae, path[k], RESOLUTION), atol=1e-6)
         np.testing.assert_allclose(tiles[k], pvae.decode_tokens(path[k]).numpy(), atol=1e-6)
 
 

@@ -12,7 +12,8 @@ from poclab.errors import ResolutionError, SDFError
 from poclab.geometry.sdf import load_sdf_npz, save_sdf_npz
 from poclab.errors import ConfigError
 from poclab.models.pvae import latents_from_tokens
-from poclab.pipelines.refine import reconstruction_metrics, refine_codes, shape_tiles, tokens_to_grid
+from poclab.models.grid_codes import decode_grid
+from poclab.pipelines.refine import reconstruction_metrics, refine_codes, shape_tiles
 
 RESOLUTION = 32
 
@@ -61,7 +62,7 @@ def test_refinement_improves_an_analytic_sphere_and_its_grid(completer):
     result = refine_codes(completer.pvae, sdf, steps=15, lr=0.05, resolution=RESOLUTION)
     assert result.refined_error < 0.95 * result.encoder_error
     # the recorded error is the error of the grid decoded from the final codes, recomputed from scratch
-    decoded = tokens_to_grid(completer.pvae, result.codes, RESOLUTION)
+    decoded = decode_grid(completer.pvae, result.codes, RESOLUTION)
     target = completer.pvae.clip(shape_tiles(completer.pvae, sdf, RESOLUTION))
     from_grid = (shape_tiles(completer.pvae, decoded, RESOLUTION) - target).abs().mean()
     assert float(from_grid) == pytest.approx(result.refined_error, rel=1e-4, abs=1e-6)

@@ -15,8 +15,9 @@ from pathlib import Path
 
 from poclab.errors import SDFError
 from poclab.geometry.metrics import MetricConfig, compute_metrics
+from poclab.geometry.sdf import SIGN_METHODS
 from poclab.geometry.surface_sampling import DEFAULT_POINTS
-SIGNS = ("winding", "shell")
+
 TASK_NAMES = ("half", "oct", "r25", "r50", "r75")  # poclab.models.masks.TASKS, lower-cased
 KEEP_GIVEN = ("sdf", "latents", "predicted")  # poclab.pipelines.complete.KEEP_GIVEN (a test keeps them equal)
 
@@ -34,7 +35,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("-o", "--out", type=Path, required=True, help="output mesh (.obj, .ply, .stl, .off, .glb)")
     parser.add_argument("--checkpoint", type=Path, help="SLT checkpoint (default: the shipped tiny model)")
     parser.add_argument("--vae", type=Path, help="P-VAE checkpoint (default: the shipped tiny model)")
-    parser.add_argument("--sign", choices=SIGNS, default="winding", help="SDF sign method for mesh inputs")
+    parser.add_argument("--sign", choices=SIGN_METHODS, default="winding", help="SDF sign method for mesh inputs")
     parser.add_argument("--world", action="store_true", help="write the mesh in the input mesh's coordinates")
     parser.add_argument("--points", type=int, default=DEFAULT_POINTS, help="surface samples per mesh for metrics")
     parser.add_argument("--no-metrics", action="store_true", help="skip scoring against the input shape")

@@ -15,9 +15,9 @@ import math
 from pathlib import Path
 
 from poclab.errors import SDFError
+from poclab.geometry.sdf import SIGN_METHODS
 from poclab.geometry.surface_sampling import DEFAULT_POINTS
 
-SIGNS = ("winding", "shell")
 RECON_METRICS = ("l1", "iou", "f1", "cd", "hd")
 
 
@@ -35,7 +35,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--noise", type=float, default=1e-2, help="std of the start's noise (default 1e-2)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the start's noise and the surface samples")
     parser.add_argument("--vae", type=Path, help="P-VAE checkpoint (default: the shipped tiny model)")
-    parser.add_argument("--sign", choices=SIGNS, default="winding", help="SDF sign method for mesh inputs")
+    parser.add_argument("--sign", choices=SIGN_METHODS, default="winding", help="SDF sign method for mesh inputs")
     parser.add_argument(
         "--points", type=int, default=DEFAULT_POINTS, help=f"surface samples per mesh (default {DEFAULT_POINTS})"
     )
@@ -48,7 +48,8 @@ def run(args: argparse.Namespace) -> int:
     from poclab.geometry.mesh_io import check_mesh_path, save_mesh
     from poclab.geometry.sdf import save_sdf_npz
     from poclab.models.checkpoint import default_checkpoint, load_checkpoint
-    from poclab.pipelines.refine import RefineSettings, reconstruction_metrics, refine_codes, tokens_to_grid
+    from poclab.models.grid_codes import decode_grid
+    from poclab.pipelines.refine import RefineSettings, reconstruction_metrics, refine_codes
     from poclab.pipelines.shape_input import load_shape_grid, surface_mesh
 
     settings = RefineSettings(steps=args.steps, lr=args.lr, noise=args.noise, seed=args.seed)  # checks them first
@@ -61,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
                           resolution=resolution, record_every=settings.steps, progress=not args.json)
     metrics = reconstruction_metrics(pvae, shape.sdf, result, resolution, points=args.points, seed=args.seed)
 
-    refined = tokens_to_grid(pvae, result.codes, resolution)
+    refined = decode_grid(pvae, result.codes, resolution)
     if args.out.suffix.lower() == ".npz":
         save_sdf_npz(args.out, refined, shape.normalization)
     else:

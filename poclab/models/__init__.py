@@ -6,6 +6,7 @@ This layer needs torch; ``import poclab`` alone does not import it.
 from poclab.models.autoregressive import AutoregressiveTransformer
 from poclab.models.config import ConfigError, ModelConfig, PRESETS, PVAEConfig, SLTConfig
 from poclab.models.distributions import DiagonalGaussian
+from poclab.models.grid_codes import decode_grid, encode_grid, reconstruct_grid
 from poclab.models.masks import (
     STRATEGIES,
     STRATEGY_PROBABILITIES,
@@ -36,10 +37,13 @@ __all__ = [
     "STRATEGY_PROBABILITIES",
     "TASKS",
     "apply_known_empty",
+    "decode_grid",
     "draw_strategy",
+    "encode_grid",
     "grow_depth",
     "latents_from_tokens",
     "pvae_loss",
+    "reconstruct_grid",
     "sample_training_mask",
     "sample_training_masks",
     "sinusoidal_encoding_3d",

@@ -44,10 +44,11 @@ import torch
 import trimesh
 
 from poclab.errors import CheckpointError, MaskError
-from poclab.geometry.tile_sampling import denormalize_grid_tiles, normalize_grid_tiles
-from poclab.geometry.tiles import grid_to_tiles, replace_tiles, tiles_to_grid
+from poclab.geometry.tile_sampling import denormalize_grid_tiles
+from poclab.geometry.tiles import replace_tiles
 from poclab.models.checkpoint import default_checkpoint, file_sha256, load_checkpoint
 from poclab.models.config import ModelConfig
+from poclab.models.grid_codes import decode_grid, encode_grid
 from poclab.models.masks import task_mask
 from poclab.models.pvae import PVAE
 from poclab.models.slt import SLT
@@ -149,18 +150,11 @@ class Completer:
         ``which`` (T^3,) bool selects the tiles to encode; the others are left as zero tokens (they are unknown and
         the SLT replaces them by its mask token). All tiles are encoded when it is None.
         """
-        sdf = check_grid(sdf, self.config.resolution)
-        tiles = normalize_grid_tiles(grid_to_tiles(sdf, self.config.tile_size), self.config.resolution)
-        tokens = torch.zeros(self.config.n_tokens, self.config.vae.token_dim, dtype=torch.float32)
-        selected = np.ones(self.config.n_tokens, bool) if which is None else np.asarray(which, bool)
-        if selected.any():
-            tokens[torch.from_numpy(selected)] = self.pvae.encode_tiles(tiles[selected].astype(np.float32))
-        return tokens
+        return encode_grid(self.pvae, check_grid(sdf, self.config.resolution), self.config.resolution, which)
 
     def decode_tokens(self, tokens: torch.Tensor) -> np.ndarray:
         """Tokens [T^3, D] -> the (N, N, N) float32 SDF grid in cube units."""
-        tiles = self.pvae.decode_tokens(tokens).numpy()  # [T^3, p, p, p], tile-normalized
-        return tiles_to_grid(denormalize_grid_tiles(tiles, self.config.resolution)).astype(np.float32)
+        return decode_grid(self.pvae, tokens, self.config.resolution)
 
     @torch.no_grad()
     def predict_tokens(self, tokens: torch.Tensor, mask: np.ndarray) -> torch.Tensor:

@@ -25,10 +25,9 @@ import torch
 from tqdm.auto import tqdm
 
 from poclab.errors import CheckpointError, DatasetError
-from poclab.geometry.tile_sampling import normalize_grid_tiles
-from poclab.geometry.tiles import grid_to_tiles
 from poclab.models.checkpoint import file_sha256, load_checkpoint
 from poclab.models.config import ModelConfig
+from poclab.models.grid_codes import encode_grid
 from poclab.pipelines.refine import RefineSettings, refine_codes
 from poclab.pipelines.tile_bank import dataset_fingerprint
 
@@ -47,12 +46,6 @@ def load_frozen_pvae(vae_checkpoint: str | os.PathLike, config: ModelConfig):
     for parameter in model.parameters():
         parameter.requires_grad_(False)
     return model
-
-
-def shape_latents(model, sdf: np.ndarray, config: ModelConfig) -> np.ndarray:
-    """(T, D) float32 posterior means of the grid tiles of one (N, N, N) SDF (cube units)."""
-    tiles = normalize_grid_tiles(grid_to_tiles(np.asarray(sdf, np.float32), config.tile_size), config.resolution)
-    return model.encode_tiles(tiles, batch_size=config.n_tokens).numpy()
 
 
 def refined_shape_latents(model, sdf: np.ndarray, config: ModelConfig, settings: RefineSettings, index: int):
@@ -102,7 +95,7 @@ def build_latent_cache(
             continue
         if refine is None:
             with torch.no_grad():
-                latents = np.stack([shape_latents(model, r.sdf, config) for r in records[start : start + chunk]])
+                latents = np.stack([encode_grid(model, r.sdf, config.resolution).numpy() for r in records[start : start + chunk]])
         else:
             latents = refined_shape_latents(model, records[start].sdf, config, refine, start)[None]
         _atomic_save(part, latents)

@@ -35,8 +35,9 @@ import torch
 
 from poclab.errors import PoclabError, ResolutionError, SDFError
 from poclab.models.config import PVAEConfig
+from poclab.models.grid_codes import decode_grid
 from poclab.models.pvae import PVAE
-from poclab.pipelines.refine import shape_tiles, tokens_to_grid
+from poclab.pipelines.refine import shape_tiles
 
 
 @dataclass(frozen=True)
@@ -111,7 +112,7 @@ def decode_path(pvae: PVAE, path: torch.Tensor, resolution: int | None = None) -
     expected = (int(resolution) // pvae.config.tile_size) ** 3
     if path.shape[1] != expected:
         raise ResolutionError(f"a {resolution}^3 grid has {expected} tiles, but the path has {path.shape[1]} tokens")
-    return np.stack([tokens_to_grid(pvae, tokens, int(resolution)) for tokens in path])
+    return np.stack([decode_grid(pvae, tokens, int(resolution)) for tokens in path])
 
 
 def clip_limit(config: PVAEConfig, resolution: int | None = None) -> float:

@@ -31,8 +31,9 @@ from tqdm.auto import tqdm
 from poclab.errors import ConfigError, ResolutionError, SDFError
 from poclab.geometry.metrics import MetricConfig, compute_metrics
 from poclab.geometry.surface_sampling import DEFAULT_POINTS
-from poclab.geometry.tile_sampling import denormalize_grid_tiles, normalize_grid_tiles
-from poclab.geometry.tiles import grid_to_tiles, tiles_to_grid
+from poclab.geometry.tile_sampling import normalize_grid_tiles
+from poclab.geometry.tiles import grid_to_tiles
+from poclab.models.grid_codes import decode_grid
 from poclab.models.pvae import PVAE, tokens_from_latents
 from poclab.pipelines.shape_input import check_grid, surface_mesh
 
@@ -203,13 +204,6 @@ def shape_tiles(pvae: PVAE, sdf_or_tiles: np.ndarray | torch.Tensor, resolution:
     return torch.from_numpy(np.ascontiguousarray(values, dtype=np.float32))
 
 
-@torch.no_grad()
-def tokens_to_grid(pvae: PVAE, tokens: torch.Tensor, resolution: int) -> np.ndarray:
-    """Decode tokens [T, D] (token order) into the (N, N, N) float32 SDF in cube units."""
-    tiles = pvae.decode_tokens(tokens).numpy()  # [T, p, p, p], tile-normalized
-    return tiles_to_grid(denormalize_grid_tiles(tiles, resolution)).astype(np.float32)
-
-
 def reconstruction_metrics(
     pvae: PVAE, sdf: np.ndarray, result: RefinementResult, resolution: int, points: int = DEFAULT_POINTS, seed: int = 0
 ) -> dict[str, dict[str, float | None]]:
@@ -224,7 +218,7 @@ def reconstruction_metrics(
     report = {}
     for name, tokens, l1 in (("encoder", result.encoder_codes, result.encoder_error),
                              ("refined", result.codes, result.refined_error)):
-        grid = tokens_to_grid(pvae, tokens, resolution)
+        grid = decode_grid(pvae, tokens, resolution)
         metrics = compute_metrics(surface_mesh(grid), gt_mesh, None, grid, gt, config)
         report[name] = {m: metrics[m] for m in RECON_METRICS} | {"l1": l1}
     return report

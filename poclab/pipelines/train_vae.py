@@ -25,9 +25,8 @@ import numpy as np
 import torch
 
 from poclab.geometry.metrics import MetricConfig, compute_metrics, iou
-from poclab.geometry.tile_sampling import denormalize_grid_tiles, normalize_grid_tiles
-from poclab.geometry.tiles import grid_to_tiles, tiles_to_grid
 from poclab.models.config import ModelConfig
+from poclab.models.grid_codes import reconstruct_grid
 from poclab.models.pvae import PVAE, pvae_loss
 from poclab.pipelines.engine import Distributed, LoopConfig, LoopResult, LossLog, run_loop, step_batches
 from poclab.pipelines.run_dir import RunDir
@@ -60,16 +59,6 @@ def surface_weights(target: torch.Tensor, tile_size: int, strength: float, band_
     return 1.0 + strength * torch.exp(-target.abs() * (tile_size / band_voxels))
 
 
-def reconstruct_sdf(model: PVAE, sdf: np.ndarray, config: ModelConfig) -> np.ndarray:
-    """Encode every grid tile of ``sdf`` (N, N, N, cube units), decode the means, reassemble: (N, N, N) float32.
-
-    Outside the clamp band the reconstruction saturates at +-clamp (in tile units); its zero level set is the surface.
-    """
-    tiles = normalize_grid_tiles(grid_to_tiles(np.asarray(sdf, np.float32), config.tile_size), config.resolution)
-    decoded = model.decode_tokens(model.encode_tiles(tiles)).numpy()
-    return tiles_to_grid(denormalize_grid_tiles(decoded, config.resolution)).astype(np.float32)
-
-
 def reconstruction_scores(model: PVAE, records: Sequence, config: ModelConfig, points: int = 20_000) -> dict:
     """Mean reconstruction IoU and F1 over ``records`` (P-VAE in eval mode; F1 on ``points`` surface samples).
 
@@ -78,7 +67,7 @@ def reconstruction_scores(model: PVAE, records: Sequence, config: ModelConfig, p
     """
     ious, f1s = [], []
     for record in records:
-        recon = reconstruct_sdf(model, record.sdf, config)
+        recon = reconstruct_grid(model, record.sdf, config.resolution)
         ious.append(iou(recon, record.sdf))
         # An empty reconstruction scores the worst values (F1 = 0), see compute_metrics.
         scores = compute_metrics(surface_mesh(recon), shape_mesh(record), config=MetricConfig(points=points, seed=0))
