@@ -18,10 +18,11 @@ latent codes for all masked tokens"):
 - ``"latents"``: the given tiles keep their encoder means instead of the SLT's outputs, and every tile is decoded
   (the known region then carries the P-VAE's reconstruction error).
 - ``"predicted"``: the SLT's outputs are decoded for every tile, given ones included (its reconstruction of the
-  given tokens is not exact: about 15% relative L1 error for the shipped tiny SLT).
+  given tokens is not exact: 3.9% relative L1 error for the shipped tiny SLT, Half masks on the test split).
 
-On 16 test shapes with the first shipped tiny SLT (2500 steps, 100k points), Half F1 was 0.654 / 0.639 / 0.603 for
-``sdf`` / ``latents`` / ``predicted`` (input only: 0.633) and CD 22.9 / 23.2 / 23.6 (input only: 28.5).
+On the first 16 test shapes with the shipped tiny SLT (100k points, ``poclab evaluate --tasks half --limit 16
+--keep-given ...``), Half F1 was 0.814 / 0.805 / 0.804 for ``sdf`` / ``latents`` / ``predicted`` (input only: 0.637)
+and CD 0.289 / 0.302 / 0.303 (input only: 27.8).
 
 Masks follow the MAE convention: ``mask[t] = True`` means tile t is unknown. Known-empty tiles count as given
 (paper section 3.2, :mod:`poclab.models.masks`): every tile of the given region is encoded and passed to the SLT,
