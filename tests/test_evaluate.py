@@ -13,7 +13,7 @@ from poclab.geometry.metrics import iou
 from poclab.models.masks import task_mask
 from poclab.pipelines.baselines import RetrievalIndex
 from poclab.pipelines.evaluate import (
-    PAPER_COMPLETION, TABLE_METRICS, EvaluationConfig, aggregate, evaluate, shape_seed,
+    PAPER_COMPLETION, TABLE_METRICS, EvaluationConfig, aggregate, evaluate, mask_seed,
 )
 from poclab.pipelines.shape_input import partial_sdf
 
@@ -57,8 +57,8 @@ def test_cli_checks_limit_and_output_before_the_work(tmp_path, capsys):
         assert err.startswith("poclab: error: ") and expected in err and "\n" not in err
 
 
-def test_shape_seeds_differ_per_shape_and_repeat():
-    assert shape_seed(0, 1) == shape_seed(0, 1) != shape_seed(0, 2)
+def test_mask_seeds_differ_per_shape_and_repeat():
+    assert mask_seed(0, 1) == mask_seed(0, 1) != mask_seed(0, 2)
 
 
 def test_evaluate_end_to_end_small():

@@ -169,7 +169,7 @@ def evaluate(
             recon = completer.reconstruct(gt_sdf)
             score(PVAE_RECON, "recon", recon, surface_mesh(recon))
         for task in config.tasks:
-            mask = task_mask(task, t, shape_seed(config.seed, index))
+            mask = task_mask(task, t, mask_seed(config.seed, index))
             partial = partial_mesh(gt_mesh, mask, t)
             if config.slt:
                 result = completer.complete(gt_sdf, mask)
@@ -186,7 +186,7 @@ def evaluate(
     return EvaluationReport(tuple(aggregate(scores, config.tasks)), tuple(scores), config)
 
 
-def shape_seed(seed: int, index: int) -> int:
+def mask_seed(seed: int, index: int) -> int:
     """The mask seed of shape ``index``: independent streams per shape, reproducible from ``seed``."""
     return int(np.random.SeedSequence([seed, index]).generate_state(1)[0])
 
