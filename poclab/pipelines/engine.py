@@ -255,7 +255,9 @@ def run_loop(
             torch.manual_seed(step_seed(loop.seed, step, dist.rank))  # draws inside the model (dropout, VAE sampling)
             loss, logs = loss_fn(module, step, indices)
             if not torch.isfinite(loss):
-                raise ConfigError(f"loss became {loss.item()} at step {step}; lower the learning rate (--lr) and start a new run")
+                raise ConfigError(
+                    f"loss became {loss.item()} at step {step}; lower the learning rate (--lr) and start a new run"
+                )
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             if loop.grad_clip:

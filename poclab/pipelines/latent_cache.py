@@ -21,7 +21,6 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
-import torch
 from tqdm.auto import tqdm
 
 from poclab.errors import CheckpointError, DatasetError
@@ -93,9 +92,9 @@ def build_latent_cache(
         part = parts / f"{start:06d}.npy"
         if part.is_file():
             continue
-        if refine is None:
-            with torch.no_grad():
-                latents = np.stack([encode_grid(model, r.sdf, config.resolution).numpy() for r in records[start : start + chunk]])
+        if refine is None:  # encoder means (encode_tiles runs without gradients)
+            latents = np.stack([encode_grid(model, r.sdf, config.resolution).numpy()
+                                for r in records[start : start + chunk]])
         else:
             latents = refined_shape_latents(model, records[start].sdf, config, refine, start)[None]
         _atomic_save(part, latents)
