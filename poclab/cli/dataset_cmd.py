@@ -1,10 +1,13 @@
-"""``poclab dataset``: build the procedural shape data set (``synthetic``) or describe one (``info``)."""
+"""``poclab dataset``: build the procedural shape data set (``synthetic``), one from your own files (``meshes``),
+or describe one (``info``)."""
 
 from __future__ import annotations
 
 import argparse
 import collections
 import time
+
+from poclab.geometry.sdf import SIGN_METHODS
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -23,28 +26,65 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     build.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     build.set_defaults(func=_synthetic)
 
+    files = actions.add_parser(
+        "meshes", help="build (or update) a data set from a folder of meshes or SDF .npz files",
+        description="Build a data set from your own files: every OBJ, PLY, STL, OFF or GLB mesh and every SDF .npz "
+                    "(from `poclab sdf`) under SOURCE, one subfolder per category (files directly in SOURCE are "
+                    "category 'shape'). Meshes are fitted into the cube and their SDF sampled; rerunning keeps the "
+                    "shapes whose file is unchanged. Train on it with `poclab train ... --data OUT`.")
+    files.add_argument("source", help="folder holding the meshes or SDF files (searched recursively)")
+    files.add_argument("--out", required=True, help="directory to build into (outside SOURCE)")
+    files.add_argument("-r", "--resolution", type=int, default=64, help="SDF grid resolution N (default: 64)")
+    files.add_argument("--seed", type=int, default=0, help="seed of the train/val/test split (default: 0)")
+    files.add_argument("--splits", default="0.8,0.1,0.1", help="train,val,test fractions (default: 0.8,0.1,0.1)")
+    files.add_argument("--sign", default="winding", choices=SIGN_METHODS,
+                       help="SDF sign: winding (closed meshes, default) or shell (open scans)")
+    files.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    files.set_defaults(func=_meshes)
+
     info = actions.add_parser("info", help="print a data set's settings and shapes per split and category")
-    info.add_argument("directory", help="a directory built by `poclab dataset synthetic`")
+    info.add_argument("directory", help="a directory built by `poclab dataset synthetic` or `meshes`")
     info.set_defaults(func=_info)
 
 
-def _synthetic(args: argparse.Namespace) -> int:
-    from poclab.data.dataset import DEFAULT_COUNT, build_dataset, read_index
-    from poclab.data.shapes import CATEGORIES
+def _splits(text: str) -> tuple[float, ...]:
     from poclab.errors import DatasetError
 
     try:
-        splits = tuple(float(s) for s in args.splits.split(","))
+        return tuple(float(s) for s in text.split(","))
     except ValueError:
-        raise DatasetError(f"--splits {args.splits!r} must be three numbers like 0.8,0.1,0.1") from None
+        raise DatasetError(f"--splits {text!r} must be three numbers like 0.8,0.1,0.1") from None
+
+
+def _summary(root, resolution: int, seconds: float) -> None:
+    from poclab.data.dataset import read_index
+
+    per_split = collections.Counter(entry["split"] for entry in read_index(root)["shapes"])
+    summary = ", ".join(f"{per_split[s]} {s}" for s in ("train", "val", "test"))
+    print(f"{root}: {sum(per_split.values())} shapes at {resolution}^3 ({summary}) in {seconds:.1f} s")
+
+
+def _synthetic(args: argparse.Namespace) -> int:
+    from poclab.data.dataset import DEFAULT_COUNT, build_dataset
+    from poclab.data.shapes import CATEGORIES
+
+    splits = _splits(args.splits)
     start = time.perf_counter()
     root = build_dataset(args.out, DEFAULT_COUNT if args.count is None else args.count, resolution=args.resolution,
                          seed=args.seed, categories=args.categories or CATEGORIES, splits=splits,
                          progress=not args.no_progress, workers=args.workers)
-    per_split = collections.Counter(entry["split"] for entry in read_index(root)["shapes"])
-    summary = ", ".join(f"{per_split[s]} {s}" for s in ("train", "val", "test"))
-    print(f"{root}: {sum(per_split.values())} shapes at {args.resolution}^3 ({summary}) "
-          f"in {time.perf_counter() - start:.1f} s")
+    _summary(root, args.resolution, time.perf_counter() - start)
+    return 0
+
+
+def _meshes(args: argparse.Namespace) -> int:
+    from poclab.data.mesh_dataset import build_mesh_dataset
+
+    splits = _splits(args.splits)
+    start = time.perf_counter()
+    root = build_mesh_dataset(args.source, args.out, resolution=args.resolution, seed=args.seed, splits=splits,
+                              sign=args.sign, progress=not args.no_progress)
+    _summary(root, args.resolution, time.perf_counter() - start)
     return 0
 
 
@@ -54,7 +94,8 @@ def _info(args: argparse.Namespace) -> int:
     index = read_index(args.directory)
     state = "complete" if index.get("complete") else f"INCOMPLETE ({len(index['shapes'])} of {index['count']} indexed)"
     print(f"{args.directory}: {index['count']} shapes, {state}")
-    print(f"  resolution {index['resolution']}^3, seed {index['seed']}, generator v{index['generator_version']}, "
+    origin = "from your files" if index.get("source") else f"generator v{index['generator_version']}"
+    print(f"  resolution {index['resolution']}^3, seed {index['seed']}, {origin}, "
           f"sign {index['sdf_sign']}, splits {index['splits']}")
     counts = collections.Counter((e["category"], e["split"]) for e in index["shapes"])
     width = max(len(c) for c in index["categories"])

@@ -10,7 +10,8 @@ Examples::
     torchrun --nproc_per_node=2 -m poclab train vae --preset tiny --out runs/ddp   # data parallel
 
 Without ``--data`` the embedded synthetic data set is used (built on first use). ``--data DIR`` takes a data set
-directory written by ``poclab dataset`` (from procedural shapes, a folder of meshes or of SDF .npz files).
+directory written by ``poclab dataset synthetic`` (procedural shapes) or ``poclab dataset meshes`` (a folder of
+your meshes or SDF .npz files).
 ``--targets refined`` trains SLT-AD (paper appendix C.1): encoder means in, AutoDecoder-refined codes
 (``poclab refine``, ``--refine-steps`` Adam steps per shape) as targets, cached in the data set's cache directory
 like the means. The refinement dominates the cost: with the tiny preset one step over a shape's 64 tiles takes

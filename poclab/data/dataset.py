@@ -13,6 +13,7 @@ keeps every shape already built. Every file is written atomically (temporary fil
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import zipfile
@@ -30,6 +31,7 @@ from tqdm.auto import tqdm
 from poclab.data.shapes import CATEGORIES, GENERATOR_VERSION, check_categories, make_shape
 from poclab.errors import DatasetError
 from poclab.geometry.grid import check_resolution
+from poclab.geometry.mesh_io import MESH_FORMATS
 from poclab.geometry.sdf import mesh_to_sdf
 
 FORMAT_NAME = "poclab-shapes"
@@ -124,8 +126,11 @@ def read_index(root: str | os.PathLike) -> dict:
     """The parsed ``index.json`` of a data set directory; DatasetError if missing, corrupt or foreign."""
     path = Path(root) / INDEX_FILE
     if not path.is_file():
-        raise DatasetError(f"{root} holds no data set ({INDEX_FILE} missing); build one with "
-                           f"`poclab dataset synthetic --out {root}`")
+        hint = f"build one with `poclab dataset synthetic --out {root}`"
+        if _holds_source_files(Path(root)):
+            hint = (f"it holds meshes or SDF files: make a data set of them with `poclab dataset meshes {root} "
+                    "--out DIR` and pass that DIR")
+        raise DatasetError(f"{root} holds no data set ({INDEX_FILE} missing); {hint}")
     try:
         index = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
@@ -136,6 +141,14 @@ def read_index(root: str | os.PathLike) -> dict:
         raise DatasetError(f"{root} uses data set format {index.get('format_version')}, this poclab reads "
                            f"{FORMAT_VERSION}; delete it and rebuild")
     return index
+
+
+def _holds_source_files(root: Path, look_at: int = 10_000) -> bool:
+    """Whether a directory (searched recursively, up to ``look_at`` entries) holds mesh or SDF .npz files."""
+    if not root.is_dir():
+        return False
+    suffixes = (*MESH_FORMATS, ".npz")
+    return any(p.suffix.lower() in suffixes for p in itertools.islice(root.rglob("*"), look_at))
 
 
 def _claim(root: Path, settings: dict) -> None:

@@ -185,7 +185,9 @@ def _tiny() -> ModelConfig:
         clamp=4.0 / 16,  # four voxels either side of the surface
         batch_size=64,
     )
-    # Training values for a CPU run of about an hour (the paper's 1e-5 over 120k steps is for GPUs).
+    # A CPU schedule: 8000 steps of batch 64 take about three hours on 2 cores (1.5 steps/s were measured at
+    # batch 32); the shipped SLT trained longer, in stages (model card). The paper's 1e-5 over 120k steps is for
+    # GPUs.
     slt = SLTConfig(
         token_dim=vae.token_dim,
         width=256,
