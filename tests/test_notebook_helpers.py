@@ -97,7 +97,8 @@ def test_comparison_scores_like_compute_metrics_and_shows_only_given_tiles(spher
     assert comparison.metrics[INPUT_ONLY_ROW]["iou"] == pytest.approx(
         np.count_nonzero((base < 0) & (sphere < 0)) / np.count_nonzero((base < 0) | (sphere < 0)))
     table = comparison.metrics_table().splitlines()
-    assert table[0].split()[:3] == ["method", "IOU", "F1"] and table[2].startswith(SLT_ROW)
+    assert table[0].split() == ["method", "IOU", "F1", "CD", "HD", "NC", "IN%", "CMP", "UHD"]
+    assert table[2].startswith(SLT_ROW)
     assert comparison.latency_ms == comparison.result.timings["total"] > 0
 
 

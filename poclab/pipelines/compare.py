@@ -26,12 +26,13 @@ from poclab.geometry.grid import Normalization
 from poclab.geometry.mesh_io import save_mesh
 from poclab.geometry.metrics import MetricConfig, compute_metrics
 from poclab.geometry.sdf import mesh_to_sdf
+from poclab.geometry.surface_sampling import DEFAULT_POINTS  # 100k, as `poclab evaluate`: fewer bias F1 and IN
 from poclab.pipelines.baselines import input_only
 from poclab.pipelines.complete import CompletionResult, Completer
 from poclab.pipelines.shape_input import ShapeGrid, load_shape_grid, partial_mesh, surface_mesh
 
 SHOWN_METRICS = ("iou", "f1", "cd", "hd", "nc", "in", "cmp", "uhd")
-DEFAULT_POINTS = 20_000  # samples per surface: the evaluation table's default, about 0.1 s per shape on a CPU
+TABLE_LABELS = {"in": "IN%"}  # compute_metrics gives IN in percent; the evaluation tables show a fraction
 SLT_ROW, INPUT_ONLY_ROW = "SLT", "input only"
 
 
@@ -62,7 +63,7 @@ class Comparison:
 
     def metrics_table(self, digits: int = 3) -> str:
         """The metrics as an aligned text table, one row per method (IN shown in percent, CD x 1000)."""
-        head = ["method"] + [name.upper() for name in SHOWN_METRICS]
+        head = ["method"] + [TABLE_LABELS.get(name, name.upper()) for name in SHOWN_METRICS]
         rows = [head] + [
             [method] + [_format(values.get(name), digits) for name in SHOWN_METRICS]
             for method, values in self.metrics.items()
