@@ -13,7 +13,8 @@ import trimesh
 
 from poclab.cli import main
 from poclab.data.dataset import ShapeDataset, open_split, read_index, shape_split
-from poclab.data.mesh_dataset import FLAT_CATEGORY, build_mesh_dataset, category_name, find_sources
+from poclab.data.mesh_dataset import (FLAT_CATEGORY, build_mesh_dataset, category_name, files_dataset_dir,
+                                      find_sources)
 from poclab.errors import DatasetError
 from poclab.geometry.grid import grid_points, voxel_size
 from poclab.geometry.mesh_io import load_mesh, normalize_mesh
@@ -136,11 +137,29 @@ def test_bad_sources_and_outputs_raise_one_clear_error(source, tmp_path):
         build_mesh_dataset(source, tmp_path / "out", resolution=RES, seed=1, progress=False)
 
 
+def test_reading_a_mesh_folder_as_a_data_set_says_how_to_make_one(source):
+    with pytest.raises(DatasetError, match="poclab dataset meshes"):
+        open_split(source, "train", RES)
+
+
+def test_train_and_evaluate_take_a_mesh_folder_as_data(source, tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("POCLAB_CACHE", str(tmp_path / "cache"))
+    assert main(["train", "vae", "--data", str(source), "--steps", "1", "--quiet"]) == 2  # the 16^3 SDF file
+    assert "an SDF of 16^3, not 64^3" in capsys.readouterr().err
+    (source / "boxes" / "grid.npz").unlink()
+    run = tmp_path / "run"
+    assert main(["train", "vae", "--data", str(source), "--steps", "2", "--batch", "4", "--out", str(run),
+                 "--threads", "1", "--quiet"]) == 0
+    built = files_dataset_dir(source, 64)
+    assert f"using the data set made of them in {built}" in capsys.readouterr().err
+    assert built.parent == tmp_path / "cache" and len(ShapeDataset(built, "all")) == 8
+    assert main(["evaluate", "--data", str(source), "--vae", str(run / "pvae.pt"), "--vae-only", "--split", "train",
+                 "--limit", "1", "--points", "500"]) == 0
+
+
 def test_cli_builds_it_and_training_reads_it(source, tmp_path, capsys):
     out = tmp_path / "data"
     (source / "boxes" / "grid.npz").unlink()  # a 16^3 grid; the tiny preset works at 64^3
-    assert main(["train", "vae", "--data", str(source), "--steps", "1"]) == 2
-    assert "poclab dataset meshes" in capsys.readouterr().err
     assert main(["dataset", "meshes", str(source), "--out", str(out), "-r", "64", "--splits", "1,0,0",
                  "--no-progress"]) == 0
     assert "8 shapes at 64^3 (8 train, 0 val, 0 test)" in capsys.readouterr().out

@@ -41,7 +41,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--checkpoint", type=Path, help="SLT checkpoint (default: the shipped tiny model)")
     parser.add_argument("--vae", type=Path, help="P-VAE checkpoint (default: the shipped tiny model)")
-    parser.add_argument("--data", type=Path, help="data set directory (default: the embedded set, built if missing)")
+    parser.add_argument("--data", type=Path,
+                        help="data set directory, or a folder of meshes / SDF .npz files (default: the embedded set)")
     parser.add_argument("--retrieval-data", type=Path,
                         help="data set whose train split the retrieval baseline searches (default: --data); give "
                              "the SLT's own training set for a like-for-like baseline")
@@ -68,6 +69,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from poclab.cli.train_cmd import data_root
     from poclab.data.dataset import ensure_dataset, open_split
     from poclab.errors import DatasetError
     from poclab.pipelines.baselines import RetrievalIndex
@@ -105,12 +107,13 @@ def run(args: argparse.Namespace) -> int:
         slt_ad = SHIPPED_SLT_AD if args.slt_ad == Path("shipped") else args.slt_ad
         variants = VariantCompleter.from_checkpoints(args.vae, args.checkpoint, slt_ad, args.keep_given)
         completer = variants.slt
-    root = args.data if args.data is not None else ensure_dataset(resolution=completer.config.resolution)
+    resolution = completer.config.resolution
+    root = data_root(args.data, resolution) if args.data is not None else ensure_dataset(resolution=resolution)
     records = list(open_split(root, args.split, completer.config.resolution))[: args.limit]
     if not records:
         raise DatasetError(f"the {args.split} split of {root} holds no shapes; pick another --split or --data")
 
-    index, pool_root, pool = None, args.retrieval_data or root, []
+    index, pool_root, pool = None, data_root(args.retrieval_data, resolution) if args.retrieval_data else root, []
     if config.baselines:
         pool = list(open_split(pool_root, "train", completer.config.resolution))
         fingerprint = dataset_fingerprint(pool)  # hashes every shape: once, for the note and the cache

@@ -11,7 +11,8 @@ Examples::
 
 Without ``--data`` the embedded synthetic data set is used (built on first use). ``--data DIR`` takes a data set
 directory written by ``poclab dataset synthetic`` (procedural shapes) or ``poclab dataset meshes`` (a folder of
-your meshes or SDF .npz files).
+your meshes or SDF .npz files), or such a folder itself: its data set is then built, and kept up to date, in the
+cache (``poclab.data.mesh_dataset.dataset_for``).
 ``--targets refined`` trains SLT-AD (paper appendix C.1): encoder means in, AutoDecoder-refined codes
 (``poclab refine``, ``--refine-steps`` Adam steps per shape) as targets, cached in the data set's cache directory
 like the means. The refinement dominates the cost: with the tiny preset one step over a shape's 64 tiles takes
@@ -26,6 +27,7 @@ otherwise the same architecture is grown to the preset's depth first, its new la
 from __future__ import annotations
 
 import argparse
+import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -39,7 +41,8 @@ def register(subparsers) -> None:
     for name, helptext in (("vae", "the tile autoencoder (P-VAE)"), ("slt", "the SDF-Latent-Transformer")):
         p = models.add_parser(name, help=f"train {helptext}")
         p.add_argument("--preset", default="tiny", help="model preset: tiny or paper (default tiny)")
-        p.add_argument("--data", type=Path, help="data set directory (default: the embedded set, built if missing)")
+        p.add_argument("--data", type=Path,
+                       help="data set directory, or a folder of meshes / SDF .npz files (default: the embedded set)")
         p.add_argument("--out", type=Path, help=f"run directory (default runs/<preset>_{name})")
         p.add_argument("--steps", type=int, help="optimizer steps (default: the preset's or 20000 for the P-VAE)")
         p.add_argument("--batch", type=int, help="global batch size, split over processes (default: the preset's)")
@@ -103,9 +106,21 @@ def _records(args, config):
     from poclab.data.dataset import ensure_dataset, open_split
 
     # the embedded set at the preset's resolution (its own directory per resolution)
-    root = args.data if args.data is not None else ensure_dataset(resolution=config.resolution)
+    root = data_root(args.data, config.resolution, not args.quiet) if args.data is not None \
+        else ensure_dataset(resolution=config.resolution)
     train, val = list(open_split(root, "train", config.resolution)), list(open_split(root, "val", config.resolution))
     return Path(root), train, val
+
+
+def data_root(data, resolution: int, progress: bool = True) -> Path:
+    """The data set to read for ``--data``; a folder of meshes or SDF files becomes one first (said on stderr)."""
+    from poclab.data.mesh_dataset import dataset_for
+
+    root = dataset_for(data, resolution, progress)
+    if Path(root) != Path(data):
+        print(f"poclab: {data} holds meshes or SDF files; using the data set made of them in {root} (kept up to "
+              "date there; `poclab dataset meshes` builds one with other splits or sign)", file=sys.stderr)
+    return Path(root)
 
 
 def run_vae(args) -> int:

@@ -127,7 +127,7 @@ def read_index(root: str | os.PathLike) -> dict:
     path = Path(root) / INDEX_FILE
     if not path.is_file():
         hint = f"build one with `poclab dataset synthetic --out {root}`"
-        if _holds_source_files(Path(root)):
+        if holds_source_files(Path(root)):
             hint = (f"it holds meshes or SDF files: make a data set of them with `poclab dataset meshes {root} "
                     "--out DIR` and pass that DIR")
         raise DatasetError(f"{root} holds no data set ({INDEX_FILE} missing); {hint}")
@@ -143,7 +143,7 @@ def read_index(root: str | os.PathLike) -> dict:
     return index
 
 
-def _holds_source_files(root: Path, look_at: int = 10_000) -> bool:
+def holds_source_files(root: Path, look_at: int = 10_000) -> bool:
     """Whether a directory (searched recursively, up to ``look_at`` entries) holds mesh or SDF .npz files."""
     if not root.is_dir():
         return False
@@ -255,10 +255,14 @@ def _write_shape(path: Path, mesh: trimesh.Trimesh, resolution: int, meta: dict)
     return len(mesh.faces)
 
 
+def cache_root() -> Path:
+    """Where built data sets live by default: ``$POCLAB_CACHE``, else ``~/.cache/poclab``."""
+    return Path(os.environ.get("POCLAB_CACHE") or Path.home() / ".cache" / "poclab")
+
+
 def default_dataset_dir(resolution: int = 64, seed: int = 0) -> Path:
     """``$POCLAB_CACHE/shapes-r<resolution>-s<seed>`` (default cache: ``~/.cache/poclab``)."""
-    cache = Path(os.environ.get("POCLAB_CACHE") or Path.home() / ".cache" / "poclab")
-    return cache / f"shapes-r{check_resolution(resolution)}-s{int(seed)}"
+    return cache_root() / f"shapes-r{check_resolution(resolution)}-s{int(seed)}"
 
 
 def ensure_dataset(root: str | os.PathLike | None = None, count: int = DEFAULT_COUNT, resolution: int = 64,

@@ -37,7 +37,8 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from poclab.data.dataset import (FORMAT_NAME, FORMAT_VERSION, INDEX_EVERY, INDEX_FILE, SHAPES_DIR, SPLITS,
-                                 _atomic_write, _check_splits, _claim, _stored_faces, _write_index, shape_split)
+                                 _atomic_write, _check_splits, _claim, _stored_faces, _write_index, cache_root,
+                                 holds_source_files, shape_split)
 from poclab.errors import DatasetError, MeshError, SDFError
 from poclab.geometry.grid import check_resolution
 from poclab.geometry.marching import sdf_to_mesh
@@ -136,6 +137,23 @@ def build_mesh_dataset(
         orphan.unlink()  # the shape of a source file that is gone
     _write_index(root, settings, len(sources), entries, complete=True)
     return root
+
+
+def files_dataset_dir(source: str | os.PathLike, resolution: int) -> Path:
+    """Where :func:`dataset_for` keeps the data set of a folder: ``<cache>/files-<name>-<hash of its path>-r<N>``."""
+    source = Path(source).resolve()
+    digest = hashlib.sha256(str(source).encode()).hexdigest()[:10]
+    return cache_root() / f"files-{category_name(source.name)}-{digest}-r{check_resolution(resolution)}"
+
+
+def dataset_for(path: str | os.PathLike, resolution: int, progress: bool = True) -> Path:
+    """The data set directory to read for ``--data path``: ``path`` itself when it holds a data set (or nothing
+    poclab can read, so that reading it raises the usual error), else the data set of the meshes and SDF files in
+    it, built or brought up to date in :func:`files_dataset_dir` with the default splits, seed and sign."""
+    path = Path(path)
+    if (path / INDEX_FILE).is_file() or not holds_source_files(path):
+        return path
+    return build_mesh_dataset(path, files_dataset_dir(path, resolution), resolution=resolution, progress=progress)
 
 
 def _sha256(path: Path) -> str:
