@@ -118,3 +118,47 @@ def test_sdf_benchmark_report_shape():
 
 def test_bench_rejects_bad_repeats(capsys):
     assert "--repeats" in _error_line(capsys, ["bench", "sdf", "--repeats", "0"])
+
+
+def test_sdf_checks_the_output_before_the_work_and_warns_on_no_inside(write_mesh, tmp_path, capsys, monkeypatch):
+    import poclab.cli.sdf_cmd as sdf_cmd
+
+    src = write_mesh(trimesh.creation.box(), "box.obj")
+    real = sdf_cmd.mesh_to_sdf
+    monkeypatch.setattr(sdf_cmd, "mesh_to_sdf", lambda *a, **k: pytest.fail("computed before checking -o"))
+    assert "create it first" in _error_line(capsys, ["sdf", str(src), "-o", str(tmp_path / "no" / "x.npz")])
+    assert "--tile-size" in _error_line(capsys, ["sdf", str(src), "--tile-size", "0", "-o", str(tmp_path / "x.npz")])
+    monkeypatch.setattr(sdf_cmd, "mesh_to_sdf", real)
+    capsys.readouterr()
+    flat = write_mesh(trimesh.creation.annulus(0.5, 1.0, 0.01), "flat.obj")  # 0.01 thick: no sample inside
+    assert main(["sdf", str(flat), "-r", "16", "-o", str(tmp_path / "flat.npz")]) == 0
+    assert "warning: no sample is inside" in capsys.readouterr().err
+    assert main(["sdf", str(src), "-r", "16", "-o", str(tmp_path / "box.npz")]) == 0
+    assert "warning" not in capsys.readouterr().err
+
+
+def test_negative_seed_and_out_of_memory_are_one_line(write_mesh, tmp_path, capsys, monkeypatch):
+    src = write_mesh(trimesh.creation.box(), "box.obj")
+    assert "--seed must be a non-negative" in _error_line(
+        capsys, ["metrics", str(src), str(src), "--seed", "-1", "--points", "100"])
+    import poclab.cli.sdf_cmd as sdf_cmd
+
+    def no_memory(*args, **kwargs):
+        raise MemoryError()
+
+    monkeypatch.setattr(sdf_cmd, "mesh_to_sdf", no_memory)
+    assert "out of memory" in _error_line(capsys, ["sdf", str(src), "-o", str(tmp_path / "x.npz")])
+
+
+def test_written_files_follow_the_umask(write_mesh, tmp_path):
+    import os
+
+    src = write_mesh(trimesh.creation.icosphere(), "ball.obj")
+    old = os.umask(0o027)
+    try:
+        assert main(["sdf", str(src), "-r", "16", "-o", str(tmp_path / "x.npz")]) == 0
+        assert main(["mesh", str(tmp_path / "x.npz"), "-o", str(tmp_path / "x.ply")]) == 0
+    finally:
+        os.umask(old)
+    for name in ("x.npz", "x.ply"):
+        assert (tmp_path / name).stat().st_mode & 0o777 == 0o640

@@ -217,3 +217,19 @@ def test_cli_complete_world_coordinates(tmp_path, capsys):
     # the cube [-1, 1]^3 maps back to the ball's frame: centre (10, 0, 0), half side 3 / 0.95
     assert vertices[:, 0].min() >= 10 - 3.0 / 0.95 - 1e-6 and vertices[:, 0].max() <= 10 + 3.0 / 0.95 + 1e-6
     assert "oct" in capsys.readouterr().out
+
+
+def test_cli_complete_refuses_before_the_work_what_it_cannot_do(tmp_path, capsys, sphere):
+    pvae, slt = save_small_models(tmp_path)
+    save_sdf_npz(tmp_path / "s.npz", sphere)  # no normalization stored
+    np.savez(tmp_path / "empty.npz", sdf=np.ones_like(sphere))  # nothing inside: no ground truth to score
+    trimesh.creation.annulus(0.5, 1.0, 0.01).export(tmp_path / "flat.obj")
+    base = ["--task", "half", "-o", str(tmp_path / "o.obj"), "--vae", str(pvae), "--checkpoint", str(slt)]
+    for argv, expected in (([str(tmp_path / "s.npz"), "--world"], "--world cannot apply"),
+                           ([str(tmp_path / "empty.npz")], "no zero crossing"),
+                           ([str(tmp_path / "flat.obj")], "try --sign shell, or --no-metrics"),
+                           ([str(tmp_path / "s.npz"), "--checkpoint", str(tmp_path)], "is a directory")):
+        code = main(["complete", argv[0], *base, *argv[1:]])  # a later --checkpoint overrides base's
+        err = capsys.readouterr().err.strip()
+        assert code == 2 and expected in err and "\n" not in err, (argv, err)
+    assert not (tmp_path / "o.obj").exists()

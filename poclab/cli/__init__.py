@@ -51,6 +51,10 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 1
+    seed = getattr(args, "seed", None)
+    if isinstance(seed, int) and seed < 0:  # numpy's generators take no negative seeds
+        print(f"poclab: error: --seed must be a non-negative integer, got {seed}", file=sys.stderr)
+        return 2
     try:
         return int(args.func(args) or 0)
     except PoclabError as exc:
@@ -58,6 +62,10 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except OSError as exc:  # a file that cannot be read or written (permissions, a full disk, a directory)
         print(f"poclab: error: {exc}; check the path and its permissions", file=sys.stderr)
+        return 2
+    except MemoryError:
+        print("poclab: error: out of memory; use a smaller resolution (-r), batch (--batch) or --points",
+              file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("poclab: interrupted; work written so far is kept (rerun to resume)", file=sys.stderr)

@@ -58,6 +58,10 @@ def run(args: argparse.Namespace) -> int:
 
     completer = Completer.from_checkpoints(args.vae, args.checkpoint, keep_given=args.keep_given)
     shape = load_shape_grid(args.input, completer.config.resolution, sign=args.sign)
+    if args.world and shape.normalization is None:
+        raise SDFError(f"{args.input}: stores no normalization (center, scale), so --world cannot apply; drop --world")
+    if not args.no_metrics:
+        check_has_surface(shape.sdf, args.input, args.sign, "--no-metrics to complete it without scores")
     result = completer.complete(shape.sdf, task_mask(args.task, completer.tiles_per_axis, args.seed))
 
     metrics = None
@@ -73,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
             f"the completion of {args.input} has no surface (its SDF has no zero crossing), so there is no mesh to "
             "write; check that the checkpoints are trained"
         )
-    if args.world and shape.normalization is not None:
+    if args.world:
         mesh = mesh.copy()
         mesh.vertices = shape.normalization.invert(mesh.vertices)
     save_mesh(mesh, args.out)
@@ -104,6 +108,16 @@ def run(args: argparse.Namespace) -> int:
     if metrics is not None:
         print("  ".join(f"{k.upper()} {_format(v)}" for k, v in metrics.items() if v is not None))
     return 0
+
+
+def check_has_surface(sdf, source, sign: str, otherwise: str) -> None:
+    """SDFError, before any work, when the input's SDF has no zero crossing: there is no shape to score against."""
+    if (sdf < 0).any() and (sdf > 0).any():
+        return
+    hint = "an open or flat mesh has no inside for the winding sign: try --sign shell, or " if sign == "winding" \
+        else "use "
+    raise SDFError(f"{source}: its SDF has no {'inside' if (sdf >= 0).all() else 'outside'} (no zero crossing), so "
+                   f"it holds no surface to measure against; {hint}{otherwise}")
 
 
 def _finite_or_none(value: float | None) -> float | None:

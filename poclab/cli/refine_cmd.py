@@ -46,18 +46,22 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     # Imported here so that `poclab --help` does not load torch.
     from poclab.geometry.mesh_io import check_mesh_path, save_mesh
-    from poclab.geometry.sdf import save_sdf_npz
+    from poclab.cli.complete_cmd import check_has_surface
+    from poclab.geometry.sdf import check_sdf_path, save_sdf_npz
     from poclab.models.checkpoint import default_checkpoint, load_checkpoint
     from poclab.models.grid_codes import decode_grid
     from poclab.pipelines.refine import RefineSettings, reconstruction_metrics, refine_codes
     from poclab.pipelines.shape_input import load_shape_grid, surface_mesh
 
     settings = RefineSettings(steps=args.steps, lr=args.lr, noise=args.noise, seed=args.seed)  # checks them first
-    if args.out.suffix.lower() != ".npz":
-        check_mesh_path(args.out)  # before the work, not after it
+    if args.out.suffix.lower() == ".npz":
+        check_sdf_path(args.out)  # before the work, not after it
+    else:
+        check_mesh_path(args.out)
     checkpoint = load_checkpoint(args.vae or default_checkpoint("pvae"), "pvae")
     pvae, resolution = checkpoint.model, checkpoint.config.resolution
     shape = load_shape_grid(args.input, resolution, sign=args.sign)
+    check_has_surface(shape.sdf, args.input, args.sign, "a shape that has a surface")
     result = refine_codes(pvae, shape.sdf, settings.steps, settings.lr, settings.noise, settings.seed,
                           resolution=resolution, record_every=settings.steps, progress=not args.json)
     metrics = reconstruction_metrics(pvae, shape.sdf, result, resolution, points=args.points, seed=args.seed)

@@ -8,13 +8,14 @@ The mesh is normalized into the cube [-1, 1]^3 (bounding-box centre to the origi
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from pathlib import Path
 
 from poclab.errors import SDFError
 from poclab.geometry.grid import check_resolution
 from poclab.geometry.mesh_io import load_mesh, normalize_mesh
-from poclab.geometry.sdf import SIGN_METHODS, mesh_to_sdf, save_sdf_npz
+from poclab.geometry.sdf import SIGN_METHODS, check_sdf_path, mesh_to_sdf, save_sdf_npz
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -39,10 +40,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    check_resolution(args.tile_size)
+    if args.tile_size <= 0:
+        raise SDFError(f"--tile-size must be a positive integer that divides the resolution, got {args.tile_size}")
     resolution = check_resolution(args.resolution, args.tile_size)
-    if args.output.suffix.lower() != ".npz":
-        raise SDFError(f"{args.output}: the output must end in .npz; e.g. -o {args.output.with_suffix('.npz')}")
+    check_sdf_path(args.output)  # before the work, not after it
     start = time.perf_counter()
     mesh, normalization = normalize_mesh(load_mesh(args.mesh), pad=args.pad)
     sdf = mesh_to_sdf(mesh, resolution, sign=args.sign, progress=True)
@@ -52,4 +53,7 @@ def run(args: argparse.Namespace) -> int:
         f"{args.mesh.name}: {len(mesh.faces)} faces -> {resolution}^3 SDF ({args.sign} sign), "
         f"{(sdf < 0).mean():.1%} inside, in {seconds:.2f} s -> {args.output}"
     )
+    if not (sdf < 0).any() and args.sign == "winding":
+        print("warning: no sample is inside: the winding number finds no inside in an open or flat mesh; "
+              "try --sign shell", file=sys.stderr)
     return 0

@@ -12,12 +12,12 @@ longest side to [-1 + pad, 1 - pad]); :func:`save_mesh` writes any of the format
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import trimesh
 
+from poclab.atomic import atomic_write
 from poclab.errors import MeshError
 from poclab.geometry.grid import Normalization
 
@@ -137,12 +137,4 @@ def save_mesh(mesh: trimesh.Trimesh, path: str | os.PathLike) -> Path:
     validate_mesh(mesh, str(path))
     data = mesh.export(file_type=suffix[1:])
     payload = data.encode() if isinstance(data, str) else data
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(payload)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return atomic_write(path, lambda handle: handle.write(payload))

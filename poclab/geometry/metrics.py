@@ -62,7 +62,8 @@ class MetricConfig:
 
     def __post_init__(self) -> None:
         if isinstance(self.points, bool) or not isinstance(self.points, (int, np.integer)) or self.points <= 0:
-            raise PoclabError(f"MetricConfig.points must be a positive integer, got {self.points!r}")
+            raise PoclabError(f"the number of surface points (--points) must be a positive integer, "
+                              f"got {self.points!r}")
         for name in ("f1_fraction", "cmp_fraction", "side"):
             if not getattr(self, name) > 0:
                 raise PoclabError(f"MetricConfig.{name} must be positive, got {getattr(self, name)!r}")

@@ -29,7 +29,6 @@ Two sign methods:
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 
 import igl
@@ -43,6 +42,7 @@ import trimesh
 from scipy import ndimage
 from tqdm.auto import tqdm
 
+from poclab.atomic import atomic_write
 from poclab.errors import SDFError
 from poclab.geometry.grid import Normalization, check_resolution, grid_points, voxel_size
 from poclab.geometry.mesh_io import validate_mesh
@@ -266,22 +266,24 @@ def save_sdf_npz(
 ) -> Path:
     """Write an SDF grid atomically to ``path`` (.npz): keys ``sdf`` (N^3 float32), ``resolution``, ``sign`` and,
     when a normalization is given, ``center`` (3,) and ``scale`` with x_cube = (x_mesh - center) * scale."""
-    path = Path(path)
+    path = check_sdf_path(path)
     grid = check_sdf_grid(np.asarray(sdf), str(path))
     arrays = {"sdf": grid.astype(np.float32), "resolution": np.int64(grid.shape[0]), "sign": np.str_(sign)}
     if normalization is not None:
         arrays["center"] = np.asarray(normalization.center, dtype=np.float64)
         arrays["scale"] = np.float64(normalization.scale)
+    return atomic_write(path, lambda handle: np.savez_compressed(handle, **arrays))
+
+
+def check_sdf_path(path: str | os.PathLike) -> Path:
+    """Check, before any work, that an SDF file can be written to ``path`` (SDFError if not); returns it as a Path."""
+    path = Path(path)
+    if path.suffix.lower() != ".npz":
+        raise SDFError(f"{path}: an SDF file must end in .npz; e.g. -o {path.with_suffix('.npz')}")
+    if path.is_dir():
+        raise SDFError(f"{path} is a directory; give a file name such as {path / 'shape.npz'}")
     if not path.parent.exists():
         raise SDFError(f"{path}: directory {path.parent} does not exist; create it first")
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            np.savez_compressed(handle, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
     return path
 
 

@@ -21,13 +21,13 @@ from __future__ import annotations
 
 import hashlib
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from poclab.atomic import atomic_write
 from poclab.errors import CheckpointError
 from poclab.models.config import ModelConfig
 
@@ -104,23 +104,14 @@ def save_checkpoint(
         "optimizer": optimizer_state,
         "extra": dict(extra or {}),
     }
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(payload, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp makes the file private; a checkpoint is an ordinary shareable file
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return atomic_write(path, lambda handle: torch.save(payload, handle))
 
 
 def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     """The raw payload of a checkpoint file after format checks (no model is built)."""
     path = Path(path)
+    if path.is_dir():
+        raise CheckpointError(f"checkpoint {path} is a directory; give the .pt file in it (e.g. {path / 'slt.pt'})")
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path} does not exist; train one with `poclab train` or pass another path")
     try:

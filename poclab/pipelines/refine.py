@@ -160,7 +160,8 @@ def refine_codes(
         optimizer = torch.optim.Adam([codes], lr=settings.lr)
         errors, recorded, history = [], [], []
         t2 = time.perf_counter()
-        for step in tqdm(range(settings.steps + 1), desc="refine codes", disable=not progress):
+        bar = tqdm(total=settings.steps, desc="refine codes", unit="step", disable=not progress)  # Adam steps
+        for step in range(settings.steps + 1):  # the last pass only measures the final codes
             last = step == settings.steps
             with torch.set_grad_enabled(not last):
                 per_tile = _tile_errors(pvae.decode(codes), target)  # [T]
@@ -173,6 +174,8 @@ def refine_codes(
             # the gradient of the codes alone: the frozen weights get none, and no .grad is left on them
             (codes.grad,) = torch.autograd.grad(per_tile.sum(), codes)
             optimizer.step()
+            bar.update()
+        bar.close()
         t3 = time.perf_counter()
     timings = {
         "encode": _ms(t1 - t0),

@@ -9,10 +9,10 @@ temporary file in the same directory, then a rename), under its own base name, s
 from __future__ import annotations
 
 import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
+from poclab.atomic import atomic_write
 from poclab.errors import MeshError
 from poclab.geometry.mesh_io import MESH_FORMATS
 
@@ -35,12 +35,4 @@ def save_upload(value: Sequence[Mapping], directory: str | os.PathLike) -> Path:
     if not directory.is_dir():
         raise MeshError(f"upload directory {directory} does not exist; create it first")
     path = directory / name
-    fd, tmp = tempfile.mkstemp(dir=directory, prefix=f".{name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(bytes(upload["content"]))
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return atomic_write(path, lambda handle: handle.write(bytes(upload["content"])))
