@@ -55,7 +55,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="what completions keep of the given tiles: the input's SDF (default), its latents, or the SLT's output",
     )
     parser.add_argument("--seed", type=int, default=0, help="seed of the random masks and surface samples")
-    parser.add_argument("--limit", type=int, help="evaluate only the first LIMIT shapes of the split")
+    parser.add_argument("--limit", type=int,
+                        help="evaluate only the first LIMIT shapes of the split (the retrieval baseline still encodes "
+                             "and searches the whole train split once; --no-baselines skips it)")
     parser.add_argument(
         "--slt-ad", type=Path, nargs="?", const=Path("shipped"),
         help="SLT-AD checkpoint (alone: the shipped tiny one): add the rows of its chained variants",
@@ -68,8 +70,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from poclab.cli.train_cmd import data_root
-    from poclab.data.dataset import ensure_dataset, open_split
+    from poclab.cli.train_cmd import data_root, embedded_dataset
+    from poclab.data.dataset import open_split
     from poclab.errors import DatasetError
     from poclab.pipelines.baselines import RetrievalIndex
     from poclab.pipelines.complete import Completer
@@ -107,7 +109,7 @@ def run(args: argparse.Namespace) -> int:
         variants = VariantCompleter.from_checkpoints(args.vae, args.checkpoint, slt_ad, args.keep_given)
         completer = variants.slt
     resolution = completer.config.resolution
-    root = data_root(args.data, resolution) if args.data is not None else ensure_dataset(resolution=resolution)
+    root = data_root(args.data, resolution) if args.data is not None else embedded_dataset(resolution)
     records = list(open_split(root, args.split, completer.config.resolution))[: args.limit]
     if not records:
         raise DatasetError(f"the {args.split} split of {root} holds no shapes; pick another --split or --data")

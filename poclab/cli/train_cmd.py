@@ -103,13 +103,24 @@ def _setup(args):
 
 def _records(args, config):
     """(train, val) record lists of the data set, checked against the preset's resolution."""
-    from poclab.data.dataset import ensure_dataset, open_split
+    from poclab.data.dataset import open_split
 
     # the embedded set at the preset's resolution (its own directory per resolution)
     root = data_root(args.data, config.resolution, not args.quiet) if args.data is not None \
-        else ensure_dataset(resolution=config.resolution)
+        else embedded_dataset(config.resolution)
     train, val = list(open_split(root, "train", config.resolution)), list(open_split(root, "val", config.resolution))
     return Path(root), train, val
+
+
+def embedded_dataset(resolution: int) -> Path:
+    """The embedded data set at ``resolution``, built first (saying so on stderr) when it is not there yet."""
+    from poclab.data.dataset import DEFAULT_COUNT, dataset_ready, default_dataset_dir, ensure_dataset
+
+    if not dataset_ready(resolution=resolution):
+        print(f"poclab: building the embedded data set ({DEFAULT_COUNT} shapes at {resolution}^3) in "
+              f"{default_dataset_dir(resolution)}: once, about 15 minutes on 2 cores at 64^3, resumable",
+              file=sys.stderr)
+    return Path(ensure_dataset(resolution=resolution))
 
 
 def data_root(data, resolution: int, progress: bool = True) -> Path:

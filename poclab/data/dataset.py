@@ -272,12 +272,21 @@ def ensure_dataset(root: str | os.PathLike | None = None, count: int = DEFAULT_C
     ``root`` defaults to :func:`default_dataset_dir`; a complete build is found in a fraction of a second.
     """
     path = Path(root) if root is not None else default_dataset_dir(resolution, seed)
-    if (path / INDEX_FILE).is_file():
-        index = read_index(path)
-        wanted = _settings(check_resolution(resolution), int(seed), CATEGORIES, (0.8, 0.1, 0.1))
-        if index.get("complete") and index.get("count") == count and all(index.get(k) == v for k, v in wanted.items()):
-            return path
+    if dataset_ready(path, count, resolution, seed):
+        return path
     return build_dataset(path, count, resolution=resolution, seed=seed, progress=progress)
+
+
+def dataset_ready(root: str | os.PathLike | None = None, count: int = DEFAULT_COUNT, resolution: int = 64,
+                  seed: int = 0) -> bool:
+    """Whether :func:`ensure_dataset` with these arguments would find a complete build (and so build nothing)."""
+    path = Path(root) if root is not None else default_dataset_dir(resolution, seed)
+    if not (path / INDEX_FILE).is_file():
+        return False
+    index = read_index(path)
+    wanted = _settings(check_resolution(resolution), int(seed), CATEGORIES, (0.8, 0.1, 0.1))
+    return bool(index.get("complete") and index.get("count") == count
+                and all(index.get(k) == v for k, v in wanted.items()))
 
 
 def open_split(root: str | os.PathLike, split: str, resolution: int) -> "ShapeDataset":
