@@ -1,6 +1,6 @@
 """Atomic file writes: the whole new file appears at once, or the old one (if any) stays as it was.
 
-Everything poclab writes for a user (meshes, SDF files, checkpoints, reports, uploads) goes through
+Everything poclab writes for a user (meshes, SDF files, data sets, checkpoints, reports, uploads) goes through
 :func:`atomic_write`: the bytes go to a temporary file beside the target (``.<name>.<random>.tmp``), are flushed to
 disk, get the permissions a plain ``open`` would have given (``0o666`` less the umask; ``mkstemp`` alone makes them
 private), and the file is then moved into place with ``os.replace``. A failure or an interrupt removes the

@@ -28,6 +28,7 @@ import numpy as np
 import trimesh
 from tqdm.auto import tqdm
 
+from poclab.atomic import atomic_write
 from poclab.data.shapes import CATEGORIES, GENERATOR_VERSION, check_categories, make_shape
 from poclab.errors import DatasetError
 from poclab.geometry.grid import check_resolution
@@ -106,20 +107,9 @@ def _settings(resolution: int, seed: int, categories: tuple[str, ...], splits: t
             "splits": dict(zip(SPLITS, splits))}
 
 
-def _atomic_write(path: Path, write) -> None:
-    """Call ``write(file)`` on a temporary file beside ``path``, then move it into place (removed on failure)."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "wb") as handle:
-            write(handle)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
 def _write_index(root: Path, settings: dict, count: int, entries: list[dict], complete: bool) -> None:
     index = {**settings, "count": count, "complete": complete, "shapes": entries}
-    _atomic_write(root / INDEX_FILE, lambda f: f.write(json.dumps(index, indent=1).encode()))
+    atomic_write(root / INDEX_FILE, lambda f: f.write(json.dumps(index, indent=1).encode()))
 
 
 def read_index(root: str | os.PathLike) -> dict:
@@ -251,7 +241,7 @@ def _write_shape(path: Path, mesh: trimesh.Trimesh, resolution: int, meta: dict)
     arrays = {"sdf": sdf, "vertices": np.asarray(mesh.vertices, np.float32), "faces": np.asarray(mesh.faces, np.int32),
               "category": np.array(meta["category"]), "variant": np.array(mesh.metadata["variant"]),
               "meta": np.array(json.dumps(meta, sort_keys=True))}
-    _atomic_write(path, lambda f: np.savez_compressed(f, **arrays))
+    atomic_write(path, lambda f: np.savez_compressed(f, **arrays))
     return len(mesh.faces)
 
 

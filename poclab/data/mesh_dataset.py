@@ -36,8 +36,9 @@ from typing import Sequence
 import numpy as np
 from tqdm.auto import tqdm
 
+from poclab.atomic import atomic_write
 from poclab.data.dataset import (FORMAT_NAME, FORMAT_VERSION, INDEX_EVERY, INDEX_FILE, SHAPES_DIR, SPLITS,
-                                 _atomic_write, _check_splits, _claim, _stored_faces, _write_index, cache_root,
+                                 _check_splits, _claim, _stored_faces, _write_index, cache_root,
                                  holds_source_files, shape_split)
 from poclab.errors import DatasetError, MeshError, SDFError
 from poclab.geometry.grid import check_resolution
@@ -184,5 +185,5 @@ def _write_file_shape(path: Path, out: Path, meta: dict) -> int:
     arrays = {"sdf": sdf.astype(np.float32), "vertices": np.asarray(mesh.vertices, np.float32),
               "faces": np.asarray(mesh.faces, np.int32), "category": np.array(meta["category"]),
               "variant": np.array(variant), "meta": np.array(json.dumps(meta, sort_keys=True))}
-    _atomic_write(out, lambda f: np.savez_compressed(f, **arrays))
+    atomic_write(out, lambda f: np.savez_compressed(f, **arrays))
     return len(mesh.faces)
