@@ -1,7 +1,7 @@
 """Atomic file writes: the whole new file appears at once, or the old one (if any) stays as it was.
 
-Everything poclab writes for a user (meshes, SDF files, data sets, checkpoints, reports, uploads) goes through
-:func:`atomic_write`: the bytes go to a temporary file beside the target (``.<name>.<random>.tmp``), are flushed to
+Every file poclab writes for a user (meshes, SDF files, data sets, checkpoints, reports, uploads) goes through
+:func:`atomic_write` (internal caches, such as the latent cache and the tile bank, rename their files the same way): the bytes go to a temporary file beside the target (``.<name>.<random>.tmp``), are flushed to
 disk, get the permissions a plain ``open`` would have given (``0o666`` less the umask; ``mkstemp`` alone makes them
 private), and the file is then moved into place with ``os.replace``. A failure or an interrupt removes the
 temporary file, so a reader never sees half a file and no partial file is left behind.
@@ -15,10 +15,13 @@ from pathlib import Path
 from typing import BinaryIO, Callable
 
 
-def _umask() -> int:
-    mask = os.umask(0)  # the only portable way to read it is to set it
+def _read_umask() -> int:
+    mask = os.umask(0)  # the only portable way to read it is to set it, so it is read once, at import
     os.umask(mask)
     return mask
+
+
+_UMASK = _read_umask()
 
 
 def atomic_write(path: str | os.PathLike, write: Callable[[BinaryIO], object]) -> Path:
@@ -33,7 +36,7 @@ def atomic_write(path: str | os.PathLike, write: Callable[[BinaryIO], object]) -
             write(handle)
             handle.flush()
             os.fsync(handle.fileno())
-        os.chmod(tmp, 0o666 & ~_umask())
+        os.chmod(tmp, 0o666 & ~_UMASK)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

@@ -150,15 +150,13 @@ def test_negative_seed_and_out_of_memory_are_one_line(write_mesh, tmp_path, caps
     assert "out of memory" in _error_line(capsys, ["sdf", str(src), "-o", str(tmp_path / "x.npz")])
 
 
-def test_written_files_follow_the_umask(write_mesh, tmp_path):
-    import os
+def test_written_files_follow_the_umask(write_mesh, tmp_path, monkeypatch):
+    import poclab.atomic
 
     src = write_mesh(trimesh.creation.icosphere(), "ball.obj")
-    old = os.umask(0o027)
-    try:
-        assert main(["sdf", str(src), "-r", "16", "-o", str(tmp_path / "x.npz")]) == 0
-        assert main(["mesh", str(tmp_path / "x.npz"), "-o", str(tmp_path / "x.ply")]) == 0
-    finally:
-        os.umask(old)
+    monkeypatch.setattr(poclab.atomic, "_UMASK", 0o027)  # the umask read when poclab was imported
+    assert main(["sdf", str(src), "-r", "16", "-o", str(tmp_path / "x.npz")]) == 0
+    assert main(["mesh", str(tmp_path / "x.npz"), "-o", str(tmp_path / "x.ply")]) == 0
     for name in ("x.npz", "x.ply"):
-        assert (tmp_path / name).stat().st_mode & 0o777 == 0o640
+        assert (tmp_path / name).stat().st_mode & 0o777 == 0o640  # not mkstemp's private 0o600
+    assert not list(tmp_path.glob(".*.tmp"))

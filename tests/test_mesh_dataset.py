@@ -92,16 +92,81 @@ def test_same_inputs_give_the_same_files_and_a_rerun_rebuilds_only_what_changed(
             assert x.files == y.files and all(np.array_equal(x[k], y[k]) for k in x.files)
     assert json.loads((a / "index.json").read_text()) == json.loads((b / "index.json").read_text())
 
-    files = sorted((a / "shapes").iterdir())
-    for path in files:
+    files = {e["source"]: a / e["file"] for e in read_index(a)["shapes"]}
+    for path in files.values():
         os.utime(path, (1, 1))  # mark every file old: a rebuilt file gets a new mtime
     trimesh.creation.icosphere(subdivisions=2, radius=0.5).export(source / "torus.obj")  # one source changes
-    files[0].unlink()  # one shape file is lost
+    trimesh.creation.icosphere(subdivisions=2).export(source / "Balls" / "a_first.stl")  # one comes first in its folder
+    files["boxes/b1.ply"].unlink()  # one shape file is lost
     (a / "index.json").write_text(json.dumps({**read_index(a), "complete": False}))  # as if interrupted
     build_mesh_dataset(source, a, resolution=RES, progress=False)
-    rebuilt = {p.name for p in (a / "shapes").iterdir() if p.stat().st_mtime > 1}
-    assert rebuilt == {files[0].name, f"{FLAT_CATEGORY}-000000.npz"}
-    assert read_index(a)["complete"]
+    index = read_index(a)
+    rebuilt = {e["source"] for e in index["shapes"] if (a / e["file"]).stat().st_mtime > 1}
+    assert rebuilt == {"boxes/b1.ply", "torus.obj", "Balls/a_first.stl"} and index["complete"]
+    # the new file takes rank 0 of its category: the others' ids move, their files stay
+    assert [e["id"] for e in index["shapes"] if e["category"] == "balls"] == [f"balls-{k:06d}" for k in range(4)]
+    assert index["shapes"][0]["source"] == "Balls/a_first.stl"
+    assert build_mesh_dataset(source, a, resolution=RES, progress=False) == a  # up to date: nothing rewritten
+    assert all((a / e["file"]).stat().st_mtime <= (a / "index.json").stat().st_mtime for e in index["shapes"])
+
+
+def test_foreign_files_in_the_output_and_overlapping_folders_are_left_alone(source, tmp_path):
+    root = build_mesh_dataset(source, tmp_path / "data", resolution=RES, progress=False)
+    foreign = root / "shapes" / "notes-0000000000000000.npz"
+    np.savez(foreign, sdf=np.zeros((2, 2, 2)))
+    (source / "torus.obj").unlink()
+    build_mesh_dataset(source, root, resolution=RES, progress=False)
+    assert foreign.is_file() and len(list((root / "shapes").glob("shape-*.npz"))) == 0
+    precious = source / "boxes" / "precious.npz"
+    save_sdf_npz(precious, np.ones((RES,) * 3, np.float32))
+    for out in (source, source / "sub", source.parent):  # the same folder, inside it, around it
+        with pytest.raises(DatasetError, match="overlap"):
+            build_mesh_dataset(source / "boxes" if out == source.parent else source, out, resolution=RES,
+                               progress=False)
+    assert precious.is_file()
+
+
+def test_categories_that_collide_are_refused_and_data_sets_and_links_handled(source, tmp_path):
+    (source / "balls").mkdir()  # next to "Balls": the same category
+    trimesh.creation.icosphere().export(source / "balls" / "x.obj")
+    with pytest.raises(DatasetError, match="'Balls' and folder 'balls' both become category 'balls'"):
+        find_sources(source)
+    (source / "balls" / "x.obj").unlink()
+    (source / "balls").rmdir()
+    (source / "shape").mkdir()  # the files directly in the folder are category "shape" already
+    trimesh.creation.icosphere().export(source / "shape" / "x.obj")
+    with pytest.raises(DatasetError, match="folder 'shape' and files directly in the folder both become"):
+        find_sources(source)
+    (source / "shape" / "x.obj").unlink()
+    (source / "shape").rmdir()
+    linked = tmp_path / "elsewhere"
+    linked.mkdir()
+    trimesh.creation.icosphere().export(linked / "far.obj")
+    (source / "linked").symlink_to(linked, target_is_directory=True)
+    (source / "loop").symlink_to(source, target_is_directory=True)  # a loop is walked once
+    built = build_mesh_dataset(source, tmp_path / "set", resolution=RES, progress=False)
+    names = [p.as_posix() for p, _ in find_sources(source)]
+    assert "linked/far.obj" in names and not any(n.startswith("loop/") for n in names)
+    # a folder holding a built data set is not a source
+    (tmp_path / "parent").mkdir()
+    (tmp_path / "parent" / "built").symlink_to(built, target_is_directory=True)
+    trimesh.creation.icosphere().export(tmp_path / "parent" / "one.obj")
+    assert [p.as_posix() for p, _ in find_sources(tmp_path / "parent")] == ["one.obj"]
+
+
+def test_a_mesh_with_no_inside_is_named_and_two_processes_build_one_directory(source, tmp_path):
+    import multiprocessing
+
+    trimesh.creation.annulus(0.5, 1.0, 0.01).export(source / "flat.obj")
+    with pytest.raises(DatasetError, match="flat.obj: no grid sample is inside it.*--sign shell"):
+        build_mesh_dataset(source, tmp_path / "flat", resolution=RES, progress=False)
+    (source / "flat.obj").unlink()
+    context = multiprocessing.get_context("spawn")
+    with context.Pool(2) as pool:
+        roots = pool.starmap(build_mesh_dataset, [(source, tmp_path / "shared", RES, 0, (0.8, 0.1, 0.1), "winding",
+                                                   False)] * 2)
+    assert roots == [tmp_path / "shared"] * 2 and read_index(roots[0])["complete"]
+    assert len(ShapeDataset(roots[0], "all")) == 9
 
 
 def test_a_new_category_folder_is_added_and_a_removed_file_leaves(source, tmp_path):
@@ -121,7 +186,7 @@ def test_bad_sources_and_outputs_raise_one_clear_error(source, tmp_path):
         build_mesh_dataset(tmp_path / "empty", tmp_path / "out", progress=False)
     with pytest.raises(DatasetError, match="not a directory"):
         build_mesh_dataset(tmp_path / "missing", tmp_path / "out", progress=False)
-    with pytest.raises(DatasetError, match="inside the source folder"):
+    with pytest.raises(DatasetError, match="overlap"):
         build_mesh_dataset(source, source / "data", resolution=RES, progress=False)
     with pytest.raises(DatasetError, match="an SDF of 16\\^3, not 32\\^3"):
         build_mesh_dataset(source, tmp_path / "out32", resolution=32, progress=False)
@@ -131,9 +196,9 @@ def test_bad_sources_and_outputs_raise_one_clear_error(source, tmp_path):
         build_mesh_dataset(source, tmp_path / "out", resolution=RES, progress=False)
     with pytest.raises(DatasetError, match="sign method"):
         build_mesh_dataset(source, tmp_path / "out", resolution=RES, sign="parity", progress=False)
+    (source / "boxes" / "broken.obj").unlink()
+    build_mesh_dataset(source, tmp_path / "out", resolution=RES, progress=False)
     with pytest.raises(DatasetError, match="other settings"):
-        (source / "boxes" / "broken.obj").unlink()
-        build_mesh_dataset(source, tmp_path / "out", resolution=RES, progress=False)
         build_mesh_dataset(source, tmp_path / "out", resolution=RES, seed=1, progress=False)
 
 

@@ -114,10 +114,13 @@ def check_has_surface(sdf, source, sign: str, otherwise: str) -> None:
     """SDFError, before any work, when the input's SDF has no zero crossing: there is no shape to score against."""
     if (sdf < 0).any() and (sdf > 0).any():
         return
-    hint = "an open or flat mesh has no inside for the winding sign: try --sign shell, or " if sign == "winding" \
-        else "use "
-    raise SDFError(f"{source}: its SDF has no {'inside' if (sdf >= 0).all() else 'outside'} (no zero crossing), so "
-                   f"it holds no surface to measure against; {hint}{otherwise}")
+    no_inside = not (sdf < 0).any()
+    is_mesh = Path(source).suffix.lower() != ".npz"  # --sign applies to meshes only
+    hint = "use "
+    if no_inside and is_mesh and sign == "winding":
+        hint = "an open or flat mesh has no inside for the winding sign: try --sign shell, or "
+    raise SDFError(f"{source}: its SDF has no {'inside' if no_inside else 'outside'} (no zero crossing), so it "
+                   f"holds no surface to measure against; {hint}{otherwise}")
 
 
 def _finite_or_none(value: float | None) -> float | None:

@@ -39,6 +39,7 @@ FORMAT_NAME = "poclab-shapes"
 FORMAT_VERSION = 1
 INDEX_FILE = "index.json"
 SHAPES_DIR = "shapes"
+LOCK_FILE = ".lock"  # held while a process builds a data set from files (poclab.data.mesh_dataset)
 SPLITS = ("train", "val", "test")
 SIGN_METHOD = "winding"
 # 80 shapes per category: enough for the tiny CPU models to learn shape rather than memorize a template.
@@ -152,7 +153,7 @@ def _claim(root: Path, settings: dict) -> None:
             found = ", ".join(f"{k}={index.get(k)!r}" for k in differing)
             raise DatasetError(f"{root} holds a data set built with other settings ({found}); "
                                "pick another --out or delete that directory")
-    elif root.is_dir() and any(p.name != SHAPES_DIR for p in root.iterdir()):
+    elif root.is_dir() and any(p.name not in (SHAPES_DIR, LOCK_FILE) for p in root.iterdir()):
         raise DatasetError(f"{root} is not empty and is not a poclab data set; choose a new or empty --out")
 
 
@@ -286,8 +287,9 @@ def open_split(root: str | os.PathLike, split: str, resolution: int) -> "ShapeDa
     shapes = ShapeDataset(root, split=split)
     if shapes.resolution != resolution:
         raise DatasetError(f"the data set {root} holds {shapes.resolution}^3 SDFs but the model works at "
-                           f"{resolution}^3; build one with `poclab dataset synthetic -r {resolution}` or pick the "
-                           "matching preset")
+                           f"{resolution}^3; build one with `poclab dataset "
+                           f"{'meshes SOURCE' if shapes.index.get('source') else 'synthetic'} -r {resolution}` or "
+                           "pick the matching preset")
     return shapes
 
 
@@ -302,10 +304,15 @@ class ShapeDataset(Sequence[ShapeRecord]):
             raise DatasetError(f"unknown split {split!r}; use one of {', '.join(SPLITS)} or all")
         self.root = Path(root)
         self.index = read_index(self.root)
+        from_files = bool(self.index.get("source"))  # built by `poclab dataset meshes`
+        rebuild = f"`poclab dataset {'meshes SOURCE' if from_files else 'synthetic'} --out {root} ...`"
         if not self.index.get("complete"):
-            raise DatasetError(f"{root} is an interrupted build; finish it with "
-                               f"`poclab dataset synthetic --out {root} ...` using the same settings")
-        wanted = tuple(self.index["categories"]) if categories is None else check_categories(categories)
+            raise DatasetError(f"{root} is an interrupted build; finish it with {rebuild} using the same settings")
+        if categories is None:
+            wanted = tuple(self.index["categories"])
+        else:  # a procedural set's names are checked against the generator's, a folder's are its own
+            wanted = tuple(categories) if from_files else check_categories(categories)
+        self._rebuild = rebuild
         missing = [c for c in wanted if c not in self.index["categories"]]
         if missing:
             raise DatasetError(f"{root} has no shapes of {missing}; it holds {', '.join(self.index['categories'])}")
@@ -328,8 +335,8 @@ class ShapeDataset(Sequence[ShapeRecord]):
                 return ShapeRecord(id=entry["id"], category=entry["category"], split=entry["split"],
                                    sdf=data["sdf"], vertices=data["vertices"], faces=data["faces"])
         except _UNREADABLE as exc:
-            raise DatasetError(f"shape file {path} is missing or damaged ({exc}); rerun "
-                               f"`poclab dataset synthetic --out {self.root}` to rebuild it") from None
+            raise DatasetError(f"shape file {path} is missing or damaged ({exc}); rerun {self._rebuild} to rebuild "
+                               "it") from None
 
     def __iter__(self) -> Iterator[ShapeRecord]:
         return (self[i] for i in range(len(self)))

@@ -5,11 +5,12 @@ read it unchanged.
 Conventions:
 
 - Sources are the files under ``source`` with a mesh extension (``.obj .ply .stl .off .glb``) or ``.npz`` (an SDF
-  file of :func:`poclab.geometry.sdf.save_sdf_npz`), found recursively and taken in sorted order of their path
-  relative to ``source``. Hidden files and directories (a leading ``.``) are skipped.
+  file of :func:`poclab.geometry.sdf.save_sdf_npz`), found recursively (through symbolic links) and taken in sorted
+  order of their path relative to ``source``. Hidden files and folders (a leading ``.``) and folders holding a
+  built data set are skipped.
 - The **category** of a file is the first directory below ``source`` (``source/chair/a.obj`` is a chair); files
   directly in ``source`` have category :data:`FLAT_CATEGORY`. Names are lower-cased, and characters other than
-  letters, digits, ``-`` and ``_`` become ``_``.
+  letters, digits, ``-`` and ``_`` become ``_``; two folders that come out the same are an error.
 - A mesh is fitted into the cube like every mesh in poclab (:func:`~poclab.geometry.mesh_io.normalize_mesh`,
   margin 0.05) and its SDF sampled with ``sign`` (``winding`` for closed meshes, ``shell`` for open scans). An SDF
   file is taken as it is (it must already be ``resolution``^3, in cube coordinates), and its stored "mesh" is the
@@ -18,9 +19,11 @@ Conventions:
   :func:`~poclab.data.dataset.shape_split` ``(seed, category, k, splits)``. A category with fewer than 20 files
   may get no val or test shape; ``splits=(1, 0, 0)`` puts everything in train. Adding or removing files of a
   category renumbers the files after them, and so may move those to another split: evaluate again after that.
-- Shape ids are ``<category>-<k>`` (``k`` as six digits). Each shape file records the SHA-256 of its source, so a
-  rerun keeps every file whose source is unchanged, rebuilds the rest, and resumes an interrupted build. Every
-  write is atomic.
+- Shape ids are ``<category>-<k>`` (``k`` as six digits); a shape's file is named after its source's path, and
+  records the SHA-256 of its contents, so a rerun keeps every shape whose source file is unchanged (even when other
+  files were added), rebuilds the rest, removes those whose source is gone, and resumes an interrupted build.
+  A mesh in which no grid sample is inside (open or flat, with ``sign="winding"``) is an error, not a shape.
+  Every write is atomic, and one process at a time builds a directory.
 """
 
 from __future__ import annotations
@@ -33,13 +36,19 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Sequence
 
+try:
+    import fcntl
+except ImportError:  # not on Windows: builds there are not locked
+    fcntl = None
+
 import numpy as np
 from tqdm.auto import tqdm
 
 from poclab.atomic import atomic_write
-from poclab.data.dataset import (FORMAT_NAME, FORMAT_VERSION, INDEX_EVERY, INDEX_FILE, SHAPES_DIR, SPLITS,
-                                 _check_splits, _claim, _stored_faces, _write_index, cache_root,
-                                 holds_source_files, shape_split)
+from poclab.data.dataset import (_UNREADABLE, FORMAT_NAME, FORMAT_VERSION, INDEX_EVERY, INDEX_FILE, LOCK_FILE,
+                                 SHAPES_DIR,
+                                 SPLITS, _check_splits, _claim, _stored_faces, _write_index, cache_root,
+                                 holds_source_files, read_index, shape_split)
 from poclab.errors import DatasetError, MeshError, SDFError
 from poclab.geometry.grid import check_resolution
 from poclab.geometry.marching import sdf_to_mesh
@@ -55,28 +64,47 @@ SOURCE_KIND = "files"  # the index's ``source`` key; procedural sets have none
 def find_sources(source: str | os.PathLike) -> list[tuple[Path, str]]:
     """(relative path, category) of every mesh or SDF file under ``source``, in sorted path order.
 
+    Folders are followed through symbolic links (each real folder once); folders that hold a built data set
+    (an ``index.json``) and hidden ones are skipped.
+
     Raises:
-        DatasetError: ``source`` is not a directory or holds no such file.
+        DatasetError: ``source`` is not a directory, holds no such file, or two folders give the same category.
     """
     root = Path(source)
     if not root.is_dir():
         raise DatasetError(f"{root} is not a directory; give the folder that holds your meshes or SDF files")
-    found = []
-    for path in sorted(root.rglob("*")):
-        relative = path.relative_to(root)
-        if any(part.startswith(".") for part in relative.parts) or not path.is_file():
+    found, seen = [], set()
+    for folder, subfolders, files in os.walk(root, followlinks=True):
+        real = os.path.realpath(folder)
+        if real in seen or (Path(folder) / INDEX_FILE).is_file():
+            subfolders[:] = []  # a symbolic-link loop, or a data set: not sources
             continue
-        if path.suffix.lower() in SOURCE_FORMATS:
-            found.append((relative, category_name(relative.parts[0]) if len(relative.parts) > 1 else FLAT_CATEGORY))
+        seen.add(real)
+        subfolders[:] = sorted(d for d in subfolders if not d.startswith("."))
+        for name in files:
+            path = Path(folder) / name
+            if not name.startswith(".") and path.suffix.lower() in SOURCE_FORMATS:
+                found.append(path.relative_to(root))
     if not found:
         raise DatasetError(f"{root} holds no mesh or SDF file (looked for {', '.join(SOURCE_FORMATS)}, in "
                            "subfolders too); put your files there, one subfolder per category")
-    return found
+    found.sort(key=lambda p: p.as_posix())
+    folders: dict[str, str] = {}  # category -> the folder it came from
+    out = []
+    for relative in found:
+        folder = relative.parts[0] if len(relative.parts) > 1 else "."
+        category = category_name(folder) if folder != "." else FLAT_CATEGORY
+        if folders.setdefault(category, folder) != folder:
+            where = lambda f: "files directly in the folder" if f == "." else f"folder {f!r}"  # noqa: E731
+            raise DatasetError(f"{where(folders[category])} and {where(folder)} both become category {category!r}; "
+                               "rename one of them")
+        out.append((relative, category))
+    return out
 
 
 def category_name(folder: str) -> str:
     """A folder name as a category: lower case, anything but letters, digits, '-' and '_' replaced by '_'."""
-    return re.sub(r"[^a-z0-9_-]", "_", folder.lower()) or "_"
+    return re.sub(r"[^\w-]", "_", folder.lower()) or "_"
 
 
 def build_mesh_dataset(
@@ -90,54 +118,120 @@ def build_mesh_dataset(
 ) -> Path:
     """Build (or resume, or update) in ``out_dir`` the data set of every mesh and SDF file under ``source``.
 
-    Returns ``out_dir``. See the module docstring for categories, splits and what is stored.
+    Returns ``out_dir``. See the module docstring for categories, splits and what is stored. Processes building
+    the same directory at once (say, every rank of a ``torchrun``) take turns: the first builds, the others find
+    it up to date.
 
     Raises:
-        DatasetError: no source files; ``out_dir`` holds another data set or other files; a source file is not a
-            readable mesh or SDF, or is an SDF of another resolution (the message names the file).
+        DatasetError: no source files; ``out_dir`` overlaps ``source``, or holds another data set or other files;
+            a source file is not a readable mesh or SDF, has no inside, or is an SDF of another resolution (the
+            message names the file).
     """
     resolution = check_resolution(resolution)
     fractions = _check_splits(splits)
     if sign not in SIGN_METHODS:
         raise DatasetError(f"unknown SDF sign method {sign!r}; choose one of {', '.join(SIGN_METHODS)}")
-    source = Path(source)
+    source, root = Path(source), Path(out_dir)
+    src, out = source.resolve(), root.resolve()
+    if src == out or src in out.parents or out in src.parents:
+        raise DatasetError(f"the data set directory {root} and the source folder {source} overlap; build the data "
+                           "set outside the folder of your meshes (e.g. --out next to it)")
     sources = find_sources(source)
     categories = sorted({category for _, category in sources})
     settings = {"format": FORMAT_NAME, "format_version": FORMAT_VERSION, "generator_version": None,
                 "source": SOURCE_KIND, "sdf_sign": sign, "resolution": resolution, "seed": int(seed),
                 "categories": categories, "splits": dict(zip(SPLITS, fractions))}
-    root = Path(out_dir)
-    if root.resolve() == source.resolve() or source.resolve() in root.resolve().parents:
-        raise DatasetError(f"--out {root} is inside the source folder {source}; choose a directory outside it")
     # categories may grow with the folder: a new subfolder adds one without touching the others' shapes
-    _claim(root, {key: value for key, value in settings.items() if key != "categories"})
-    (root / SHAPES_DIR).mkdir(parents=True, exist_ok=True)
-    for stale in [*root.glob(".*.tmp"), *(root / SHAPES_DIR).glob(".*.tmp")]:
-        stale.unlink()  # left by a killed process
-    _write_index(root, settings, len(sources), [], complete=False)
+    claimed = {key: value for key, value in settings.items() if key != "categories"}
+    _claim(root, claimed)
+    root.mkdir(parents=True, exist_ok=True)
+    with _locked(root / LOCK_FILE):
+        _claim(root, claimed)  # again: another process may have built it meanwhile
+        jobs = _jobs(source, sources, resolution, seed, fractions, sign)
+        if _up_to_date(root, settings, jobs):
+            return root
+        (root / SHAPES_DIR).mkdir(exist_ok=True)
+        for stale in [*root.glob(".*.tmp"), *(root / SHAPES_DIR).glob(".*.tmp")]:
+            stale.unlink()  # left by a killed process (we hold the lock: no one else is writing)
+        _write_index(root, settings, len(jobs), [], complete=False)
+        entries: list[dict] = []
+        built = 0
+        for entry, meta in tqdm(jobs, desc=f"files -> {resolution}^3", unit="file", disable=not progress):
+            n_faces = _stored_faces(root / entry["file"], meta)
+            if n_faces is None:
+                n_faces = _write_file_shape(source / entry["source"], root / entry["file"], meta)
+                built += 1
+                if built % INDEX_EVERY == 0:
+                    _write_index(root, settings, len(jobs), entries, complete=False)
+            entries.append({**entry, "n_faces": n_faces})
+        kept = {root / e["file"] for e in entries}
+        for orphan in (root / SHAPES_DIR).glob("*.npz"):
+            if orphan not in kept and _is_ours(orphan):
+                orphan.unlink()  # the shape of a source file that is gone
+        _write_index(root, settings, len(jobs), entries, complete=True)
+    return root
 
+
+def _jobs(source: Path, sources, resolution: int, seed: int, fractions, sign: str) -> list[tuple[dict, dict]]:
+    """(index entry without n_faces, shape meta) per source file, in order.
+
+    The shape file is named after the source's path, not its rank, so that files added to a category reuse the
+    shapes already built for the others (their rank, id and split may change; their file does not).
+    """
     rank: dict[str, int] = defaultdict(int)
-    entries: list[dict] = []
-    built = 0
-    for relative, category in tqdm(sources, desc=f"files -> {resolution}^3", unit="file", disable=not progress):
+    jobs = []
+    for relative, category in sources:
         k = rank[category]
         rank[category] += 1
-        sid = f"{category}-{k:06d}"
-        entry = {"id": sid, "category": category, "split": shape_split(seed, category, k, fractions),
-                 "file": f"{SHAPES_DIR}/{sid}.npz", "source": relative.as_posix()}
-        meta = {"source": relative.as_posix(), "source_sha256": _sha256(source / relative), "resolution": resolution,
-                "category": category, "sdf_sign": sign}
-        n_faces = _stored_faces(root / entry["file"], meta)
-        if n_faces is None:
-            n_faces = _write_file_shape(source / relative, root / entry["file"], meta)
-            built += 1
-            if built % INDEX_EVERY == 0:
-                _write_index(root, settings, len(sources), entries, complete=False)
-        entries.append({**entry, "n_faces": n_faces})
-    for orphan in set((root / SHAPES_DIR).glob("*.npz")) - {root / e["file"] for e in entries}:
-        orphan.unlink()  # the shape of a source file that is gone
-    _write_index(root, settings, len(sources), entries, complete=True)
-    return root
+        name = relative.as_posix()
+        digest = _sha256(source / relative)
+        entry = {"id": f"{category}-{k:06d}", "category": category, "split": shape_split(seed, category, k, fractions),
+                 "file": f"{SHAPES_DIR}/{category}-{hashlib.sha256(name.encode()).hexdigest()[:16]}.npz",
+                 "source": name, "source_sha256": digest}
+        meta = {"source": name, "source_sha256": digest, "resolution": resolution, "category": category,
+                "sdf_sign": sign}
+        jobs.append((entry, meta))
+    return jobs
+
+
+def _up_to_date(root: Path, settings: dict, jobs) -> bool:
+    """Whether ``root``'s index is complete and lists exactly these sources with these contents and settings."""
+    if not (root / INDEX_FILE).is_file():
+        return False
+    index = read_index(root)
+    if not index.get("complete") or any(index.get(k) != v for k, v in settings.items()):
+        return False
+    listed = [{k: e.get(k) for k in entry} for e, (entry, _) in zip(index["shapes"], jobs)]
+    return len(index["shapes"]) == len(jobs) and listed == [entry for entry, _ in jobs] \
+        and all((root / entry["file"]).is_file() for entry, _ in jobs)
+
+
+def _is_ours(path: Path) -> bool:
+    """Whether a .npz in ``shapes/`` is a shape file this module wrote (anything else there is left alone)."""
+    if not re.fullmatch(r"[\w-]+-[0-9a-f]{16}\.npz", path.name):
+        return False
+    try:
+        with np.load(path) as data:
+            return "source_sha256" in json.loads(str(data["meta"]))
+    except (*_UNREADABLE, json.JSONDecodeError):
+        return False
+
+
+class _locked:
+    """An exclusive lock on ``path`` for a ``with`` block (``fcntl.flock``; no locking where fcntl is missing)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+
+    def __enter__(self) -> None:
+        self.handle = open(self.path, "a")
+        if fcntl is not None:
+            fcntl.flock(self.handle, fcntl.LOCK_EX)  # waits while another process builds
+
+    def __exit__(self, *exc) -> None:
+        if fcntl is not None:
+            fcntl.flock(self.handle, fcntl.LOCK_UN)
+        self.handle.close()
 
 
 def files_dataset_dir(source: str | os.PathLike, resolution: int) -> Path:
@@ -173,15 +267,20 @@ def _write_file_shape(path: Path, out: Path, meta: dict) -> int:
             sdf, _ = load_sdf_npz(path)
             if sdf.shape[0] != resolution:
                 raise DatasetError(f"{path}: an SDF of {sdf.shape[0]}^3, not {resolution}^3; recompute it with "
-                                   f"`poclab sdf MESH -r {resolution}` or build the data set with -r {sdf.shape[0]}")
+                                   f"`poclab sdf MESH -r {resolution}`")
             mesh = sdf_to_mesh(sdf)  # the surface it has: its zero level, in cube coordinates
             variant = "sdf"
         else:
             mesh, _ = normalize_mesh(load_mesh(path))
             sdf = mesh_to_sdf(mesh, resolution, sign=meta["sdf_sign"]).astype(np.float32)
             variant = "mesh"
+            if not (sdf < 0).any():
+                hint = "; an open or flat mesh needs --sign shell" if meta["sdf_sign"] == "winding" else ""
+                raise DatasetError(f"{path}: no grid sample is inside it, so it has no shape at {resolution}^3{hint}")
     except (MeshError, SDFError) as exc:
-        raise DatasetError(f"{exc}; fix or remove that file and run the command again (built files are kept)") from None
+        named = str(exc) if str(path) in str(exc) else f"{path}: {exc}"
+        raise DatasetError(f"{named}; fix or remove that file and run the command again (built files are kept)") \
+            from None
     arrays = {"sdf": sdf.astype(np.float32), "vertices": np.asarray(mesh.vertices, np.float32),
               "faces": np.asarray(mesh.faces, np.int32), "category": np.array(meta["category"]),
               "variant": np.array(variant), "meta": np.array(json.dumps(meta, sort_keys=True))}
