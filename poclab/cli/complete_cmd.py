@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 from pathlib import Path
 
+from poclab.cli.common import check_has_surface, finite_or_none, format_metric
 from poclab.errors import SDFError
 from poclab.geometry.metrics import MetricConfig, compute_metrics
 from poclab.geometry.sdf import SIGN_METHODS
@@ -93,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
         "given_tiles": list(result.given),
         "timings_ms": result.timings,
         "warnings": list(result.warnings),
-        "metrics": None if metrics is None else {k: _finite_or_none(v) for k, v in metrics.items()},
+        "metrics": None if metrics is None else {k: finite_or_none(v) for k, v in metrics.items()},
         "faces": int(len(mesh.faces)),
     }
     if args.json:
@@ -106,26 +106,5 @@ def run(args: argparse.Namespace) -> int:
     for note in result.warnings:
         print(f"warning: {note}")
     if metrics is not None:
-        print("  ".join(f"{k.upper()} {_format(v)}" for k, v in metrics.items() if v is not None))
+        print("  ".join(f"{k.upper()} {format_metric(v)}" for k, v in metrics.items() if v is not None))
     return 0
-
-
-def check_has_surface(sdf, source, sign: str, otherwise: str) -> None:
-    """SDFError, before any work, when the input's SDF has no zero crossing: there is no shape to score against."""
-    if (sdf < 0).any() and (sdf > 0).any():
-        return
-    no_inside = not (sdf < 0).any()
-    is_mesh = Path(source).suffix.lower() != ".npz"  # --sign applies to meshes only
-    hint = "use "
-    if no_inside and is_mesh and sign == "winding":
-        hint = "an open or flat mesh has no inside for the winding sign: try --sign shell, or "
-    raise SDFError(f"{source}: its SDF has no {'inside' if no_inside else 'outside'} (no zero crossing), so it "
-                   f"holds no surface to measure against; {hint}{otherwise}")
-
-
-def _finite_or_none(value: float | None) -> float | None:
-    return None if value is None or not math.isfinite(value) else value
-
-
-def _format(value: float) -> str:
-    return "inf" if math.isinf(value) else f"{value:.4f}"

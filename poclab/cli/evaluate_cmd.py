@@ -24,6 +24,7 @@ import sys
 from pathlib import Path
 
 from poclab.atomic import atomic_write
+from poclab.cli.common import data_root, embedded_dataset
 from poclab.cli.complete_cmd import KEEP_GIVEN
 from poclab.errors import PoclabError
 from poclab.geometry.surface_sampling import DEFAULT_POINTS
@@ -70,7 +71,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from poclab.cli.train_cmd import data_root, embedded_dataset
     from poclab.data.dataset import open_split
     from poclab.errors import DatasetError
     from poclab.pipelines.baselines import RetrievalIndex

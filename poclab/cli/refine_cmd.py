@@ -11,9 +11,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 from pathlib import Path
 
+from poclab.cli.common import check_has_surface, finite_or_none, format_metric
 from poclab.errors import SDFError
 from poclab.geometry.sdf import SIGN_METHODS
 from poclab.geometry.surface_sampling import DEFAULT_POINTS
@@ -46,7 +46,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     # Imported here so that `poclab --help` does not load torch.
     from poclab.geometry.mesh_io import check_mesh_path, save_mesh
-    from poclab.cli.complete_cmd import check_has_surface
     from poclab.geometry.sdf import check_sdf_path, save_sdf_npz
     from poclab.models.checkpoint import default_checkpoint, load_checkpoint
     from poclab.models.grid_codes import decode_grid
@@ -81,25 +80,15 @@ def run(args: argparse.Namespace) -> int:
                   "resolution": resolution, "steps": settings.steps, "lr": settings.lr, "noise": settings.noise,
                   "seed": settings.seed, "timings_ms": result.timings,
                   "errors": [float(e) for e in result.history.errors],
-                  "metrics": {k: {m: _finite_or_none(v) for m, v in row.items()} for k, row in metrics.items()}}
+                  "metrics": {k: {m: finite_or_none(v) for m, v in row.items()} for k, row in metrics.items()}}
         print(json.dumps(report, indent=2))
         return 0
     print(f"refined {args.input} ({checkpoint.config.n_tokens} tiles, {settings.steps} steps) -> {args.out}")
     print("codes    " + "  ".join(f"{m.upper():>8}" for m in RECON_METRICS) + "      time")
     encode, refine = result.timings["encode"], result.timings["refine"]
     for name, ms in (("encoder", encode), ("refined", encode + refine)):
-        cells = "  ".join(f"{_format(metrics[name][m]):>8}" for m in RECON_METRICS)
+        cells = "  ".join(f"{format_metric(metrics[name][m]):>8}" for m in RECON_METRICS)
         print(f"{name:<8} {cells}  {ms / 1000:7.3f} s")
     print(f"refinement: {result.timings['per_step']:.1f} ms per step on this machine "
           "(paper, on a GPU: about 0.04 s for the encoder, 25 s for 200 steps)")
     return 0
-
-
-def _finite_or_none(value: float | None) -> float | None:
-    return None if value is None or not math.isfinite(value) else value
-
-
-def _format(value: float | None) -> str:
-    if value is None:
-        return "-"
-    return "inf" if math.isinf(value) else f"{value:.4f}"

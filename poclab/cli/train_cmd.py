@@ -27,10 +27,10 @@ otherwise the same architecture is grown to the preset's depth first, its new la
 from __future__ import annotations
 
 import argparse
-import sys
 from dataclasses import replace
 from pathlib import Path
 
+from poclab.cli.common import data_root, embedded_dataset
 from poclab.errors import PoclabError
 
 
@@ -110,28 +110,6 @@ def _records(args, config):
         else embedded_dataset(config.resolution)
     train, val = list(open_split(root, "train", config.resolution)), list(open_split(root, "val", config.resolution))
     return Path(root), train, val
-
-
-def embedded_dataset(resolution: int) -> Path:
-    """The embedded data set at ``resolution``, built first (saying so on stderr) when it is not there yet."""
-    from poclab.data.dataset import DEFAULT_COUNT, dataset_ready, default_dataset_dir, ensure_dataset
-
-    if not dataset_ready(resolution=resolution):
-        print(f"poclab: building the embedded data set ({DEFAULT_COUNT} shapes at {resolution}^3) in "
-              f"{default_dataset_dir(resolution)}: once, about 15 minutes on 2 cores at 64^3, resumable",
-              file=sys.stderr)
-    return Path(ensure_dataset(resolution=resolution))
-
-
-def data_root(data, resolution: int, progress: bool = True) -> Path:
-    """The data set to read for ``--data``; a folder of meshes or SDF files becomes one first (said on stderr)."""
-    from poclab.data.mesh_dataset import dataset_for
-
-    root = dataset_for(data, resolution, progress)
-    if Path(root) != Path(data):
-        print(f"poclab: {data} holds meshes or SDF files; using the data set made of them in {root} (kept up to "
-              "date there; `poclab dataset meshes` builds one with other splits or sign)", file=sys.stderr)
-    return Path(root)
 
 
 def run_vae(args) -> int:

@@ -1,0 +1,62 @@
+"""Pieces several commands share: where ``--data`` points, checks of an input before the work, and how metric
+values are printed."""
+
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from poclab.errors import SDFError
+
+
+def embedded_dataset(resolution: int) -> Path:
+    """The embedded data set at ``resolution``, built first (saying so on stderr) when it is not there yet."""
+    from poclab.data.dataset import DEFAULT_COUNT, dataset_ready, default_dataset_dir, ensure_dataset
+
+    if not dataset_ready(resolution=resolution):
+        print(f"poclab: building the embedded data set ({DEFAULT_COUNT} shapes at {resolution}^3) in "
+              f"{default_dataset_dir(resolution)}: once, about 15 minutes on 2 cores at 64^3, resumable",
+              file=sys.stderr)
+    return Path(ensure_dataset(resolution=resolution))
+
+
+def data_root(data, resolution: int, progress: bool = True) -> Path:
+    """The data set to read for ``--data``; a folder of meshes or SDF files becomes one first (said on stderr)."""
+    from poclab.data.mesh_dataset import dataset_for
+
+    root = dataset_for(data, resolution, progress)
+    if Path(root) != Path(data):
+        print(f"poclab: {data} holds meshes or SDF files; using the data set made of them in {root} (kept up to "
+              "date there; `poclab dataset meshes` builds one with other splits or sign)", file=sys.stderr)
+    return Path(root)
+
+
+def check_has_surface(sdf: np.ndarray, source, sign: str, otherwise: str) -> None:
+    """SDFError, before any work, when the input's SDF has no zero crossing: there is no shape to score against.
+
+    ``otherwise`` ends the message: what else the user can do (e.g. "--no-metrics to complete it without scores").
+    """
+    if (sdf < 0).any() and (sdf > 0).any():
+        return
+    no_inside = not (sdf < 0).any()
+    is_mesh = Path(source).suffix.lower() != ".npz"  # --sign applies to meshes only
+    hint = "use "
+    if no_inside and is_mesh and sign == "winding":
+        hint = "an open or flat mesh has no inside for the winding sign: try --sign shell, or "
+    raise SDFError(f"{source}: its SDF has no {'inside' if no_inside else 'outside'} (no zero crossing), so it "
+                   f"holds no surface to measure against; {hint}{otherwise}")
+
+
+def finite_or_none(value: float | None) -> float | None:
+    """A metric for JSON: None where it is missing or infinite (JSON has no inf)."""
+    return None if value is None or not math.isfinite(value) else value
+
+
+def format_metric(value: float | None) -> str:
+    """A metric for a printed line: four decimals, ``inf``, or ``-`` where it is missing."""
+    if value is None:
+        return "-"
+    return "inf" if math.isinf(value) else f"{value:.4f}"
