@@ -1,0 +1,98 @@
+"""Where the SLT's completions fall short, tile by tile, and what fixing only that would buy (an oracle bound).
+
+For every shape of a split and every task, with the shipped (or given) models and the masks of ``poclab evaluate``:
+
+- counts the unknown tiles that hold ground-truth surface and that the completion leaves empty ("vanished"),
+  separately for thin ones (the deepest inside sample above -THIN, under 2/3 of a voxel at 64^3), and the unknown
+  tiles without ground-truth surface that the completion fills ("spurious");
+- scores the completion as it is, and an oracle that pastes the ground truth's SDF into the vanished tiles only:
+  F1 and CD as ``poclab evaluate`` reports them (means over categories of per-category means).
+
+The oracle is not a method (it reads the answer); it measures how much of the gap to a baseline the vanished tiles
+explain. The model card quotes this script's output:
+
+    python tools/completion_gaps.py --tasks half,oct,r25,r50,r75 --split test
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from poclab.data.dataset import ensure_dataset, open_split
+from poclab.geometry.metrics import MetricConfig, compute_metrics
+from poclab.geometry.tiles import grid_to_tiles, replace_tiles
+from poclab.models.masks import task_mask
+from poclab.pipelines.complete import Completer
+from poclab.pipelines.evaluate import mask_seed
+from poclab.pipelines.shape_input import surface_mesh
+
+THIN = 0.02  # cube units: 2/3 of a voxel at 64^3
+
+
+def has_surface(tiles: np.ndarray) -> np.ndarray:
+    """(T,) bool: which of the (T, p^3) tiles hold a zero crossing."""
+    return (tiles.min(axis=1) < 0) & (tiles.max(axis=1) > 0)
+
+
+def task_gaps(completer: Completer, records, task: str, points: int, seed: int) -> dict[str, float]:
+    p, t = completer.config.tile_size, completer.config.n_tokens
+    counts = collections.Counter()
+    scores = {"as is": collections.defaultdict(list), "oracle": collections.defaultdict(list)}
+    config = MetricConfig(points=points, seed=seed)
+    for i, record in enumerate(tqdm(records, desc=task, unit="shape")):
+        mask = np.asarray(task_mask(task, completer.tiles_per_axis, mask_seed(seed, i))).reshape(-1)
+        completed = completer.complete_grid(record.sdf, mask)
+        truth_tiles = grid_to_tiles(record.sdf, p)
+        ours_tiles = grid_to_tiles(completed, p)
+        truth, ours = has_surface(truth_tiles.reshape(t, -1)), has_surface(ours_tiles.reshape(t, -1))
+        thin = truth_tiles.reshape(t, -1).min(axis=1) > -THIN
+        vanished = mask & truth & ~ours
+        counts.update(surface=int((mask & truth).sum()), vanished=int(vanished.sum()),
+                      thin=int((mask & truth & thin).sum()), thin_vanished=int((vanished & thin).sum()),
+                      empty=int((mask & ~truth).sum()), spurious=int((mask & ~truth & ours).sum()))
+        fixed_tiles = ours_tiles.copy()
+        fixed_tiles[vanished] = truth_tiles[vanished]
+        fixed = replace_tiles(completed, np.ones(t, bool), fixed_tiles, p)
+        truth_mesh = surface_mesh(record.sdf)
+        for name, grid in (("as is", completed), ("oracle", fixed)):
+            metrics = compute_metrics(surface_mesh(grid), truth_mesh, None, grid, record.sdf, config)
+            scores[name][record.category].append((metrics["f1"], metrics["cd"]))
+    row = {"vanished": counts["vanished"] / max(counts["surface"], 1),
+           "thin vanished": counts["thin_vanished"] / max(counts["thin"], 1),
+           "thick vanished": (counts["vanished"] - counts["thin_vanished"]) / max(counts["surface"] - counts["thin"], 1),
+           "spurious": counts["spurious"] / max(counts["empty"], 1)}
+    for name, per_category in scores.items():
+        row[f"F1 {name}"] = float(np.mean([np.mean([f1 for f1, _ in v]) for v in per_category.values()]))
+        row[f"CD {name}"] = float(np.mean([np.mean([cd for _, cd in v]) for v in per_category.values()]))
+    return row
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--tasks", default="half,oct,r25,r50,r75")
+    parser.add_argument("--split", default="test")
+    parser.add_argument("--points", type=int, default=100_000)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--vae", default=None, help="P-VAE checkpoint (default: the shipped one)")
+    parser.add_argument("--checkpoint", default=None, help="SLT checkpoint (default: the shipped one)")
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    completer = Completer.from_checkpoints(args.vae, args.checkpoint)
+    records = list(open_split(ensure_dataset(resolution=completer.config.resolution), args.split,
+                              completer.config.resolution))
+    rows = {task: task_gaps(completer, records, task, args.points, args.seed) for task in args.tasks.split(",")}
+    columns = list(next(iter(rows.values())))
+    print("task  " + "  ".join(f"{c:>14}" for c in columns))
+    for task, row in rows.items():
+        print(f"{task:<5} " + "  ".join(f"{row[c]:>14.1%}" if c.endswith(("vanished", "spurious")) else
+                                      f"{row[c]:>14.3f}" for c in columns))
+
+
+if __name__ == "__main__":
+    main()
