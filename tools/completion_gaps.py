@@ -26,17 +26,12 @@ from tqdm.auto import tqdm
 from poclab.data.dataset import ensure_dataset, open_split
 from poclab.geometry.metrics import MetricConfig, compute_metrics
 from poclab.geometry.tiles import grid_to_tiles, replace_tiles
-from poclab.models.masks import task_mask
+from poclab.models.masks import surface_tiles, task_mask
 from poclab.pipelines.complete import Completer
 from poclab.pipelines.evaluate import mask_seed
 from poclab.pipelines.shape_input import surface_mesh
 
 THIN = 0.02  # cube units: 2/3 of a voxel at 64^3
-
-
-def has_surface(tiles: np.ndarray) -> np.ndarray:
-    """(T,) bool: which of the (T, p^3) tiles hold a zero crossing."""
-    return (tiles.min(axis=1) < 0) & (tiles.max(axis=1) > 0)
 
 
 def task_gaps(completer: Completer, records, task: str, points: int, seed: int) -> dict[str, float]:
@@ -49,7 +44,7 @@ def task_gaps(completer: Completer, records, task: str, points: int, seed: int) 
         completed = completer.complete_grid(record.sdf, mask)
         truth_tiles = grid_to_tiles(record.sdf, p)
         ours_tiles = grid_to_tiles(completed, p)
-        truth, ours = has_surface(truth_tiles.reshape(t, -1)), has_surface(ours_tiles.reshape(t, -1))
+        truth, ours = surface_tiles(truth_tiles), surface_tiles(ours_tiles)
         thin = truth_tiles.reshape(t, -1).min(axis=1) > -THIN
         vanished = mask & truth & ~ours
         counts.update(surface=int((mask & truth).sum()), vanished=int(vanished.sum()),

@@ -39,6 +39,8 @@ FORMAT_NAME = "poclab-shapes"
 FORMAT_VERSION = 1
 INDEX_FILE = "index.json"
 SHAPES_DIR = "shapes"
+# The files `poclab dataset meshes` reads (poclab.data.mesh_dataset): meshes, and SDF grids from `poclab sdf`.
+SOURCE_FORMATS = (*MESH_FORMATS, ".npz")
 LOCK_FILE = ".lock"  # held while a process builds a data set from files (poclab.data.mesh_dataset)
 SPLITS = ("train", "val", "test")
 SIGN_METHOD = "winding"
@@ -138,8 +140,7 @@ def holds_source_files(root: Path, look_at: int = 10_000) -> bool:
     """Whether a directory (searched recursively, up to ``look_at`` entries) holds mesh or SDF .npz files."""
     if not root.is_dir():
         return False
-    suffixes = (*MESH_FORMATS, ".npz")
-    return any(p.suffix.lower() in suffixes for p in itertools.islice(root.rglob("*"), look_at))
+    return any(p.suffix.lower() in SOURCE_FORMATS for p in itertools.islice(root.rglob("*"), look_at))
 
 
 def _claim(root: Path, settings: dict) -> None:
@@ -238,10 +239,16 @@ def _build_shape(job: tuple[Path, dict]) -> int:
 
 
 def _write_shape(path: Path, mesh: trimesh.Trimesh, resolution: int, meta: dict) -> int:
-    sdf = mesh_to_sdf(mesh, resolution, sign=SIGN_METHOD).astype(np.float32)
-    arrays = {"sdf": sdf, "vertices": np.asarray(mesh.vertices, np.float32), "faces": np.asarray(mesh.faces, np.int32),
-              "category": np.array(meta["category"]), "variant": np.array(mesh.metadata["variant"]),
-              "meta": np.array(json.dumps(meta, sort_keys=True))}
+    sdf = mesh_to_sdf(mesh, resolution, sign=SIGN_METHOD)
+    return save_shape(path, sdf, mesh, mesh.metadata["variant"], meta)
+
+
+def save_shape(path: Path, sdf: np.ndarray, mesh: trimesh.Trimesh, variant: str, meta: dict) -> int:
+    """Write one shape file (the arrays of FORMAT.md; ``meta["category"]`` is its category), atomically; returns
+    its face count."""
+    arrays = {"sdf": np.asarray(sdf, np.float32), "vertices": np.asarray(mesh.vertices, np.float32),
+              "faces": np.asarray(mesh.faces, np.int32), "category": np.array(meta["category"]),
+              "variant": np.array(variant), "meta": np.array(json.dumps(meta, sort_keys=True))}
     atomic_write(path, lambda f: np.savez_compressed(f, **arrays))
     return len(mesh.faces)
 

@@ -28,13 +28,14 @@ Conventions:
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
 import re
 from collections import defaultdict
 from pathlib import Path
-from typing import Sequence
+from typing import Iterator, Sequence
 
 try:
     import fcntl
@@ -44,19 +45,17 @@ except ImportError:  # not on Windows: builds there are not locked
 import numpy as np
 from tqdm.auto import tqdm
 
-from poclab.atomic import atomic_write
 from poclab.data.dataset import (_UNREADABLE, FORMAT_NAME, FORMAT_VERSION, INDEX_EVERY, INDEX_FILE, LOCK_FILE,
-                                 SHAPES_DIR,
+                                 SHAPES_DIR, SOURCE_FORMATS,
                                  SPLITS, _check_splits, _claim, _stored_faces, _write_index, cache_root,
-                                 holds_source_files, read_index, shape_split)
+                                 holds_source_files, read_index, save_shape, shape_split)
 from poclab.errors import DatasetError, MeshError, SDFError
 from poclab.geometry.grid import check_resolution
 from poclab.geometry.marching import sdf_to_mesh
-from poclab.geometry.mesh_io import MESH_FORMATS, load_mesh, normalize_mesh
+from poclab.geometry.mesh_io import load_mesh, normalize_mesh
 from poclab.geometry.sdf import SIGN_METHODS, load_sdf_npz, mesh_to_sdf
 
 SDF_FORMAT = ".npz"
-SOURCE_FORMATS = (*MESH_FORMATS, SDF_FORMAT)
 FLAT_CATEGORY = "shape"  # the category of files directly in the source folder
 SOURCE_KIND = "files"  # the index's ``source`` key; procedural sets have none
 
@@ -217,21 +216,13 @@ def _is_ours(path: Path) -> bool:
         return False
 
 
-class _locked:
+@contextlib.contextmanager
+def _locked(path: Path) -> Iterator[None]:
     """An exclusive lock on ``path`` for a ``with`` block (``fcntl.flock``; no locking where fcntl is missing)."""
-
-    def __init__(self, path: Path) -> None:
-        self.path = path
-
-    def __enter__(self) -> None:
-        self.handle = open(self.path, "a")
+    with open(path, "a") as handle:
         if fcntl is not None:
-            fcntl.flock(self.handle, fcntl.LOCK_EX)  # waits while another process builds
-
-    def __exit__(self, *exc) -> None:
-        if fcntl is not None:
-            fcntl.flock(self.handle, fcntl.LOCK_UN)
-        self.handle.close()
+            fcntl.flock(handle, fcntl.LOCK_EX)  # waits while another process builds; closing the file releases it
+        yield
 
 
 def files_dataset_dir(source: str | os.PathLike, resolution: int) -> Path:
@@ -281,8 +272,4 @@ def _write_file_shape(path: Path, out: Path, meta: dict) -> int:
         named = str(exc) if str(path) in str(exc) else f"{path}: {exc}"
         raise DatasetError(f"{named}; fix or remove that file and run the command again (built files are kept)") \
             from None
-    arrays = {"sdf": sdf.astype(np.float32), "vertices": np.asarray(mesh.vertices, np.float32),
-              "faces": np.asarray(mesh.faces, np.int32), "category": np.array(meta["category"]),
-              "variant": np.array(variant), "meta": np.array(json.dumps(meta, sort_keys=True))}
-    atomic_write(out, lambda f: np.savez_compressed(f, **arrays))
-    return len(mesh.faces)
+    return save_shape(out, sdf, mesh, variant, meta)
