@@ -29,6 +29,6 @@ dependencies:
       # Not (or not reliably) on conda-forge under these names; pip takes the wheels.
       - libigl>=2.5
       - fcpw>=1.2
-      - manifold3d>=2.3
+      - manifold3d>=3.5.4,<4  # the procedural shapes are its output; see pyproject.toml
       - pymeshlab>=2022.2
       - -e .

@@ -120,3 +120,27 @@ def test_extrude_xz_stands_the_outline_on_the_floor():
     lo, hi = np.array(solid.bounding_box()).reshape(2, 3)
     np.testing.assert_allclose([lo[1], hi[1]], [0.1, 0.35])
     np.testing.assert_allclose([hi[0] - lo[0], hi[2] - lo[2]], [0.4, 0.2])
+
+
+# Face count and volume of seeds 0 and 1 of each category, as the manifold3d release of pyproject.toml builds them
+# (3.5.4 and 3.5.5 agree; 3.0 triangulates differently and 4.0 also changes mug handles). The embedded data set and
+# the shipped models' training shapes are these generators' output, so a library that builds other meshes must
+# fail here rather than silently change the data.
+REFERENCE_SHAPES = {
+    "chair": (1840, 0.167904381, 552, 0.447033382),
+    "table": (316, 0.817145744, 444, 0.287213211),
+    "lamp": (668, 0.026999269, 1056, 0.008981315),
+    "vase": (3840, 0.467714465, 3840, 0.626977760),
+    "mug": (5058, 0.537211034, 5030, 0.565325650),
+    "airplane": (1052, 0.061014518, 1420, 0.063165320),
+    "cabinet": (636, 2.294117182, 332, 1.351800963),
+    "mechanical": (2004, 0.434978159, 520, 0.442868152),
+}
+
+
+@pytest.mark.parametrize("category", CATEGORIES)
+def test_generators_build_the_reference_meshes(samples, category):
+    faces0, volume0, faces1, volume1 = REFERENCE_SHAPES[category]
+    built = [(len(m.faces), m.volume) for m in samples[category][:2]]
+    assert [f for f, _ in built] == [faces0, faces1], "another manifold3d release? pyproject.toml pins the one used"
+    np.testing.assert_allclose([v for _, v in built], [volume0, volume1], rtol=1e-7)

@@ -118,9 +118,10 @@ def round_corners(section: CrossSection, radius: float, convex: bool = True) -> 
 
     Opening also removes any part thinner than 2r, so keep ``radius`` below half the thinnest wall.
     """
-    # Pass the segment count: manifold3d's default circle quality gives a 3-gon for radii under about 0.5.
+    # Pass the segment count: manifold3d's default circle quality gives a 3-gon for radii under about 0.5. It goes
+    # by position (after the miter limit, 2.0 by default) because the keyword changed name in manifold3d 4.
     def offset(s: CrossSection, delta: float) -> CrossSection:
-        return s.offset(delta, JoinType.Round, circular_segments=SEGMENTS)
+        return s.offset(delta, JoinType.Round, 2.0, SEGMENTS)
 
     section = offset(offset(section, radius), -radius)
     if convex:
