@@ -71,6 +71,13 @@ def register(subparsers) -> None:
                            help="start from the weights of this SLT checkpoint (fine-tuning; fresh optimizer); "
                                 "a shallower one is grown to the preset's depth")
             p.add_argument("--refine-noise", type=float, default=1e-2, help="SLT-AD: std of the start's noise")
+            p.add_argument("--sdf-loss-weight", type=float, default=0.0,
+                           help="weight of an extra loss on masked surface tiles decoded by the P-VAE, against "
+                                "the shape's SDF (default 0: the paper's latent L1 alone; 1 was tried)")
+            p.add_argument("--sdf-inside-weight", type=float, default=2.0,
+                           help="with --sdf-loss-weight: extra weight of voxels inside the shape (default 2)")
+            p.add_argument("--sdf-tiles", type=int, default=4,
+                           help="with --sdf-loss-weight: decoded tiles per shape and step (default 4)")
         p.set_defaults(func=run_vae if name == "vae" else run_slt)
 
 
@@ -157,6 +164,9 @@ def run_slt(args) -> int:
         targets=args.targets,
         refine=refine,
         init=None if args.init is None else str(args.init),
+        sdf_weight=args.sdf_loss_weight,
+        sdf_inside_weight=args.sdf_inside_weight,
+        sdf_tiles=args.sdf_tiles,
     )
     out = args.out or Path("runs") / f"{config.name}_{'slt_ad' if refined else 'slt'}"
     result = train_slt(config, train, vae, out, settings, cache_dir=root / "cache", resume=args.resume,

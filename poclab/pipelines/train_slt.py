@@ -10,6 +10,11 @@ With ``targets="refined"`` the run trains **SLT-AD** (paper appendix C.1): the i
 given tiles (what the SLT sees of a partial shape at completion time), but the targets of every tile, given or not,
 are the AutoDecoder-refined codes of the complete shape (:mod:`poclab.pipelines.refine`), cached beside the means.
 
+With ``sdf_weight`` > 0 the loss gains a term that is not the paper's: for up to ``sdf_tiles`` masked tiles per
+shape that hold ground-truth surface, the predicted tokens are decoded by the frozen P-VAE and compared with the
+shape's SDF (:mod:`poclab.models.surface_loss`; logged as ``l1_sdf``). The latent L1 leaves thin walls out (it
+predicts a compromise that decodes to no surface); this term charges every voxel that should be inside and is not.
+
 The run directory has ``checkpoint.pt``, ``log.csv`` (step, lr, loss, l1_masked, l1_known) and, when done,
 ``slt.pt``; its ``extra`` records the SHA-256 of the P-VAE the latents came from and the ``targets``.
 """
@@ -27,10 +32,13 @@ import torch
 from poclab.models.checkpoint import file_sha256, load_checkpoint
 from poclab.errors import CheckpointError, ConfigError
 from poclab.models.config import ModelConfig
-from poclab.models.masks import sample_training_masks
+from poclab.geometry.tile_sampling import normalize_grid_tiles
+from poclab.geometry.tiles import grid_to_tiles
+from poclab.models.masks import sample_training_masks, surface_tiles
 from poclab.models.slt import SLT, grow_depth, slt_loss
+from poclab.models.surface_loss import decoded_sdf_loss, pick_surface_tiles
 from poclab.pipelines.engine import Distributed, LoopConfig, LoopResult, LossLog, run_loop, step_batches, step_seed
-from poclab.pipelines.latent_cache import build_latent_cache
+from poclab.pipelines.latent_cache import build_latent_cache, load_frozen_pvae
 from poclab.pipelines.refine import RefineSettings
 from poclab.pipelines.tile_bank import dataset_fingerprint
 from poclab.pipelines.run_dir import RunDir
@@ -59,10 +67,18 @@ class SLTTrainConfig:
     targets: str = "means"
     refine: RefineSettings | None = None
     init: str | None = None
+    sdf_weight: float = 0.0
+    sdf_inside_weight: float = 2.0
+    sdf_tiles: int = 4
 
     def __post_init__(self) -> None:
         if self.targets not in TARGETS:
             raise ConfigError(f"unknown SLT targets {self.targets!r}; choose one of {', '.join(TARGETS)}")
+        if not (self.sdf_weight >= 0 and self.sdf_inside_weight >= 0):
+            raise ConfigError("the SDF loss weights (--sdf-loss-weight, --sdf-inside-weight) must be >= 0, got "
+                              f"sdf_weight={self.sdf_weight}, sdf_inside_weight={self.sdf_inside_weight}")
+        if self.sdf_tiles <= 0:
+            raise ConfigError(f"sdf_tiles (--sdf-tiles) must be positive, got {self.sdf_tiles}")
 
 
 TARGETS = ("means", "refined")
@@ -131,6 +147,9 @@ def train_slt(
         del settings["targets"], settings["refine"]
     if train.init is None:
         del settings["init"]  # likewise for runs that start from random weights
+    if train.sdf_weight == 0:
+        for key in ("sdf_weight", "sdf_inside_weight", "sdf_tiles"):
+            del settings[key]  # likewise for runs with the paper's loss alone
     # What the SLT learned from, so that an evaluation can tell whether its retrieval baseline searches the same.
     fingerprint = dataset_fingerprint(train_records)  # hashes every shape: once, for the checkpoint and the cache
     extra = {"pvae_sha256": vae_hash, "targets": train.targets, "train_shapes": len(train_records),
@@ -167,14 +186,32 @@ def train_slt(
     start = run.restore(model, optimizer)
     batches = step_batches(len(latents), train.batch, train.seed, start, dist)
 
+    decoder = None
+    if train.sdf_weight > 0:
+        decoder = load_frozen_pvae(vae_checkpoint, model_config).to(dist.device).eval()
+
     def loss_fn(module: torch.nn.Module, step: int, indices: np.ndarray):
         rows = torch.from_numpy(indices)
         tokens = latents[rows].to(dist.device)  # [b, T, D]
         mask = training_masks(
             len(indices), model_config.tiles_per_axis, slt_config.random_mask_ratio, train.seed, step, dist.rank
-        ).to(dist.device)
-        loss, logs = slt_loss(module(tokens, mask), targets[rows].to(dist.device), mask)
-        return loss, {"l1_masked": logs["l1_masked"], "l1_known": logs["l1_known"]}
+        )
+        pred = module(tokens, mask.to(dist.device))  # [b, T, D]
+        loss, logs = slt_loss(pred, targets[rows].to(dist.device), mask.to(dist.device))
+        logs = {"l1_masked": logs["l1_masked"], "l1_known": logs["l1_known"]}
+        if decoder is not None:
+            truth = np.stack([normalize_grid_tiles(grid_to_tiles(np.asarray(train_records[int(i)].sdf, np.float32),
+                                                                 model_config.tile_size), model_config.resolution)
+                              for i in indices])  # [b, T, p, p, p]
+            has_surface = torch.from_numpy(np.stack([surface_tiles(shape) for shape in truth]))  # [b, T]
+            # its own stream, so that the masks (and so runs without this term) stay what they were
+            rng = np.random.default_rng([step_seed(train.seed, step, dist.rank), 1])
+            picks = pick_surface_tiles(mask, has_surface, train.sdf_tiles, rng).to(dist.device)
+            sdf_term = decoded_sdf_loss(decoder, pred, torch.from_numpy(truth).to(dist.device), picks,
+                                        train.sdf_inside_weight)
+            loss = loss + train.sdf_weight * sdf_term
+            logs["l1_sdf"] = sdf_term.detach().item()
+        return loss, logs
 
     loop = LoopConfig.from_settings(train)
     log = LossLog(run.path / "log.csv", resume_step=start) if dist.is_main else None
