@@ -16,6 +16,7 @@ import trimesh
 
 from poclab.errors import ResolutionError
 from poclab.geometry.sdf import sdf_at_points
+from poclab.geometry.tiles import grid_to_tiles
 
 
 @dataclass(frozen=True)
@@ -74,6 +75,12 @@ def normalize_grid_tiles(tiles: np.ndarray, resolution: int):
     """Divide the tiles of an N^3 grid, (..., T, p, p, p), by their side length 2p/N (the training-time rule)."""
     p = tiles.shape[-1]
     return tiles / (2.0 * p / resolution)
+
+
+def normalized_grid_tiles(sdf: np.ndarray, tile_size: int, resolution: int) -> np.ndarray:
+    """An (N, N, N) SDF in cube units -> its tiles (T, p, p, p), float32, tile-normalized: the P-VAE's input."""
+    tiles = grid_to_tiles(np.asarray(sdf, dtype=np.float32), tile_size)
+    return normalize_grid_tiles(tiles, resolution).astype(np.float32, copy=False)
 
 
 def denormalize_grid_tiles(tiles, resolution: int):

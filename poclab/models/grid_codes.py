@@ -14,8 +14,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from poclab.geometry.tile_sampling import denormalize_grid_tiles, normalize_grid_tiles
-from poclab.geometry.tiles import grid_to_tiles, tiles_to_grid
+from poclab.geometry.tile_sampling import denormalize_grid_tiles, normalized_grid_tiles
+from poclab.geometry.tiles import tiles_to_grid
 from poclab.models.pvae import PVAE
 
 
@@ -25,7 +25,7 @@ def encode_grid(pvae: PVAE, sdf: np.ndarray, resolution: int, which: np.ndarray 
     ``which`` (T,) bool picks the tiles to encode; the others stay zero tokens (a completion's unknown tiles, which
     the SLT replaces by its mask token). ``resolution`` is N, the grid size the tile normalization assumes.
     """
-    tiles = normalize_grid_tiles(grid_to_tiles(np.asarray(sdf, np.float32), pvae.config.tile_size), resolution)
+    tiles = normalized_grid_tiles(sdf, pvae.config.tile_size, resolution)
     if which is None:
         return pvae.encode_tiles(tiles.astype(np.float32))
     selected = np.asarray(which, bool)

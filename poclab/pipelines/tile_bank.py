@@ -32,8 +32,7 @@ import trimesh
 from tqdm.auto import tqdm
 
 from poclab.errors import DatasetError
-from poclab.geometry.tile_sampling import normalize_grid_tiles, sample_surface_tiles
-from poclab.geometry.tiles import grid_to_tiles
+from poclab.geometry.tile_sampling import normalized_grid_tiles, sample_surface_tiles
 
 SOURCE_GRID, SOURCE_SURFACE = 0, 1
 
@@ -104,7 +103,7 @@ def _shape_tiles(record, config: TileBankConfig, index: int) -> tuple[np.ndarray
             f"shape {record.id} has an SDF grid of shape {sdf.shape}, expected {config.resolution}^3; "
             "rebuild the data set at the preset's resolution"
         )
-    grid = normalize_grid_tiles(grid_to_tiles(sdf, config.tile_size), config.resolution).astype(np.float32)
+    grid = normalized_grid_tiles(sdf, config.tile_size, config.resolution)
     parts, sources = [grid], [np.full(len(grid), SOURCE_GRID, np.int8)]
     if config.surface_tiles > 0:
         rng = np.random.default_rng([config.seed, index])

@@ -32,8 +32,7 @@ import torch
 from poclab.models.checkpoint import file_sha256, load_checkpoint
 from poclab.errors import CheckpointError, ConfigError
 from poclab.models.config import ModelConfig
-from poclab.geometry.tile_sampling import normalize_grid_tiles
-from poclab.geometry.tiles import grid_to_tiles
+from poclab.geometry.tile_sampling import normalized_grid_tiles
 from poclab.models.masks import sample_training_masks, surface_tiles
 from poclab.models.slt import SLT, grow_depth, slt_loss
 from poclab.models.surface_loss import decoded_sdf_loss, pick_surface_tiles
@@ -195,14 +194,14 @@ def train_slt(
         tokens = latents[rows].to(dist.device)  # [b, T, D]
         mask = training_masks(
             len(indices), model_config.tiles_per_axis, slt_config.random_mask_ratio, train.seed, step, dist.rank
-        )
-        pred = module(tokens, mask.to(dist.device))  # [b, T, D]
-        loss, logs = slt_loss(pred, targets[rows].to(dist.device), mask.to(dist.device))
+        )  # [b, T]; kept on the CPU for the picks below
+        on_device = mask.to(dist.device)
+        pred = module(tokens, on_device)  # [b, T, D]
+        loss, logs = slt_loss(pred, targets[rows].to(dist.device), on_device)
         logs = {"l1_masked": logs["l1_masked"], "l1_known": logs["l1_known"]}
         if decoder is not None:
-            truth = np.stack([normalize_grid_tiles(grid_to_tiles(np.asarray(train_records[int(i)].sdf, np.float32),
-                                                                 model_config.tile_size), model_config.resolution)
-                              for i in indices])  # [b, T, p, p, p]
+            truth = np.stack([normalized_grid_tiles(train_records[int(i)].sdf, model_config.tile_size,
+                                                    model_config.resolution) for i in indices])  # [b, T, p, p, p]
             has_surface = torch.from_numpy(np.stack([surface_tiles(shape) for shape in truth]))  # [b, T]
             # its own stream, so that the masks (and so runs without this term) stay what they were
             rng = np.random.default_rng([step_seed(train.seed, step, dist.rank), 1])
