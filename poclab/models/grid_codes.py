@@ -27,11 +27,11 @@ def encode_grid(pvae: PVAE, sdf: np.ndarray, resolution: int, which: np.ndarray 
     """
     tiles = normalized_grid_tiles(sdf, pvae.config.tile_size, resolution)
     if which is None:
-        return pvae.encode_tiles(tiles.astype(np.float32))
+        return pvae.encode_tiles(tiles)
     selected = np.asarray(which, bool)
     tokens = torch.zeros(len(tiles), pvae.config.token_dim, dtype=torch.float32)
     if selected.any():
-        tokens[torch.from_numpy(selected)] = pvae.encode_tiles(tiles[selected].astype(np.float32))
+        tokens[torch.from_numpy(selected)] = pvae.encode_tiles(tiles[selected])
     return tokens
 
 

@@ -51,4 +51,3 @@ def decoded_sdf_loss(pvae: PVAE, pred: torch.Tensor, target_tiles: torch.Tensor,
     target = pvae.clip(target_tiles[picks[:, 0], picks[:, 1]])  # [K, p, p, p]
     weight = 1.0 + inside_weight * (target < 0).to(decoded.dtype)
     return (weight * (decoded - target).abs()).mean()
-
