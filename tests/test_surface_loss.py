@@ -86,7 +86,8 @@ def test_training_with_the_term_logs_it_and_is_reproducible(records, tmp_path): 
     rows = LossLog.read(tmp_path / "a" / "log.csv")
     assert len(rows) == 3 and all(np.isfinite(row["l1_sdf"]) and row["l1_sdf"] > 0 for row in rows)
     a, b = (load_checkpoint(tmp_path / run / "slt.pt", "slt").model.state_dict() for run in ("a", "b"))
-    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert all(torch.equal(a[k], b[k]) for k in a)  # b read the ground-truth tiles a cached
+    assert len(list((tmp_path / "cache").glob("truth-*.npy"))) == 1
     # the same batches and masks without the term give other weights: the term is in the gradient
     plain = SLTTrainConfig(steps=3, batch=2, lr=3e-3, warmup=1, log_every=1)
     train_slt(config, records, vae, tmp_path / "c", plain, cache_dir=tmp_path / "cache", progress=False)

@@ -14,6 +14,7 @@ With ``sdf_weight`` > 0 the loss gains a term that is not the paper's: for up to
 shape that hold ground-truth surface, the predicted tokens are decoded by the frozen P-VAE and compared with the
 shape's SDF (:mod:`poclab.models.surface_loss`; logged as ``l1_sdf``). The latent L1 leaves thin walls out (it
 predicts a compromise that decodes to no surface); this term charges every voxel that should be inside and is not.
+Its ground-truth tiles are cached once beside the latents (:mod:`poclab.pipelines.truth_tile_cache`).
 
 The run directory has ``checkpoint.pt``, ``log.csv`` (step, lr, loss, l1_masked, l1_known) and, when done,
 ``slt.pt``; its ``extra`` records the SHA-256 of the P-VAE the latents came from and the ``targets``.
@@ -32,7 +33,6 @@ import torch
 from poclab.models.checkpoint import file_sha256, load_checkpoint
 from poclab.errors import CheckpointError, ConfigError
 from poclab.models.config import ModelConfig
-from poclab.geometry.tile_sampling import normalized_grid_tiles
 from poclab.models.masks import sample_training_masks, surface_tiles
 from poclab.models.slt import SLT, grow_depth, slt_loss
 from poclab.models.surface_loss import decoded_sdf_loss, pick_surface_tiles
@@ -40,6 +40,7 @@ from poclab.pipelines.engine import Distributed, LoopConfig, LoopResult, LossLog
 from poclab.pipelines.latent_cache import build_latent_cache, load_frozen_pvae
 from poclab.pipelines.refine import RefineSettings
 from poclab.pipelines.tile_bank import dataset_fingerprint
+from poclab.pipelines.truth_tile_cache import build_truth_tile_cache
 from poclab.pipelines.run_dir import RunDir
 
 
@@ -166,11 +167,19 @@ def train_slt(
         return build_latent_cache(train_records, vae_checkpoint, model_config, cache, show_progress, refine,
                                   fingerprint)
 
+    def truth(show_progress: bool) -> np.ndarray | None:  # the SDF term's ground-truth tiles, memory-mapped
+        if train.sdf_weight == 0:
+            return None
+        return build_truth_tile_cache(train_records, model_config.tile_size, model_config.resolution, cache,
+                                      show_progress, fingerprint)
+
     if dist.is_main:
         cached(None, progress)
         if train.refine is not None:
             cached(train.refine, progress)
+        truth(progress)
     dist.barrier()
+    truth_tiles = truth(False)
     latents = torch.from_numpy(cached(None, False))
     targets = latents if train.refine is None else torch.from_numpy(cached(train.refine, False))
 
@@ -200,8 +209,7 @@ def train_slt(
         loss, logs = slt_loss(pred, targets[rows].to(dist.device), on_device)
         logs = {"l1_masked": logs["l1_masked"], "l1_known": logs["l1_known"]}
         if decoder is not None:
-            truth = np.stack([normalized_grid_tiles(train_records[int(i)].sdf, model_config.tile_size,
-                                                    model_config.resolution) for i in indices])  # [b, T, p, p, p]
+            truth = np.asarray(truth_tiles[indices])  # [b, T, p, p, p], read from the memory map
             has_surface = torch.from_numpy(np.stack([surface_tiles(shape) for shape in truth]))  # [b, T]
             # its own stream, so that the masks (and so runs without this term) stay what they were
             rng = np.random.default_rng([step_seed(train.seed, step, dist.rank), 1])
