@@ -10,7 +10,8 @@ batch's rows, and the operating system keeps what fits in its page cache.
 
 Size: S * N^3 * 4 bytes, 1 MiB per shape at 64^3 (4917 shapes: 5.2 GB of disk). ``key`` hashes the data set's
 contents and the tiling, so new data gives a new cache instead of a stale one. The file is written whole and then
-renamed into place; an interrupted build starts over (about 15 ms per shape here).
+renamed into place; an interrupted build starts over (13 s for 4917 shapes at 64^3 here, read just before by the
+data set's fingerprint). A batch of 32 then takes about 0.05 s to read, against 0.4 s to load and tile its files.
 """
 
 from __future__ import annotations
