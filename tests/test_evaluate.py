@@ -136,7 +136,14 @@ def test_cli_retrieval_searches_the_data_set_it_is_given_and_notes_another(tmp_p
     out = capsys.readouterr()
     searched = len(ShapeDataset(small, "train"))
     assert json.loads(out.out)["retrieval_shapes"] == searched and searched != len(learned)
-    assert f"the SLT learned from {len(learned)} training shapes, but retrieval searches the {searched}" in out.err
+    assert f"retrieval searches the {searched} training shapes of {small}, while the SLT learned from {len(learned)}" \
+        in out.err
+
+    # as many shapes as the SLT learned from, but other bytes (what a rebuild on another machine can give)
+    rebuilt = save_checkpoint(tmp_path / "slt-rebuilt.pt", completer.slt, completer.config, kind="slt",
+                              extra={"train_shapes": len(learned), "train_data_sha256": "0" * 64})
+    assert main([*common, "--checkpoint", str(rebuilt), "--retrieval-data", str(large)]) == 0
+    assert "as many as the SLT learned from, but not the same bytes" in capsys.readouterr().err
 
     assert main([*common, "--retrieval-data", str(large)]) == 0
     out = capsys.readouterr()

@@ -140,9 +140,12 @@ def _note_other_training_set(slt_checkpoint: Path | None, fingerprint: str, coun
     extra = read_checkpoint(slt_checkpoint or default_checkpoint("slt")).get("extra") or {}
     learned = extra.get("train_data_sha256")
     if learned is not None and learned != fingerprint:
-        print(f"note: the SLT learned from {extra.get('train_shapes')} training shapes, but retrieval searches "
-              f"the {count} of {pool_root}; pass --retrieval-data with the SLT's training set for a "
-              "like-for-like baseline", file=sys.stderr)
+        if extra.get("train_shapes") == count:  # e.g. the same generator's set, rebuilt elsewhere
+            how = "as many as the SLT learned from, but not the same bytes (other shapes, or a rebuild of them)"
+        else:
+            how = f"while the SLT learned from {extra.get('train_shapes')}"
+        print(f"note: retrieval searches the {count} training shapes of {pool_root}, {how}; pass --retrieval-data "
+              "with the SLT's own training set for a like-for-like baseline", file=sys.stderr)
 
 
 def _write_json_atomic(path: Path, payload: dict) -> None:
