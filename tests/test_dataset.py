@@ -201,3 +201,56 @@ def test_cli_builds_and_describes(tmp_path, capsys):
     assert "3 shapes, complete" in info and "airplane" in info and "chair" not in info
     assert main(["dataset", "synthetic", "--out", str(out), "--count", "3", "-r", "32", "--no-progress"]) == 2
     assert "poclab: error:" in capsys.readouterr().err
+
+
+def _children(pid: int) -> set[int]:
+    """Process ids whose parent is ``pid`` (Linux /proc)."""
+    found = set()
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue  # the process ended while we looked
+        if int(fields[1]) == pid:
+            found.add(int(stat.parent.name))
+    return found
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").is_file(), reason="reads the process table from Linux /proc")
+def test_sigterm_stops_the_worker_pool_and_keeps_the_shapes_built(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "ds"
+    command = [sys.executable, "-m", "poclab", "dataset", "synthetic", "--out", str(out), "--count", "200",
+               "-r", str(RES), "--seed", str(SEED), "--workers", "2", "--no-progress"]
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    workers: set[int] = set()
+    try:
+        deadline = time.monotonic() + 120
+        while not list((out / "shapes").glob("*.npz")) and time.monotonic() < deadline and process.poll() is None:
+            time.sleep(0.2)
+        workers = _children(process.pid)
+        assert process.poll() is None and len(workers) >= 2, "the build should be running with its worker pool"
+        process.send_signal(signal.SIGTERM)
+        # stdout and stderr reach end-of-file only once every process holding them (the workers too) has exited
+        _, stderr = process.communicate(timeout=60)
+    finally:
+        if process.poll() is None:
+            process.kill()
+        deadline = time.monotonic() + 30  # an exited worker stays in /proc until its new parent reaps it
+        while time.monotonic() < deadline and any(Path(f"/proc/{pid}").exists() for pid in workers):
+            time.sleep(0.2)
+        alive = [pid for pid in workers if Path(f"/proc/{pid}").exists()]
+        for pid in alive:
+            os.kill(pid, signal.SIGKILL)
+    assert not alive, "worker processes outlived the terminated build"
+    assert process.returncode == 128 + signal.SIGTERM
+    assert "terminated; work written so far is kept" in stderr and "Traceback" not in stderr
+    built = sorted((out / "shapes").glob("*.npz"))
+    assert 0 < len(built) < 200 and not list(out.glob("**/.*.tmp"))
+    index = read_index(out)
+    assert not index.get("complete", True)

@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
+import threading
 
 # Sub-command modules, in the order `poclab --help` lists them.
 COMMAND_MODULES = (
@@ -43,7 +45,26 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread like Ctrl-C so that ``finally`` blocks run (worker pools are shut down,
+    temporary files removed) instead of the process vanishing with its children still running."""
+
+
+def _raise_terminated(signum, frame) -> None:
+    raise Terminated()
+
+
 def main(argv: list[str] | None = None) -> int:
+    if threading.current_thread() is not threading.main_thread():  # signal handlers belong to the main thread
+        return _run(argv)
+    previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    try:
+        return _run(argv)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _run(argv: list[str] | None) -> int:
     from poclab.errors import PoclabError
 
     parser = build_parser()
@@ -67,10 +88,12 @@ def main(argv: list[str] | None = None) -> int:
         print("poclab: error: out of memory; use a smaller resolution (-r), batch (--batch) or --points",
               file=sys.stderr)
         return 2
+    except Terminated:
+        print("poclab: terminated; work written so far is kept (rerun to resume)", file=sys.stderr)
+        return 128 + signal.SIGTERM
     except KeyboardInterrupt:
         print("poclab: interrupted; work written so far is kept (rerun to resume)", file=sys.stderr)
         return 130
-
 
 if __name__ == "__main__":
     sys.exit(main())
