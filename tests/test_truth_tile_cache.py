@@ -12,7 +12,7 @@ from poclab.errors import DatasetError
 from poclab.geometry.tile_sampling import normalize_grid_tiles
 from poclab.geometry.tiles import grid_to_tiles
 from poclab.pipelines.truth_tile_cache import build_truth_tile_cache, truth_tile_cache_path
-from poclab.pipelines.tile_bank import dataset_fingerprint
+from poclab.pipelines.tile_bank import cache_key, dataset_fingerprint
 from test_train import RESOLUTION, records  # noqa: F401 (records is a fixture)
 
 TILE = 8
@@ -68,3 +68,12 @@ def test_bad_input_is_refused_and_an_interrupted_build_leaves_nothing(records, t
         build_truth_tile_cache(records, TILE, 64, tmp_path, progress=False)
     assert list(tmp_path.iterdir()) == []  # the half-written file is gone, no final file appeared
 
+
+
+def test_cache_names_stay_those_of_earlier_releases(tmp_path):
+    # The values are the names the earlier, inline hashing gave; a change would silently rebuild every cache on
+    # disk (the latent cache hashes its keys in insertion order, the others sorted).
+    assert truth_tile_cache_path(tmp_path, "b", 16, 64).name == "truth-9d954c1c416b13a3.npy"
+    latent_identity = {"pvae": "a", "data": "b", "refine": {"steps": 10, "lr": 0.05}}
+    assert cache_key(latent_identity, sort_keys=False) == "c28c8102f136d33f"
+    assert cache_key(latent_identity) != cache_key(latent_identity, sort_keys=False)

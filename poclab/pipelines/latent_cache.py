@@ -13,8 +13,6 @@ the cache is reproducible. Refinement takes seconds per shape, so every shape is
 
 from __future__ import annotations
 
-import hashlib
-import json
 import os
 from dataclasses import asdict
 from pathlib import Path
@@ -28,7 +26,7 @@ from poclab.models.checkpoint import file_sha256, load_checkpoint
 from poclab.models.config import ModelConfig
 from poclab.models.grid_codes import encode_grid
 from poclab.pipelines.refine import RefineSettings, refine_codes
-from poclab.pipelines.tile_bank import dataset_fingerprint
+from poclab.pipelines.tile_bank import cache_key, dataset_fingerprint
 
 CHUNK_SHAPES = 32  # shapes per resumable part file
 
@@ -77,7 +75,7 @@ def build_latent_cache(
     identity = {"pvae": file_sha256(vae_checkpoint), "data": data_fingerprint or dataset_fingerprint(records)}
     if refine is not None:
         identity["refine"] = asdict(refine)
-    key = hashlib.sha256(json.dumps(identity).encode()).hexdigest()[:16]
+    key = cache_key(identity, sort_keys=False)
     prefix, chunk = ("latents", CHUNK_SHAPES) if refine is None else ("refined", 1)
     cache_dir = Path(cache_dir)
     final = cache_dir / f"{prefix}-{key}.npy"

@@ -95,6 +95,15 @@ def dataset_fingerprint(records: Sequence) -> str:
     return digest.hexdigest()
 
 
+def cache_key(identity: dict, sort_keys: bool = True) -> str:
+    """16 hex digits of the SHA-256 of ``identity`` as JSON: the name of a cache built from exactly these inputs.
+
+    ``sort_keys=False`` hashes the keys in insertion order, which is how the latent cache has always named its
+    files; changing that would rebuild every existing latent cache (minutes per thousand shapes).
+    """
+    return hashlib.sha256(json.dumps(identity, sort_keys=sort_keys).encode()).hexdigest()[:16]
+
+
 def _shape_tiles(record, config: TileBankConfig, index: int) -> tuple[np.ndarray, np.ndarray]:
     """One shape's tiles (K, p, p, p) float32 and their sources (K,) int8."""
     sdf = np.asarray(record.sdf, dtype=np.float32)
@@ -131,8 +140,7 @@ def build_tile_bank(records: Sequence, config: TileBankConfig, cache_dir: str | 
         )
     fingerprint = fingerprint or dataset_fingerprint(records)
     settings = {"fingerprint": fingerprint, **asdict(config)}
-    key = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
-    directory = Path(cache_dir) / f"tiles-{key}"
+    directory = Path(cache_dir) / f"tiles-{cache_key(settings)}"
     if (directory / "manifest.json").is_file():
         return open_tile_bank(directory)
     parts = directory / "parts"

@@ -16,8 +16,6 @@ data set's fingerprint). A batch of 32 then takes about 0.05 s to read, against 
 
 from __future__ import annotations
 
-import hashlib
-import json
 import os
 from pathlib import Path
 from typing import Sequence
@@ -27,15 +25,14 @@ from tqdm.auto import tqdm
 
 from poclab.errors import DatasetError
 from poclab.geometry.tile_sampling import normalized_grid_tiles
-from poclab.pipelines.tile_bank import dataset_fingerprint
+from poclab.pipelines.tile_bank import cache_key, dataset_fingerprint
 
 
 def truth_tile_cache_path(cache_dir: str | os.PathLike, data_fingerprint: str, tile_size: int,
                           resolution: int) -> Path:
     """Where the cache of these shapes and this tiling lives (it may not exist yet)."""
     identity = {"data": data_fingerprint, "tile_size": tile_size, "resolution": resolution}
-    key = hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:16]
-    return Path(cache_dir) / f"truth-{key}.npy"
+    return Path(cache_dir) / f"truth-{cache_key(identity)}.npy"
 
 
 def build_truth_tile_cache(
