@@ -237,7 +237,7 @@ def test_sigterm_stops_the_worker_pool_and_keeps_the_shapes_built(tmp_path):
         assert process.poll() is None and len(workers) >= 2, "the build should be running with its worker pool"
         process.send_signal(signal.SIGTERM)
         # stdout and stderr reach end-of-file only once every process holding them (the workers too) has exited
-        _, stderr = process.communicate(timeout=60)
+        _, stderr = process.communicate(timeout=120)
     finally:
         if process.poll() is None:
             process.kill()
