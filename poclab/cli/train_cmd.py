@@ -73,9 +73,10 @@ def register(subparsers) -> None:
             p.add_argument("--refine-noise", type=float, default=1e-2, help="SLT-AD: std of the start's noise")
             p.add_argument("--sdf-loss-weight", type=float, default=0.0,
                            help="weight of an extra loss on masked surface tiles decoded by the P-VAE, against "
-                                "the shape's SDF (default 0: the paper's latent L1 alone; 1 was tried)")
+                                "the shape's SDF (default 0: the paper's latent L1 alone; the shipped SLT: 1)")
             p.add_argument("--sdf-inside-weight", type=float, default=2.0,
-                           help="with --sdf-loss-weight: extra weight of voxels inside the shape (default 2)")
+                           help="with --sdf-loss-weight: extra weight of voxels inside the shape (default 2; the "
+                                "shipped SLT's last stage: 5, which leaves fewer parts out)")
             p.add_argument("--sdf-tiles", type=int, default=4,
                            help="with --sdf-loss-weight: decoded tiles per shape and step (default 4)")
         p.set_defaults(func=run_vae if name == "vae" else run_slt)
