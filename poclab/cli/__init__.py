@@ -95,5 +95,6 @@ def _run(argv: list[str] | None) -> int:
         print("poclab: interrupted; work written so far is kept (rerun to resume)", file=sys.stderr)
         return 130
 
+
 if __name__ == "__main__":
     sys.exit(main())
