@@ -7,7 +7,6 @@ import types
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from completion_helpers import small_completer
 from poclab.geometry.grid import cell_centers
@@ -31,13 +30,12 @@ def test_median_ms_calls_the_function_repeats_plus_warmup():
 
 def test_bench_tiny_report_and_summary():
     report = bench_tiny(small_completer(), repeats=1)
-    assert set(report["median_ms"]) == {"encode", "slt", "decode", "marching_cubes", "end_to_end",
-                                        "encode_slt_decode"}
-    assert set(report["median_cpu_ms"]) == set(report["median_ms"]) - {"encode_slt_decode"}
+    assert set(report["median_ms"]) == {"encode", "slt", "decode", "decode_all_tiles", "marching_cubes",
+                                        "encode_slt_decode", "end_to_end"}
+    assert set(report["median_cpu_ms"]) == set(report["median_ms"])
+    assert all(value > 0 for value in report["median_ms"].values())
     assert report["slt_one_thread_ms"] > 0
     assert report["given_tiles"] == 32 and report["autoregressive_ms"] > 0
-    assert report["median_ms"]["encode_slt_decode"] == pytest.approx(
-        report["median_ms"]["encode"] + report["median_ms"]["slt"] + report["median_ms"]["decode"], abs=1e-2)
     paper = {"weights": "random", "slt_forward_ms": 1.0, "paper_gpu_ms": 8.6}
     text = format_report({"tiny": report | {"weights": "random"}, "paper": paper, "threads": 2})
     assert "slt, 1 thread" in text and "autoregressive" in text and "random" in text

@@ -5,8 +5,10 @@ What is timed (median over ``repeats`` runs, milliseconds of wall clock, with th
 shape at a time, batch 1, ``torch.no_grad``):
 
 - the tiny preset's stages on the Half task of an analytic shape (a sphere with a box on top, an N^3 grid):
-  P-VAE encode of the given tiles, one SLT forward pass, P-VAE decode of all tiles, marching cubes, and the whole
-  :meth:`Completer.complete` call end to end;
+  P-VAE encode of the given tiles, one SLT forward pass, P-VAE decode as a completion does it (the unknown tiles
+  only, when the given ones keep their SDF, the default; ``decode_all_tiles`` times all 64, the work of the other
+  ``keep_given`` settings), marching cubes, encode + SLT + decode as one :meth:`Completer.complete_grid` call,
+  and the whole :meth:`Completer.complete` call end to end;
 - the autoregressive baseline of the same size (:mod:`poclab.models.autoregressive`), which generates the tokens one
   by one (one forward per token), and its ratio to the SLT's single pass;
 - the paper preset's SLT forward pass (64 tokens of 4096 numbers, width 2048, 20 layers). Its weights are random:
@@ -83,8 +85,11 @@ def bench_tiny(completer: Completer, repeats: int) -> dict[str, Any]:
     measured = {
         "encode": timed(lambda: completer.encode_grid(sdf, which=~mask), repeats),
         "slt": timed(lambda: completer.predict_tokens(tokens, mask), repeats * 5),
-        "decode": timed(lambda: completer.decode_tokens(predicted), repeats),
+        "decode": timed(lambda: completer.decode_keeping_given(predicted, sdf, mask), repeats),
+        "decode_all_tiles": timed(lambda: completer.decode_tokens(predicted), repeats),
         "marching_cubes": timed(lambda: surface_mesh(completed), repeats),
+        # the three stages timed as one call, as a completion runs them (not a sum of medians)
+        "encode_slt_decode": timed(lambda: completer.complete_grid(sdf, mask), repeats),
         "end_to_end": timed(lambda: completer.complete(sdf, mask), repeats),
     }
     stages = {name: wall for name, (wall, _) in measured.items()}
@@ -95,7 +100,6 @@ def bench_tiny(completer: Completer, repeats: int) -> dict[str, Any]:
         slt_one_thread = median_ms(lambda: completer.predict_tokens(tokens, mask), repeats * 5)
     finally:
         torch.set_num_threads(threads)
-    stages["encode_slt_decode"] = round(stages["encode"] + stages["slt"] + stages["decode"], 3)
 
     autoregressive = AutoregressiveTransformer(completer.slt.config).eval()  # the size of the SLT timed
     with torch.no_grad():
