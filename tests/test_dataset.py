@@ -4,6 +4,11 @@ from __future__ import annotations
 
 import collections
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -218,12 +223,6 @@ def _children(pid: int) -> set[int]:
 
 @pytest.mark.skipif(not Path("/proc/self/stat").is_file(), reason="reads the process table from Linux /proc")
 def test_sigterm_stops_the_worker_pool_and_keeps_the_shapes_built(tmp_path):
-    import os
-    import signal
-    import subprocess
-    import sys
-    import time
-
     out = tmp_path / "ds"
     command = [sys.executable, "-m", "poclab", "dataset", "synthetic", "--out", str(out), "--count", "200",
                "-r", str(RES), "--seed", str(SEED), "--workers", "2", "--no-progress"]

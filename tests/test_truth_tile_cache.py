@@ -69,7 +69,6 @@ def test_bad_input_is_refused_and_an_interrupted_build_leaves_nothing(records, t
     assert list(tmp_path.iterdir()) == []  # the half-written file is gone, no final file appeared
 
 
-
 def test_cache_names_stay_those_of_earlier_releases(tmp_path):
     # The values are the names the earlier, inline hashing gave; a change would silently rebuild every cache on
     # disk (the latent cache hashes its keys in insertion order, the others sorted).
