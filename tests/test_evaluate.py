@@ -119,7 +119,7 @@ def test_cli_retrieval_searches_the_data_set_it_is_given_and_notes_another(tmp_p
     from poclab.cli import main
     from poclab.data.dataset import ShapeDataset, build_dataset
     from poclab.models.checkpoint import save_checkpoint
-    from poclab.pipelines.tile_bank import dataset_fingerprint
+    from poclab.pipelines.cache_keys import dataset_fingerprint
 
     settings = dict(resolution=32, categories=("vase", "mug"), splits=(0.5, 0.0, 0.5), progress=False)
     small, large = build_dataset(tmp_path / "small", count=4, **settings), build_dataset(tmp_path / "large", count=8,

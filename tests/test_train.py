@@ -20,8 +20,8 @@ from poclab.geometry.tile_sampling import normalize_grid_tiles
 from poclab.geometry.tiles import grid_to_tiles
 from poclab.models.checkpoint import load_checkpoint, read_checkpoint
 from poclab.pipelines.engine import LossLog, cosine_lr
-from poclab.pipelines.tile_bank import (SOURCE_GRID, TileBankConfig, bank_manifest, build_tile_bank,
-                                        dataset_fingerprint)
+from poclab.pipelines.cache_keys import dataset_fingerprint
+from poclab.pipelines.tile_bank import SOURCE_GRID, TileBankConfig, bank_manifest, build_tile_bank
 from poclab.pipelines.train_slt import SLTTrainConfig, train_slt
 from poclab.pipelines.train_vae import VAETrainConfig, train_vae
 from test_checkpoint import small_config

@@ -77,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
     from poclab.pipelines.complete import Completer
     from poclab.pipelines.evaluate import EvaluationConfig, evaluate
     from poclab.pipelines.slt_ad import SHIPPED_SLT_AD, VariantCompleter
-    from poclab.pipelines.tile_bank import dataset_fingerprint
+    from poclab.pipelines.cache_keys import dataset_fingerprint
 
     if args.limit is not None and args.limit <= 0:
         raise PoclabError(f"--limit must be positive, got {args.limit}")

@@ -19,7 +19,6 @@ measured and recorded while building.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
@@ -32,6 +31,7 @@ import trimesh
 from tqdm.auto import tqdm
 
 from poclab.errors import DatasetError
+from poclab.pipelines.cache_keys import cache_key, dataset_fingerprint
 from poclab.geometry.tile_sampling import normalized_grid_tiles, sample_surface_tiles
 
 SOURCE_GRID, SOURCE_SURFACE = 0, 1
@@ -83,25 +83,6 @@ class TileBank:
 def shape_mesh(record) -> trimesh.Trimesh:
     """The record's surface as a trimesh (vertices are in cube coordinates, like its SDF)."""
     return trimesh.Trimesh(np.asarray(record.vertices, np.float64), np.asarray(record.faces, np.int64), process=False)
-
-
-def dataset_fingerprint(records: Sequence) -> str:
-    """SHA-256 over every record's id, SDF and mesh bytes: changes whenever the data changes."""
-    digest = hashlib.sha256()
-    for record in records:
-        digest.update(str(record.id).encode())
-        for array in (record.sdf, record.vertices, record.faces):
-            digest.update(np.ascontiguousarray(array).tobytes())
-    return digest.hexdigest()
-
-
-def cache_key(identity: dict, sort_keys: bool = True) -> str:
-    """16 hex digits of the SHA-256 of ``identity`` as JSON: the name of a cache built from exactly these inputs.
-
-    ``sort_keys=False`` hashes the keys in insertion order, which is how the latent cache has always named its
-    files; changing that would rebuild every existing latent cache (minutes per thousand shapes).
-    """
-    return hashlib.sha256(json.dumps(identity, sort_keys=sort_keys).encode()).hexdigest()[:16]
 
 
 def _shape_tiles(record, config: TileBankConfig, index: int) -> tuple[np.ndarray, np.ndarray]:

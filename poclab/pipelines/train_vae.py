@@ -31,7 +31,8 @@ from poclab.models.pvae import PVAE, pvae_loss
 from poclab.pipelines.engine import Distributed, LoopConfig, LoopResult, LossLog, run_loop, step_batches
 from poclab.pipelines.run_dir import RunDir
 from poclab.pipelines.shape_input import surface_mesh
-from poclab.pipelines.tile_bank import TileBank, TileBankConfig, build_tile_bank, dataset_fingerprint, shape_mesh
+from poclab.pipelines.cache_keys import dataset_fingerprint
+from poclab.pipelines.tile_bank import TileBank, TileBankConfig, build_tile_bank, shape_mesh
 
 
 @dataclass(frozen=True)

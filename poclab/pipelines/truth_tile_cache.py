@@ -25,7 +25,7 @@ from tqdm.auto import tqdm
 
 from poclab.errors import DatasetError
 from poclab.geometry.tile_sampling import normalized_grid_tiles
-from poclab.pipelines.tile_bank import cache_key, dataset_fingerprint
+from poclab.pipelines.cache_keys import cache_key, dataset_fingerprint
 
 
 def truth_tile_cache_path(cache_dir: str | os.PathLike, data_fingerprint: str, tile_size: int,
