@@ -81,7 +81,7 @@ def bench_tiny(completer: Completer, repeats: int) -> dict[str, Any]:
     mask = task_mask("half", config.tiles_per_axis)
     tokens = completer.encode_grid(sdf, which=~mask)
     predicted = completer.predict_tokens(tokens, mask)
-    completed = completer.decode_tokens(predicted)
+    completed = completer.decode_keeping_given(predicted, sdf, mask)  # the grid a completion meshes
     measured = {
         "encode": timed(lambda: completer.encode_grid(sdf, which=~mask), repeats),
         "slt": timed(lambda: completer.predict_tokens(tokens, mask), repeats * 5),
