@@ -19,8 +19,8 @@ from poclab.geometry.sdf import mesh_to_sdf
 from poclab.geometry.tile_sampling import normalize_grid_tiles
 from poclab.geometry.tiles import grid_to_tiles
 from poclab.models.checkpoint import load_checkpoint, read_checkpoint
-from poclab.pipelines.engine import LossLog, cosine_lr
 from poclab.pipelines.cache_keys import dataset_fingerprint
+from poclab.pipelines.engine import LossLog, cosine_lr
 from poclab.pipelines.tile_bank import SOURCE_GRID, TileBankConfig, bank_manifest, build_tile_bank
 from poclab.pipelines.train_slt import SLTTrainConfig, train_slt
 from poclab.pipelines.train_vae import VAETrainConfig, train_vae
@@ -184,6 +184,12 @@ def test_slt_init_starts_from_another_run_grows_shallower_ones_and_refuses_other
     extra = load_checkpoint(tmp_path / "c" / "slt.pt", "slt").extra
     assert extra["init_sha256"] and extra["train_shapes"] == len(records)
     assert extra["train_data_sha256"] == dataset_fingerprint(records)  # what evaluate's retrieval note compares
+    assert extra["train"]["init"] == str(start)
+    # an export keeps the init's file name, not the trainer's directories (init_sha256 still names its bytes)
+    assert cli_main(["export", str(tmp_path / "c" / "slt.pt"), "-o", str(tmp_path / "c.pt"), "--half"]) == 0
+    shared = load_checkpoint(tmp_path / "c.pt", "slt").extra
+    assert shared["train"]["init"] == "slt.pt" and str(tmp_path) not in repr(shared)
+    assert shared["init_sha256"] == extra["init_sha256"]
 
     # A preset with more layers grows the initial SLT (grow_depth): the same function before any update.
     deeper = replace(config, slt=replace(config.slt, layers=config.slt.layers + 1))

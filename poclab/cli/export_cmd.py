@@ -3,6 +3,8 @@
 The output keeps the model's config, kind, step and training settings (so it loads with ``--checkpoint`` like
 any other) and drops the optimizer state, which is most of a training checkpoint's size. ``--half`` stores the
 weights as float16; loading copies them into the float32 model, so inference still runs in float32.
+An exported file is meant to travel, so the training record keeps only the file name of the ``--init``
+checkpoint, not the directories of the machine that trained it (``init_sha256`` identifies its bytes).
 """
 
 from __future__ import annotations
@@ -24,9 +26,18 @@ def run(args) -> int:
 
     kind = read_checkpoint(args.checkpoint)["kind"]
     ckpt = load_checkpoint(args.checkpoint, kind)  # rebuilds the model, so a damaged file fails here
-    extra = {**ckpt.extra, "exported_from_step": ckpt.step, "stored_dtype": "float16" if args.half else "float32"}
+    extra = {**shareable(ckpt.extra), "exported_from_step": ckpt.step,
+             "stored_dtype": "float16" if args.half else "float32"}
     model = ckpt.model.half() if args.half else ckpt.model  # integer buffers (BatchNorm counters) stay as they are
     out = save_checkpoint(Path(args.out), model, ckpt.config, kind, ckpt.step, None, extra)
     size = out.stat().st_size / 1e6
     print(f"{out}: {kind} of preset {ckpt.config.name!r} at step {ckpt.step}, {size:.1f} MB")
     return 0
+
+
+def shareable(extra: dict) -> dict:
+    """``extra`` with the ``--init`` path of its training settings reduced to the file name."""
+    train = extra.get("train")
+    if not isinstance(train, dict) or not train.get("init"):
+        return dict(extra)
+    return {**extra, "train": {**train, "init": Path(train["init"]).name}}
