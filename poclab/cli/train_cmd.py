@@ -76,7 +76,7 @@ def register(subparsers) -> None:
                                 "the shape's SDF (default 0: the paper's latent L1 alone; the shipped SLT: 1)")
             p.add_argument("--sdf-inside-weight", type=float, default=2.0,
                            help="with --sdf-loss-weight: extra weight of voxels inside the shape (default 2; the "
-                                "shipped SLT's last stage: 5, which leaves fewer parts out)")
+                                "shipped SLT's last two stages: 5, then 10, which leave fewer parts out)")
             p.add_argument("--sdf-tiles", type=int, default=4,
                            help="with --sdf-loss-weight: decoded tiles per shape and step (default 4)")
         p.set_defaults(func=run_vae if name == "vae" else run_slt)
