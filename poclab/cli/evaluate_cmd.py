@@ -74,10 +74,10 @@ def run(args: argparse.Namespace) -> int:
     from poclab.data.dataset import open_split
     from poclab.errors import DatasetError
     from poclab.pipelines.baselines import RetrievalIndex
+    from poclab.pipelines.cache_keys import dataset_fingerprint
     from poclab.pipelines.complete import Completer
     from poclab.pipelines.evaluate import EvaluationConfig, evaluate
     from poclab.pipelines.slt_ad import SHIPPED_SLT_AD, VariantCompleter
-    from poclab.pipelines.cache_keys import dataset_fingerprint
 
     if args.limit is not None and args.limit <= 0:
         raise PoclabError(f"--limit must be positive, got {args.limit}")

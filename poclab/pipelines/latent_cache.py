@@ -25,8 +25,8 @@ from poclab.errors import CheckpointError, DatasetError
 from poclab.models.checkpoint import file_sha256, load_checkpoint
 from poclab.models.config import ModelConfig
 from poclab.models.grid_codes import encode_grid
-from poclab.pipelines.refine import RefineSettings, refine_codes
 from poclab.pipelines.cache_keys import cache_key, dataset_fingerprint
+from poclab.pipelines.refine import RefineSettings, refine_codes
 
 CHUNK_SHAPES = 32  # shapes per resumable part file
 

@@ -31,8 +31,8 @@ import trimesh
 from tqdm.auto import tqdm
 
 from poclab.errors import DatasetError
-from poclab.pipelines.cache_keys import cache_key, dataset_fingerprint
 from poclab.geometry.tile_sampling import normalized_grid_tiles, sample_surface_tiles
+from poclab.pipelines.cache_keys import cache_key, dataset_fingerprint
 
 SOURCE_GRID, SOURCE_SURFACE = 0, 1
 

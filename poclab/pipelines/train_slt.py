@@ -36,10 +36,10 @@ from poclab.models.config import ModelConfig
 from poclab.models.masks import sample_training_masks, surface_tiles
 from poclab.models.slt import SLT, grow_depth, slt_loss
 from poclab.models.surface_loss import decoded_sdf_loss, pick_surface_tiles
+from poclab.pipelines.cache_keys import dataset_fingerprint
 from poclab.pipelines.engine import Distributed, LoopConfig, LoopResult, LossLog, run_loop, step_batches, step_seed
 from poclab.pipelines.latent_cache import build_latent_cache, load_frozen_pvae
 from poclab.pipelines.refine import RefineSettings
-from poclab.pipelines.cache_keys import dataset_fingerprint
 from poclab.pipelines.truth_tile_cache import build_truth_tile_cache
 from poclab.pipelines.run_dir import RunDir
 
