@@ -7,8 +7,8 @@ shape at a time, batch 1, ``torch.no_grad``):
 - the tiny preset's stages on the Half task of an analytic shape (a sphere with a box on top, an N^3 grid):
   P-VAE encode of the given tiles, one SLT forward pass, P-VAE decode as a completion does it (the unknown tiles
   only, when the given ones keep their SDF, the default; ``decode_all_tiles`` times all 64, the work of the other
-  ``keep_given`` settings), marching cubes of that completed grid, encode + SLT + decode as one :meth:`Completer.complete_grid` call,
-  and the whole :meth:`Completer.complete` call end to end;
+  ``keep_given`` settings), marching cubes of that completed grid, encode + SLT + decode as one
+  :meth:`Completer.complete_grid` call, and the whole :meth:`Completer.complete` call end to end;
 - the autoregressive baseline of the same size (:mod:`poclab.models.autoregressive`), which generates the tokens one
   by one (one forward per token), and its ratio to the SLT's single pass;
 - the paper preset's SLT forward pass (64 tokens of 4096 numbers, width 2048, 20 layers). Its weights are random:
