@@ -13,7 +13,7 @@ from poclab.geometry.tile_sampling import (
     sample_surface_tiles,
     tile_offsets,
 )
-from poclab.geometry.tiles import grid_to_tiles, replace_tiles, tile_bounds, tile_coords, tiles_to_grid
+from poclab.geometry.tiles import grid_to_tiles, point_tiles, replace_tiles, tile_bounds, tile_coords, tiles_to_grid
 
 
 def naive_tiles(grid, p):
@@ -81,6 +81,17 @@ def test_token_order_and_coordinates_agree():
     for tok in (0, 5, 63):
         pts = tiles[:, tok].reshape(3, -1).T
         assert np.all(pts > bounds[tok, 0]) and np.all(pts < bounds[tok, 1])
+
+
+def test_point_tiles_agree_with_the_tile_cut_of_the_grid():
+    n, p = 16, 4
+    centres = grid_points(n).reshape(n, n, n, 3)
+    # every cell of a tile holds that tile's token; point_tiles of the cell centres must read the same
+    token_grid = tiles_to_grid(np.broadcast_to(np.arange(64)[:, None, None, None], (64, p, p, p)).copy())
+    np.testing.assert_array_equal(point_tiles(centres.reshape(-1, 3), n // p), token_grid.reshape(-1))
+    # shared faces go up, the cube's own faces and points beyond them to the nearest tile
+    assert point_tiles(np.array([[-0.5, 0.0, 0.5]]), 4).tolist() == [(1 * 4 + 2) * 4 + 3]
+    assert point_tiles(np.array([[-1.0, 1.0, 3.0], [-7.0, -1.0, 1.0]]), 4).tolist() == [15, 3]
 
 
 @pytest.mark.parametrize("n", [0, -16, 20, 15.5])

@@ -9,9 +9,14 @@ For every shape of a split and every task, with the shipped (or given) models an
   F1 and CD as ``poclab evaluate`` reports them (means over categories of per-category means).
 
 The oracle is not a method (it reads the answer); it measures how much of the gap to a baseline the vanished tiles
-explain. The model card quotes this script's output:
+explain. ``--worst N`` also lists, per task, the N shapes with the largest CD and where their CD comes from: its two
+directions (completion -> ground truth, which spurious parts raise; ground truth -> completion, which missing parts
+raise) and the tiles that hold most of it, each labelled ``given``, ``vanished``, ``spurious`` or ``surface``
+(unknown, surface in both). A mean CD over 64 shapes is often set by a few of them. The model card quotes this
+script's output:
 
     python tools/completion_gaps.py --tasks half,oct,r25,r50,r75 --split test
+    python tools/completion_gaps.py --tasks oct,r75 --split test --worst 5
 """
 
 from __future__ import annotations
@@ -24,14 +29,73 @@ import torch
 from tqdm.auto import tqdm
 
 from poclab.data.dataset import ensure_dataset, open_split
+from scipy.spatial import cKDTree
+
 from poclab.geometry.metrics import MetricConfig, compute_metrics
-from poclab.geometry.tiles import grid_to_tiles, replace_tiles
+from poclab.geometry.surface_sampling import is_empty_surface, sample_surface
+from poclab.geometry.tiles import grid_to_tiles, point_tiles, replace_tiles
 from poclab.models.masks import surface_tiles, task_mask
 from poclab.pipelines.complete import Completer
 from poclab.pipelines.evaluate import mask_seed
 from poclab.pipelines.shape_input import surface_mesh
 
 THIN = 0.02  # cube units: 2/3 of a voxel at 64^3
+
+
+def chamfer_by_tile(pred_mesh, gt_mesh, tiles_per_axis: int, config: MetricConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Each tile's share of the CD of ``compute_metrics``, per direction: two (T^3,) arrays that sum to its CD.
+
+    The first is completion -> ground truth (summed over the tiles of the completion's points), the second ground
+    truth -> completion (over the tiles of the ground truth's points). Same samples as ``compute_metrics``.
+    """
+    n_tiles = tiles_per_axis**3
+    if is_empty_surface(pred_mesh):
+        return np.zeros(n_tiles), np.full(n_tiles, np.inf)
+    # compute_metrics samples the prediction and the ground truth from these first two streams of its seed
+    pred_rng, gt_rng, _ = (np.random.default_rng(s) for s in np.random.SeedSequence(config.seed).spawn(3))
+    gt_points, _ = sample_surface(gt_mesh, config.points, seed=gt_rng)
+    pred_points, _ = sample_surface(pred_mesh, config.points, seed=pred_rng)
+    diagonal = float(np.linalg.norm(gt_mesh.bounds[1] - gt_mesh.bounds[0]))
+    parts = []
+    for queries, reference in ((pred_points, gt_points), (gt_points, pred_points)):
+        squared = (cKDTree(reference).query(queries)[0] / diagonal) ** 2
+        parts.append(np.bincount(point_tiles(queries, tiles_per_axis), weights=1000.0 * squared / len(queries),
+                                 minlength=n_tiles))
+    return parts[0], parts[1]
+
+
+def tile_labels(mask: np.ndarray, truth: np.ndarray, ours: np.ndarray) -> np.ndarray:
+    """(T^3,) label of each tile: given, vanished, spurious, surface (unknown, surface in both) or empty."""
+    labels = np.full(mask.shape, "empty", dtype=object)
+    labels[mask & truth & ours] = "surface"
+    labels[mask & truth & ~ours] = "vanished"
+    labels[mask & ~truth & ours] = "spurious"
+    labels[~mask] = "given"
+    return labels
+
+
+def worst_shapes(completer: Completer, records, task: str, points: int, seed: int, count: int) -> list[str]:
+    """Lines describing the ``count`` shapes with the largest CD on ``task`` and the tiles that hold most of it."""
+    p, t = completer.config.tile_size, completer.tiles_per_axis
+    config = MetricConfig(points=points, seed=seed)
+    found = []
+    for i, record in enumerate(tqdm(records, desc=f"{task} CD by tile", unit="shape")):
+        mask = np.asarray(task_mask(task, t, mask_seed(seed, i))).reshape(-1)
+        completed = completer.complete_grid(record.sdf, mask)
+        to_truth, to_ours = chamfer_by_tile(surface_mesh(completed), surface_mesh(record.sdf), t, config)
+        labels = tile_labels(mask, surface_tiles(grid_to_tiles(record.sdf, p)),
+                             surface_tiles(grid_to_tiles(completed, p)))
+        found.append((to_truth.sum() + to_ours.sum(), record, to_truth, to_ours, labels))
+    found.sort(key=lambda item: -item[0])
+    lines = [f"{task}: the {count} largest CDs of {len(records)} (a shape adds CD / {len(records)} to the mean when "
+             "every category has the same number of shapes)"]
+    for cd, record, to_truth, to_ours, labels in found[:count]:
+        lines.append(f"  {record.id}  CD {cd:.3f} = {to_truth.sum():.3f} (completion -> truth) + "
+                     f"{to_ours.sum():.3f} (truth -> completion)")
+        for name, part in (("completion -> truth", to_truth), ("truth -> completion", to_ours)):
+            top = [k for k in np.argsort(-part)[:4] if part[k] > 0.05 * cd]
+            lines.append(f"    {name}: " + (", ".join(f"tile {k} {labels[k]} {part[k]:.3f}" for k in top) or "-"))
+    return lines
 
 
 def task_gaps(completer: Completer, records, task: str, points: int, seed: int) -> dict[str, float]:
@@ -76,6 +140,8 @@ def main() -> None:
     parser.add_argument("--vae", default=None, help="P-VAE checkpoint (default: the shipped one)")
     parser.add_argument("--checkpoint", default=None, help="SLT checkpoint (default: the shipped one)")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--worst", type=int, default=0, metavar="N",
+                        help="also list the N shapes with the largest CD per task and the tiles that hold it")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     completer = Completer.from_checkpoints(args.vae, args.checkpoint)
@@ -87,6 +153,8 @@ def main() -> None:
     for task, row in rows.items():
         print(f"{task:<5} " + "  ".join(f"{row[c]:>14.1%}" if c.endswith(("vanished", "spurious")) else
                                       f"{row[c]:>14.3f}" for c in columns))
+    for task in args.tasks.split(",") if args.worst > 0 else ():
+        print("\n".join(worst_shapes(completer, records, task, args.points, args.seed, args.worst)))
 
 
 if __name__ == "__main__":

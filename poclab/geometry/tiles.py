@@ -74,3 +74,14 @@ def tile_bounds(tiles_per_axis: int) -> np.ndarray:
     side = 2.0 / t
     lo = -1.0 + tile_coords(t) * side
     return np.stack([lo, lo + side], axis=1)
+
+
+def point_tiles(points: np.ndarray, tiles_per_axis: int) -> np.ndarray:
+    """(M,) int64 token of the tile that holds each of the (M, 3) ``points`` (cube coordinates).
+
+    Tile k along an axis covers [-1 + k * 2/T, -1 + (k + 1) * 2/T]; a point on a shared face goes to the upper
+    tile, and points outside the cube go to the nearest tile (the cube's own surface included).
+    """
+    t = int(tiles_per_axis)
+    ijk = np.clip(np.floor((np.asarray(points, dtype=np.float64) + 1.0) * (t / 2.0)).astype(np.int64), 0, t - 1)
+    return (ijk[:, 0] * t + ijk[:, 1]) * t + ijk[:, 2]

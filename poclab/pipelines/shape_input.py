@@ -27,7 +27,7 @@ from poclab.geometry.grid import Normalization
 from poclab.geometry.marching import sdf_to_mesh
 from poclab.geometry.mesh_io import load_mesh, normalize_mesh
 from poclab.geometry.sdf import load_sdf_npz, mesh_to_sdf
-from poclab.geometry.tiles import replace_tiles
+from poclab.geometry.tiles import point_tiles, replace_tiles
 
 FAR_OUTSIDE = 2.0 * math.sqrt(3.0)  # the cube's diagonal: farther than any surface inside [-1, 1]^3
 
@@ -93,9 +93,7 @@ def partial_mesh(mesh: trimesh.Trimesh, mask: np.ndarray, tiles_per_axis: int) -
     mask = _flat_mask(mask, t**3)
     if len(mesh.faces) == 0:
         return mesh.copy()
-    # Tile k along an axis covers [-1 + k * 2/T, -1 + (k + 1) * 2/T] (SPEC section 2).
-    ijk = np.clip(np.floor((mesh.triangles_center + 1.0) * (t / 2.0)).astype(np.int64), 0, t - 1)
-    token = (ijk[:, 0] * t + ijk[:, 1]) * t + ijk[:, 2]
+    token = point_tiles(mesh.triangles_center, t)
     kept = trimesh.Trimesh(vertices=mesh.vertices, faces=mesh.faces[~mask[token]], process=False)
     kept.remove_unreferenced_vertices()
     return kept
