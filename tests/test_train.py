@@ -18,7 +18,7 @@ from poclab.errors import CheckpointError
 from poclab.geometry.sdf import mesh_to_sdf
 from poclab.geometry.tile_sampling import normalize_grid_tiles
 from poclab.geometry.tiles import grid_to_tiles
-from poclab.models.checkpoint import load_checkpoint, read_checkpoint
+from poclab.models.checkpoint import file_sha256, load_checkpoint, read_checkpoint
 from poclab.pipelines.cache_keys import dataset_fingerprint
 from poclab.pipelines.engine import LossLog, cosine_lr
 from poclab.pipelines.tile_bank import SOURCE_GRID, TileBankConfig, bank_manifest, build_tile_bank
@@ -190,6 +190,17 @@ def test_slt_init_starts_from_another_run_grows_shallower_ones_and_refuses_other
     shared = load_checkpoint(tmp_path / "c.pt", "slt").extra
     assert shared["train"]["init"] == "slt.pt" and str(tmp_path) not in repr(shared)
     assert shared["init_sha256"] == extra["init_sha256"]
+    # the lineage names every stage behind a checkpoint, oldest first: here run a, then (from c's export) run c
+    assert extra["lineage"] == [dict(sha256=file_sha256(start), step=4, train_shapes=len(records),
+                                     train_data_sha256=dataset_fingerprint(records), targets="means",
+                                     pvae_sha256=file_sha256(vae), train=extra["lineage"][0]["train"])]
+    assert extra["lineage"][0]["train"]["steps"] == 4 and "init" not in extra["lineage"][0]["train"]
+    train_slt(config, records, vae, tmp_path / "g", replace(still, init=str(tmp_path / "c.pt")), cache_dir=cache,
+              progress=False)
+    lineage = load_checkpoint(tmp_path / "g" / "slt.pt", "slt").extra["lineage"]
+    assert [entry["sha256"] for entry in lineage] == [file_sha256(start), file_sha256(tmp_path / "c.pt")]
+    assert lineage[1]["init_sha256"] == file_sha256(start) and lineage[1]["train"]["init"] == "slt.pt"
+    assert str(tmp_path) not in repr(lineage)
 
     # A preset with more layers grows the initial SLT (grow_depth): the same function before any update.
     deeper = replace(config, slt=replace(config.slt, layers=config.slt.layers + 1))

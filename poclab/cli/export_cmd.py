@@ -37,7 +37,9 @@ def run(args) -> int:
 
 def shareable(extra: dict) -> dict:
     """``extra`` with the ``--init`` path of its training settings reduced to the file name."""
+    from poclab.pipelines.train_slt import portable_settings
+
     train = extra.get("train")
-    if not isinstance(train, dict) or not train.get("init"):
+    if not isinstance(train, dict):
         return dict(extra)
-    return {**extra, "train": {**train, "init": Path(train["init"]).name}}
+    return {**extra, "train": portable_settings(train)}

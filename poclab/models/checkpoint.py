@@ -10,7 +10,8 @@ A checkpoint is a ``torch.save`` dict (loaded back with ``weights_only=True``, s
     step            optimizer steps done when it was written
     model           the state dict (BatchNorm buffers included)
     optimizer       the optimizer's state dict, or None (shipped weights leave it out)
-    extra           a dict of plain values (training config, data set identity, P-VAE hash, ...)
+    extra           a dict of plain values (training config, data set identity, P-VAE hash, the SLT's lineage of
+                    earlier training stages when it was fine-tuned with --init, ...)
 
 Files are written atomically (a temporary file in the same directory, then ``os.replace``), so a crash while saving
 leaves the previous checkpoint intact. Every way a file can be wrong raises :class:`~poclab.errors.CheckpointError`

@@ -52,7 +52,8 @@ class SLTTrainConfig:
     :class:`RefineSettings`). ``init`` starts the weights from another SLT checkpoint of the same preset instead of
     from ``seed`` (fine-tuning, e.g. on a larger data set); the optimizer and the schedule start afresh. An ``init``
     with fewer layers than the preset, otherwise the same, is grown to the preset's depth by
-    :func:`~poclab.models.slt.grow_depth` (its new layers start as the identity).
+    :func:`~poclab.models.slt.grow_depth` (its new layers start as the identity). The new checkpoint's ``extra``
+    carries the stages it grew from in ``lineage`` (:func:`training_lineage`).
     """
 
     steps: int | None = None
@@ -115,6 +116,33 @@ def initial_slt(path: str | os.PathLike, model_config: ModelConfig, grow: bool =
     return start_from.model
 
 
+# What a lineage entry keeps of the training record of each stage before this one.
+LINEAGE_KEYS = ("train_shapes", "train_data_sha256", "targets", "pvae_sha256", "init_layers", "init_sha256")
+
+
+def training_lineage(path: str | os.PathLike) -> list[dict]:
+    """The training stages behind checkpoint ``path``, oldest first, ending with ``path`` itself.
+
+    Each entry holds the checkpoint's SHA-256, its step, what it learned from (:data:`LINEAGE_KEYS`) and its
+    training settings, with the ``--init`` path reduced to its file name (an entry is meant to travel with the
+    weights, not to name the trainer's directories). A checkpoint written before lineages were recorded starts
+    the list: the stages before it are then known only by its ``init_sha256``.
+    """
+    ckpt = load_checkpoint(path, "slt")
+    entry = {"sha256": file_sha256(path), "step": ckpt.step}
+    entry.update({key: ckpt.extra[key] for key in LINEAGE_KEYS if key in ckpt.extra})
+    if isinstance(ckpt.extra.get("train"), dict):
+        entry["train"] = portable_settings(ckpt.extra["train"])
+    return [*ckpt.extra.get("lineage", []), entry]
+
+
+def portable_settings(settings: dict) -> dict:
+    """Training settings with the ``init`` path (if any) reduced to its file name."""
+    if not settings.get("init"):
+        return dict(settings)
+    return {**settings, "init": Path(settings["init"]).name}
+
+
 def train_slt(
     model_config: ModelConfig,
     train_records: Sequence,
@@ -160,6 +188,7 @@ def train_slt(
         with torch.random.fork_rng():
             extra["init_layers"] = initial_slt(train.init, model_config, grow=False).config.layers
         extra["init_sha256"] = file_sha256(train.init)
+        extra["lineage"] = training_lineage(train.init)
     run = RunDir(run_dir, "slt", model_config, settings, resume, extra=extra)
     cache = Path(cache_dir) if cache_dir is not None else run.path / "cache"
 
