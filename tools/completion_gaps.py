@@ -12,7 +12,9 @@ The oracle is not a method (it reads the answer); it measures how much of the ga
 explain. ``--worst N`` also lists, per task, the N shapes with the largest CD and where their CD comes from: its two
 directions (completion -> ground truth, which spurious parts raise; ground truth -> completion, which missing parts
 raise) and the tiles that hold most of it, each labelled ``given``, ``vanished``, ``spurious`` or ``surface``
-(unknown, surface in both). A mean CD over 64 shapes is often set by a few of them. The model card quotes this
+(unknown, surface in both). Completion points in a ``given`` tile lie on a seam: where unknown tiles' surface meets
+a given tile's face, marching cubes closes it up to half a voxel into the given tile. A mean CD over 64 shapes is
+often set by a few of them. The model card quotes this
 script's output:
 
     python tools/completion_gaps.py --tasks half,oct,r25,r50,r75 --split test
