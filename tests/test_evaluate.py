@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import types
 
 import pytest
@@ -33,6 +34,10 @@ def test_rows_are_means_of_category_means_and_in_is_a_fraction():
         assert slt.metrics[name] == pytest.approx((0.2 + 0.9) / 2)  # not the plain mean 0.375
     assert slt.per_category["a"]["f1"] == pytest.approx(0.2)
     assert paper.metrics["f1"] == PAPER_COMPLETION["half"]["f1"] and paper.metrics["uhd"] is None
+    assert slt.median_cd == pytest.approx((0.2 + 0.3) / 2) and paper.median_cd is None  # pooled over shapes
+    # an empty completion (CD inf) sets the mean to inf but moves the median only by one place
+    rows = aggregate(scores + [_score("b", math.inf)], ["half"])
+    assert rows[0].metrics["cd"] == math.inf and rows[0].median_cd == pytest.approx(0.3)
 
 
 def test_paper_numbers_have_every_task_and_metric():
@@ -85,7 +90,10 @@ def test_evaluate_end_to_end_small():
     assert input_half.metrics["uhd"] is not None and 0 <= input_half.metrics["iou"] < 1
 
     table = report.format_table()
-    assert "paper" in table and "0.8468" in table and "P-VAE recon" in table
+    assert "paper" in table and "0.8468" in table and "P-VAE recon" in table and "CD MEDIAN" in table
+    slt_half = next(r for r in report.rows if r.method == "SLT" and r.task == "half")
+    shape_cds = sorted(x["metrics"]["cd"] for x in report.shapes if x["method"] == "SLT" and x["task"] == "half")
+    assert slt_half.median_cd == pytest.approx(shape_cds[1])  # three shapes: the middle one
     assert json.loads(json.dumps(report.to_json()))["rows"][0]["method"] == "P-VAE recon"
     again = evaluate(completer, shapes[2:], config, retrieval_index=index, progress=False)
     assert again.to_json()["shapes"] == [x for x in report.to_json()["shapes"] if x["shape_id"] == "s2"]

@@ -2,7 +2,8 @@
 
 Rows per task: the SLT, "input only" (the given tiles, nothing completed) and "retrieval" (the training shape with
 the nearest latents at the given tiles, pasted into the unknown tiles), each followed by the paper's numbers; plus
-the P-VAE reconstruction row. Every number is the mean over categories of the per-category means. Surface metrics
+the P-VAE reconstruction row. Every number is the mean over categories of the per-category means except in the last
+column, the median CD over all shapes (a few hard shapes can set a mean CD). Surface metrics
 use ``--points`` samples per mesh (default 100k, not the paper's 1M, so that a split runs in minutes on a CPU; at
 100k a shape compared with itself scores F1 0.9996 on the test split, while 20k gives only 0.90 and 10k 0.73, so
 fewer points measure the sampling, not the shape). ``--keep-given`` says what completions keep of the given tiles

@@ -13,7 +13,8 @@ an evaluation of the training split is fair) are scored with
   with a seed derived from (``seed``, shape index), so every shape gets its own random mask and the table is
   reproducible;
 - a row's numbers are the **mean over categories of the per-category means** (as the paper reports "the mean over
-  all categories"), so a category with many shapes weighs as much as one with few.
+  all categories"), so a category with many shapes weighs as much as one with few; beside them, each row has the
+  median CD over all its shapes (``TableRow.median_cd``), since a few hard shapes can set a mean CD.
 
 IN is returned in percent by ``compute_metrics``; the table shows it as a fraction (0-1), the unit of the paper's
 numbers (0.4196 for Half), so that ours and the paper's sit side by side. An empty completion (no zero crossing)
@@ -96,13 +97,18 @@ class EvaluationConfig:
 
 @dataclass(frozen=True)
 class TableRow:
-    """One row: ``method`` on ``task`` (``"recon"`` for the P-VAE row); ``metrics`` are means of category means."""
+    """One row: ``method`` on ``task`` (``"recon"`` for the P-VAE row); ``metrics`` are means of category means.
+
+    ``median_cd`` is the median CD over the row's shapes, pooled (None for the paper's rows, which do not give one):
+    a mean CD is often set by a few shapes, and the median shows what a typical completion scores.
+    """
 
     method: str
     task: str
     metrics: dict[str, float | None]
     n_shapes: int
     per_category: dict[str, dict[str, float | None]] = field(default_factory=dict)
+    median_cd: float | None = None
 
 
 @dataclass(frozen=True)
@@ -127,16 +133,18 @@ class EvaluationReport:
 
     def format_table(self) -> str:
         """An aligned text table, grouped by task, the paper's row under ours."""
-        head = ["task", "method", "n"] + [m.upper() for m in TABLE_METRICS]
+        head = ["task", "method", "n"] + [m.upper() for m in TABLE_METRICS] + ["CD MEDIAN"]
         lines = [head]
         for row in self.rows:
             cells = [row.task, row.method, str(row.n_shapes) if row.n_shapes else "-"]
-            lines.append(cells + [_format_value(row.metrics.get(m)) for m in TABLE_METRICS])
+            lines.append(cells + [_format_value(row.metrics.get(m)) for m in TABLE_METRICS]
+                         + [_format_value(row.median_cd)])
         widths = [max(len(line[i]) for line in lines) for i in range(len(head))]
         text = ["  ".join(c.ljust(w) if i < 2 else c.rjust(w) for i, (c, w) in enumerate(zip(line, widths)))
                 for line in lines]
         text.insert(1, "-" * len(text[0]))
-        text.append(f"Means over categories of per-category means; IN as a fraction; {self.config.points} points per "
+        text.append(f"Means over categories of per-category means (CD MEDIAN: over all shapes); IN as a fraction; "
+                    f"{self.config.points} points per "
                     "surface. Paper UHD (13-category ShapeNet subset): "
                     + ", ".join(f"{t} {v}" for t, v in PAPER_UHD_13_CATEGORIES.items()) + ".")
         return "\n".join(text)
@@ -209,7 +217,10 @@ def aggregate(scores: Sequence[dict[str, Any]], tasks: Sequence[str]) -> list[Ta
             by_category = groups[(method, task)]
             per_category = {c: _mean_metrics(ms) for c, ms in sorted(by_category.items())}
             n = sum(len(ms) for ms in by_category.values())
-            rows.append(TableRow(method, task, _mean_metrics(list(per_category.values())), n, per_category))
+            cds = [float(m["cd"]) for ms in by_category.values() for m in ms if m.get("cd") is not None]
+            median_cd = float(np.median(cds)) if cds else None  # an empty completion's inf counts as the largest
+            rows.append(TableRow(method, task, _mean_metrics(list(per_category.values())), n, per_category,
+                                 median_cd))
         if present:
             rows.append(TableRow(PAPER, task, {m: paper.get(m) for m in TABLE_METRICS}, 0))
         for variant in (v for v in AD_VARIANTS if v in present and task in PAPER_SLT_AD[v]):
