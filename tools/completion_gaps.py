@@ -14,8 +14,7 @@ directions (completion -> ground truth, which spurious parts raise; ground truth
 raise) and the tiles that hold most of it, each labelled ``given``, ``vanished``, ``spurious`` or ``surface``
 (unknown, surface in both). Completion points in a ``given`` tile lie on a seam: where unknown tiles' surface meets
 a given tile's face, marching cubes closes it up to half a voxel into the given tile. A mean CD over 64 shapes is
-often set by a few of them. The model card quotes this
-script's output:
+often set by a few of them. The model card quotes this script's output:
 
     python tools/completion_gaps.py --tasks half,oct,r25,r50,r75 --split test
     python tools/completion_gaps.py --tasks oct,r75 --split test --worst 5
@@ -28,11 +27,10 @@ import collections
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 from tqdm.auto import tqdm
 
 from poclab.data.dataset import ensure_dataset, open_split
-from scipy.spatial import cKDTree
-
 from poclab.geometry.metrics import MetricConfig, compute_metrics
 from poclab.geometry.surface_sampling import is_empty_surface, sample_surface
 from poclab.geometry.tiles import grid_to_tiles, point_tiles, replace_tiles
