@@ -27,41 +27,18 @@ import collections
 
 import numpy as np
 import torch
-from scipy.spatial import cKDTree
 from tqdm.auto import tqdm
 
 from poclab.data.dataset import ensure_dataset, open_split
+from poclab.geometry.chamfer_by_tile import chamfer_by_tile
 from poclab.geometry.metrics import MetricConfig, compute_metrics
-from poclab.geometry.surface_sampling import is_empty_surface, sample_surface
-from poclab.geometry.tiles import grid_to_tiles, point_tiles, replace_tiles
+from poclab.geometry.tiles import grid_to_tiles, replace_tiles
 from poclab.models.masks import surface_tiles, task_mask
 from poclab.pipelines.complete import Completer
 from poclab.pipelines.evaluate import mask_seed
 from poclab.pipelines.shape_input import surface_mesh
 
 THIN = 0.02  # cube units: 2/3 of a voxel at 64^3
-
-
-def chamfer_by_tile(pred_mesh, gt_mesh, tiles_per_axis: int, config: MetricConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Each tile's share of the CD of ``compute_metrics``, per direction: two (T^3,) arrays that sum to its CD.
-
-    The first is completion -> ground truth (summed over the tiles of the completion's points), the second ground
-    truth -> completion (over the tiles of the ground truth's points). Same samples as ``compute_metrics``.
-    """
-    n_tiles = tiles_per_axis**3
-    if is_empty_surface(pred_mesh):
-        return np.zeros(n_tiles), np.full(n_tiles, np.inf)
-    # compute_metrics samples the prediction and the ground truth from these first two streams of its seed
-    pred_rng, gt_rng, _ = (np.random.default_rng(s) for s in np.random.SeedSequence(config.seed).spawn(3))
-    gt_points, _ = sample_surface(gt_mesh, config.points, seed=gt_rng)
-    pred_points, _ = sample_surface(pred_mesh, config.points, seed=pred_rng)
-    diagonal = float(np.linalg.norm(gt_mesh.bounds[1] - gt_mesh.bounds[0]))
-    parts = []
-    for queries, reference in ((pred_points, gt_points), (gt_points, pred_points)):
-        squared = (cKDTree(reference).query(queries)[0] / diagonal) ** 2
-        parts.append(np.bincount(point_tiles(queries, tiles_per_axis), weights=1000.0 * squared / len(queries),
-                                 minlength=n_tiles))
-    return parts[0], parts[1]
 
 
 def tile_labels(mask: np.ndarray, truth: np.ndarray, ours: np.ndarray) -> np.ndarray:

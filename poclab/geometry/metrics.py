@@ -221,8 +221,7 @@ def compute_metrics(
             results["uhd"] = 0.0 if partial_is_empty else math.inf
         return results
 
-    # Independent streams, so that a mesh compared with itself is not sampled at the very same points.
-    pred_rng, gt_rng, partial_rng = (np.random.default_rng(s) for s in np.random.SeedSequence(config.seed).spawn(3))
+    pred_rng, gt_rng, partial_rng = sampling_streams(config.seed)
     gt_points, gt_normals = sample_surface(gt_mesh, config.points, seed=gt_rng)
     diagonal = float(np.linalg.norm(gt_mesh.bounds[1] - gt_mesh.bounds[0]))
     pred_points, pred_normals = sample_surface(pred_mesh, config.points, seed=pred_rng)
@@ -235,6 +234,13 @@ def compute_metrics(
         surface_metrics(pred_points, pred_normals, gt_points, gt_normals, diagonal, partial_points, config)
     )
     return results
+
+
+def sampling_streams(seed: int) -> tuple[np.random.Generator, np.random.Generator, np.random.Generator]:
+    """The random streams :func:`compute_metrics` samples the prediction, the ground truth and the partial input
+    from. They are independent, so that a mesh compared with itself is not sampled at the very same points."""
+    pred_rng, gt_rng, partial_rng = (np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(3))
+    return pred_rng, gt_rng, partial_rng
 
 
 def surface_metrics(
