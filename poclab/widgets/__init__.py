@@ -43,6 +43,7 @@ _LAZY = {
     "plot_evaluation": "evaluation_plots",
     "plot_metric_by_task": "evaluation_plots",
     "plot_metric_by_category": "evaluation_plots",
+    "plot_cd_by_tile": "tile_shares",
     "text_table": "tables",
     "save_upload": "upload",
 }
