@@ -39,7 +39,7 @@ def plot_cd_by_tile(to_truth: np.ndarray, to_completion: np.ndarray, mask: np.nd
         raise PoclabError(f"the two directions have {to_truth.size} and {to_completion.size} shares; pass one per "
                           "tile for both")
     t = layers[0].shape[0]
-    given = None if mask is None else ~tile_layers(np.asarray(mask, bool).astype(float)).astype(bool)
+    given = None if mask is None else tile_layers(np.asarray(mask, dtype=float)) == 0  # mask True = unknown
     finite = np.concatenate([x[np.isfinite(x)] for x in layers])
     top = float(finite.max()) if finite.size and finite.max() > 0 else 1.0
     fig = Figure(figsize=(2.0 * t + 0.8, 4.4), layout="constrained")
