@@ -15,7 +15,7 @@ from poclab.errors import CheckpointError, MaskError, ResolutionError
 from poclab.geometry.sdf import save_sdf_npz
 from poclab.models.checkpoint import save_checkpoint
 from poclab.models.masks import TASKS, task_mask
-from poclab.pipelines.complete import KEEP_GIVEN, UNCONDITIONAL_WARNING, Completer
+from poclab.pipelines.complete import KEEP_GIVEN, NOTHING_GIVEN_WARNING, UNCONDITIONAL_WARNING, Completer
 from poclab.pipelines.shape_input import FAR_OUTSIDE, load_shape_grid, partial_mesh, partial_sdf, surface_mesh
 from poclab.cli.complete_cmd import KEEP_GIVEN as CLI_KEEP_GIVEN, TASK_NAMES
 
@@ -84,6 +84,17 @@ def test_no_given_tile_is_unconditional_generation(completer, sphere):
     assert result.given == () and UNCONDITIONAL_WARNING in result.warnings
     assert result.sdf.shape == (32, 32, 32) and np.isfinite(result.sdf).all()
     assert UNCONDITIONAL_WARNING not in completer.complete(sphere, task_mask("Half", 4)).warnings
+
+
+def test_given_tiles_without_any_of_the_shape_are_flagged(completer):
+    # a small sphere in the top back left corner; Oct gives the bottom right front octant, which holds none of it
+    corner = sphere_grid(32, 0.2, (-0.6, 0.6, -0.6))
+    oct_mask = task_mask("Oct", 4)
+    result = completer.complete(corner, oct_mask)
+    assert NOTHING_GIVEN_WARNING in result.warnings and UNCONDITIONAL_WARNING not in result.warnings
+    # the same mask on a sphere that reaches into the given octant, and a mask that gives the corner: no flag
+    assert NOTHING_GIVEN_WARNING not in completer.complete(sphere_grid(32, 0.5), oct_mask).warnings
+    assert NOTHING_GIVEN_WARNING not in completer.complete(corner, ~oct_mask).warnings
 
 
 def test_bad_grid_and_mask_raise(completer, sphere):

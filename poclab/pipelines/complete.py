@@ -29,7 +29,9 @@ Masks follow the MAE convention: ``mask[t] = True`` means tile t is unknown. Kno
 whether or not it holds surface, because an empty tile still carries the distances to the surface around it. The
 masks of the evaluation tasks and tiles picked by a user are such regions, so the mask is used exactly as given.
 A mask with no given tile at all is unconditional generation: it still completes, and the result says so in its
-``warnings``.
+``warnings``. So does a mask whose given tiles hold no part of the shape (every given sample outside): the SLT
+then knows only where the shape is not, and what it draws is a guess (on the test split's Oct task, the lamp whose
+given octant is empty has the largest CD of all 64 shapes).
 
 Everything runs on the CPU in eval mode under ``torch.no_grad``, so the same input gives the same output, bit for bit.
 """
@@ -46,7 +48,7 @@ import trimesh
 
 from poclab.errors import CheckpointError, MaskError
 from poclab.geometry.tile_sampling import denormalize_grid_tiles
-from poclab.geometry.tiles import replace_tiles
+from poclab.geometry.tiles import grid_to_tiles, replace_tiles
 from poclab.models.checkpoint import default_checkpoint, file_sha256, load_checkpoint
 from poclab.models.config import ModelConfig
 from poclab.models.grid_codes import decode_grid, encode_grid
@@ -56,6 +58,8 @@ from poclab.models.slt import SLT
 from poclab.pipelines.shape_input import check_grid, surface_mesh
 
 UNCONDITIONAL_WARNING = "no tile is given: this is unconditional generation, not completion"
+NOTHING_GIVEN_WARNING = ("the given tiles hold no part of the shape (every given sample is outside): the completion "
+                         "is a guess, close to unconditional generation")
 KEEP_GIVEN = ("sdf", "latents", "predicted")  # what a completion keeps of the given tiles (module docstring)
 
 
@@ -177,7 +181,11 @@ class Completer:
         start = time.perf_counter()
         sdf = check_grid(sdf, self.config.resolution)
         mask = self.check_mask(mask)
-        notes = [] if (~mask).any() else [UNCONDITIONAL_WARNING]
+        if not (~mask).any():
+            notes = [UNCONDITIONAL_WARNING]
+        else:  # the given tiles' samples, all of them, outside the shape?
+            given_min = grid_to_tiles(sdf, self.config.tile_size)[~mask].min()
+            notes = [NOTHING_GIVEN_WARNING] if given_min > 0 else []
         timings: dict[str, float] = {}
         completed = self.complete_grid(sdf, mask, timings)
         t3 = time.perf_counter()
