@@ -51,23 +51,12 @@ def tile_labels(mask: np.ndarray, truth: np.ndarray, ours: np.ndarray) -> np.nda
     return labels
 
 
-def worst_shapes(completer: Completer, records, task: str, points: int, seed: int, count: int) -> list[str]:
-    """Lines describing the ``count`` shapes with the largest CD on ``task`` and the tiles that hold most of it."""
-    p, t = completer.config.tile_size, completer.tiles_per_axis
-    config = MetricConfig(points=points, seed=seed)
-    found = []
-    for i, record in enumerate(tqdm(records, desc=f"{task} CD by tile", unit="shape")):
-        mask = np.asarray(task_mask(task, t, mask_seed(seed, i))).reshape(-1)
-        completed = completer.complete_grid(record.sdf, mask)
-        to_truth, to_ours = chamfer_by_tile(surface_mesh(completed), surface_mesh(record.sdf), t, config)
-        labels = tile_labels(mask, surface_tiles(grid_to_tiles(record.sdf, p)),
-                             surface_tiles(grid_to_tiles(completed, p)))
-        found.append((to_truth.sum() + to_ours.sum(), record, to_truth, to_ours, labels))
-    found.sort(key=lambda item: -item[0])
-    lines = [f"{task}: the {count} largest CDs of {len(records)} (a shape adds CD / {len(records)} to the mean when "
+def worst_lines(task: str, found: list, count: int, n_shapes: int) -> list[str]:
+    """Lines describing the ``count`` largest CDs of ``found`` ((cd, id, to_truth, to_ours, labels) per shape)."""
+    lines = [f"{task}: the {count} largest CDs of {n_shapes} (a shape adds CD / {n_shapes} to the mean when "
              "every category has the same number of shapes)"]
-    for cd, record, to_truth, to_ours, labels in found[:count]:
-        lines.append(f"  {record.id}  CD {cd:.3f} = {to_truth.sum():.3f} (completion -> truth) + "
+    for cd, shape_id, to_truth, to_ours, labels in sorted(found, key=lambda item: -item[0])[:count]:
+        lines.append(f"  {shape_id}  CD {cd:.3f} = {to_truth.sum():.3f} (completion -> truth) + "
                      f"{to_ours.sum():.3f} (truth -> completion)")
         for name, part in (("completion -> truth", to_truth), ("truth -> completion", to_ours)):
             top = [k for k in np.argsort(-part)[:4] if part[k] > 0.05 * cd]
@@ -75,8 +64,11 @@ def worst_shapes(completer: Completer, records, task: str, points: int, seed: in
     return lines
 
 
-def task_gaps(completer: Completer, records, task: str, points: int, seed: int) -> dict[str, float]:
+def task_gaps(completer: Completer, records, task: str, points: int, seed: int,
+              by_tile: bool = False) -> tuple[dict[str, float], list]:
+    """The table row of ``task``, and with ``by_tile`` each shape's CD split by tile (for :func:`worst_lines`)."""
     p, t = completer.config.tile_size, completer.config.n_tokens
+    found = []
     counts = collections.Counter()
     scores = {"as is": collections.defaultdict(list), "oracle": collections.defaultdict(list)}
     config = MetricConfig(points=points, seed=seed)
@@ -95,6 +87,10 @@ def task_gaps(completer: Completer, records, task: str, points: int, seed: int) 
         fixed_tiles[vanished] = truth_tiles[vanished]
         fixed = replace_tiles(completed, np.ones(t, bool), fixed_tiles, p)
         truth_mesh = surface_mesh(record.sdf)
+        if by_tile:
+            to_truth, to_ours = chamfer_by_tile(surface_mesh(completed), truth_mesh, completer.tiles_per_axis, config)
+            found.append((to_truth.sum() + to_ours.sum(), record.id, to_truth, to_ours,
+                          tile_labels(mask, truth, ours)))
         for name, grid in (("as is", completed), ("oracle", fixed)):
             metrics = compute_metrics(surface_mesh(grid), truth_mesh, None, grid, record.sdf, config)
             scores[name][record.category].append((metrics["f1"], metrics["cd"]))
@@ -105,7 +101,7 @@ def task_gaps(completer: Completer, records, task: str, points: int, seed: int) 
     for name, per_category in scores.items():
         row[f"F1 {name}"] = float(np.mean([np.mean([f1 for f1, _ in v]) for v in per_category.values()]))
         row[f"CD {name}"] = float(np.mean([np.mean([cd for _, cd in v]) for v in per_category.values()]))
-    return row
+    return row, found
 
 
 def main() -> None:
@@ -124,14 +120,16 @@ def main() -> None:
     completer = Completer.from_checkpoints(args.vae, args.checkpoint)
     records = list(open_split(ensure_dataset(resolution=completer.config.resolution), args.split,
                               completer.config.resolution))
-    rows = {task: task_gaps(completer, records, task, args.points, args.seed) for task in args.tasks.split(",")}
+    results = {task: task_gaps(completer, records, task, args.points, args.seed, by_tile=args.worst > 0)
+               for task in args.tasks.split(",")}
+    rows = {task: row for task, (row, _) in results.items()}
     columns = list(next(iter(rows.values())))
     print("task  " + "  ".join(f"{c:>14}" for c in columns))
     for task, row in rows.items():
         print(f"{task:<5} " + "  ".join(f"{row[c]:>14.1%}" if c.endswith(("vanished", "spurious")) else
                                       f"{row[c]:>14.3f}" for c in columns))
-    for task in args.tasks.split(",") if args.worst > 0 else ():
-        print("\n".join(worst_shapes(completer, records, task, args.points, args.seed, args.worst)))
+    for task, (_, found) in results.items() if args.worst > 0 else ():
+        print("\n".join(worst_lines(task, found, args.worst, len(records))))
 
 
 if __name__ == "__main__":

@@ -37,7 +37,7 @@ def run(args) -> int:
 
 def shareable(extra: dict) -> dict:
     """``extra`` with the ``--init`` path of its training settings reduced to the file name."""
-    from poclab.pipelines.train_slt import portable_settings
+    from poclab.pipelines.run_dir import portable_settings
 
     train = extra.get("train")
     if not isinstance(train, dict):

@@ -128,3 +128,11 @@ def config_differences(saved: dict[str, Any], current: dict[str, Any], kind: str
     if kind == "pvae":
         keys = [k for k in keys if not k.startswith("slt.")]
     return [f"{k}: {a.get(k)!r} -> {b.get(k)!r}" for k in keys]
+
+
+def portable_settings(settings: dict) -> dict:
+    """A run's training settings with the ``init`` path (if any) reduced to its file name, for records that travel
+    with the weights (exports, lineages) rather than name the trainer's directories."""
+    if not settings.get("init"):
+        return dict(settings)
+    return {**settings, "init": Path(settings["init"]).name}

@@ -41,7 +41,7 @@ from poclab.pipelines.engine import Distributed, LoopConfig, LoopResult, LossLog
 from poclab.pipelines.latent_cache import build_latent_cache, load_frozen_pvae
 from poclab.pipelines.refine import RefineSettings
 from poclab.pipelines.truth_tile_cache import build_truth_tile_cache
-from poclab.pipelines.run_dir import RunDir
+from poclab.pipelines.run_dir import RunDir, portable_settings
 
 
 @dataclass(frozen=True)
@@ -134,13 +134,6 @@ def training_lineage(path: str | os.PathLike) -> list[dict]:
     if isinstance(ckpt.extra.get("train"), dict):
         entry["train"] = portable_settings(ckpt.extra["train"])
     return [*ckpt.extra.get("lineage", []), entry]
-
-
-def portable_settings(settings: dict) -> dict:
-    """Training settings with the ``init`` path (if any) reduced to its file name."""
-    if not settings.get("init"):
-        return dict(settings)
-    return {**settings, "init": Path(settings["init"]).name}
 
 
 def train_slt(
