@@ -55,15 +55,51 @@ def find_slider(page, label: str | None):
     return sliders.first
 
 
+# Run in the page on an element: is it (or something inside it) what a click at the middle of its box would hit?
+UNDER_POINTER = """el => {
+  const box = el.getBoundingClientRect();
+  const hit = document.elementFromPoint(box.x + box.width / 2, box.y + box.height / 2);
+  return hit !== null && (el === hit || el.contains(hit));
+}"""
+
+
 def drag(page, locator, dx: float, dy: float) -> None:
-    """Press the mouse in the middle of ``locator``'s element and move it by (dx, dy) pixels."""
-    locator.scroll_into_view_if_needed()
+    """Press the mouse in the middle of ``locator``'s element and move it by (dx, dy) pixels.
+
+    The element is scrolled to the middle of the view first (at an edge, the notebook's toolbar can cover it), and
+    the press waits until the element is what lies under the pointer, not whatever was scrolled past.
+    """
+    locator.evaluate("el => el.scrollIntoView({block: 'center', inline: 'center'})")
+    for _ in range(20):
+        page.wait_for_timeout(100)
+        if locator.evaluate(UNDER_POINTER):
+            break
+    else:
+        raise AssertionError("another element covers the middle of the one to drag, two seconds after scrolling to it")
     box = locator.bounding_box()
     x, y = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
     page.mouse.move(x, y)
     page.mouse.down()
     page.mouse.move(x + dx, y + dy, steps=8)
     page.mouse.up()
+
+
+def drag_slider(page, slider, dx: float, attempts: int = 3) -> tuple[str, str]:
+    """Drag ``slider``'s handle by ``dx`` pixels, as a user would; returns its readout (before, after).
+
+    A drag on a page that is still laying out (JupyterLab renders cells lazily while it scrolls) can miss the
+    handle, so it is tried up to ``attempts`` times, each time waiting up to a second for the readout to change.
+    """
+    handle, readout = slider.locator(".noUi-handle"), slider.locator(".widget-readout")
+    before = readout.evaluate(READOUT_VALUE)
+    for _ in range(attempts):
+        drag(page, handle, dx, 0)
+        for _ in range(10):
+            after = readout.evaluate(READOUT_VALUE)
+            if after != before:
+                return before, after
+            page.wait_for_timeout(100)
+    return before, after
 
 
 def canvas_pictures(page, which: slice = slice(None)) -> list[bytes]:
@@ -117,14 +153,12 @@ def test_notebook_renders_and_reacts_in_chromium(notebook, tmp_path):
             assert page.locator(".jp-OutputArea .widget-slider").count() >= 1, "no sliders on the page"
 
             slider = find_slider(page, CANDIDATES[notebook])
-            handle, readout = slider.locator(".noUi-handle"), slider.locator(".widget-readout")
-            value_before = readout.evaluate(READOUT_VALUE)
             before = canvas_pictures(page)
             shown = [content_fraction(png) for png in before]
             assert max(shown) > MIN_CONTENT, f"every canvas shows only background: content fractions {shown}"
 
-            drag(page, handle, 60, 0)  # scrolls back first: the canvas screenshots scrolled the page elsewhere
-            assert readout.evaluate(READOUT_VALUE) != value_before, "dragging the slider handle did not change its value"
+            value_before, value_after = drag_slider(page, slider, 60)  # scrolls back: the screenshots scrolled away
+            assert value_after != value_before, f"dragging the slider handle left its value at {value_before}"
             page.wait_for_function(ALL_CELLS_DONE, timeout=RUN_TIMEOUT_MS, polling=300)
             page.wait_for_timeout(1500)
             after = canvas_pictures(page)
