@@ -157,7 +157,7 @@ def test_notebook_renders_and_reacts_in_chromium(notebook, tmp_path):
             shown = [content_fraction(png) for png in before]
             assert max(shown) > MIN_CONTENT, f"every canvas shows only background: content fractions {shown}"
 
-            value_before, value_after = drag_slider(page, slider, 60)  # scrolls back: the screenshots scrolled away
+            value_before, value_after = drag_slider(page, slider, 100)  # scrolls back: the screenshots scrolled away
             assert value_after != value_before, f"dragging the slider handle left its value at {value_before}"
             page.wait_for_function(ALL_CELLS_DONE, timeout=RUN_TIMEOUT_MS, polling=300)
             page.wait_for_timeout(1500)
