@@ -13,8 +13,7 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
-from poclab.errors import MeshError
-from poclab.geometry.metrics import MetricConfig, sampling_streams
+from poclab.geometry.metrics import MetricConfig, require_reference_surface, sampling_streams
 from poclab.geometry.surface_sampling import is_empty_surface, sample_surface
 from poclab.geometry.tiles import point_tiles
 
@@ -39,8 +38,7 @@ def chamfer_by_tile(
         MeshError: the ground truth has no surface.
     """
     n_tiles = int(tiles_per_axis) ** 3
-    if is_empty_surface(gt_mesh):
-        raise MeshError("the ground-truth mesh has no surface (no faces of positive area); metrics need a reference")
+    require_reference_surface(gt_mesh)
     if is_empty_surface(pred_mesh):
         return np.zeros(n_tiles), np.full(n_tiles, np.inf)
     pred_rng, gt_rng, _ = sampling_streams(config.seed)

@@ -177,6 +177,12 @@ def iou(sdf_a: np.ndarray, sdf_b: np.ndarray) -> float:
     return np.count_nonzero(inside_a & inside_b) / union
 
 
+def require_reference_surface(gt_mesh: trimesh.Trimesh) -> None:
+    """Raise :class:`MeshError` when the ground truth has no surface: no metric has anything to compare with."""
+    if is_empty_surface(gt_mesh):
+        raise MeshError("the ground-truth mesh has no surface (no faces of positive area); metrics need a reference")
+
+
 def compute_metrics(
     pred_mesh: trimesh.Trimesh,
     gt_mesh: trimesh.Trimesh,
@@ -207,8 +213,7 @@ def compute_metrics(
     for role, mesh in (("prediction", pred_mesh), ("ground truth", gt_mesh), ("partial input", partial_mesh)):
         if not isinstance(mesh, trimesh.Trimesh) and not (role == "partial input" and mesh is None):
             raise MeshError(f"the {role} must be a trimesh.Trimesh, got {type(mesh).__name__}")
-    if is_empty_surface(gt_mesh):
-        raise MeshError("the ground-truth mesh has no surface (no faces of positive area); metrics need a reference")
+    require_reference_surface(gt_mesh)
 
     results: dict[str, float | None] = {name: None for name in METRIC_NAMES}
     if pred_sdf is not None:
