@@ -37,6 +37,7 @@ def test_the_aggregate_is_the_tables_mean_of_category_means():
     assert result.a == pytest.approx(row.metrics["cd"]) == pytest.approx((0.4 + 2.0 + 0.3) / 3)
     assert result.difference == 0.0 and result.interval == (0.0, 0.0)
     assert (result.b_better, result.a_better, result.ties, result.n_shapes) == (0, 0, 6, 6)
+    assert result.sign_test_p == 1.0
 
 
 def test_a_shift_of_every_shape_is_the_difference_and_its_interval():
@@ -47,6 +48,7 @@ def test_a_shift_of_every_shape_is_the_difference_and_its_interval():
     assert result.difference == pytest.approx(-0.05)
     assert result.interval == pytest.approx((-0.05, -0.05))
     assert (result.b_better, result.a_better) == (24, 0)  # lower CD is better
+    assert result.sign_test_p == pytest.approx(2 * 0.5**24)  # all 24 one way: twice the chance of 24 heads
     higher = {c: [v + 0.05 for v in vs] for c, vs in values.items()}
     f1 = paired_difference(report(values, metric="f1"), report(higher, metric="f1"), "oct", "f1")
     assert (f1.b_better, f1.a_better) == (24, 0)  # higher F1 is better
@@ -89,6 +91,7 @@ def test_two_rows_of_one_report():
     both["shapes"] += report({"chair": [0.4, 0.9]})["shapes"]
     result = paired_difference(both, both, "oct", "cd", method="retrieval", method_b="SLT")
     assert result.difference == pytest.approx(0.05) and (result.b_better, result.a_better) == (1, 1)
+    assert result.sign_test_p == pytest.approx(1.0)
     assert "retrieval vs SLT" in result.format_line()
 
 

@@ -10,7 +10,8 @@ method and one metric this module reports
 - a paired, stratified bootstrap interval of that difference: shapes are resampled with replacement within each
   category (the aggregate weighs every category alike, so each keeps its count), the same draw for both reports,
   ``resamples`` times from ``seed``;
-- how many shapes each report scores better, and the ties.
+- how many shapes each report scores better, and the ties, with the two-sided sign test's p-value (the
+  binomial test of those counts, ties left out): does one report score better on more shapes than chance gives?
 
 An infinite value (an empty completion's CD or HD) makes an aggregate infinite; the interval is then undefined and
 left out, while the shape counts stay meaningful. Metrics where lower is better: CD, HD, UHD; higher: IoU, F1, NC,
@@ -24,6 +25,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from scipy.stats import binomtest
 
 from poclab.errors import PoclabError
 
@@ -48,6 +50,7 @@ class PairedDifference:
     a_better: int
     ties: int
     n_shapes: int
+    sign_test_p: float  # two-sided binomial test of b_better against a_better (1.0 when every shape ties)
 
     def format_line(self) -> str:
         """One line: both aggregates, the difference with its interval, and the shape counts."""
@@ -56,7 +59,7 @@ class PairedDifference:
         rows = self.method if self.method_b == self.method else f"{self.method} vs {self.method_b}"
         return (f"{self.task:5s} {rows} {self.metric.upper()}: a {self.a:.4f}  b {self.b:.4f}  "
                 f"b - a {self.difference:+.4f}, {interval}; b better on {self.b_better} of {self.n_shapes} shapes, "
-                f"a on {self.a_better}, {self.ties} ties")
+                f"a on {self.a_better}, {self.ties} ties (sign test p = {self.sign_test_p:.2g})")
 
 
 def shape_values(report: Mapping[str, Any], task: str, method: str, metric: str) -> dict[str, tuple[str, float]]:
@@ -135,5 +138,7 @@ def paired_difference(
             differences[r] = np.mean([values_b[p].mean() - values_a[p].mean() for p in picks])
         tail = (1.0 - level) / 2.0
         interval = (float(np.quantile(differences, tail)), float(np.quantile(differences, 1.0 - tail)))
-    return PairedDifference(task, method, method_b, metric, agg_a, agg_b, agg_b - agg_a, interval, level, b_better, a_better,
-                            len(ids) - b_better - a_better, len(ids))
+    decided = b_better + a_better
+    sign_test_p = float(binomtest(b_better, decided).pvalue) if decided else 1.0
+    return PairedDifference(task, method, method_b, metric, agg_a, agg_b, agg_b - agg_a, interval, level, b_better,
+                            a_better, len(ids) - decided, len(ids), sign_test_p)
