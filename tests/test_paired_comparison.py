@@ -35,7 +35,7 @@ def test_the_aggregate_is_the_tables_mean_of_category_means():
     row = next(r for r in aggregate(a["shapes"], ["oct"]) if r.method == "SLT")
     result = paired_difference(a, a, "oct", "cd")
     assert result.a == pytest.approx(row.metrics["cd"]) == pytest.approx((0.4 + 2.0 + 0.3) / 3)
-    assert result.difference == 0.0 and result.interval == (0.0, 0.0)
+    assert result.difference == 0.0 and result.interval is None  # the lamp is alone in its category
     assert (result.b_better, result.a_better, result.ties, result.n_shapes) == (0, 0, 6, 6)
     assert result.sign_test_p == 1.0
 
@@ -44,6 +44,7 @@ def test_a_shift_of_every_shape_is_the_difference_and_its_interval():
     rng = np.random.default_rng(0)
     values = {c: list(rng.uniform(0.1, 1.0, 8)) for c in ("chair", "lamp", "vase")}
     lower = {c: [v - 0.05 for v in vs] for c, vs in values.items()}
+    assert paired_difference(report(values), report(values), "oct", "cd").interval == (0.0, 0.0)
     result = paired_difference(report(values), report(lower), "oct", "cd")
     assert result.difference == pytest.approx(-0.05)
     assert result.interval == pytest.approx((-0.05, -0.05))
@@ -83,7 +84,15 @@ def test_an_infinite_value_leaves_out_the_interval_but_not_the_counts():
     result = paired_difference(a, b, "oct", "cd")
     assert result.interval is None and result.b == math.inf and result.difference == math.inf
     assert (result.b_better, result.a_better, result.ties) == (1, 2, 0)
-    assert "no interval" in result.format_line()
+    assert "no interval (infinite values)" in result.format_line()
+
+
+def test_a_category_of_one_shape_gives_no_interval():
+    a = report({"chair": [0.2, 0.3], "lamp": [1.0]})
+    b = report({"chair": [0.1, 0.4], "lamp": [0.5]})
+    result = paired_difference(a, b, "oct", "cd")
+    assert result.interval is None and result.no_interval == "a category with a single shape"
+    assert result.difference == pytest.approx(((0.25 + 1.0) - (0.25 + 0.5)) / -2)
 
 
 def test_two_rows_of_one_report():

@@ -14,7 +14,8 @@ method and one metric this module reports
   binomial test of those counts, ties left out): does one report score better on more shapes than chance gives?
 
 An infinite value (an empty completion's CD or HD) makes an aggregate infinite; the interval is then undefined and
-left out, while the shape counts stay meaningful. Metrics where lower is better: CD, HD, UHD; higher: IoU, F1, NC,
+left out, while the shape counts stay meaningful. So is it when a category has a single shape: resampled within
+its category, that shape would always be drawn, and its variation would not show in the interval. Metrics where lower is better: CD, HD, UHD; higher: IoU, F1, NC,
 CMP. IN has no better direction and is refused.
 """
 
@@ -44,17 +45,18 @@ class PairedDifference:
     a: float
     b: float
     difference: float
-    interval: tuple[float, float] | None  # bootstrap interval of the difference; None when a value is infinite
+    interval: tuple[float, float] | None  # bootstrap interval of the difference; None: see no_interval
     level: float
     b_better: int
     a_better: int
     ties: int
     n_shapes: int
     sign_test_p: float  # two-sided binomial test of b_better against a_better (1.0 when every shape ties)
+    no_interval: str | None = None  # why ``interval`` is None
 
     def format_line(self) -> str:
         """One line: both aggregates, the difference with its interval, and the shape counts."""
-        interval = "no interval (infinite values)" if self.interval is None else (
+        interval = f"no interval ({self.no_interval})" if self.interval is None else (
             f"{self.level:.0%} interval [{self.interval[0]:+.4f}, {self.interval[1]:+.4f}]")
         rows = self.method if self.method_b == self.method else f"{self.method} vs {self.method_b}"
         return (f"{self.task:5s} {rows} {self.metric.upper()}: a {self.a:.4f}  b {self.b:.4f}  "
@@ -128,10 +130,14 @@ def paired_difference(
     with np.errstate(invalid="ignore"):
         b_better, a_better = int(np.sum(gain > 0)), int(np.sum(gain < 0))
     agg_a, agg_b = category_mean(values_a, categories), category_mean(values_b, categories)
-    interval = None
-    if np.isfinite(values_a).all() and np.isfinite(values_b).all():
+    members = [np.flatnonzero(categories == c) for c in np.unique(categories)]
+    interval, no_interval = None, None
+    if not (np.isfinite(values_a).all() and np.isfinite(values_b).all()):
+        no_interval = "infinite values"
+    elif min(len(m) for m in members) < 2:
+        no_interval = "a category with a single shape"
+    else:
         rng = np.random.default_rng(seed)
-        members = [np.flatnonzero(categories == c) for c in np.unique(categories)]
         differences = np.empty(resamples)
         for r in range(resamples):  # one draw per category, the same shapes for both reports (paired)
             picks = [rng.choice(m, size=len(m), replace=True) for m in members]
@@ -141,4 +147,4 @@ def paired_difference(
     decided = b_better + a_better
     sign_test_p = float(binomtest(b_better, decided).pvalue) if decided else 1.0
     return PairedDifference(task, method, method_b, metric, agg_a, agg_b, agg_b - agg_a, interval, level, b_better,
-                            a_better, len(ids) - decided, len(ids), sign_test_p)
+                            a_better, len(ids) - decided, len(ids), sign_test_p, no_interval)
