@@ -1,7 +1,7 @@
 """Is one checkpoint better than another, or is the difference noise? A paired comparison of two evaluations.
 
-Two runs of ``poclab evaluate --json`` on the same split (same shapes, same seeded masks, same surface points) score
-the same completions problems; only the models differ. Comparing the table's numbers alone hides how much of a
+Two runs of ``poclab evaluate --json`` on the same split (same shapes, same seeded masks, same surface points) pose
+the same completion problems; only the models differ. Comparing the table's numbers alone hides how much of a
 difference a few shapes make: a mean CD over 64 shapes is often set by one or two of them. For one task, one
 method and one metric this module reports
 
@@ -15,8 +15,8 @@ method and one metric this module reports
 
 An infinite value (an empty completion's CD or HD) makes an aggregate infinite; the interval is then undefined and
 left out, while the shape counts stay meaningful. So is it when a category has a single shape: resampled within
-its category, that shape would always be drawn, and its variation would not show in the interval. Metrics where lower is better: CD, HD, UHD; higher: IoU, F1, NC,
-CMP. IN has no better direction and is refused.
+its category, that shape would always be drawn, and its variation would not show in the interval. Metrics where
+lower is better: CD, HD, UHD; higher: IoU, F1, NC, CMP. IN has no better direction and is refused.
 """
 
 from __future__ import annotations
