@@ -17,6 +17,7 @@ import json
 import sys
 
 from poclab.errors import PoclabError
+from poclab.pipelines.evaluate import TASK_NAMES
 from poclab.pipelines.paired_comparison import paired_difference
 
 
@@ -44,13 +45,13 @@ def main(argv: list[str] | None = None) -> int:
         else:
             rows = (args.method, args.method_b or args.method)
             present = [{s["task"] for s in r.get("shapes", []) if s["method"] == m} for r, m in zip(reports, rows)]
-            tasks = [t for t in ("half", "oct", "r25", "r50", "r75") if t in present[0] & present[1]]
+            tasks = [t for t in TASK_NAMES if t in present[0] & present[1]]
         for task in tasks:
             for metric in args.metrics.split(","):
                 print(paired_difference(reports[0], reports[1], task, metric, args.method, args.method_b,
                                         args.resamples, seed=args.seed).format_line())
     except PoclabError as error:
-        print(f"error: {error}", file=sys.stderr)
+        print(f"compare_reports: error: {error}", file=sys.stderr)
         return 2
     return 0
 
