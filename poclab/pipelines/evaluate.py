@@ -143,9 +143,8 @@ class EvaluationReport:
         text = ["  ".join(c.ljust(w) if i < 2 else c.rjust(w) for i, (c, w) in enumerate(zip(line, widths)))
                 for line in lines]
         text.insert(1, "-" * len(text[0]))
-        text.append(f"Means over categories of per-category means (CD MEDIAN: over all shapes); IN as a fraction; "
-                    f"{self.config.points} points per "
-                    "surface. Paper UHD (13-category ShapeNet subset): "
+        text.append("Means over categories of per-category means (CD MEDIAN: over all shapes); IN as a fraction; "
+                    f"{self.config.points} points per surface. Paper UHD (13-category ShapeNet subset): "
                     + ", ".join(f"{t} {v}" for t, v in PAPER_UHD_13_CATEGORIES.items()) + ".")
         return "\n".join(text)
 

@@ -67,7 +67,7 @@ class PairedDifference:
 def shape_values(report: Mapping[str, Any], task: str, method: str, metric: str) -> dict[str, tuple[str, float]]:
     """``{shape_id: (category, value)}`` of one (task, method, metric) in a ``poclab evaluate --json`` report.
 
-    Values are in the table's units (IN as a fraction); ``"inf"`` strings of the JSON become ``math.inf``.
+    Values are as the report stores them per shape; its ``"inf"`` strings become ``math.inf``.
     """
     if "shapes" not in report:
         raise PoclabError("the report has no per-shape scores ('shapes'); pass the output of poclab evaluate --json")
@@ -78,7 +78,7 @@ def shape_values(report: Mapping[str, Any], task: str, method: str, metric: str)
         value = entry["metrics"].get(metric)
         if value is None:
             raise PoclabError(f"shape {entry['shape_id']} has no {metric!r} for {method} on {task}")
-        found[entry["shape_id"]] = (entry["category"], float(value) / (100.0 if metric == "in" else 1.0))
+        found[entry["shape_id"]] = (entry["category"], float(value))
     if not found:
         raise PoclabError(f"the report has no scores of {method!r} on task {task!r}; "
                           "evaluate that task (and that method) first")
