@@ -25,6 +25,10 @@ dependencies:
   - rtree>=1.0
   - playwright>=1.40
   - pyvista>=0.42
+  - onnxruntime>=1.20
+  - onnx>=1.17
+  - onnxscript>=0.5
+  - tomli>=2.0
   - pip:
       # Not (or not reliably) on conda-forge under these names; pip takes the wheels.
       - libigl>=2.5

@@ -28,20 +28,38 @@ def test_median_ms_calls_the_function_repeats_plus_warmup():
     assert median_ms(lambda: calls.append(1), repeats=4, warmup=2) >= 0 and len(calls) == 6
 
 
-def test_bench_tiny_report_and_summary():
+def test_bench_tiny_report_and_summary(tmp_path, monkeypatch):
+    monkeypatch.setenv("POCLAB_CACHE", str(tmp_path))  # the exported ONNX graph goes there
     report = bench_tiny(small_completer(), repeats=1)
     assert set(report["median_ms"]) == {"encode", "slt", "decode", "decode_all_tiles", "marching_cubes",
-                                        "encode_slt_decode", "end_to_end"}
+                                        "encode_slt_decode", "end_to_end", "slt_onnx", "encode_slt_decode_onnx"}
     assert set(report["median_cpu_ms"]) == set(report["median_ms"])
     assert all(value > 0 for value in report["median_ms"].values())
+    assert report["onnx_unavailable"] is None  # the dev extra installs ONNX Runtime
+    assert set(report["targets_ms"]) == set(report["meets_targets"]) == {
+        "slt", "encode_slt_decode", "slt_onnx", "encode_slt_decode_onnx"}
+    assert report["meets_targets"]["slt_onnx"] == (report["median_ms"]["slt_onnx"] <= 5.0)
     assert report["slt_one_thread_ms"] > 0
     assert report["given_tiles"] == 32 and report["autoregressive_ms"] > 0
     paper = {"weights": "random", "slt_forward_ms": 1.0, "paper_gpu_ms": 8.6}
     text = format_report({"tiny": report | {"weights": "random"}, "paper": paper, "threads": 2})
-    assert "slt, 1 thread" in text and "autoregressive" in text and "random" in text
+    assert "slt, 1 thread" in text and "autoregressive" in text and "random" in text and "slt_onnx" in text
 
 
-def test_run_benchmark_prints_json(monkeypatch, capsys):
+def test_bench_says_why_there_are_no_onnx_rows(monkeypatch):
+    def unavailable(self, runtime):
+        raise benchmark_models.RuntimeUnavailableError("the ONNX runtime needs onnxruntime")
+
+    monkeypatch.setattr(benchmark_models.Completer, "with_runtime", unavailable)
+    report = bench_tiny(small_completer(), repeats=1)
+    assert "slt_onnx" not in report["median_ms"] and set(report["targets_ms"]) == {"slt", "encode_slt_decode"}
+    paper = {"weights": "random", "slt_forward_ms": 1.0, "paper_gpu_ms": 8.6}
+    text = format_report({"tiny": report | {"weights": "random"}, "paper": paper, "threads": 2})
+    assert "no ONNX Runtime rows: the ONNX runtime needs onnxruntime" in text
+
+
+def test_run_benchmark_prints_json(monkeypatch, capsys, tmp_path):
+    monkeypatch.setenv("POCLAB_CACHE", str(tmp_path))
     monkeypatch.setattr(benchmark_models.Completer, "random", staticmethod(lambda preset="tiny": small_completer()))
     monkeypatch.setattr(benchmark_models, "default_checkpoint", lambda kind: Path("/nonexistent/tiny.pt"))
     monkeypatch.setattr(benchmark_models, "bench_paper_slt", lambda repeats: {"slt_forward_ms": 1.0})

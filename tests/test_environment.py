@@ -1,8 +1,13 @@
 """environment.yml (conda) lists the same packages with the same lower bounds as pyproject.toml."""
 
 import re
-import tomllib
+import sys
 from pathlib import Path
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # the dev extra installs tomli on Python 3.10
+    import tomli as tomllib
 
 import yaml
 

@@ -20,6 +20,7 @@ from poclab.geometry.surface_sampling import DEFAULT_POINTS
 
 TASK_NAMES = ("half", "oct", "r25", "r50", "r75")  # poclab.models.masks.TASKS, lower-cased
 KEEP_GIVEN = ("sdf", "latents", "predicted")  # poclab.pipelines.complete.KEEP_GIVEN (a test keeps them equal)
+RUNTIMES = ("torch", "onnx")  # poclab.pipelines.onnx_slt.RUNTIMES (the same test)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -43,6 +44,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--keep-given", choices=KEEP_GIVEN, default="sdf",
         help="what the completion keeps of the given tiles: the input's SDF (default), its latents, or the SLT's output",
     )
+    parser.add_argument(
+        "--runtime", choices=RUNTIMES, default="torch",
+        help="engine of the SLT's forward pass: torch (default) or onnx (ONNX Runtime; needs the onnx extra)",
+    )
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of a summary")
     parser.set_defaults(func=run)
 
@@ -56,7 +61,8 @@ def run(args: argparse.Namespace) -> int:
 
     check_mesh_path(args.out)  # before the work, not after it
 
-    completer = Completer.from_checkpoints(args.vae, args.checkpoint, keep_given=args.keep_given)
+    completer = Completer.from_checkpoints(args.vae, args.checkpoint, keep_given=args.keep_given,
+                                           runtime=args.runtime)
     shape = load_shape_grid(args.input, completer.config.resolution, sign=args.sign)
     if args.world and shape.normalization is None:
         raise SDFError(f"{args.input}: stores no normalization (center, scale), so --world cannot apply; drop --world")

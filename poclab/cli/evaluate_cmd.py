@@ -26,7 +26,7 @@ from pathlib import Path
 
 from poclab.atomic import atomic_write
 from poclab.cli.common import data_root, embedded_dataset
-from poclab.cli.complete_cmd import KEEP_GIVEN
+from poclab.cli.complete_cmd import KEEP_GIVEN, RUNTIMES
 from poclab.errors import PoclabError
 from poclab.geometry.surface_sampling import DEFAULT_POINTS
 
@@ -55,6 +55,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--keep-given", choices=KEEP_GIVEN, default="sdf",
         help="what completions keep of the given tiles: the input's SDF (default), its latents, or the SLT's output",
+    )
+    parser.add_argument(
+        "--runtime", choices=RUNTIMES, default="torch",
+        help="engine of the SLT's forward pass: torch (default) or onnx (ONNX Runtime; needs the onnx extra)",
     )
     parser.add_argument("--seed", type=int, default=0, help="seed of the random masks and surface samples")
     parser.add_argument("--limit", type=int,
@@ -103,11 +107,12 @@ def run(args: argparse.Namespace) -> int:
             placeholder = SLT(pvae.config.slt)
         completer = Completer(pvae.model, placeholder, pvae.config, pvae.path)
     else:
-        completer = Completer.from_checkpoints(args.vae, args.checkpoint, keep_given=args.keep_given)
+        completer = Completer.from_checkpoints(args.vae, args.checkpoint, keep_given=args.keep_given,
+                                               runtime=args.runtime)
     variants = None
     if args.slt_ad is not None and not args.vae_only:
         slt_ad = SHIPPED_SLT_AD if args.slt_ad == Path("shipped") else args.slt_ad
-        variants = VariantCompleter.from_checkpoints(args.vae, args.checkpoint, slt_ad, args.keep_given)
+        variants = VariantCompleter.from_checkpoints(args.vae, args.checkpoint, slt_ad, args.keep_given, args.runtime)
         completer = variants.slt
     resolution = completer.config.resolution
     root = data_root(args.data, resolution) if args.data is not None else embedded_dataset(resolution)

@@ -11,10 +11,14 @@ shape at a time, batch 1, ``torch.no_grad``):
   :meth:`Completer.complete_grid` call, and the whole :meth:`Completer.complete` call end to end;
 - the autoregressive baseline of the same size (:mod:`poclab.models.autoregressive`), which generates the tokens one
   by one (one forward per token), and its ratio to the SLT's single pass;
+- the same SLT forward pass and encode + SLT + decode with the SLT run by ONNX Runtime (``slt_onnx``,
+  ``encode_slt_decode_onnx``; :mod:`poclab.pipelines.onnx_slt`), when the ``onnx`` extra is installed (the
+  report says why not otherwise);
 - the paper preset's SLT forward pass (64 tokens of 4096 numbers, width 2048, 20 layers). Its weights are random:
   latency does not depend on the values of the weights, and the output says so.
 
-Targets for the tiny preset on 2 CPU cores: SLT forward <= 5 ms, encode + SLT + decode <= 150 ms per shape.
+Targets for the tiny preset on 2 CPU cores: SLT forward <= 5 ms, encode + SLT + decode <= 150 ms per shape, with
+either runtime.
 """
 
 from __future__ import annotations
@@ -36,6 +40,7 @@ from poclab.models.config import ModelConfig
 from poclab.models.masks import task_mask
 from poclab.models.slt import SLT
 from poclab.pipelines.complete import Completer
+from poclab.pipelines.onnx_slt import RuntimeUnavailableError
 from poclab.pipelines.shape_input import surface_mesh
 
 TARGET_SLT_MS = 5.0
@@ -92,7 +97,17 @@ def bench_tiny(completer: Completer, repeats: int) -> dict[str, Any]:
         "encode_slt_decode": timed(lambda: completer.complete_grid(sdf, mask), repeats),
         "end_to_end": timed(lambda: completer.complete(sdf, mask), repeats),
     }
+    onnx_note = None
+    try:
+        fast = completer.with_runtime("onnx")
+    except RuntimeUnavailableError as exc:
+        onnx_note = str(exc)
+    else:
+        measured["slt_onnx"] = timed(lambda: fast.predict_tokens(tokens, mask), repeats * 5)
+        measured["encode_slt_decode_onnx"] = timed(lambda: fast.complete_grid(sdf, mask), repeats)
     stages = {name: wall for name, (wall, _) in measured.items()}
+    targets = {"slt": TARGET_SLT_MS, "encode_slt_decode": TARGET_ENCODE_SLT_DECODE_MS}
+    targets |= {f"{name}_onnx": target for name, target in targets.items() if f"{name}_onnx" in stages}
     # With two threads on a busy machine, each op waits for a descheduled worker thread; one thread shows the cost.
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -111,11 +126,9 @@ def bench_tiny(completer: Completer, repeats: int) -> dict[str, Any]:
         "median_ms": stages,
         "median_cpu_ms": {name: cpu for name, (_, cpu) in measured.items()},
         "slt_one_thread_ms": slt_one_thread,
-        "targets_ms": {"slt": TARGET_SLT_MS, "encode_slt_decode": TARGET_ENCODE_SLT_DECODE_MS},
-        "meets_targets": {
-            "slt": stages["slt"] <= TARGET_SLT_MS,
-            "encode_slt_decode": stages["encode_slt_decode"] <= TARGET_ENCODE_SLT_DECODE_MS,
-        },
+        "targets_ms": targets,
+        "meets_targets": {name: stages[name] <= target for name, target in targets.items()},
+        "onnx_unavailable": onnx_note,
         "autoregressive_ms": ar_ms,
         "autoregressive_over_slt": round(ar_ms / stages["slt"], 1),
     }
@@ -173,9 +186,11 @@ def format_report(report: dict[str, Any]) -> str:
         cpu = tiny["median_cpu_ms"].get(name)
         cpu_text = "" if cpu is None else f"  cpu {cpu:10.3f}"
         verdict = "" if target is None else f"  (target <= {target:g}: {'ok' if value <= target else 'MISSED'})"
-        lines.append(f"  {name:<18}{value:>10.3f}{cpu_text}{verdict}")
-    lines.append(f"  {'slt, 1 thread':<18}{tiny['slt_one_thread_ms']:>10.3f}")
-    lines.append(f"  {'autoregressive':<18}{tiny['autoregressive_ms']:>10.3f}  "
+        lines.append(f"  {name:<24}{value:>10.3f}{cpu_text}{verdict}")
+    lines.append(f"  {'slt, 1 thread':<24}{tiny['slt_one_thread_ms']:>10.3f}")
+    if tiny.get("onnx_unavailable"):
+        lines.append(f"  (no ONNX Runtime rows: {tiny['onnx_unavailable']})")
+    lines.append(f"  {'autoregressive':<24}{tiny['autoregressive_ms']:>10.3f}  "
                  f"({tiny['autoregressive_over_slt']}x the SLT's single pass)")
     lines.append(f"paper preset SLT forward, weights: {paper['weights']}: {paper['slt_forward_ms']:.1f} ms on CPU "
                  f"(paper: {paper['paper_gpu_ms']} ms on a GPU)")

@@ -55,6 +55,7 @@ from poclab.models.grid_codes import decode_grid, encode_grid
 from poclab.models.masks import task_mask
 from poclab.models.pvae import PVAE
 from poclab.models.slt import SLT
+from poclab.pipelines.onnx_slt import RUNTIMES, RuntimeUnavailableError, onnx_slt
 from poclab.pipelines.shape_input import check_grid, surface_mesh
 
 UNCONDITIONAL_WARNING = "no tile is given: this is unconditional generation, not completion"
@@ -94,18 +95,31 @@ class Completer:
         config: the shared model configuration (resolution N, tile size p, token size, the SLT's settings).
         pvae_path: the P-VAE's checkpoint file, which names caches of its latents (None for unsaved models).
         keep_given: what the completion keeps of the given tiles, one of :data:`KEEP_GIVEN`.
+        runtime: the engine of the SLT's forward pass, one of :data:`RUNTIMES`: ``"torch"`` (default) or
+            ``"onnx"`` (ONNX Runtime, :mod:`poclab.pipelines.onnx_slt`: the same outputs to float32 rounding, faster
+            for one shape on a CPU; needs the ``onnx`` extra). The P-VAE always runs in torch.
     """
 
     def __init__(
-        self, pvae: PVAE, slt: SLT, config: ModelConfig, pvae_path: Path | None = None, keep_given: str = "sdf"
+        self,
+        pvae: PVAE,
+        slt: SLT,
+        config: ModelConfig,
+        pvae_path: Path | None = None,
+        keep_given: str = "sdf",
+        runtime: str = "torch",
     ) -> None:
         if keep_given not in KEEP_GIVEN:
             raise MaskError(f"unknown keep_given {keep_given!r}; choose one of {', '.join(KEEP_GIVEN)}")
+        if runtime not in RUNTIMES:
+            raise RuntimeUnavailableError(f"unknown runtime {runtime!r}; choose one of {', '.join(RUNTIMES)}")
         self.pvae = pvae.eval()
         self.slt = slt.eval()
         self.config = config
         self.pvae_path = pvae_path
         self.keep_given = keep_given
+        self.runtime = runtime
+        self.slt_forward = onnx_slt(self.slt) if runtime == "onnx" else self.slt  # (tokens, mask) -> tokens
 
     @classmethod
     def from_checkpoints(
@@ -114,8 +128,10 @@ class Completer:
         slt_path: str | Path | None = None,
         preset: str | None = None,
         keep_given: str = "sdf",
+        runtime: str = "torch",
     ) -> "Completer":
-        """Load both models (the shipped tiny weights when a path is None); ``keep_given`` as in the constructor.
+        """Load both models (the shipped tiny weights when a path is None); ``keep_given``, ``runtime`` as in the
+        constructor.
 
         Raises:
             CheckpointError: a file is missing, truncated or foreign, is of another preset than ``preset``, or the
@@ -143,7 +159,11 @@ class Completer:
             )
         # the grid and the P-VAE from the P-VAE's checkpoint, the transformer's settings from the SLT's own
         config = replace(pvae_ckpt.config, slt=slt_ckpt.config.slt)
-        return cls(pvae_ckpt.model, slt_ckpt.model, config, pvae_path, keep_given)
+        return cls(pvae_ckpt.model, slt_ckpt.model, config, pvae_path, keep_given, runtime)
+
+    def with_runtime(self, runtime: str) -> "Completer":
+        """The same models and settings with the SLT's forward pass on ``runtime`` (one of :data:`RUNTIMES`)."""
+        return Completer(self.pvae, self.slt, self.config, self.pvae_path, self.keep_given, runtime)
 
     @property
     def tiles_per_axis(self) -> int:
@@ -165,7 +185,7 @@ class Completer:
     def predict_tokens(self, tokens: torch.Tensor, mask: np.ndarray) -> torch.Tensor:
         """One SLT forward pass: tokens [T^3, D] and mask (T^3,) bool (True = unknown) -> tokens [T^3, D]."""
         mask_t = torch.from_numpy(np.asarray(mask, bool))[None]  # [1, T^3]
-        return self.slt(tokens[None], mask_t)[0]
+        return self.slt_forward(tokens[None], mask_t)[0]
 
     def complete(self, sdf: np.ndarray, mask: np.ndarray) -> CompletionResult:
         """Complete ``sdf`` from its given tiles.

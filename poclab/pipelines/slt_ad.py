@@ -82,7 +82,7 @@ class VariantCompleter:
             )
         self.slt = completer
         self.slt_ad = Completer(completer.pvae, slt_ad, replace(config, slt=theirs), completer.pvae_path,
-                                completer.keep_given)
+                                completer.keep_given, completer.runtime)
 
     @classmethod
     def from_checkpoints(
@@ -91,15 +91,16 @@ class VariantCompleter:
         slt_path: str | Path | None,
         slt_ad_path: str | Path,
         keep_given: str = "sdf",
+        runtime: str = "torch",
     ) -> "VariantCompleter":
-        """Load the P-VAE, the SLT (shipped tiny weights when a path is None) and SLT-AD; ``keep_given`` as in
-        :class:`~poclab.pipelines.complete.Completer`.
+        """Load the P-VAE, the SLT (shipped tiny weights when a path is None) and SLT-AD; ``keep_given`` and
+        ``runtime`` as in :class:`~poclab.pipelines.complete.Completer`.
 
         Raises:
             CheckpointError: as :meth:`Completer.from_checkpoints` for either SLT, or SLT-AD's checkpoint was not
                 trained on refined targets.
         """
-        base = Completer.from_checkpoints(pvae_path, slt_path, keep_given=keep_given)
+        base = Completer.from_checkpoints(pvae_path, slt_path, keep_given=keep_given, runtime=runtime)
         targets = read_checkpoint(slt_ad_path).get("extra", {}).get("targets")
         if targets != "refined":
             raise CheckpointError(
