@@ -104,10 +104,21 @@ def test_two_rows_of_one_report():
     assert "retrieval vs SLT" in result.format_line()
 
 
+def test_inaccurate_normals_compare_in_the_tables_unit_lower_is_better():
+    percent = {"chair": [10.0, 30.0], "lamp": [50.0]}  # per shape, IN is stored in percent
+    fewer = {"chair": [5.0, 30.0], "lamp": [40.0]}
+    a, b = report(percent, metric="in"), report(fewer, metric="in")
+    row = next(r for r in aggregate(a["shapes"], ["oct"]) if r.method == "SLT")
+    result = paired_difference(a, b, "oct", "in")
+    assert result.a == pytest.approx(row.metrics["in"]) == pytest.approx((0.2 + 0.5) / 2)  # a fraction
+    assert result.difference == pytest.approx(((0.175 + 0.4) - (0.2 + 0.5)) / 2)
+    assert (result.b_better, result.a_better, result.ties) == (2, 0, 1)  # fewer inaccurate normals is better
+
+
 def test_bad_input_says_what_is_wrong():
     a = report({"chair": [0.1, 0.2]})
-    with pytest.raises(PoclabError, match="which 'in' is better"):
-        paired_difference(a, a, "oct", "in")
+    with pytest.raises(PoclabError, match="cannot compare 'precision'"):
+        paired_difference(a, a, "oct", "precision")
     with pytest.raises(PoclabError, match="different shapes"):
         paired_difference(a, report({"chair": [0.1]}), "oct")
     with pytest.raises(PoclabError, match="no scores of 'SLT' on task 'half'"):

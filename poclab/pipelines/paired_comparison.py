@@ -16,7 +16,7 @@ method and one metric this module reports
 An infinite value (an empty completion's CD or HD) makes an aggregate infinite; the interval is then undefined and
 left out, while the shape counts stay meaningful. So is it when a category has a single shape: resampled within
 its category, that shape would always be drawn, and its variation would not show in the interval. Metrics where
-lower is better: CD, HD, UHD; higher: IoU, F1, NC, CMP. IN has no better direction and is refused.
+lower is better: CD, HD, UHD and IN (the paper's tables mark IN with a down arrow); higher: IoU, F1, NC, CMP.
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ from scipy.stats import binomtest
 
 from poclab.errors import PoclabError
 
-LOWER_IS_BETTER = ("cd", "hd", "uhd")
+LOWER_IS_BETTER = ("cd", "hd", "uhd", "in")
 HIGHER_IS_BETTER = ("iou", "f1", "nc", "cmp")
 
 
@@ -67,7 +67,8 @@ class PairedDifference:
 def shape_values(report: Mapping[str, Any], task: str, method: str, metric: str) -> dict[str, tuple[str, float]]:
     """``{shape_id: (category, value)}`` of one (task, method, metric) in a ``poclab evaluate --json`` report.
 
-    Values are as the report stores them per shape; its ``"inf"`` strings become ``math.inf``.
+    Values are in the table's units: IN, stored per shape in percent, becomes a fraction as the table prints it
+    (:func:`poclab.pipelines.evaluate.aggregate`); the report's ``"inf"`` strings become ``math.inf``.
     """
     if "shapes" not in report:
         raise PoclabError("the report has no per-shape scores ('shapes'); pass the output of poclab evaluate --json")
@@ -78,7 +79,7 @@ def shape_values(report: Mapping[str, Any], task: str, method: str, metric: str)
         value = entry["metrics"].get(metric)
         if value is None:
             raise PoclabError(f"shape {entry['shape_id']} has no {metric!r} for {method} on {task}")
-        found[entry["shape_id"]] = (entry["category"], float(value))
+        found[entry["shape_id"]] = (entry["category"], float(value) / (100.0 if metric == "in" else 1.0))
     if not found:
         raise PoclabError(f"the report has no scores of {method!r} on task {task!r}; "
                           "evaluate that task (and that method) first")
@@ -107,11 +108,11 @@ def paired_difference(
     instead, so that two rows of one report can be compared (pass the same report twice: retrieval against SLT).
 
     Raises:
-        PoclabError: the metric has no better direction, the reports score different shapes, or one lacks the
+        PoclabError: the metric is not one of the table's, the reports score different shapes, or one lacks the
             task or method.
     """
     if metric not in LOWER_IS_BETTER + HIGHER_IS_BETTER:
-        raise PoclabError(f"cannot say which {metric!r} is better; compare one of "
+        raise PoclabError(f"cannot compare {metric!r}; compare one of "
                           f"{', '.join(LOWER_IS_BETTER + HIGHER_IS_BETTER)}")
     if resamples < 1 or not 0.0 < level < 1.0:
         raise PoclabError(f"need resamples >= 1 and 0 < level < 1, got {resamples} and {level}")
