@@ -95,9 +95,21 @@ def test_failed_export_leaves_nothing(tmp_path, monkeypatch):
         raise RuntimeError("exporter broke")
 
     monkeypatch.setattr(torch.onnx, "export", broken)
-    with pytest.raises(RuntimeError, match="exporter broke"):
+    with pytest.raises(RuntimeUnavailableError, match=r"to ONNX failed \(RuntimeError: exporter broke"):
         onnx_slt(trained_looking_slt(), cache_dir=tmp_path)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_damaged_cached_graph_is_exported_again(tmp_path):
+    slt = trained_looking_slt(seed=2)
+    path = onnx_slt(slt, threads=1, cache_dir=tmp_path).path
+    path.write_bytes(path.read_bytes()[:1000])  # truncated
+    tokens, mask = inputs(1, seed=3)
+    with torch.no_grad():
+        expected = slt(tokens, mask)
+    again = onnx_slt(slt, threads=1, cache_dir=tmp_path)
+    assert again.path == path and path.stat().st_size > 1000
+    assert torch.allclose(again(tokens, mask), expected, atol=1e-4, rtol=1e-4)
 
 
 def test_export_keeps_the_training_mode(tmp_path):

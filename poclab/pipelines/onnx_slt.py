@@ -78,15 +78,21 @@ def onnx_slt(slt: SLT, threads: int | None = None, cache_dir: str | os.PathLike 
         cache_dir: where exported graphs live; default ``$POCLAB_CACHE/onnx``.
 
     Raises:
-        RuntimeUnavailableError: onnxruntime, onnx or onnxscript is missing, or torch is older than 2.5.
+        RuntimeUnavailableError: onnxruntime, onnx or onnxscript is missing, torch is older than 2.5, or the export
+            failed.
     """
     _require_modules()
     directory = Path(cache_dir) if cache_dir is not None else cache_root() / "onnx"
     directory.mkdir(parents=True, exist_ok=True)
     path = directory / f"slt-{graph_key(slt)}.onnx"
-    if not path.exists():
-        export_slt(slt, path)
-    return OnnxSLT(path, slt, threads or torch.get_num_threads())
+    threads = threads or torch.get_num_threads()
+    if path.exists():
+        try:
+            return OnnxSLT(path, slt, threads)
+        except Exception:  # a cached file that ONNX Runtime cannot read (damaged or foreign): export it again
+            path.unlink()
+    export_slt(slt, path)
+    return OnnxSLT(path, slt, threads)
 
 
 def graph_key(slt: SLT) -> str:
@@ -102,6 +108,9 @@ def export_slt(slt: SLT, path: Path) -> Path:
     """Export ``slt`` (eval mode, float32, batch size free) to one self-contained ONNX file at ``path``, atomically.
 
     The exporter's progress lines and warnings are kept off the terminal: a command's ``--json`` output is stdout.
+
+    Raises:
+        RuntimeUnavailableError: the exporter failed (its message in one line; the cause is chained).
     """
     config = slt.config
     tokens = torch.zeros(2, config.n_tokens, config.token_dim)
@@ -121,6 +130,11 @@ def export_slt(slt: SLT, path: Path) -> Path:
             )
             program.save(tmp, external_data=False)
         os.replace(tmp, path)
+    except Exception as exc:  # an exporter that cannot handle this torch or model: one line, not its traceback
+        first = (str(exc).strip().splitlines() or [""])[0][:200]
+        raise RuntimeUnavailableError(
+            f"exporting the SLT to ONNX failed ({type(exc).__name__}: {first}); use the torch runtime"
+        ) from exc
     finally:
         slt.train(was_training)
         Path(tmp).unlink(missing_ok=True)
