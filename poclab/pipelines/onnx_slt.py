@@ -3,14 +3,17 @@
 A completion runs the SLT once, on one shape: 64 tokens of width 256 for the tiny preset, about 500 MFLOP in some
 60 small operations. At that size PyTorch's per-operation overhead and its products of 64-row matrices set the
 time. ONNX Runtime runs the exported graph with fused operators (MatMul + Add, LayerNorm, ...) on its own MLAS
-kernels; on the 2-core machines of the model card it takes about 0.6 of PyTorch's time (``poclab bench`` prints
-both).
+kernels; on the 2-core machines of the model card it takes about 0.65 of PyTorch's time (``poclab bench`` prints
+both). The graph is exported for one shape, [1, T, D]: with a fixed batch size its reshapes are constants, which
+saves a tenth of the time over a graph whose batch size is free; a batch runs shape by shape. The session's
+threads do not spin between calls: spinning would take 5% off the SLT's own time but slows the P-VAE decode that
+runs next in a completion by a quarter, because both want the same cores.
 
 :func:`onnx_slt` exports an SLT once with ``torch.onnx.export`` (its ``dynamo`` exporter, torch 2.5 or newer) and
 caches the graph under ``$POCLAB_CACHE/onnx`` (default ``~/.cache/poclab/onnx``), named by a hash of the
 configuration and the weights, so later calls only load it. Its outputs agree with the PyTorch model's to float32
 rounding (tests hold them to 1e-4 on tokens of size about 5), and are the same bit for bit from call to call at
-a fixed thread count. The batch size is free: [B, T, D] tokens and a [B, T] mask, as :class:`SLT` takes them.
+a fixed thread count. It takes [B, T, D] tokens and a [B, T] mask, as :class:`SLT` does.
 
 Needs the optional extra ``onnx`` (``pip install -e ".[onnx]"``: onnxruntime to run the graph, onnx and onnxscript
 to export it); without it, :func:`onnx_slt` raises :class:`RuntimeUnavailableError` saying what to install.
@@ -36,7 +39,7 @@ from poclab.errors import PoclabError
 from poclab.models.slt import SLT, check_tokens_and_mask
 
 RUNTIMES = ("torch", "onnx")  # engines that run the SLT's forward pass (Completer, poclab complete --runtime)
-GRAPH_FORMAT = 1  # part of every cached graph's name: bump it when the export below changes
+GRAPH_FORMAT = 2  # part of every cached graph's name: bump it when the export below changes
 
 
 class RuntimeUnavailableError(PoclabError):
@@ -56,6 +59,7 @@ class OnnxSLT:
         options.intra_op_num_threads = threads
         options.inter_op_num_threads = 1
         options.graph_optimization_level = onnxruntime.GraphOptimizationLevel.ORT_ENABLE_ALL
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")  # see the module docstring
         self.session = onnxruntime.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
         self.config = slt.config
         self.path = path
@@ -63,10 +67,11 @@ class OnnxSLT:
 
     def __call__(self, tokens: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         check_tokens_and_mask(tokens, mask, self.config)
-        feed = {"tokens": np.ascontiguousarray(tokens.detach().numpy(), np.float32),
-                "mask": np.ascontiguousarray(mask.numpy())}
-        (predicted,) = self.session.run(None, feed)
-        return torch.from_numpy(predicted)  # [B, T, D]
+        tokens = np.ascontiguousarray(tokens.detach().numpy(), np.float32)
+        mask = np.ascontiguousarray(mask.numpy())
+        shapes = [self.session.run(None, {"tokens": tokens[i : i + 1], "mask": mask[i : i + 1]})[0]
+                  for i in range(len(tokens))]  # the graph is for one shape at a time
+        return torch.from_numpy(np.concatenate(shapes))  # [B, T, D]
 
 
 def onnx_slt(slt: SLT, threads: int | None = None, cache_dir: str | os.PathLike | None = None) -> OnnxSLT:
@@ -105,7 +110,7 @@ def graph_key(slt: SLT) -> str:
 
 
 def export_slt(slt: SLT, path: Path) -> Path:
-    """Export ``slt`` (eval mode, float32, batch size free) to one self-contained ONNX file at ``path``, atomically.
+    """Export ``slt`` (eval mode, float32, one shape: [1, T, D]) to a self-contained ONNX file at ``path``, atomically.
 
     The exporter's progress lines and warnings are kept off the terminal: a command's ``--json`` output is stdout.
 
@@ -113,9 +118,8 @@ def export_slt(slt: SLT, path: Path) -> Path:
         RuntimeUnavailableError: the exporter failed (its message in one line; the cause is chained).
     """
     config = slt.config
-    tokens = torch.zeros(2, config.n_tokens, config.token_dim)
-    mask = torch.zeros(2, config.n_tokens, dtype=torch.bool)
-    batch = torch.export.Dim("batch", min=1)
+    tokens = torch.zeros(1, config.n_tokens, config.token_dim)
+    mask = torch.zeros(1, config.n_tokens, dtype=torch.bool)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     os.close(fd)
     was_training = slt.training
@@ -125,8 +129,8 @@ def export_slt(slt: SLT, path: Path) -> Path:
         with torch.no_grad(), warnings.catch_warnings(), quiet, _quiet_logger("torch.onnx"):
             warnings.simplefilter("ignore")
             program = torch.onnx.export(
-                slt, (tokens, mask), input_names=["tokens", "mask"], output_names=["predicted"],
-                dynamic_shapes=({0: batch}, {0: batch}), dynamo=True, verbose=False,
+                slt, (tokens, mask), input_names=["tokens", "mask"], output_names=["predicted"], dynamo=True,
+                verbose=False,
             )
             program.save(tmp, external_data=False)
         os.replace(tmp, path)
