@@ -4,11 +4,13 @@ Every file poclab writes for a user (meshes, SDF files, data sets, checkpoints, 
 :func:`atomic_write` (internal caches, such as the latent cache and the tile bank, rename their files the same way): the bytes go to a temporary file beside the target (``.<name>.<random>.tmp``), are flushed to
 disk, get the permissions a plain ``open`` would have given (``0o666`` less the umask; ``mkstemp`` alone makes them
 private), and the file is then moved into place with ``os.replace``. A failure or an interrupt removes the
-temporary file, so a reader never sees half a file and no partial file is left behind.
+temporary file, so a reader never sees half a file and no partial file is left behind. An error of the file system
+(a missing folder, a directory in the way, a full disk) names the target, not the temporary file.
 """
 
 from __future__ import annotations
 
+import errno
 import os
 import tempfile
 from pathlib import Path
@@ -27,10 +29,14 @@ _UMASK = _read_umask()
 def atomic_write(path: str | os.PathLike, write: Callable[[BinaryIO], object]) -> Path:
     """Call ``write(handle)`` on a temporary binary file beside ``path``, then move it to ``path``; returns the path.
 
-    The directory must exist (an OSError says so otherwise).
+    The directory must exist (an OSError naming ``path`` says so otherwise).
     """
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    prefix = f".{path.name}."
+    try:
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=prefix, suffix=".tmp")
+    except OSError as exc:
+        raise _about(exc, path) from None
     try:
         with os.fdopen(fd, "wb") as handle:
             write(handle)
@@ -38,7 +44,35 @@ def atomic_write(path: str | os.PathLike, write: Callable[[BinaryIO], object]) -
             os.fsync(handle.fileno())
         os.chmod(tmp, 0o666 & ~_UMASK)
         os.replace(tmp, path)
+    except OSError as exc:
+        Path(tmp).unlink(missing_ok=True)
+        ours = exc.filename is None or Path(exc.filename).name.startswith(prefix)  # not a file ``write`` reads
+        raise (_about(exc, path) if ours else exc) from None
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
     return path
+
+
+def check_writable(path: str | os.PathLike) -> Path:
+    """Raise OSError naming ``path`` unless a file can be written there now; makes its missing parent folders.
+
+    For commands that write their result after long work: the check runs before it, so a typo in an output path
+    does not cost the work.
+    """
+    path = Path(path)
+    if path.is_dir():
+        raise IsADirectoryError(errno.EISDIR, "is a directory; give a file name in it", str(path))
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        raise NotADirectoryError(errno.ENOTDIR, "a part of the folder path is a file", str(path)) from None
+    except OSError as exc:
+        raise _about(exc, path) from None
+    atomic_write(path.parent / f".{path.name}.probe", lambda handle: None).unlink()
+    return path
+
+
+def _about(exc: OSError, path: Path) -> OSError:
+    """The same kind of error, naming the target ``path`` instead of a temporary file."""
+    return type(exc)(exc.errno, exc.strerror or str(exc), str(path))

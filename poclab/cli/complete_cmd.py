@@ -60,6 +60,7 @@ def run(args: argparse.Namespace) -> int:
     from poclab.pipelines.shape_input import load_shape_grid, partial_mesh, surface_mesh
 
     check_mesh_path(args.out)  # before the work, not after it
+    metric_config = None if args.no_metrics else MetricConfig(points=args.points, seed=args.seed)  # checks --points
 
     completer = Completer.from_checkpoints(args.vae, args.checkpoint, keep_given=args.keep_given,
                                            runtime=args.runtime)
@@ -74,8 +75,7 @@ def run(args: argparse.Namespace) -> int:
     if not args.no_metrics:
         gt_mesh = surface_mesh(shape.sdf)
         partial = partial_mesh(gt_mesh, result.mask, completer.tiles_per_axis)
-        config = MetricConfig(points=args.points, seed=args.seed)
-        metrics = compute_metrics(result.mesh, gt_mesh, partial, result.sdf, shape.sdf, config)
+        metrics = compute_metrics(result.mesh, gt_mesh, partial, result.sdf, shape.sdf, metric_config)
 
     mesh = result.mesh
     if len(mesh.faces) == 0:

@@ -24,7 +24,7 @@ import json
 import sys
 from pathlib import Path
 
-from poclab.atomic import atomic_write
+from poclab.atomic import atomic_write, check_writable
 from poclab.cli.common import data_root, embedded_dataset
 from poclab.cli.complete_cmd import KEEP_GIVEN, RUNTIMES
 from poclab.errors import PoclabError
@@ -88,8 +88,18 @@ def run(args: argparse.Namespace) -> int:
         raise PoclabError(f"--limit must be positive, got {args.limit}")
     if args.out is not None and args.out.is_dir():
         raise PoclabError(f"-o {args.out} is a directory; give a file name such as {args.out / 'eval.json'}")
-    task_list = args.tasks or ("half,oct" if args.slt_ad else DEFAULT_TASKS)
+    if args.out is not None:
+        check_writable(args.out)  # now, not after the evaluation
+    if args.vae_only and (args.slt_ad is not None or args.tasks is not None):
+        raise PoclabError("--vae-only scores the P-VAE's reconstructions alone; drop --slt-ad and --tasks, "
+                          "or drop --vae-only")
+    task_list = args.tasks if args.tasks is not None else ("half,oct" if args.slt_ad else DEFAULT_TASKS)
     tasks = () if args.vae_only else tuple(t.strip().lower() for t in task_list.split(",") if t.strip())
+    if not args.vae_only and not tasks:
+        raise PoclabError(f"--tasks names no task; give some of {DEFAULT_TASKS}")
+    repeated = sorted({t for t in tasks if tasks.count(t) > 1})
+    if repeated:
+        raise PoclabError(f"--tasks names {', '.join(repeated)} more than once; give each task once")
     config = EvaluationConfig(
         tasks=tasks, points=args.points, seed=args.seed, slt=not args.vae_only,
         baselines=not (args.vae_only or args.no_baselines),
@@ -133,9 +143,10 @@ def run(args: argparse.Namespace) -> int:
         "split": args.split, "data": str(root), "preset": completer.config.name, "keep_given": completer.keep_given,
         "retrieval_data": str(pool_root) if config.baselines else None, "retrieval_shapes": len(pool),
     }
+    # printed first: should the file still fail to be written (a full disk), the report is not lost
+    print(json.dumps(payload, indent=2) if args.json else report.format_table(), flush=True)
     if args.out is not None:
         _write_json_atomic(args.out, payload)
-    print(json.dumps(payload, indent=2) if args.json else report.format_table())
     return 0
 
 

@@ -46,6 +46,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     # Imported here so that `poclab --help` does not load torch.
     from poclab.geometry.mesh_io import check_mesh_path, save_mesh
+    from poclab.geometry.metrics import MetricConfig
     from poclab.geometry.sdf import check_sdf_path, save_sdf_npz
     from poclab.models.checkpoint import default_checkpoint, load_checkpoint
     from poclab.models.grid_codes import decode_grid
@@ -53,6 +54,7 @@ def run(args: argparse.Namespace) -> int:
     from poclab.pipelines.shape_input import load_shape_grid, surface_mesh
 
     settings = RefineSettings(steps=args.steps, lr=args.lr, noise=args.noise, seed=args.seed)  # checks them first
+    MetricConfig(points=args.points, seed=args.seed)  # and --points, before minutes of refinement
     if args.out.suffix.lower() == ".npz":
         check_sdf_path(args.out)  # before the work, not after it
     else:

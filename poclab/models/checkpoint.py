@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -116,7 +117,9 @@ def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path} does not exist; train one with `poclab train` or pass another path")
     try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():  # torch warns about what its safe unpickler refuses: the error below says it
+            warnings.simplefilter("ignore")
+            payload = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises RuntimeError, EOFError, UnpicklingError... for damaged files
         raise CheckpointError(
             f"checkpoint {path} is truncated or not a torch file ({type(exc).__name__}); "
@@ -169,10 +172,16 @@ def load_checkpoint(
         raise CheckpointError(f"checkpoint {path} carries an unreadable config ({exc}); it is damaged") from None
     model = build_model(kind, config)
     try:
-        model.load_state_dict(payload["model"])
-    except RuntimeError as exc:
-        first = str(exc).strip().splitlines()[0]
-        raise CheckpointError(f"weights in {path} do not fit a {kind} of its own config ({first})") from None
+        result = model.load_state_dict(payload["model"], strict=False)
+    except RuntimeError as exc:  # shapes that differ: torch's message names them from its second line on
+        lines = [line.strip() for line in str(exc).strip().splitlines() if line.strip()]
+        detail = lines[1] if len(lines) > 1 else lines[0]
+        raise CheckpointError(f"weights in {path} do not fit a {kind} of its own config ({detail})") from None
+    if result.missing_keys or result.unexpected_keys:
+        detail = "; ".join(f"{what} {', '.join(keys[:2])}{' ...' if len(keys) > 2 else ''}" for what, keys in
+                           (("missing", result.missing_keys), ("unexpected", result.unexpected_keys)) if keys)
+        raise CheckpointError(f"weights in {path} do not fit a {kind} of its own config ({detail}); it is damaged "
+                              "or was saved by other code")
     model.eval()
     return Checkpoint(
         model=model,
