@@ -118,3 +118,17 @@ def test_prediction_without_surface_scores_worst(tmp_path, capsys):
     m = run_json(capsys, pred, write_sphere(tmp_path / "gt.obj", 0.6))
     assert (m["f1"], m["cmp"], m["in"]) == (0.0, 0.0, 100.0)
     assert m["cd"] is None and m["hd"] is None  # infinite distances print as null in strict JSON
+
+
+def test_a_prediction_in_cube_coordinates_against_a_world_ground_truth_gets_a_hint(tmp_path, capsys):
+    gt = write_sphere(tmp_path / "gt.obj", 5.0, center=(20.0, 0.0, 0.0))  # world coordinates: a scan, say
+    in_cube = write_sphere(tmp_path / "completion.obj", 0.9)  # what `poclab complete` writes without --world
+    in_world = write_sphere(tmp_path / "world.obj", 4.5, center=(20.0, 0.0, 0.0))
+    assert main(["metrics", str(in_cube), str(gt), "--points", "5000", "--json"]) == 0
+    err = capsys.readouterr().err
+    assert "lies in the cube [-1, 1]^3 and barely overlaps" in err and "--world" in err
+    assert main(["metrics", str(in_world), str(gt), "--points", "5000", "--json"]) == 0
+    assert "warning" not in capsys.readouterr().err
+    # both already in cube coordinates (a GT that is itself normalized): nothing to say either
+    assert main(["metrics", str(in_cube), str(write_sphere(tmp_path / "gt_cube.obj", 0.8)), "--points", "5000"]) == 0
+    assert "warning" not in capsys.readouterr().err

@@ -134,3 +134,8 @@ def test_a_plain_pickle_is_refused_without_torchs_warning(tmp_path):
         with pytest.raises(CheckpointError, match="truncated or not a torch file"):
             read_checkpoint(path)
     assert [str(w.message) for w in caught] == []  # torch's own warning stays inside
+
+
+def test_bench_sdf_refuses_model_flags(capsys):
+    assert main(["bench", "sdf", "--checkpoint", "slt.pt"]) == 2
+    assert "bench sdf times the SDF computation, which uses no model" in capsys.readouterr().err

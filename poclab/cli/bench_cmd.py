@@ -33,6 +33,8 @@ def run(args: argparse.Namespace) -> int:
     if args.repeats is not None and args.repeats < 1:
         raise PoclabError(f"--repeats {args.repeats} must be at least 1")
     if args.target == "sdf":
+        if args.checkpoint is not None or args.vae is not None:
+            raise PoclabError("bench sdf times the SDF computation, which uses no model; drop --checkpoint and --vae")
         from poclab.pipelines.benchmark_sdf import format_report, run_sdf_benchmark
 
         report = run_sdf_benchmark(repeats=args.repeats or 3)

@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -76,6 +77,10 @@ def run(args: argparse.Namespace) -> int:
     gt_mesh, gt_sdf, frame = _load_ground_truth(args.gt, resolution)
     pred_mesh, pred_sdf = _load_in_frame(args.pred, frame, resolution)
     partial_mesh = None if args.partial is None else _load_in_frame(args.partial, frame, None)[0]
+    if frame is not None and not _is_sdf_file(args.pred) and _looks_like_cube_coordinates(pred_mesh, gt_mesh, frame):
+        print(f"warning: {args.pred} lies in the cube [-1, 1]^3 and barely overlaps {args.gt} in that file's "
+              "coordinates: if it was written by `poclab complete` without --world, complete again with --world "
+              "or give the ground truth as an SDF .npz", file=sys.stderr)
     if pred_sdf is None or gt_sdf is None:
         pred_sdf = gt_sdf = None  # IoU needs both grids
     metrics = compute_metrics(pred_mesh, gt_mesh, partial_mesh, pred_sdf=pred_sdf, gt_sdf=gt_sdf, config=config)
@@ -142,6 +147,21 @@ def _load_in_frame(path: Path, frame: Normalization | None, resolution: int | No
         return mesh, sdf
     mesh.vertices = frame.apply(own.invert(mesh.vertices))
     return mesh, None  # a grid in another frame would need resampling; no IoU rather than a wrong one
+
+
+def _looks_like_cube_coordinates(pred: trimesh.Trimesh, gt: trimesh.Trimesh, frame: Normalization) -> bool:
+    """Whether ``pred`` (moved into GT's cube by ``frame``) was in cube coordinates already: a mesh file of poclab's
+    own output compared with a GT file in world coordinates. True when its file coordinates lie inside [-1, 1]^3
+    while the GT's do not, and the two boxes in the cube overlap by less than a tenth of the smaller one."""
+    if len(pred.vertices) == 0 or len(gt.vertices) == 0:
+        return False
+    raw_pred, raw_gt = frame.invert(np.asarray(pred.vertices)), frame.invert(np.asarray(gt.vertices))
+    if np.abs(raw_pred).max() > 1.0 + 1e-6 or np.abs(raw_gt).max() <= 1.0 + 1e-6:
+        return False
+    (lo_a, hi_a), (lo_b, hi_b) = pred.bounds, gt.bounds
+    overlap = np.prod(np.clip(np.minimum(hi_a, hi_b) - np.maximum(lo_a, lo_b), 0.0, None))
+    smaller = min(np.prod(hi_a - lo_a), np.prod(hi_b - lo_b))
+    return bool(overlap < 0.1 * smaller)
 
 
 def _same_frame(a: Normalization, b: Normalization) -> bool:
