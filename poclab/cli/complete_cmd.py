@@ -20,7 +20,7 @@ from poclab.geometry.surface_sampling import DEFAULT_POINTS
 
 TASK_NAMES = ("half", "oct", "r25", "r50", "r75")  # poclab.models.masks.TASKS, lower-cased
 KEEP_GIVEN = ("sdf", "latents", "predicted")  # poclab.pipelines.complete.KEEP_GIVEN (a test keeps them equal)
-RUNTIMES = ("torch", "onnx")  # poclab.pipelines.onnx_slt.RUNTIMES (the same test)
+RUNTIMES = ("torch", "onnx")  # poclab.pipelines.onnx_runtime.RUNTIMES (the same test)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -46,7 +46,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument(
         "--runtime", choices=RUNTIMES, default="torch",
-        help="engine of the SLT's forward pass: torch (default) or onnx (ONNX Runtime; needs the onnx extra)",
+        help="engine of the P-VAE and SLT passes: torch (default) or onnx (ONNX Runtime; needs the onnx extra)",
     )
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of a summary")
     parser.set_defaults(func=run)

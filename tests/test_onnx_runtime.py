@@ -1,4 +1,5 @@
-"""The SLT run by ONNX Runtime against the PyTorch model: same outputs, stable from call to call, cached export."""
+"""The P-VAE and SLT on ONNX Runtime against the PyTorch models: same outputs, stable from call to call, a cached
+export that survives damage, and a clear error without the runtime."""
 
 from __future__ import annotations
 
@@ -10,16 +11,18 @@ import pytest
 import torch
 
 from completion_helpers import small_completer, sphere_grid
+from poclab.models.grid_codes import decode_grid, encode_grid
 from poclab.cli.complete_cmd import RUNTIMES as CLI_RUNTIMES
 from poclab.models.config import SLTConfig
 from poclab.models.masks import task_mask
 from poclab.models.slt import SLT
-from poclab.pipelines import onnx_slt as onnx_module
+from poclab.pipelines import onnx_runtime as onnx_module
 from poclab.pipelines.complete import Completer
-from poclab.pipelines.onnx_slt import RUNTIMES, RuntimeUnavailableError, graph_key, onnx_slt
+from poclab.pipelines.onnx_runtime import RUNTIMES, OnnxPVAE, OnnxSLT, RuntimeUnavailableError, graph_key
 
 # Two layers with several heads: the attention, feed-forward and norm paths are all in the exported graph.
 CONFIG = SLTConfig(token_dim=32, tiles_per_axis=4, width=48, heads=4, ff_dim=64, layers=2)
+EXAMPLE = (torch.zeros(1, CONFIG.n_tokens, CONFIG.token_dim), torch.zeros(1, CONFIG.n_tokens, dtype=torch.bool))
 
 
 def trained_looking_slt(seed: int = 0) -> SLT:
@@ -43,7 +46,7 @@ def inputs(batch: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
     slt = trained_looking_slt()
-    return slt, onnx_slt(slt, threads=2, cache_dir=tmp_path_factory.mktemp("onnx"))
+    return slt, OnnxSLT(slt, threads=2, cache_dir=tmp_path_factory.mktemp("onnx"))
 
 
 @pytest.mark.parametrize("batch", [1, 3])
@@ -69,25 +72,25 @@ def test_same_input_same_output_bit_for_bit_across_calls_and_sessions(exported, 
     tokens, mask = inputs(2, seed=7)
     first = fast(tokens, mask)
     assert torch.equal(first, fast(tokens, mask))
-    reloaded = onnx_slt(slt, threads=2, cache_dir=fast.path.parent)  # a new session on the cached graph
-    assert reloaded.path == fast.path and torch.equal(first, reloaded(tokens, mask))
+    reloaded = OnnxSLT(slt, threads=2, cache_dir=fast.session.path.parent)  # a new session on the cached graph
+    assert reloaded.session.path == fast.session.path and torch.equal(first, reloaded(tokens, mask))
 
 
 def test_export_is_cached_by_weights_and_written_atomically(tmp_path, monkeypatch):
     slt = trained_looking_slt(seed=1)
-    first = onnx_slt(slt, threads=1, cache_dir=tmp_path)
-    assert sorted(p.name for p in tmp_path.iterdir()) == [first.path.name]  # no temporary file left behind
+    first = OnnxSLT(slt, threads=1, cache_dir=tmp_path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [first.session.path.name]  # no temporary file left behind
 
     def no_export(*args, **kwargs):
         raise AssertionError("exported again although the graph is cached")
 
-    monkeypatch.setattr(onnx_module, "export_slt", no_export)
-    assert onnx_slt(slt, threads=1, cache_dir=tmp_path).path == first.path
+    monkeypatch.setattr(onnx_module, "export_graph", no_export)
+    assert OnnxSLT(slt, threads=1, cache_dir=tmp_path).session.path == first.session.path
     with torch.no_grad():
         slt.up.bias.add_(1.0)
-    assert graph_key(slt) not in first.path.name  # changed weights name another graph
+    assert graph_key(slt, EXAMPLE, False) not in first.session.path.name  # changed weights name another graph
     with pytest.raises(AssertionError, match="exported again"):
-        onnx_slt(slt, threads=1, cache_dir=tmp_path)
+        OnnxSLT(slt, threads=1, cache_dir=tmp_path)
 
 
 def test_failed_export_leaves_nothing(tmp_path, monkeypatch):
@@ -96,32 +99,32 @@ def test_failed_export_leaves_nothing(tmp_path, monkeypatch):
 
     monkeypatch.setattr(torch.onnx, "export", broken)
     with pytest.raises(RuntimeUnavailableError, match=r"to ONNX failed \(RuntimeError: exporter broke"):
-        onnx_slt(trained_looking_slt(), cache_dir=tmp_path)
+        OnnxSLT(trained_looking_slt(), cache_dir=tmp_path)
     assert list(tmp_path.iterdir()) == []
 
 
 def test_a_damaged_cached_graph_is_exported_again(tmp_path):
     slt = trained_looking_slt(seed=2)
-    path = onnx_slt(slt, threads=1, cache_dir=tmp_path).path
+    path = OnnxSLT(slt, threads=1, cache_dir=tmp_path).session.path
     path.write_bytes(path.read_bytes()[:1000])  # truncated
     tokens, mask = inputs(1, seed=3)
     with torch.no_grad():
         expected = slt(tokens, mask)
-    again = onnx_slt(slt, threads=1, cache_dir=tmp_path)
-    assert again.path == path and path.stat().st_size > 1000
+    again = OnnxSLT(slt, threads=1, cache_dir=tmp_path)
+    assert again.session.path == path and path.stat().st_size > 1000
     assert torch.allclose(again(tokens, mask), expected, atol=1e-4, rtol=1e-4)
 
 
 def test_export_keeps_the_training_mode(tmp_path):
     slt = trained_looking_slt().train()
-    onnx_slt(slt, cache_dir=tmp_path)
+    OnnxSLT(slt, cache_dir=tmp_path)
     assert slt.training
 
 
 def test_missing_runtime_says_what_to_install(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "onnxruntime", None)  # import onnxruntime now raises ImportError
     with pytest.raises(RuntimeUnavailableError, match=r"onnxruntime.*pip install -e \"\.\[onnx\]\""):
-        onnx_slt(trained_looking_slt(), cache_dir=tmp_path)
+        OnnxSLT(trained_looking_slt(), cache_dir=tmp_path)
 
 
 def test_wrong_input_shape_is_refused_before_the_session(exported):
@@ -131,16 +134,44 @@ def test_wrong_input_shape_is_refused_before_the_session(exported):
         fast(tokens[:, :10], mask[:, :10])
 
 
+def test_pvae_passes_match_the_torch_model(tmp_path):
+    completer = small_completer(seed=3)
+    pvae = completer.pvae
+    with torch.no_grad():  # BatchNorm statistics away from their initial values, so eval mode matters
+        for module in pvae.modules():
+            if isinstance(module, torch.nn.BatchNorm3d):
+                module.running_mean.uniform_(-0.2, 0.2)
+                module.running_var.uniform_(0.5, 2.0)
+    pvae.train()
+    fast = OnnxPVAE(pvae, threads=1, cache_dir=tmp_path)
+    assert pvae.training  # the export ran on an eval-mode copy: the torch model is left as it was
+    generator = torch.Generator().manual_seed(0)
+    p, d = pvae.config.tile_size, pvae.config.token_dim
+    for count in (1, 5, 70):  # one tile, a few, more than one batch of 64
+        tiles = 0.3 * torch.randn(count, p, p, p, generator=generator)
+        tokens = torch.randn(count, d, generator=generator)
+        assert torch.allclose(fast.encode_tiles(tiles), pvae.encode_tiles(tiles), atol=1e-4, rtol=1e-4)
+        assert torch.allclose(fast.decode_tokens(tokens), pvae.decode_tokens(tokens), atol=1e-4, rtol=1e-4)
+    assert fast.encode_tiles(torch.zeros(0, p, p, p)).shape == (0, d)
+    assert fast.decode_tokens(torch.zeros(0, d)).shape == (0, p, p, p)
+    sdf = sphere_grid(32, 0.6)
+    expected = decode_grid(pvae, encode_grid(pvae, sdf, 32), 32)
+    got = decode_grid(fast, encode_grid(fast, sdf, 32), 32)  # the grid round trip takes either
+    assert np.abs(got - expected).max() < 1e-4
+
+
 def test_completer_on_the_onnx_runtime_completes_like_torch(tmp_path, monkeypatch):
     monkeypatch.setenv("POCLAB_CACHE", str(tmp_path))
     completer = small_completer()
     fast = completer.with_runtime("onnx")
     assert fast.runtime == "onnx" and fast.slt is completer.slt and fast.pvae is completer.pvae
+    assert isinstance(fast.pvae_inference, OnnxPVAE) and isinstance(fast.slt_forward, OnnxSLT)
     sdf, mask = sphere_grid(32, 0.6), task_mask("half", 4)
     expected, got = completer.complete_grid(sdf, mask), fast.complete_grid(sdf, mask)
     assert np.abs(got - expected).max() < 1e-4
     assert np.array_equal(got, fast.complete_grid(sdf, mask))
-    assert (tmp_path / "onnx").is_dir()  # the graph went to $POCLAB_CACHE/onnx
+    graphs = sorted(path.name.rsplit("-", 1)[0] for path in (tmp_path / "onnx").iterdir())
+    assert graphs == ["pvae-decoder", "pvae-encoder", "slt"]  # exported to $POCLAB_CACHE/onnx
     with pytest.raises(RuntimeUnavailableError, match="unknown runtime 'tensorrt'"):
         Completer(completer.pvae, completer.slt, completer.config, runtime="tensorrt")
 
@@ -153,4 +184,6 @@ def test_graph_key_depends_on_the_configuration():
     slt = trained_looking_slt()
     other = SLT(replace(CONFIG, dropout=0.0 if CONFIG.dropout else 0.1))
     other.load_state_dict(slt.state_dict())
-    assert graph_key(slt) == graph_key(trained_looking_slt()) != graph_key(other)
+    assert graph_key(slt, EXAMPLE, False) == graph_key(trained_looking_slt(), EXAMPLE, False)
+    assert graph_key(slt, EXAMPLE, False) != graph_key(other, EXAMPLE, False)
+    assert graph_key(slt, EXAMPLE, False) != graph_key(slt, EXAMPLE, True)
