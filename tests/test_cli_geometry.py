@@ -137,6 +137,17 @@ def test_sdf_checks_the_output_before_the_work_and_warns_on_no_inside(write_mesh
     assert "warning" not in capsys.readouterr().err
 
 
+def test_sdf_of_a_mesh_with_inverted_faces_is_the_meshs_sdf(write_mesh, tmp_path, capsys):
+    box = trimesh.creation.box(extents=(1.2, 0.8, 1.0))
+    inverted = box.copy()
+    inverted.invert()  # closed, every face pointing inward (volume -0.96)
+    assert main(["sdf", str(write_mesh(box, "box.obj")), "-r", "32", "-o", str(tmp_path / "box.npz")]) == 0
+    assert main(["sdf", str(write_mesh(inverted, "inv.obj")), "-r", "32", "-o", str(tmp_path / "inv.npz")]) == 0
+    out, err = capsys.readouterr()
+    assert "warning" not in err and "0.0% inside" not in out
+    np.testing.assert_array_equal(load_sdf_npz(tmp_path / "inv.npz")[0], load_sdf_npz(tmp_path / "box.npz")[0])
+
+
 def test_negative_seed_and_out_of_memory_are_one_line(write_mesh, tmp_path, capsys, monkeypatch):
     src = write_mesh(trimesh.creation.box(), "box.obj")
     assert "--seed must be a non-negative" in _error_line(

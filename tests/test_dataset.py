@@ -208,6 +208,16 @@ def test_cli_builds_and_describes(tmp_path, capsys):
     assert "poclab: error:" in capsys.readouterr().err
 
 
+def test_cli_refuses_a_resolution_no_model_takes_before_building(tmp_path, capsys):
+    out = tmp_path / "r15"
+    assert main(["dataset", "synthetic", "--out", str(out), "--count", "4", "-r", "15", "--no-progress"]) == 2
+    error = capsys.readouterr().err
+    assert error == "poclab: error: resolution 15 is not a positive multiple of the tile size 16; use e.g. 64\n"
+    assert not out.exists()
+    assert main(["dataset", "synthetic", "--out", str(out), "--count", "4", "-r", "24", "--no-progress"]) == 2
+    assert "tile size 16" in capsys.readouterr().err and not out.exists()
+
+
 def _children(pid: int) -> set[int]:
     """Process ids whose parent is ``pid`` (Linux /proc)."""
     found = set()

@@ -202,6 +202,50 @@ def test_bad_sources_and_outputs_raise_one_clear_error(source, tmp_path):
         build_mesh_dataset(source, tmp_path / "out", resolution=RES, seed=1, progress=False)
 
 
+def test_an_update_with_bad_files_names_them_all_and_leaves_the_complete_set_usable(source, tmp_path, capsys):
+    root = build_mesh_dataset(source, tmp_path / "data", resolution=RES, progress=False)
+    before = (root / "index.json").read_text()
+    shapes_before = sorted(p.name for p in (root / "shapes").iterdir())
+    (source / "boxes" / "garbage.ply").write_bytes(b"ply\nnot a mesh at all\x00\x01")
+    box = trimesh.creation.box()
+    vertices = box.vertices.copy()
+    vertices[0, 0] = np.nan
+    trimesh.Trimesh(vertices, box.faces, process=False).export(source / "Balls" / "nan.obj")
+    trimesh.creation.icosphere().export(source / "Balls" / "new.stl")  # good, and sorted before the bad ones
+    assert main(["dataset", "meshes", str(source), "--out", str(root), "-r", str(RES), "--no-progress"]) == 2
+    error = capsys.readouterr().err
+    assert error.startswith("poclab: error: 2 source files cannot be used (fix or remove them") and \
+        error.count("\n") == 1 and "garbage.ply: not a readable PLY mesh" in error and "nan.obj: 1 vertices" in error
+    # checked before anything was built: the index and the shapes are as they were
+    assert (root / "index.json").read_text() == before
+    assert sorted(p.name for p in (root / "shapes").iterdir()) == shapes_before
+    assert main(["dataset", "info", str(root)]) == 0 and "9 shapes, complete" in capsys.readouterr().out
+    assert len(open_split(root, "train", RES)) > 0
+
+    # a mesh with no inside shows only once its SDF is computed, after new.stl was built: still complete
+    (source / "boxes" / "garbage.ply").unlink()
+    (source / "Balls" / "nan.obj").unlink()
+    trimesh.creation.annulus(0.5, 1.0, 0.01).export(source / "flat.obj")
+    with pytest.raises(DatasetError, match="flat.obj: no grid sample is inside it"):
+        build_mesh_dataset(source, root, resolution=RES, progress=False)
+    assert (root / "index.json").read_text() == before and len(ShapeDataset(root, "all")) == 9
+    new_shape = next(root / "shapes" / p for p in os.listdir(root / "shapes") if p not in shapes_before)
+    os.utime(new_shape, (1, 1))
+    (source / "flat.obj").unlink()
+    build_mesh_dataset(source, root, resolution=RES, progress=False)  # the update resumes: new.stl is kept
+    index = read_index(root)
+    assert index["complete"] and index["count"] == 10 and new_shape.stat().st_mtime == 1
+    assert [e["file"] for e in index["shapes"] if e["source"] == "Balls/new.stl"] == [f"shapes/{new_shape.name}"]
+
+
+def test_the_cli_refuses_a_resolution_no_model_takes(source, tmp_path, capsys):
+    for resolution in ("30", "8", "0"):
+        out = tmp_path / f"r{resolution}"
+        assert main(["dataset", "meshes", str(source), "--out", str(out), "-r", resolution, "--no-progress"]) == 2
+        assert f"resolution {resolution} is not a positive multiple of the tile size 16" in capsys.readouterr().err
+        assert not out.exists()
+
+
 def test_reading_a_mesh_folder_as_a_data_set_says_how_to_make_one(source):
     with pytest.raises(DatasetError, match="poclab dataset meshes"):
         open_split(source, "train", RES)

@@ -121,6 +121,22 @@ def test_bad_settings_are_one_line_errors(completer, kwargs, error, message):
         refine_codes(completer.pvae, sphere_grid(RESOLUTION, 0.5), resolution=RESOLUTION, **kwargs)
 
 
+def test_bad_settings_name_the_callers_flags():
+    from dataclasses import asdict
+
+    from poclab.pipelines.refine import RefineSettings
+
+    with pytest.raises(ConfigError, match=r"got 0; e\.g\. --steps 200$"):  # poclab refine's flags by default
+        RefineSettings(steps=0)
+    with pytest.raises(ConfigError, match=r"got 0; e\.g\. --refine-steps 200$"):  # poclab train slt's
+        RefineSettings(steps=0, flag_prefix="--refine-")
+    with pytest.raises(ConfigError, match=r"e\.g\. --refine-lr "):
+        RefineSettings(lr=-1.0, flag_prefix="--refine-")
+    # the wording is no setting: recorded settings and cache keys do not change with it
+    assert asdict(RefineSettings(3, flag_prefix="--refine-")) == asdict(RefineSettings(3))
+    assert RefineSettings(3, flag_prefix="--refine-") == RefineSettings(3)
+
+
 def test_bad_grids_are_one_line_errors(completer):
     nan = sphere_grid(RESOLUTION, 0.5)
     nan[3, 4, 5] = np.nan

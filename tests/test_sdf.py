@@ -131,6 +131,26 @@ def test_box_matches_analytic_sdf(box_mesh):
     np.testing.assert_allclose(mesh_to_sdf(box_mesh, 32).ravel(), box_sdf(points), atol=1e-5)
 
 
+@pytest.mark.parametrize("shape", ["box_mesh", "torus_mesh", "hollow_sphere_mesh"])
+def test_a_closed_mesh_with_inverted_faces_has_the_same_sdf(shape, request):
+    mesh = request.getfixturevalue(shape)
+    inverted = mesh.copy()
+    inverted.invert()  # every face points inward: the winding number is -1 where it was 1
+    assert inverted.is_watertight and inverted.volume < 0 and MeshDistance(inverted).watertight
+    # the sparse sign of watertight meshes, and the dense one (MeshDistance.signed, as for open meshes); the
+    # magnitudes may differ in the last float32 bit (fcpw visits the reversed triangles' vertices in another order)
+    points = np.random.default_rng(0).uniform(-1, 1, (2000, 3))
+    for got, want in ((mesh_to_sdf(inverted, 32), mesh_to_sdf(mesh, 32)),
+                      (MeshDistance(inverted).signed(points), MeshDistance(mesh).signed(points))):
+        np.testing.assert_array_equal(got < 0, want < 0)
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-6)
+
+
+def test_an_inverted_box_matches_the_analytic_sdf(box_mesh):
+    box_mesh.invert()
+    np.testing.assert_allclose(mesh_to_sdf(box_mesh, 32).ravel(), box_sdf(grid_points(32)), atol=1e-5)
+
+
 def test_sdf_at_points_matches_grid_and_reuses_trees(torus_mesh):
     distance = MeshDistance(torus_mesh)
     points = grid_points(16)

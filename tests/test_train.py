@@ -270,3 +270,115 @@ def test_cli_reports_bad_input_in_one_line(tmp_path, capsys):
         lines = capsys.readouterr().err.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith(f"poclab: error: {flag} must be"), (flag, lines)
 
+
+
+def test_export_never_writes_over_a_runs_checkpoint_and_weights_only_are_not_resumed(records, tmp_path, capsys):
+    config, cache = small_config(), tmp_path / "cache"
+    train_vae(config, records, tmp_path / "cut", vae_settings(stop_at=2), cache_dir=cache, progress=False)
+    checkpoint = tmp_path / "cut" / "checkpoint.pt"
+    before = checkpoint.read_bytes()
+    assert cli_main(["export", str(checkpoint), "-o", str(tmp_path / "cut.pt")]) == 0
+    capsys.readouterr()
+    (tmp_path / "logged").mkdir()
+    (tmp_path / "logged" / "log.csv").write_text("step,lr,loss\n")  # a run directory without its checkpoint yet
+    refused = [
+        (str(checkpoint), str(checkpoint), "is the checkpoint being exported"),
+        (str(checkpoint), str(tmp_path / "cut" / ".." / "cut" / "checkpoint.pt"), "is the checkpoint being exported"),
+        (str(tmp_path / "cut.pt"), str(checkpoint), "resumable checkpoint of a run"),
+        (str(checkpoint), str(tmp_path / "logged" / "checkpoint.pt"), "resumable checkpoint of a run"),
+        (str(checkpoint), str(tmp_path), "is a directory; give a file name"),
+    ]
+    for source, out, message in refused:
+        assert cli_main(["export", source, "-o", out]) == 2, out
+        lines = capsys.readouterr().err.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("poclab: error: ") and message in lines[0], (out, lines)
+    assert checkpoint.read_bytes() == before and not (tmp_path / "logged" / "checkpoint.pt").exists()
+    # weights alone in place of the checkpoint (what an export over it used to leave): a resume refuses them
+    # instead of going on with a fresh optimizer
+    checkpoint.write_bytes((tmp_path / "cut.pt").read_bytes())
+    with pytest.raises(CheckpointError, match=r"holds weights only \(e\.g\. written by poclab export\); it cannot "
+                                              r"be resumed exactly: .*another --out"):
+        train_vae(config, records, tmp_path / "cut", vae_settings(), cache_dir=cache, resume=True, progress=False)
+    assert len(LossLog.read(tmp_path / "cut" / "log.csv")) == 2  # the two steps before the stop, no more
+
+
+@pytest.fixture()
+def no_data_set(monkeypatch, tmp_path):
+    """The CLI's data sets replaced by a failure: a command that gets to them has done its checks too late."""
+    def too_late(*args, **kwargs):
+        raise AssertionError("the data set was loaded before the run directory was checked")
+
+    monkeypatch.setenv("POCLAB_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setattr("poclab.cli.train_cmd.embedded_dataset", too_late)
+    monkeypatch.setattr("poclab.cli.train_cmd.data_root", too_late)
+
+
+def test_cli_checks_the_run_directory_before_the_data_set(no_data_set, tmp_path, capsys):
+    from poclab.models.checkpoint import build_model, save_checkpoint
+    from poclab.models.config import ModelConfig
+
+    tiny = ModelConfig.preset("tiny")
+    for kind, name in (("pvae", "vae"), ("slt", "slt")):
+        model = build_model(kind, tiny)
+        optimizer = torch.optim.AdamW(model.parameters())
+        save_checkpoint(tmp_path / name / "checkpoint.pt", model, tiny, kind, 3, optimizer.state_dict(), {})
+    calls = [
+        (["train", "vae", "--out", str(tmp_path / "vae"), "--resume", "--preset", "paper"], "another configuration"),
+        (["train", "vae", "--out", str(tmp_path / "vae")], "already holds a run"),
+        (["train", "vae", "--out", str(tmp_path / "none"), "--resume"], "nothing to resume"),
+        (["train", "vae", "--out", str(tmp_path / "slt"), "--resume"], "is a slt run, not a pvae one"),
+        (["train", "slt", "--out", str(tmp_path / "slt")], "already holds a run"),
+        (["train", "slt", "--out", str(tmp_path / "none"), "--resume"], "nothing to resume"),
+        (["train", "slt", "--out", str(tmp_path / "x"), "--init", str(tmp_path / "vae" / "checkpoint.pt")],
+         "pvae checkpoint"),
+    ]
+    for argv, message in calls:
+        assert cli_main([*argv, "--threads", "1", "--quiet"]) == 2, argv
+        lines = capsys.readouterr().err.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("poclab: error: ") and message in lines[0], (argv, lines)
+    assert not (tmp_path / "none").exists() and not (tmp_path / "x").exists()
+
+
+def test_cli_quiet_hides_the_data_set_build_and_its_estimate_fits_the_resolution(monkeypatch, tmp_path, capsys):
+    import poclab.data.dataset as dataset
+    from poclab.errors import DatasetError
+
+    builds = []
+
+    def build(**kwargs):  # stands in for the 128^3 build (hours), then stops the command
+        builds.append(kwargs)
+        raise DatasetError("stopped by the test")
+
+    monkeypatch.setenv("POCLAB_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setattr(dataset, "dataset_ready", lambda **kwargs: False)
+    monkeypatch.setattr(dataset, "ensure_dataset", build)
+    for quiet in (True, False):
+        argv = ["train", "vae", "--preset", "paper", "--out", str(tmp_path / "run"), "--threads", "1"]
+        assert cli_main(argv + (["--quiet"] if quiet else [])) == 2
+        notice, error = capsys.readouterr().err.strip().splitlines()
+        assert f"({dataset.DEFAULT_COUNT} shapes at 128^3)" in notice
+        assert "about 2 hours on 2 cores" in notice and "64^3" not in notice
+        assert error == "poclab: error: stopped by the test"
+    assert builds == [dict(resolution=128, progress=False), dict(resolution=128, progress=True)]
+
+
+def test_refinement_errors_of_train_slt_name_its_flags(no_data_set, capsys):
+    for flag, value in (("--refine-steps", "0"), ("--refine-lr", "0"), ("--refine-noise", "-1")):
+        assert cli_main(["train", "slt", "--targets", "refined", flag, value, "--threads", "1"]) == 2
+        lines = capsys.readouterr().err.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("poclab: error: "), lines
+        assert f"e.g. {flag} " in lines[0] and " --steps" not in lines[0], lines
+
+
+@pytest.mark.parametrize("logs, line", [
+    ({}, "stopped at step 2; continue with --resume --out r_resumed"),
+    ({"loss": 0.25, "l1": 0.125}, "stopped at step 2 (loss 0.25, l1 0.125); continue with --resume --out r_resumed"),
+])
+def test_report_of_a_stopped_run_shows_losses_only_when_there_are_some(logs, line, capsys, monkeypatch):
+    from types import SimpleNamespace
+
+    from poclab.cli.train_cmd import _report
+
+    monkeypatch.delenv("RANK", raising=False)
+    _report(Path("r_resumed"), SimpleNamespace(step=2, finished=False, last_logs=logs), "pvae")
+    assert capsys.readouterr().out.strip() == line

@@ -12,15 +12,28 @@ import numpy as np
 from poclab.errors import SDFError
 
 
-def embedded_dataset(resolution: int) -> Path:
-    """The embedded data set at ``resolution``, built first (saying so on stderr) when it is not there yet."""
+# Minutes the embedded set takes to build at 64^3 on 2 CPU cores; the work grows with the voxels (128^3: about 8x).
+BUILD_MINUTES_64 = 15.0
+
+
+def embedded_dataset(resolution: int, progress: bool = True) -> Path:
+    """The embedded data set at ``resolution``, built first (saying so on stderr) when it is not there yet;
+    ``progress`` shows the build's progress bar."""
     from poclab.data.dataset import DEFAULT_COUNT, dataset_ready, default_dataset_dir, ensure_dataset
 
     if not dataset_ready(resolution=resolution):
         print(f"poclab: building the embedded data set ({DEFAULT_COUNT} shapes at {resolution}^3) in "
-              f"{default_dataset_dir(resolution)}: once, about 15 minutes on 2 cores at 64^3, resumable",
+              f"{default_dataset_dir(resolution)}: once, {build_estimate(resolution)} on 2 cores, resumable",
               file=sys.stderr)
-    return Path(ensure_dataset(resolution=resolution))
+    return Path(ensure_dataset(resolution=resolution, progress=progress))
+
+
+def build_estimate(resolution: int) -> str:
+    """About how long the embedded set takes to build at ``resolution`` on 2 cores, e.g. "about 2 hours"."""
+    minutes = BUILD_MINUTES_64 * (resolution / 64) ** 3
+    if minutes >= 90:
+        return f"about {minutes / 60:.0f} hours"
+    return f"about {max(1, round(minutes))} minute{'s' if round(minutes) > 1 else ''}"
 
 
 def data_root(data, resolution: int, progress: bool = True) -> Path:

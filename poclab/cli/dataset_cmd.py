@@ -7,7 +7,12 @@ import argparse
 import collections
 import time
 
+from poclab.geometry.grid import check_resolution
 from poclab.geometry.sdf import SIGN_METHODS
+
+# The tile size of the tiny preset, and a divisor of the paper's 32: the models take only resolutions that are
+# multiples of it, so a data set at any other resolution is refused before it is built (as `poclab sdf` does).
+TILE_SIZE = 16
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -17,7 +22,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     build = actions.add_parser("synthetic", help="build (or resume) the procedural data set in a directory")
     build.add_argument("--out", required=True, help="directory to build into (resumed if it holds a partial build)")
     build.add_argument("--count", type=int, default=None, help="number of shapes in all (default: 640)")
-    build.add_argument("-r", "--resolution", type=int, default=64, help="SDF grid resolution N (default: 64)")
+    build.add_argument("-r", "--resolution", type=int, default=64,
+                       help=f"SDF grid resolution N, a multiple of {TILE_SIZE} (default: 64)")
     build.add_argument("--seed", type=int, default=0, help="data set seed (default: 0)")
     build.add_argument("--categories", default=None, help="comma-separated categories (default: all)")
     build.add_argument("--splits", default="0.8,0.1,0.1", help="train,val,test fractions (default: 0.8,0.1,0.1)")
@@ -34,7 +40,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "shapes whose file is unchanged. Train on it with `poclab train ... --data OUT`.")
     files.add_argument("source", help="folder holding the meshes or SDF files (searched recursively)")
     files.add_argument("--out", required=True, help="directory to build into (outside SOURCE)")
-    files.add_argument("-r", "--resolution", type=int, default=64, help="SDF grid resolution N (default: 64)")
+    files.add_argument("-r", "--resolution", type=int, default=64,
+                       help=f"SDF grid resolution N, a multiple of {TILE_SIZE} (default: 64)")
     files.add_argument("--seed", type=int, default=0, help="seed of the train/val/test split (default: 0)")
     files.add_argument("--splits", default="0.8,0.1,0.1", help="train,val,test fractions (default: 0.8,0.1,0.1)")
     files.add_argument("--sign", default="winding", choices=SIGN_METHODS,
@@ -68,23 +75,25 @@ def _synthetic(args: argparse.Namespace) -> int:
     from poclab.data.dataset import DEFAULT_COUNT, build_dataset
     from poclab.data.shapes import CATEGORIES
 
+    resolution = check_resolution(args.resolution, TILE_SIZE)
     splits = _splits(args.splits)
     start = time.perf_counter()
-    root = build_dataset(args.out, DEFAULT_COUNT if args.count is None else args.count, resolution=args.resolution,
+    root = build_dataset(args.out, DEFAULT_COUNT if args.count is None else args.count, resolution=resolution,
                          seed=args.seed, categories=args.categories or CATEGORIES, splits=splits,
                          progress=not args.no_progress, workers=args.workers)
-    _summary(root, args.resolution, time.perf_counter() - start)
+    _summary(root, resolution, time.perf_counter() - start)
     return 0
 
 
 def _meshes(args: argparse.Namespace) -> int:
     from poclab.data.mesh_dataset import build_mesh_dataset
 
+    resolution = check_resolution(args.resolution, TILE_SIZE)
     splits = _splits(args.splits)
     start = time.perf_counter()
-    root = build_mesh_dataset(args.source, args.out, resolution=args.resolution, seed=args.seed, splits=splits,
+    root = build_mesh_dataset(args.source, args.out, resolution=resolution, seed=args.seed, splits=splits,
                               sign=args.sign, progress=not args.no_progress)
-    _summary(root, args.resolution, time.perf_counter() - start)
+    _summary(root, resolution, time.perf_counter() - start)
     return 0
 
 

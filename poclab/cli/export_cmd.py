@@ -24,6 +24,7 @@ def register(sub) -> None:
 def run(args) -> int:
     from poclab.models.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint
 
+    check_output(Path(args.checkpoint), Path(args.out))
     kind = read_checkpoint(args.checkpoint)["kind"]
     ckpt = load_checkpoint(args.checkpoint, kind)  # rebuilds the model, so a damaged file fails here
     extra = {**shareable(ckpt.extra), "exported_from_step": ckpt.step,
@@ -33,6 +34,26 @@ def run(args) -> int:
     size = out.stat().st_size / 1e6
     print(f"{out}: {kind} of preset {ckpt.config.name!r} at step {ckpt.step}, {size:.1f} MB")
     return 0
+
+
+def check_output(source: Path, out: Path) -> None:
+    """PoclabError for an output that would destroy what it is made from, or that is no file name.
+
+    A weights-only file in place of a run's ``checkpoint.pt`` leaves the run without its optimizer state: it can
+    no longer be resumed exactly (``RunDir`` refuses it), so neither the input itself nor that name in a run
+    directory (one holding a checkpoint or a loss log) is written over.
+    """
+    from poclab.errors import PoclabError
+    from poclab.pipelines.run_dir import CHECKPOINT_NAME
+
+    if out.is_dir():
+        raise PoclabError(f"-o {out} is a directory; give a file name such as {out / 'exported.pt'}")
+    if out.resolve() == source.resolve():
+        raise PoclabError(f"-o {out} is the checkpoint being exported; write the weights to another file, "
+                          f"e.g. -o {out.with_name(out.stem + '-weights.pt')}")
+    if out.name == CHECKPOINT_NAME and (out.exists() or (out.parent / "log.csv").is_file()):
+        raise PoclabError(f"-o {out} is the resumable checkpoint of a run, which weights alone would replace; "
+                          f"write them to another file, e.g. -o {out.with_name('exported.pt')}")
 
 
 def shareable(extra: dict) -> dict:

@@ -54,6 +54,7 @@ def run(args: argparse.Namespace) -> int:
         f"{(sdf < 0).mean():.1%} inside, in {seconds:.2f} s -> {args.output}"
     )
     if not (sdf < 0).any() and args.sign == "winding":
-        print("warning: no sample is inside: the winding number finds no inside in an open or flat mesh; "
-              "try --sign shell", file=sys.stderr)
+        # faces that all point inward are no cause (the winding sign takes |w| > 1/2); open, flat or thin ones are
+        print("warning: no sample is inside: the winding number finds no inside in an open or flat mesh, or one "
+              "thinner than a voxel; try --sign shell", file=sys.stderr)
     return 0

@@ -115,16 +115,15 @@ def _records(args, config):
 
     # the embedded set at the preset's resolution (its own directory per resolution)
     root = data_root(args.data, config.resolution, not args.quiet) if args.data is not None \
-        else embedded_dataset(config.resolution)
+        else embedded_dataset(config.resolution, not args.quiet)
     train, val = list(open_split(root, "train", config.resolution)), list(open_split(root, "val", config.resolution))
     return Path(root), train, val
 
 
 def run_vae(args) -> int:
-    from poclab.pipelines.train_vae import VAETrainConfig, train_vae
+    from poclab.pipelines.train_vae import VAETrainConfig, check_run, train_vae
 
     config = _setup(args)
-    root, train, val = _records(args, config)
     settings = VAETrainConfig(
         steps=args.steps or VAETrainConfig.steps,
         batch=args.batch,
@@ -136,6 +135,8 @@ def run_vae(args) -> int:
         stop_at=args.stop_at,
     )
     out = args.out or Path("runs") / f"{config.name}_vae"
+    check_run(config, out, settings, args.resume)  # a wrong --out, --resume or preset fails before the data set
+    root, train, val = _records(args, config)
     result = train_vae(config, train, out, settings, val_records=val, cache_dir=root / "cache",
                        resume=args.resume, progress=not args.quiet)
     _report(out, result, "pvae")
@@ -146,14 +147,14 @@ def run_slt(args) -> int:
     from poclab.models.checkpoint import default_checkpoint
     from poclab.pipelines.latent_cache import load_frozen_pvae
     from poclab.pipelines.refine import RefineSettings
-    from poclab.pipelines.train_slt import SLTTrainConfig, train_slt
+    from poclab.pipelines.train_slt import SLTTrainConfig, check_run, train_slt
 
     config = _setup(args)
     refined = args.targets == "refined"
-    refine = RefineSettings(args.refine_steps, args.refine_lr, args.refine_noise, args.seed) if refined else None
+    refine = RefineSettings(args.refine_steps, args.refine_lr, args.refine_noise, args.seed,
+                            flag_prefix="--refine-") if refined else None
     vae = args.vae or default_checkpoint("pvae")
     load_frozen_pvae(vae, config)  # a bad --vae fails here, before any data set is built
-    root, train, _ = _records(args, config)
     settings = SLTTrainConfig(
         steps=args.steps,
         batch=args.batch,
@@ -170,6 +171,8 @@ def run_slt(args) -> int:
         sdf_tiles=args.sdf_tiles,
     )
     out = args.out or Path("runs") / f"{config.name}_{'slt_ad' if refined else 'slt'}"
+    check_run(config, vae, out, settings, args.resume)  # likewise (and a bad --init), before the data set
+    root, train, _ = _records(args, config)
     result = train_slt(config, train, vae, out, settings, cache_dir=root / "cache", resume=args.resume,
                        progress=not args.quiet)
     _report(out, result, "slt")
@@ -182,7 +185,8 @@ def _report(out: Path, result, kind: str) -> None:
     if int(os.environ.get("RANK", "0")) != 0:
         return
     losses = ", ".join(f"{k} {v:.4g}" for k, v in result.last_logs.items())
+    losses = f" ({losses})" if losses else ""  # a run stopped before its first log row has none to show
     if result.finished:
-        print(f"trained {kind}: {result.step} steps ({losses}); weights in {out / (kind + '.pt')}")
+        print(f"trained {kind}: {result.step} steps{losses}; weights in {out / (kind + '.pt')}")
     else:
-        print(f"stopped at step {result.step} ({losses}); continue with --resume --out {out}")
+        print(f"stopped at step {result.step}{losses}; continue with --resume --out {out}")

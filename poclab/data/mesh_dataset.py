@@ -23,7 +23,11 @@ Conventions:
   records the SHA-256 of its contents, so a rerun keeps every shape whose source file is unchanged (even when other
   files were added), rebuilds the rest, removes those whose source is gone, and resumes an interrupted build.
   A mesh in which no grid sample is inside (open or flat, with ``sign="winding"``) is an error, not a shape.
-  Every write is atomic, and one process at a time builds a directory.
+  Every file to build is read before any is built, and one error names all that are unreadable.
+- Every write is atomic, and one process at a time builds a directory. A first build shows its progress in an
+  incomplete ``index.json``; an update of a complete set keeps the old (complete) index until it is done, so a
+  set stays usable when an update fails or is interrupted (meanwhile the shape of a changed file may already be
+  its new version). Either way a rerun resumes from the shape files written.
 """
 
 from __future__ import annotations
@@ -43,6 +47,7 @@ except ImportError:  # not on Windows: builds there are not locked
     fcntl = None
 
 import numpy as np
+import trimesh
 from tqdm.auto import tqdm
 
 from poclab.data.dataset import (_UNREADABLE, FORMAT_NAME, FORMAT_VERSION, INDEX_EVERY, INDEX_FILE, LOCK_FILE,
@@ -148,27 +153,71 @@ def build_mesh_dataset(
         _claim(root, claimed)  # again: another process may have built it meanwhile
         jobs = _jobs(source, sources, resolution, seed, fractions, sign)
         if _up_to_date(root, settings, jobs):
+            _remove_orphans(root, jobs)  # left if an update was killed after writing its index
             return root
+        stored = [_stored_faces(root / entry["file"], meta) for entry, meta in jobs]
+        # Every file to build is read before anything is written, so that all bad files are named at once and a
+        # data set that was complete is left as it was.
+        _check_sources([source / entry["source"] for (entry, _), n in zip(jobs, stored) if n is None], resolution)
         (root / SHAPES_DIR).mkdir(exist_ok=True)
         for stale in [*root.glob(".*.tmp"), *(root / SHAPES_DIR).glob(".*.tmp")]:
             stale.unlink()  # left by a killed process (we hold the lock: no one else is writing)
-        _write_index(root, settings, len(jobs), [], complete=False)
+        # A complete index stays in place until the update is done: the set stays usable if the update fails
+        # (a mesh with no inside is only found while building) or is killed, and a rerun resumes it from the
+        # shape files. A first build (or an interrupted one) shows its progress in an incomplete index instead.
+        updating = _is_complete(root)
+        if not updating:
+            _write_index(root, settings, len(jobs), [], complete=False)
         entries: list[dict] = []
         built = 0
-        for entry, meta in tqdm(jobs, desc=f"files -> {resolution}^3", unit="file", disable=not progress):
-            n_faces = _stored_faces(root / entry["file"], meta)
+        bar = tqdm(total=len(jobs), initial=len(jobs) - stored.count(None), desc=f"files -> {resolution}^3",
+                   unit="file", disable=not progress)
+        for (entry, meta), n_faces in zip(jobs, stored):
             if n_faces is None:
                 n_faces = _write_file_shape(source / entry["source"], root / entry["file"], meta)
                 built += 1
-                if built % INDEX_EVERY == 0:
+                bar.update()
+                if built % INDEX_EVERY == 0 and not updating:
                     _write_index(root, settings, len(jobs), entries, complete=False)
             entries.append({**entry, "n_faces": n_faces})
-        kept = {root / e["file"] for e in entries}
-        for orphan in (root / SHAPES_DIR).glob("*.npz"):
-            if orphan not in kept and _is_ours(orphan):
-                orphan.unlink()  # the shape of a source file that is gone
+        bar.close()
+        # the new index first: until it is written, the old one may still list the shapes removed below
         _write_index(root, settings, len(jobs), entries, complete=True)
+        _remove_orphans(root, jobs)
     return root
+
+
+def _remove_orphans(root: Path, jobs) -> None:
+    """Delete the shape files this module wrote whose source file is gone (not one of ``jobs``)."""
+    kept = {root / entry["file"] for entry, _ in jobs}
+    for orphan in (root / SHAPES_DIR).glob("*.npz"):
+        if orphan not in kept and _is_ours(orphan):
+            orphan.unlink()
+
+
+def _is_complete(root: Path) -> bool:
+    """Whether ``root`` holds the index of a complete data set (the settings are checked by ``_claim``)."""
+    return (root / INDEX_FILE).is_file() and bool(read_index(root).get("complete"))
+
+
+def _check_sources(paths: Sequence[Path], resolution: int) -> None:
+    """Read every source file in ``paths`` as the build will; one DatasetError naming every file that fails.
+
+    Catches what reading shows (not a mesh, NaN vertices, an SDF file of another resolution); a mesh with no
+    inside is found only once its SDF is computed.
+    """
+    bad = []
+    for path in paths:
+        try:
+            _read_source(path, resolution)
+        except (MeshError, SDFError, DatasetError) as exc:
+            bad.append(_named(path, exc))
+    if len(bad) == 1:
+        raise DatasetError(f"{bad[0]}; fix or remove that file and run the command again (built files are kept)")
+    if bad:
+        listed = " ".join(f"({k}) {message}" for k, message in enumerate(bad, 1))
+        raise DatasetError(f"{len(bad)} source files cannot be used (fix or remove them and run the command again; "
+                           f"built files are kept): {listed}")
 
 
 def _jobs(source: Path, sources, resolution: int, seed: int, fractions, sign: str) -> list[tuple[dict, dict]]:
@@ -250,26 +299,37 @@ def _sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
+def _read_source(path: Path, resolution: int) -> tuple[np.ndarray | None, trimesh.Trimesh]:
+    """(sdf, mesh) of one source file: an SDF file's (N, N, N) grid and the mesh of its zero level, or None and a
+    mesh fitted into the cube. MeshError or SDFError for an unreadable file, DatasetError for another resolution."""
+    if path.suffix.lower() == SDF_FORMAT:
+        sdf, _ = load_sdf_npz(path)
+        if sdf.shape[0] != resolution:
+            raise DatasetError(f"{path}: an SDF of {sdf.shape[0]}^3, not {resolution}^3; recompute it with "
+                               f"`poclab sdf MESH -r {resolution}`")
+        return sdf, sdf_to_mesh(sdf)  # the surface it has: its zero level, in cube coordinates
+    mesh, _ = normalize_mesh(load_mesh(path))
+    return None, mesh
+
+
+def _named(path: Path, exc: Exception) -> str:
+    """The message of ``exc`` on one line, starting with ``path`` unless it names it already."""
+    text = " ".join(str(exc).split())
+    return text if str(path) in text else f"{path}: {text}"
+
+
 def _write_file_shape(path: Path, out: Path, meta: dict) -> int:
     """Turn one source file into a shape file at ``out``; its face count. DatasetError names a bad file."""
     resolution = meta["resolution"]
     try:
-        if path.suffix.lower() == SDF_FORMAT:
-            sdf, _ = load_sdf_npz(path)
-            if sdf.shape[0] != resolution:
-                raise DatasetError(f"{path}: an SDF of {sdf.shape[0]}^3, not {resolution}^3; recompute it with "
-                                   f"`poclab sdf MESH -r {resolution}`")
-            mesh = sdf_to_mesh(sdf)  # the surface it has: its zero level, in cube coordinates
-            variant = "sdf"
-        else:
-            mesh, _ = normalize_mesh(load_mesh(path))
+        sdf, mesh = _read_source(path, resolution)
+        variant = "sdf" if sdf is not None else "mesh"
+        if sdf is None:
             sdf = mesh_to_sdf(mesh, resolution, sign=meta["sdf_sign"]).astype(np.float32)
-            variant = "mesh"
             if not (sdf < 0).any():
                 hint = "; an open or flat mesh needs --sign shell" if meta["sdf_sign"] == "winding" else ""
                 raise DatasetError(f"{path}: no grid sample is inside it, so it has no shape at {resolution}^3{hint}")
     except (MeshError, SDFError) as exc:
-        named = str(exc) if str(path) in str(exc) else f"{path}: {exc}"
-        raise DatasetError(f"{named}; fix or remove that file and run the command again (built files are kept)") \
-            from None
+        raise DatasetError(f"{_named(path, exc)}; fix or remove that file and run the command again (built files "
+                           "are kept)") from None
     return save_shape(out, sdf, mesh, variant, meta)

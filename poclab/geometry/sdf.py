@@ -9,7 +9,9 @@ Two sign methods:
 ``winding``
     |sdf| is the exact distance to the triangles (fcpw's vectorized BVH, or libigl's AABB tree where fcpw has no
     wheel; see :class:`MeshDistance`); the sign is negative where the generalized
-    winding number (libigl's fast winding number) exceeds 1/2. Magnitude and sign are computed separately: libigl's
+    winding number w (libigl's fast winding number) has |w| > 1/2: w is about 1 inside an outward-facing closed
+    mesh and about -1 inside an inward-facing one (inverted faces), so both give the same SDF; where w lies in
+    [0, 1], as for any outward-facing mesh, |w| > 1/2 is w > 1/2. Magnitude and sign are computed separately: libigl's
     one-call winding-number signed distance returns magnitudes off by up to 0.1. On a watertight mesh the winding
     number is constant on every connected region of grid points farther than one voxel from the surface (two
     neighbouring such points are joined by a segment that cannot cross the surface), so it is evaluated at every
@@ -125,15 +127,21 @@ class MeshDistance:
         return np.fromiter((hit.d for hit in found), dtype=np.float64, count=len(block))
 
     def winding(self, points: np.ndarray) -> np.ndarray:
-        """(M,) float64 generalized winding number at ``points`` (M, 3): about 1 inside, 0 outside a closed mesh."""
+        """(M,) float64 generalized winding number at ``points`` (M, 3): about 1 inside, 0 outside a closed mesh
+        (about -1 inside one whose faces point inward)."""
         points = _check_points(points)
         if len(points) == 0:
             return np.empty(0)
         return np.asarray(self._winding_tree.winding_number(np.ascontiguousarray(points)))
 
     def signed(self, points: np.ndarray) -> np.ndarray:
-        """(M,) float64 signed distance: exact magnitude, negative where the winding number exceeds 1/2."""
-        return self.unsigned(points) * np.where(self.winding(points) > 0.5, -1.0, 1.0)
+        """(M,) float64 signed distance: exact magnitude, negative where |winding number| exceeds 1/2."""
+        return self.unsigned(points) * np.where(_inside(self.winding(points)), -1.0, 1.0)
+
+
+def _inside(winding: np.ndarray) -> np.ndarray:
+    """bool array: |w| > 1/2, inside whichever way the faces point (w is about -1 inside an inverted mesh)."""
+    return np.abs(winding) > 0.5
 
 
 def _check_points(points: np.ndarray) -> np.ndarray:
@@ -215,17 +223,18 @@ def mesh_to_sdf(
 
 
 def _winding_inside(distance: MeshDistance, points: np.ndarray, unsigned: np.ndarray) -> np.ndarray:
-    """(N, N, N) bool: winding number > 1/2, evaluated sparsely on watertight meshes (module docstring)."""
+    """(N, N, N) bool: |winding number| > 1/2, evaluated sparsely on watertight meshes (module docstring)."""
     n = unsigned.shape[0]
     if not distance.watertight:
-        return (distance.winding(points) > 0.5).reshape(unsigned.shape)
+        return _inside(distance.winding(points)).reshape(unsigned.shape)
     far = unsigned > voxel_size(n)
     labels, _ = ndimage.label(far)  # default structure: 6-connected neighbours
     labels = labels.ravel()
     strided = np.zeros(unsigned.shape, dtype=bool)
     strided[::_SAMPLE_STRIDE, ::_SAMPLE_STRIDE, ::_SAMPLE_STRIDE] = True
     sampled = np.flatnonzero(far.ravel() & strided.ravel())
-    winding_sampled = distance.winding(points[sampled])
+    # |w|: the sign of the winding number only says which way the faces point
+    winding_sampled = np.abs(distance.winding(points[sampled]))
     count = labels.max() + 1
     votes = np.bincount(labels[sampled], minlength=count)
     inside_votes = np.bincount(labels[sampled], weights=winding_sampled > 0.5, minlength=count)
@@ -235,7 +244,7 @@ def _winding_inside(distance: MeshDistance, points: np.ndarray, unsigned: np.nda
     inside = region_inside[labels]
     inside[sampled] = winding_sampled > 0.5
     exact = np.flatnonzero(~far.ravel() | ~decided[labels])
-    inside[exact] = distance.winding(points[exact]) > 0.5
+    inside[exact] = _inside(distance.winding(points[exact]))
     return inside.reshape(unsigned.shape)
 
 

@@ -22,7 +22,7 @@ Conventions:
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import InitVar, dataclass
 
 import numpy as np
 import torch
@@ -43,21 +43,30 @@ RECON_METRICS = ("iou", "f1", "cd", "hd")
 @dataclass(frozen=True)
 class RefineSettings:
     """How codes are refined: Adam ``steps`` at learning rate ``lr`` from the encoder mean plus ``noise`` (std)
-    drawn with ``seed``; the codes are recorded in the history every ``record_every`` steps."""
+    drawn with ``seed``; the codes are recorded in the history every ``record_every`` steps.
+
+    ``flag_prefix`` only words the errors: the caller's command-line flags are ``<prefix>steps``, ``<prefix>lr`` and
+    ``<prefix>noise`` (``--`` for ``poclab refine``, ``--refine-`` for ``poclab train slt``). It is no field, so the
+    settings a run records and the cache keys (``asdict``) stay what they were.
+    """
 
     steps: int = 200
     lr: float = 5e-3
     noise: float = 1e-2
     seed: int = 0
     record_every: int = 1
+    flag_prefix: InitVar[str] = "--"
 
-    def __post_init__(self) -> None:
+    def __post_init__(self, flag_prefix: str) -> None:
         if not isinstance(self.steps, int) or self.steps <= 0:
-            raise ConfigError(f"refinement needs a positive number of steps, got {self.steps!r}; e.g. --steps 200")
+            raise ConfigError(f"refinement needs a positive number of steps, got {self.steps!r}; "
+                              f"e.g. {flag_prefix}steps 200")
         if not self.lr > 0:
-            raise ConfigError(f"the refinement learning rate must be positive, got {self.lr!r}")
+            raise ConfigError(f"the refinement learning rate must be positive, got {self.lr!r}; "
+                              f"e.g. {flag_prefix}lr 5e-3")
         if not self.noise >= 0:
-            raise ConfigError(f"the start noise must be a standard deviation >= 0, got {self.noise!r}")
+            raise ConfigError(f"the start noise must be a standard deviation >= 0, got {self.noise!r}; "
+                              f"e.g. {flag_prefix}noise 1e-2")
         if self.record_every <= 0:
             raise ConfigError(f"record_every must be positive, got {self.record_every!r}")
 

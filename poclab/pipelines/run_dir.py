@@ -41,6 +41,7 @@ class RunDir:
         settings: dict[str, Any],
         resume: bool,
         extra: dict[str, Any] | None = None,
+        create: bool = True,
     ):
         self.path = Path(path)
         self.kind = kind
@@ -59,12 +60,19 @@ class RunDir:
             )
         if resume:
             self._payload = self._compatible(read_checkpoint(self.checkpoint_path))
-        self.path.mkdir(parents=True, exist_ok=True)
+        if create:  # create=False only checks: the trainers do that before loading a data set (minutes to hours)
+            self.path.mkdir(parents=True, exist_ok=True)
 
     def _compatible(self, payload: dict[str, Any]) -> dict[str, Any]:
         where = self.checkpoint_path
         if payload["kind"] != self.kind:
             raise CheckpointError(f"{where} is a {payload['kind']} run, not a {self.kind} one; pick the right --out")
+        if payload.get("optimizer") is None:
+            # a fresh optimizer would go on from these weights with other updates than the uninterrupted run's
+            raise CheckpointError(
+                f"{where} holds weights only (e.g. written by poclab export); it cannot be resumed exactly: "
+                "put the run's own checkpoint back, or start a new run (another --out, or --init for an SLT)"
+            )
         differences = config_differences(payload["config"], self.model_config.to_dict(), self.kind)
         if differences:
             raise CheckpointError(
@@ -91,8 +99,7 @@ class RunDir:
         if self._payload is None:
             return 0
         model.load_state_dict(self._payload["model"])
-        if self._payload.get("optimizer") is not None:
-            optimizer.load_state_dict(self._payload["optimizer"])
+        optimizer.load_state_dict(self._payload["optimizer"])  # _compatible made sure it is there
         return int(self._payload["step"])
 
     def save(self, model: torch.nn.Module, optimizer: torch.optim.Optimizer, step: int, finished: bool) -> None:

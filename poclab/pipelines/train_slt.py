@@ -152,29 +152,12 @@ def train_slt(
     ``on_log(row)`` receives every row of ``log.csv`` as it is written (a live loss plot).
     """
     slt_config = model_config.slt
-    train = replace(
-        train,
-        steps=train.steps or slt_config.steps,
-        batch=train.batch or slt_config.batch_size,
-        lr=slt_config.lr if train.lr is None else train.lr,
-        warmup=slt_config.warmup_steps if train.warmup is None else train.warmup,
-        refine=(train.refine or RefineSettings()) if train.targets == "refined" else None,
-    )
+    train = _resolved(train, model_config)
     dist = Distributed.from_env()
-    vae_hash = file_sha256(vae_checkpoint) if Path(vae_checkpoint).is_file() else None
-    settings = asdict(train)
-    if train.targets == "means":
-        # runs of the plain SLT record exactly the settings they did before SLT-AD existed, so they still resume
-        del settings["targets"], settings["refine"]
-    if train.init is None:
-        del settings["init"]  # likewise for runs that start from random weights
-    if train.sdf_weight == 0:
-        for key in ("sdf_weight", "sdf_inside_weight", "sdf_tiles"):
-            del settings[key]  # likewise for runs with the paper's loss alone
+    settings = _recorded_settings(train)
     # What the SLT learned from, so that an evaluation can tell whether its retrieval baseline searches the same.
     fingerprint = dataset_fingerprint(train_records)  # hashes every shape: once, for the checkpoint and the cache
-    extra = {"pvae_sha256": vae_hash, "targets": train.targets, "train_shapes": len(train_records),
-             "train_data_sha256": fingerprint}
+    extra = {**_inputs(vae_checkpoint, train), "train_shapes": len(train_records), "train_data_sha256": fingerprint}
     if train.init is not None:
         # checked now, not after the latent cache (minutes); loaded again below, after the seed, so that the
         # new layers' draws are the ones a rerun of the same command makes (fork_rng leaves the RNG untouched)
@@ -249,3 +232,60 @@ def train_slt(
         model, optimizer, loop, batches, loss_fn, save, log, dist, start, desc="train slt", progress=progress,
         on_log=on_log,
     )
+
+
+def check_run(
+    model_config: ModelConfig,
+    vae_checkpoint: str | os.PathLike,
+    run_dir: str | os.PathLike,
+    train: SLTTrainConfig = SLTTrainConfig(),
+    resume: bool = False,
+) -> None:
+    """The checks :func:`train_slt` makes of ``run_dir`` (a run to resume or none, the same preset, settings, P-VAE
+    and ``init``) and of ``init``, without the data set: call it before loading one, which can take far longer than
+    the mistake takes to fix.
+
+    Raises:
+        CheckpointError: as :class:`~poclab.pipelines.run_dir.RunDir` (the training shapes are compared later), or
+            an ``init`` that is no SLT of this preset's architecture (:func:`initial_slt`).
+    """
+    train = _resolved(train, model_config)
+    inputs = _inputs(vae_checkpoint, train)
+    if train.init is not None:
+        with torch.random.fork_rng():  # building the model draws weights; the run's own draws stay as they were
+            initial_slt(train.init, model_config, grow=False)
+        inputs["init_sha256"] = file_sha256(train.init)
+    RunDir(run_dir, "slt", model_config, _recorded_settings(train), resume, extra=inputs, create=False)
+
+
+def _resolved(train: SLTTrainConfig, model_config: ModelConfig) -> SLTTrainConfig:
+    """``train`` with the preset's values where it leaves them to the preset, and the refinement of SLT-AD."""
+    slt_config = model_config.slt
+    return replace(
+        train,
+        steps=train.steps or slt_config.steps,
+        batch=train.batch or slt_config.batch_size,
+        lr=slt_config.lr if train.lr is None else train.lr,
+        warmup=slt_config.warmup_steps if train.warmup is None else train.warmup,
+        refine=(train.refine or RefineSettings()) if train.targets == "refined" else None,
+    )
+
+
+def _recorded_settings(train: SLTTrainConfig) -> dict:
+    """The settings a run's checkpoint records (and a resume compares) for the resolved ``train``."""
+    settings = asdict(train)
+    if train.targets == "means":
+        # runs of the plain SLT record exactly the settings they did before SLT-AD existed, so they still resume
+        del settings["targets"], settings["refine"]
+    if train.init is None:
+        del settings["init"]  # likewise for runs that start from random weights
+    if train.sdf_weight == 0:
+        for key in ("sdf_weight", "sdf_inside_weight", "sdf_tiles"):
+            del settings[key]  # likewise for runs with the paper's loss alone
+    return settings
+
+
+def _inputs(vae_checkpoint: str | os.PathLike, train: SLTTrainConfig) -> dict:
+    """What the run learns from besides its shapes and ``init`` (see ``IDENTITY_KEYS``): the P-VAE and the targets."""
+    return {"pvae_sha256": file_sha256(vae_checkpoint) if Path(vae_checkpoint).is_file() else None,
+            "targets": train.targets}

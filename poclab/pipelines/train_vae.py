@@ -94,8 +94,7 @@ def train_vae(
     and replays exactly what an uninterrupted run would have done. ``on_log(row)`` receives every row of
     ``log.csv`` as it is written (a live loss plot, :class:`poclab.widgets.training_plot.LossPlot`).
     """
-    train = replace(train, batch=train.batch or model_config.vae.batch_size,
-                    lr=model_config.vae.lr if train.lr is None else train.lr)
+    train = _resolved(train, model_config)
     dist = Distributed.from_env()
     fingerprint = dataset_fingerprint(train_records)  # hashes every shape: once, for the checkpoint and the bank
     extra = {"train_shapes": len(train_records), "train_data_sha256": fingerprint}
@@ -140,6 +139,25 @@ def train_vae(
         model, optimizer, loop, batches, loss_fn, save, log, dist, start, desc="train pvae", progress=progress,
         on_log=on_log,
     )
+
+
+def check_run(
+    model_config: ModelConfig, run_dir: str | os.PathLike, train: VAETrainConfig = VAETrainConfig(),
+    resume: bool = False,
+) -> None:
+    """The checks :func:`train_vae` makes of ``run_dir`` (a run to resume or none, the same preset and settings),
+    without the data set: call it before loading one, which can take far longer than the mistake takes to fix.
+
+    Raises:
+        CheckpointError: as :class:`~poclab.pipelines.run_dir.RunDir` (the training shapes are compared later).
+    """
+    RunDir(run_dir, "pvae", model_config, asdict(_resolved(train, model_config)), resume, create=False)
+
+
+def _resolved(train: VAETrainConfig, model_config: ModelConfig) -> VAETrainConfig:
+    """``train`` with the preset's batch size and learning rate where it leaves them to the preset."""
+    return replace(train, batch=train.batch or model_config.vae.batch_size,
+                   lr=model_config.vae.lr if train.lr is None else train.lr)
 
 
 def _append_row(path: Path, row: dict) -> None:
