@@ -1,5 +1,5 @@
-"""The P-VAE and SLT on ONNX Runtime against the PyTorch models: same outputs, stable from call to call, a cached
-export that survives damage, and a clear error without the runtime."""
+"""The SLT on ONNX Runtime against the PyTorch model: same outputs, stable from call to call, a cached export that
+survives damage, a graph whose batch size is free, and a clear error without the runtime."""
 
 from __future__ import annotations
 
@@ -11,14 +11,13 @@ import pytest
 import torch
 
 from completion_helpers import small_completer, sphere_grid
-from poclab.models.grid_codes import decode_grid, encode_grid
 from poclab.cli.complete_cmd import RUNTIMES as CLI_RUNTIMES
 from poclab.models.config import SLTConfig
 from poclab.models.masks import task_mask
 from poclab.models.slt import SLT
 from poclab.pipelines import onnx_runtime as onnx_module
 from poclab.pipelines.complete import Completer
-from poclab.pipelines.onnx_runtime import RUNTIMES, OnnxPVAE, OnnxSLT, RuntimeUnavailableError, graph_key
+from poclab.pipelines.onnx_runtime import RUNTIMES, OnnxSLT, RuntimeUnavailableError, exported_session, graph_key
 
 # Two layers with several heads: the attention, feed-forward and norm paths are all in the exported graph.
 CONFIG = SLTConfig(token_dim=32, tiles_per_axis=4, width=48, heads=4, ff_dim=64, layers=2)
@@ -134,30 +133,26 @@ def test_wrong_input_shape_is_refused_before_the_session(exported):
         fast(tokens[:, :10], mask[:, :10])
 
 
-def test_pvae_passes_match_the_torch_model(tmp_path):
-    completer = small_completer(seed=3)
-    pvae = completer.pvae
+def test_a_batch_free_graph_takes_any_batch(tmp_path):
+    pvae = small_completer(seed=3).pvae
     with torch.no_grad():  # BatchNorm statistics away from their initial values, so eval mode matters
         for module in pvae.modules():
             if isinstance(module, torch.nn.BatchNorm3d):
                 module.running_mean.uniform_(-0.2, 0.2)
                 module.running_var.uniform_(0.5, 2.0)
     pvae.train()
-    fast = OnnxPVAE(pvae, threads=1, cache_dir=tmp_path)
+    c = pvae.config.latent_channels
+    session = exported_session(pvae.decoder, (torch.zeros(2, c, 2, 2, 2),), "decoder", batch_free=True, threads=1,
+                               cache_dir=tmp_path)
     assert pvae.training  # the export ran on an eval-mode copy: the torch model is left as it was
     generator = torch.Generator().manual_seed(0)
-    p, d = pvae.config.tile_size, pvae.config.token_dim
-    for count in (1, 5, 70):  # one tile, a few, more than one batch of 64
-        tiles = 0.3 * torch.randn(count, p, p, p, generator=generator)
-        tokens = torch.randn(count, d, generator=generator)
-        assert torch.allclose(fast.encode_tiles(tiles), pvae.encode_tiles(tiles), atol=1e-4, rtol=1e-4)
-        assert torch.allclose(fast.decode_tokens(tokens), pvae.decode_tokens(tokens), atol=1e-4, rtol=1e-4)
-    assert fast.encode_tiles(torch.zeros(0, p, p, p)).shape == (0, d)
-    assert fast.decode_tokens(torch.zeros(0, d)).shape == (0, p, p, p)
-    sdf = sphere_grid(32, 0.6)
-    expected = decode_grid(pvae, encode_grid(pvae, sdf, 32), 32)
-    got = decode_grid(fast, encode_grid(fast, sdf, 32), 32)  # the grid round trip takes either
-    assert np.abs(got - expected).max() < 1e-4
+    for count in (1, 5):
+        z = torch.randn(count, c, 2, 2, 2, generator=generator)
+        with torch.no_grad():
+            expected = pvae.eval().decoder(z).numpy()
+        pvae.train()
+        got = session.run(z.numpy())
+        assert got.shape == expected.shape and np.abs(got - expected).max() < 1e-4
 
 
 def test_completer_on_the_onnx_runtime_completes_like_torch(tmp_path, monkeypatch):
@@ -165,13 +160,13 @@ def test_completer_on_the_onnx_runtime_completes_like_torch(tmp_path, monkeypatc
     completer = small_completer()
     fast = completer.with_runtime("onnx")
     assert fast.runtime == "onnx" and fast.slt is completer.slt and fast.pvae is completer.pvae
-    assert isinstance(fast.pvae_inference, OnnxPVAE) and isinstance(fast.slt_forward, OnnxSLT)
+    assert isinstance(fast.slt_forward, OnnxSLT)
     sdf, mask = sphere_grid(32, 0.6), task_mask("half", 4)
     expected, got = completer.complete_grid(sdf, mask), fast.complete_grid(sdf, mask)
     assert np.abs(got - expected).max() < 1e-4
     assert np.array_equal(got, fast.complete_grid(sdf, mask))
     graphs = sorted(path.name.rsplit("-", 1)[0] for path in (tmp_path / "onnx").iterdir())
-    assert graphs == ["pvae-decoder", "pvae-encoder", "slt"]  # exported to $POCLAB_CACHE/onnx
+    assert graphs == ["slt"]  # exported to $POCLAB_CACHE/onnx
     with pytest.raises(RuntimeUnavailableError, match="unknown runtime 'tensorrt'"):
         Completer(completer.pvae, completer.slt, completer.config, runtime="tensorrt")
 

@@ -46,7 +46,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument(
         "--runtime", choices=RUNTIMES, default="torch",
-        help="engine of the P-VAE and SLT passes: torch (default) or onnx (ONNX Runtime; needs the onnx extra)",
+        help="engine of the SLT's forward pass: torch (default) or onnx (ONNX Runtime; needs the onnx extra)",
     )
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of a summary")
     parser.set_defaults(func=run)

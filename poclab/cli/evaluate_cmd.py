@@ -58,7 +58,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument(
         "--runtime", choices=RUNTIMES, default="torch",
-        help="engine of the P-VAE and SLT passes: torch (default) or onnx (ONNX Runtime; needs the onnx extra)",
+        help="engine of the SLT's forward pass: torch (default) or onnx (ONNX Runtime; needs the onnx extra)",
     )
     parser.add_argument("--seed", type=int, default=0, help="seed of the random masks and surface samples")
     parser.add_argument("--limit", type=int,

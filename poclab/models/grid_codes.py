@@ -7,8 +7,6 @@ refinement and the reconstruction scores all need the same round trip for a full
     tokens [T, D] --P-VAE decoder--> (T, p, p, p) --denormalize--> tiles_to_grid --> sdf (N, N, N)
 
 Tokens are in token order (tile (i, j, k) at index (i * t + j) * t + k, t = N / p), as everywhere in poclab.
-``pvae`` is a :class:`~poclab.models.pvae.PVAE` or anything with its ``config``, ``encode_tiles`` and
-``decode_tokens`` (the ONNX Runtime one of :mod:`poclab.pipelines.onnx_runtime`).
 """
 
 from __future__ import annotations

@@ -11,7 +11,7 @@ shape at a time, batch 1, ``torch.no_grad``):
   :meth:`Completer.complete_grid` call, and the whole :meth:`Completer.complete` call end to end;
 - the autoregressive baseline of the same size (:mod:`poclab.models.autoregressive`), which generates the tokens one
   by one (one forward per token), and its ratio to the SLT's single pass;
-- the same SLT forward pass, decode and encode + SLT + decode on ONNX Runtime (``slt_onnx``, ``decode_onnx``,
+- the same SLT forward pass and encode + SLT + decode with the SLT on ONNX Runtime (``slt_onnx``,
   ``encode_slt_decode_onnx``; :mod:`poclab.pipelines.onnx_runtime`), when the ``onnx`` extra is installed (the
   report says why not otherwise);
 - the paper preset's SLT forward pass (64 tokens of 4096 numbers, width 2048, 20 layers). Its weights are random:
@@ -104,7 +104,6 @@ def bench_tiny(completer: Completer, repeats: int) -> dict[str, Any]:
         onnx_note = str(exc)
     else:
         measured["slt_onnx"] = timed(lambda: fast.predict_tokens(tokens, mask), repeats * 5)
-        measured["decode_onnx"] = timed(lambda: fast.decode_keeping_given(predicted, sdf, mask), repeats)
         measured["encode_slt_decode_onnx"] = timed(lambda: fast.complete_grid(sdf, mask), repeats)
     stages = {name: wall for name, (wall, _) in measured.items()}
     targets = {"slt": TARGET_SLT_MS, "encode_slt_decode": TARGET_ENCODE_SLT_DECODE_MS}

@@ -55,7 +55,7 @@ from poclab.models.grid_codes import decode_grid, encode_grid
 from poclab.models.masks import task_mask
 from poclab.models.pvae import PVAE
 from poclab.models.slt import SLT
-from poclab.pipelines.onnx_runtime import RUNTIMES, OnnxPVAE, OnnxSLT, RuntimeUnavailableError
+from poclab.pipelines.onnx_runtime import RUNTIMES, OnnxSLT, RuntimeUnavailableError
 from poclab.pipelines.shape_input import check_grid, surface_mesh
 
 UNCONDITIONAL_WARNING = "no tile is given: this is unconditional generation, not completion"
@@ -95,10 +95,9 @@ class Completer:
         config: the shared model configuration (resolution N, tile size p, token size, the SLT's settings).
         pvae_path: the P-VAE's checkpoint file, which names caches of its latents (None for unsaved models).
         keep_given: what the completion keeps of the given tiles, one of :data:`KEEP_GIVEN`.
-        runtime: the engine of a completion's encode, SLT and decode passes, one of :data:`RUNTIMES`: ``"torch"``
-            (default) or ``"onnx"`` (ONNX Runtime, :mod:`poclab.pipelines.onnx_runtime`: the same outputs to
-            float32 rounding, faster on a CPU; needs the ``onnx`` extra). ``pvae`` and ``slt`` stay the torch
-            models either way (retrieval's latent cache, SLT-AD's refinement and training use them).
+        runtime: the engine of the SLT's forward pass, one of :data:`RUNTIMES`: ``"torch"`` (default) or
+            ``"onnx"`` (ONNX Runtime, :mod:`poclab.pipelines.onnx_runtime`: the same outputs to float32 rounding,
+            faster for one shape on a CPU; needs the ``onnx`` extra). The P-VAE runs in torch either way.
     """
 
     def __init__(
@@ -120,9 +119,7 @@ class Completer:
         self.pvae_path = pvae_path
         self.keep_given = keep_given
         self.runtime = runtime
-        onnx = runtime == "onnx"
-        self.slt_forward = OnnxSLT(self.slt) if onnx else self.slt  # (tokens, mask) -> tokens
-        self.pvae_inference = OnnxPVAE(self.pvae) if onnx else self.pvae  # encode_tiles, decode_tokens
+        self.slt_forward = OnnxSLT(self.slt) if runtime == "onnx" else self.slt  # (tokens, mask) -> tokens
 
     @classmethod
     def from_checkpoints(
@@ -178,11 +175,11 @@ class Completer:
         ``which`` (T^3,) bool selects the tiles to encode; the others are left as zero tokens (they are unknown and
         the SLT replaces them by its mask token). All tiles are encoded when it is None.
         """
-        return encode_grid(self.pvae_inference, check_grid(sdf, self.config.resolution), self.config.resolution, which)
+        return encode_grid(self.pvae, check_grid(sdf, self.config.resolution), self.config.resolution, which)
 
     def decode_tokens(self, tokens: torch.Tensor) -> np.ndarray:
         """Tokens [T^3, D] -> the (N, N, N) float32 SDF grid in cube units."""
-        return decode_grid(self.pvae_inference, tokens, self.config.resolution)
+        return decode_grid(self.pvae, tokens, self.config.resolution)
 
     @torch.no_grad()
     def predict_tokens(self, tokens: torch.Tensor, mask: np.ndarray) -> torch.Tensor:
@@ -264,7 +261,7 @@ class Completer:
         if not mask.any():
             return np.asarray(sdf, dtype=np.float32).copy()
         unknown = tokens[torch.from_numpy(mask)]
-        decoded = self.pvae_inference.decode_tokens(unknown).numpy()  # [M, p, p, p], tile-normalized
+        decoded = self.pvae.decode_tokens(unknown).numpy()  # [M, p, p, p], tile-normalized
         return replace_tiles(sdf, mask, denormalize_grid_tiles(decoded, self.config.resolution), self.config.tile_size)
 
     @classmethod

@@ -1,18 +1,16 @@
-"""Inference on ONNX Runtime: the same P-VAE and SLT, with their weights, run by a faster engine on a CPU.
+"""The SLT's forward pass on ONNX Runtime: the same network and weights, run by a faster engine on a CPU.
 
-A completion encodes a few dozen 16^3 tiles, runs the SLT once on 64 tokens and decodes the unknown tiles. Those
-are small operations: in PyTorch their per-operation overhead, its products of 64-row matrices and its 3D
-convolutions of few channels set the time. ONNX Runtime runs the exported graphs with fused operators (MatMul +
-Add, LayerNorm, convolution + activation, ...) on its own MLAS kernels. On the 2-core machines of the model card
-the SLT takes about 0.65 of PyTorch's time and the P-VAE decoder about a third (``poclab bench`` prints both
-runtimes).
+A completion runs the SLT once, on one shape: 64 tokens of width 256 for the tiny preset, about 500 MFLOP in some
+60 small operations. At that size PyTorch's per-operation overhead and its products of 64-row matrices set the
+time. ONNX Runtime runs the exported graph with fused operators (MatMul + Add, LayerNorm, ...) on its own MLAS
+kernels; on the 2-core machines of the model card it takes about 0.65 of PyTorch's time (``poclab bench`` prints
+both). :class:`OnnxSLT` is called like :class:`~poclab.models.slt.SLT`: (tokens [B, T, D], mask [B, T]) ->
+[B, T, D]. Its graph is for one shape, [1, T, D]: with a fixed batch size the reshapes are constants, a tenth
+faster than a graph whose batch size is free; a batch runs shape by shape.
 
-- :class:`OnnxSLT` is called like :class:`~poclab.models.slt.SLT`: (tokens [B, T, D], mask [B, T]) -> [B, T, D].
-  Its graph is for one shape, [1, T, D]: with a fixed batch size the reshapes are constants, a tenth faster than a
-  graph whose batch size is free; a batch runs shape by shape.
-- :class:`OnnxPVAE` has the P-VAE's inference methods, ``encode_tiles`` (tiles -> posterior means as tokens) and
-  ``decode_tokens`` (tokens -> tiles), so :mod:`poclab.models.grid_codes` takes it in place of a
-  :class:`~poclab.models.pvae.PVAE`. Training and AutoDecoder refinement need gradients and stay in PyTorch.
+The P-VAE stays in PyTorch: its encoder and decoder on ONNX Runtime (the same export, batch size free) were no
+faster there, 72-108 ms against 55-84 ms to encode the 32 given tiles of a Half task and 53-69 ms against
+58-84 ms to decode the other 32. :func:`exported_session` exports any module this way.
 
 Each module is exported once with ``torch.onnx.export`` (its ``dynamo`` exporter, torch 2.5 or newer) and cached
 under ``$POCLAB_CACHE/onnx`` (default ``~/.cache/poclab/onnx``), named by a hash of the model's configuration,
@@ -22,7 +20,7 @@ for bit from call to call at a fixed thread count. Sessions do not spin between 
 take 5% off the SLT's own time but slows whatever runs next on the same cores (the P-VAE decode, by a quarter).
 
 Needs the optional extra ``onnx`` (``pip install -e ".[onnx]"``: onnxruntime to run the graphs, onnx and onnxscript
-to export them); without it, building either class raises :class:`RuntimeUnavailableError` saying what to install.
+to export them); without it, :class:`OnnxSLT` raises :class:`RuntimeUnavailableError` saying what to install.
 """
 
 from __future__ import annotations
@@ -44,10 +42,9 @@ from torch import nn
 
 from poclab.data.dataset import cache_root
 from poclab.errors import PoclabError
-from poclab.models.pvae import PVAE, latents_from_tokens, tokens_from_latents
 from poclab.models.slt import SLT, check_tokens_and_mask
 
-RUNTIMES = ("torch", "onnx")  # engines of a completion's inference (Completer, poclab complete --runtime)
+RUNTIMES = ("torch", "onnx")  # engines of the SLT's forward pass (Completer, poclab complete --runtime)
 GRAPH_FORMAT = 3  # part of every cached graph's name: bump it when an export below changes
 
 
@@ -76,58 +73,6 @@ class OnnxSLT:
         mask = np.ascontiguousarray(mask.numpy())
         shapes = [self.session.run(tokens[i : i + 1], mask[i : i + 1]) for i in range(len(tokens))]  # one at a time
         return torch.from_numpy(np.concatenate(shapes))  # [B, T, D]
-
-
-class OnnxPVAE:
-    """The P-VAE's inference passes on ONNX Runtime, with :class:`~poclab.models.pvae.PVAE`'s signatures.
-
-    Args: as :class:`OnnxSLT`'s, for a trained P-VAE (run in eval mode: BatchNorm uses its running statistics).
-    """
-
-    def __init__(self, pvae: PVAE, threads: int | None = None, cache_dir: str | os.PathLike | None = None) -> None:
-        self.config = pvae.config
-        p, d = self.config.tile_size, self.config.token_dim
-        self.encoder = exported_session(_PosteriorMeans(pvae), (torch.zeros(2, 1, p, p, p),), "pvae-encoder",
-                                        batch_free=True, threads=threads, cache_dir=cache_dir)
-        self.decoder = exported_session(_TokenDecoder(pvae), (torch.zeros(2, d),), "pvae-decoder",
-                                        batch_free=True, threads=threads, cache_dir=cache_dir)
-
-    def encode_tiles(self, tiles: np.ndarray | torch.Tensor, batch_size: int = 64) -> torch.Tensor:
-        """Tiles [T, p, p, p] (tile-normalized SDF) -> posterior means as tokens [T, C * 8], float32."""
-        tiles = np.asarray(tiles.numpy() if torch.is_tensor(tiles) else tiles, np.float32)
-        means = [self.encoder.run(np.ascontiguousarray(tiles[s : s + batch_size, None]))
-                 for s in range(0, len(tiles), batch_size)]  # [b, 1, p, p, p] -> [b, C * 8]
-        return torch.from_numpy(np.concatenate(means) if means else np.zeros((0, self.config.token_dim), np.float32))
-
-    def decode_tokens(self, tokens: torch.Tensor, batch_size: int = 64) -> torch.Tensor:
-        """Tokens [T, C * 8] -> tiles [T, p, p, p] (tile-normalized SDF), float32."""
-        tokens = np.asarray(tokens.detach().numpy(), np.float32)
-        p = self.config.tile_size
-        tiles = [self.decoder.run(np.ascontiguousarray(tokens[s : s + batch_size]))
-                 for s in range(0, len(tokens), batch_size)]
-        return torch.from_numpy(np.concatenate(tiles) if tiles else np.zeros((0, p, p, p), np.float32))
-
-
-class _PosteriorMeans(nn.Module):
-    """tiles [B, 1, p, p, p] -> tokens [B, C * 8]: what ``PVAE.encode_tiles`` computes for one batch."""
-
-    def __init__(self, pvae: PVAE) -> None:
-        super().__init__()
-        self.pvae = pvae
-
-    def forward(self, tiles: torch.Tensor) -> torch.Tensor:
-        return tokens_from_latents(self.pvae.encode(tiles).mode())
-
-
-class _TokenDecoder(nn.Module):
-    """tokens [B, C * 8] -> tiles [B, p, p, p]: what ``PVAE.decode_tokens`` computes for one batch."""
-
-    def __init__(self, pvae: PVAE) -> None:
-        super().__init__()
-        self.pvae = pvae
-
-    def forward(self, tokens: torch.Tensor) -> torch.Tensor:
-        return self.pvae.decode(latents_from_tokens(tokens, self.pvae.config.latent_channels))[:, 0]
 
 
 class Session:
@@ -183,9 +128,9 @@ def exported_session(
 
 
 def graph_key(module: nn.Module, example: tuple[torch.Tensor, ...], batch_free: bool) -> str:
-    """16 hex digits of SHA-256 over the module's type, its configuration (a ``config`` attribute of it or of the model
-    it wraps), its weights' bytes, the example inputs' shapes and dtypes, ``batch_free`` and :data:`GRAPH_FORMAT`."""
-    config = getattr(module, "config", None) or getattr(getattr(module, "pvae", None), "config", None)
+    """16 hex digits of SHA-256 over the module's type, its ``config`` (if it has one), its weights' bytes, the
+    example inputs' shapes and dtypes, ``batch_free`` and :data:`GRAPH_FORMAT`."""
+    config = getattr(module, "config", None)
     identity = {"type": type(module).__name__, "config": repr(config), "format": GRAPH_FORMAT,
                 "inputs": [[list(t.shape), str(t.dtype)] for t in example], "batch_free": batch_free}
     digest = hashlib.sha256(json.dumps(identity).encode())
