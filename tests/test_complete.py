@@ -183,6 +183,25 @@ def test_cli_complete_writes_mesh_and_json(tmp_path, capsys, sphere):
     assert report["task"] == "half" and report["given_tiles"] == list(np.flatnonzero(~task_mask("Half", 4)))
     assert set(report["metrics"]) >= {"iou", "f1", "cd", "hd", "uhd"} and report["timings_ms"]["total"] > 0
     assert report["faces"] == len(trimesh.load(out).faces) > 0
+    assert report["runtime"] == "torch"
+
+
+def test_cli_complete_on_onnx_runtime_same_mesh_and_clean_json(tmp_path, capsys, sphere, monkeypatch):
+    monkeypatch.setenv("POCLAB_CACHE", str(tmp_path / "cache"))
+    model = with_surface(small_completer(), sphere, task_mask("Half", 4))
+    pvae = save_checkpoint(tmp_path / "pvae.pt", model.pvae, model.config, kind="pvae")
+    slt = save_checkpoint(tmp_path / "slt.pt", model.slt, model.config, kind="slt")
+    save_sdf_npz(tmp_path / "s.npz", sphere)
+    meshes = {}
+    for runtime in ("torch", "onnx"):
+        out = tmp_path / f"{runtime}.obj"
+        assert main(["complete", str(tmp_path / "s.npz"), "--task", "half", "-o", str(out), "--vae", str(pvae),
+                     "--checkpoint", str(slt), "--no-metrics", "--json", "--runtime", runtime]) == 0
+        captured = capsys.readouterr()
+        assert json.loads(captured.out)["runtime"] == runtime and captured.err == ""  # the export says nothing
+        meshes[runtime] = trimesh.load(out)
+    assert len(meshes["onnx"].faces) == len(meshes["torch"].faces)
+    assert np.abs(meshes["onnx"].vertices - meshes["torch"].vertices).max() < 1e-4
 
 
 def test_cli_complete_empty_completion_is_one_line(tmp_path, capsys, sphere):

@@ -94,6 +94,7 @@ def run(args: argparse.Namespace) -> int:
         "task": args.task,
         "seed": args.seed,
         "preset": completer.config.name,
+        "runtime": completer.runtime,
         "resolution": completer.config.resolution,
         "tiles": completer.config.n_tokens,
         "given_tiles": list(result.given),

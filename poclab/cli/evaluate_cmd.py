@@ -141,6 +141,7 @@ def run(args: argparse.Namespace) -> int:
 
     payload = report.to_json() | {
         "split": args.split, "data": str(root), "preset": completer.config.name, "keep_given": completer.keep_given,
+        "runtime": completer.runtime,
         "retrieval_data": str(pool_root) if config.baselines else None, "retrieval_shapes": len(pool),
     }
     # printed first: should the file still fail to be written (a full disk), the report is not lost
