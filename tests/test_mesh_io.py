@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 import trimesh
@@ -68,11 +70,14 @@ def _write(tmp_path, name, text):
         ("cloud.ply", "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
          "property float z\nend_header\n0 0 0\n1 0 0\n0 1 0\n", "point cloud"),
         ("point.obj", "v 1 1 1\nv 1 1 1\nv 1 1 1\nf 1 2 3\n", "zero extent"),
+        ("huge.obj", "v 0 0 0\nv 1e308 0 0\nv 0 -1e308 0\nf 1 2 3\n", "coordinates reach 1e\\+308.*rescale"),
     ],
 )
 def test_bad_files_raise_one_line_mesh_errors(tmp_path, name, text, expected):
-    with pytest.raises(MeshError, match=expected) as info:
-        load_mesh(_write(tmp_path, name, text))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # and no library warning on the way (numpy overflow, trimesh casts)
+        with pytest.raises(MeshError, match=expected) as info:
+            load_mesh(_write(tmp_path, name, text))
     assert "\n" not in str(info.value)
     assert name in str(info.value)
 

@@ -50,8 +50,13 @@ def _as_single_mesh(loaded: object, path: Path) -> trimesh.Trimesh:
     return loaded
 
 
+# trimesh merges vertices by rounding coordinates times 1e8 to 64-bit integers, which overflow beyond about 9e10
+MAX_COORDINATE = 1e10
+
+
 def validate_mesh(mesh: trimesh.Trimesh, name: str = "mesh") -> trimesh.Trimesh:
-    """Return ``mesh`` unchanged, or raise MeshError if it is empty, has no faces, non-finite vertices or no extent.
+    """Return ``mesh`` unchanged, or raise MeshError if it is empty, has no faces, non-finite vertices, coordinates
+    beyond :data:`MAX_COORDINATE` or no extent.
 
     ``name`` (e.g. the file path) starts the error message so the user knows which input is at fault.
     """
@@ -67,6 +72,10 @@ def validate_mesh(mesh: trimesh.Trimesh, name: str = "mesh") -> trimesh.Trimesh:
     if faces.min() < 0 or faces.max() >= len(vertices):
         raise MeshError(f"{name}: faces refer to vertices that do not exist; re-export the mesh")
     used = vertices[np.unique(faces)]
+    largest = float(np.abs(used).max())
+    if largest > MAX_COORDINATE:
+        raise MeshError(f"{name}: coordinates reach {largest:.3g}, beyond {MAX_COORDINATE:.0e}, where merging vertices "
+                        "overflows; rescale the mesh (e.g. to metres) and export it again")
     if float(np.ptp(used, axis=0).max()) <= 0.0:
         raise MeshError(f"{name}: the mesh has zero extent (all vertices coincide); give a non-degenerate mesh")
     return mesh
