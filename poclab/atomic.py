@@ -46,7 +46,9 @@ def atomic_write(path: str | os.PathLike, write: Callable[[BinaryIO], object]) -
         os.replace(tmp, path)
     except OSError as exc:
         Path(tmp).unlink(missing_ok=True)
-        ours = exc.filename is None or Path(exc.filename).name.startswith(prefix)  # not a file ``write`` reads
+        # only the file system's own errors about the temporary file, not those of a file ``write`` reads or of
+        # a writer that raises OSError without an error number
+        ours = exc.errno is not None and (exc.filename is None or Path(exc.filename).name.startswith(prefix))
         raise (_about(exc, path) if ours else exc) from None
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -69,7 +71,11 @@ def check_writable(path: str | os.PathLike) -> Path:
         raise NotADirectoryError(errno.ENOTDIR, "a part of the folder path is a file", str(path)) from None
     except OSError as exc:
         raise _about(exc, path) from None
-    atomic_write(path.parent / f".{path.name}.probe", lambda handle: None).unlink()
+    try:
+        with tempfile.TemporaryFile(dir=path.parent):  # can a new file be made there now?
+            pass
+    except OSError as exc:
+        raise _about(exc, path) from None
     return path
 
 

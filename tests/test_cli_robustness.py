@@ -139,3 +139,24 @@ def test_a_plain_pickle_is_refused_without_torchs_warning(tmp_path):
 def test_bench_sdf_refuses_model_flags(capsys):
     assert main(["bench", "sdf", "--checkpoint", "slt.pt"]) == 2
     assert "bench sdf times the SDF computation, which uses no model" in capsys.readouterr().err
+
+
+def test_atomic_write_leaves_a_writers_own_error_alone(tmp_path):
+    def write(handle):
+        raise OSError("this format cannot hold that mesh")  # no error number: not the file system's
+
+    with pytest.raises(OSError, match="^this format cannot hold that mesh$"):
+        atomic_write(tmp_path / "out.obj", write)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_check_writable_names_the_target_when_the_folder_refuses(tmp_path, monkeypatch):
+    import tempfile
+
+    def refuse(*args, **kwargs):
+        raise PermissionError(errno.EACCES, "Permission denied", str(tmp_path / "tmpabc"))
+
+    monkeypatch.setattr(tempfile, "TemporaryFile", refuse)
+    with pytest.raises(PermissionError) as error:
+        check_writable(tmp_path / "eval.json")
+    assert error.value.filename == str(tmp_path / "eval.json")

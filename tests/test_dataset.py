@@ -263,3 +263,12 @@ def test_sigterm_stops_the_worker_pool_and_keeps_the_shapes_built(tmp_path):
     assert 0 < len(built) < 200 and not list(out.glob("**/.*.tmp"))
     index = read_index(out)
     assert not index.get("complete", True)
+
+
+def test_the_cli_tile_size_divides_every_presets_tiles():
+    import math
+
+    from poclab.cli.dataset_cmd import TILE_SIZE
+    from poclab.models.config import PRESETS
+
+    assert TILE_SIZE == math.gcd(*(config.tile_size for config in PRESETS.values()))

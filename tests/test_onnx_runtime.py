@@ -1,5 +1,5 @@
 """The SLT on ONNX Runtime against the PyTorch model: same outputs, stable from call to call, a cached export that
-survives damage, a graph whose batch size is free, and a clear error without the runtime."""
+survives damage, and a clear error without the runtime."""
 
 from __future__ import annotations
 
@@ -12,12 +12,13 @@ import torch
 
 from completion_helpers import small_completer, sphere_grid
 from poclab.cli.complete_cmd import RUNTIMES as CLI_RUNTIMES
+from poclab.errors import ConfigError, MaskError
 from poclab.models.config import SLTConfig
 from poclab.models.masks import task_mask
 from poclab.models.slt import SLT
 from poclab.pipelines import onnx_runtime as onnx_module
 from poclab.pipelines.complete import Completer
-from poclab.pipelines.onnx_runtime import RUNTIMES, OnnxSLT, RuntimeUnavailableError, exported_session, graph_key
+from poclab.pipelines.onnx_runtime import RUNTIMES, OnnxSLT, RuntimeUnavailableError, graph_key
 
 # Two layers with several heads: the attention, feed-forward and norm paths are all in the exported graph.
 CONFIG = SLTConfig(token_dim=32, tiles_per_axis=4, width=48, heads=4, ff_dim=64, layers=2)
@@ -87,7 +88,7 @@ def test_export_is_cached_by_weights_and_written_atomically(tmp_path, monkeypatc
     assert OnnxSLT(slt, threads=1, cache_dir=tmp_path).session.path == first.session.path
     with torch.no_grad():
         slt.up.bias.add_(1.0)
-    assert graph_key(slt, EXAMPLE, False) not in first.session.path.name  # changed weights name another graph
+    assert graph_key(slt, EXAMPLE) not in first.session.path.name  # changed weights name another graph
     with pytest.raises(AssertionError, match="exported again"):
         OnnxSLT(slt, threads=1, cache_dir=tmp_path)
 
@@ -121,38 +122,29 @@ def test_export_keeps_the_training_mode(tmp_path):
 
 
 def test_missing_runtime_says_what_to_install(tmp_path, monkeypatch):
-    monkeypatch.setitem(sys.modules, "onnxruntime", None)  # import onnxruntime now raises ImportError
-    with pytest.raises(RuntimeUnavailableError, match=r"onnxruntime.*pip install -e \"\.\[onnx\]\""):
-        OnnxSLT(trained_looking_slt(), cache_dir=tmp_path)
+    for missing in ("onnxruntime", "onnxscript"):  # onnxscript: only the export needs it
+        with monkeypatch.context() as patch:
+            patch.setitem(sys.modules, missing, None)  # import now raises ImportError
+            with pytest.raises(RuntimeUnavailableError, match=missing + r".*pip install -e \"\.\[onnx\]\""):
+                OnnxSLT(trained_looking_slt(), cache_dir=tmp_path)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_cached_graph_needs_no_exporter(tmp_path, monkeypatch):
+    slt = trained_looking_slt(seed=4)
+    OnnxSLT(slt, threads=1, cache_dir=tmp_path)
+    monkeypatch.setitem(sys.modules, "onnxscript", None)  # seconds to import; a cached graph does without it
+    monkeypatch.setitem(sys.modules, "onnx", None)
+    tokens, mask = inputs(1, seed=9)
+    with torch.no_grad():
+        assert torch.allclose(OnnxSLT(slt, threads=1, cache_dir=tmp_path)(tokens, mask), slt(tokens, mask), atol=1e-4)
 
 
 def test_wrong_input_shape_is_refused_before_the_session(exported):
     _, fast = exported
     tokens, mask = inputs(1, seed=0)
-    with pytest.raises(Exception, match="tokens must have shape"):
+    with pytest.raises(MaskError, match="tokens must have shape"):
         fast(tokens[:, :10], mask[:, :10])
-
-
-def test_a_batch_free_graph_takes_any_batch(tmp_path):
-    pvae = small_completer(seed=3).pvae
-    with torch.no_grad():  # BatchNorm statistics away from their initial values, so eval mode matters
-        for module in pvae.modules():
-            if isinstance(module, torch.nn.BatchNorm3d):
-                module.running_mean.uniform_(-0.2, 0.2)
-                module.running_var.uniform_(0.5, 2.0)
-    pvae.train()
-    c = pvae.config.latent_channels
-    session = exported_session(pvae.decoder, (torch.zeros(2, c, 2, 2, 2),), "decoder", batch_free=True, threads=1,
-                               cache_dir=tmp_path)
-    assert pvae.training  # the export ran on an eval-mode copy: the torch model is left as it was
-    generator = torch.Generator().manual_seed(0)
-    for count in (1, 5):
-        z = torch.randn(count, c, 2, 2, 2, generator=generator)
-        with torch.no_grad():
-            expected = pvae.eval().decoder(z).numpy()
-        pvae.train()
-        got = session.run(z.numpy())
-        assert got.shape == expected.shape and np.abs(got - expected).max() < 1e-4
 
 
 def test_completer_on_the_onnx_runtime_completes_like_torch(tmp_path, monkeypatch):
@@ -167,7 +159,7 @@ def test_completer_on_the_onnx_runtime_completes_like_torch(tmp_path, monkeypatc
     assert np.array_equal(got, fast.complete_grid(sdf, mask))
     graphs = sorted(path.name.rsplit("-", 1)[0] for path in (tmp_path / "onnx").iterdir())
     assert graphs == ["slt"]  # exported to $POCLAB_CACHE/onnx
-    with pytest.raises(RuntimeUnavailableError, match="unknown runtime 'tensorrt'"):
+    with pytest.raises(ConfigError, match="unknown runtime 'tensorrt'"):
         Completer(completer.pvae, completer.slt, completer.config, runtime="tensorrt")
 
 
@@ -179,6 +171,6 @@ def test_graph_key_depends_on_the_configuration():
     slt = trained_looking_slt()
     other = SLT(replace(CONFIG, dropout=0.0 if CONFIG.dropout else 0.1))
     other.load_state_dict(slt.state_dict())
-    assert graph_key(slt, EXAMPLE, False) == graph_key(trained_looking_slt(), EXAMPLE, False)
-    assert graph_key(slt, EXAMPLE, False) != graph_key(other, EXAMPLE, False)
-    assert graph_key(slt, EXAMPLE, False) != graph_key(slt, EXAMPLE, True)
+    assert graph_key(slt, EXAMPLE) == graph_key(trained_looking_slt(), EXAMPLE)
+    assert graph_key(slt, EXAMPLE) != graph_key(other, EXAMPLE)
+    assert graph_key(slt, EXAMPLE) != graph_key(slt, (torch.zeros(2, *EXAMPLE[0].shape[1:]), EXAMPLE[1]))

@@ -10,8 +10,9 @@ import time
 from poclab.geometry.grid import check_resolution
 from poclab.geometry.sdf import SIGN_METHODS
 
-# The tile size of the tiny preset, and a divisor of the paper's 32: the models take only resolutions that are
-# multiples of it, so a data set at any other resolution is refused before it is built (as `poclab sdf` does).
+# The greatest common divisor of the presets' tile sizes (16 and 32; a test keeps it so, without importing torch
+# here): the models take only resolutions that are multiples of it, so a data set at any other resolution is
+# refused before it is built (as `poclab sdf` does).
 TILE_SIZE = 16
 
 

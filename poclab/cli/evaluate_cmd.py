@@ -116,14 +116,14 @@ def run(args: argparse.Namespace) -> int:
         with torch.device("meta"):
             placeholder = SLT(pvae.config.slt)
         completer = Completer(pvae.model, placeholder, pvae.config, pvae.path)
-    else:
-        completer = Completer.from_checkpoints(args.vae, args.checkpoint, keep_given=args.keep_given,
-                                               runtime=args.runtime)
     variants = None
-    if args.slt_ad is not None and not args.vae_only:
+    if args.slt_ad is not None:  # (never with --vae-only: refused above)
         slt_ad = SHIPPED_SLT_AD if args.slt_ad == Path("shipped") else args.slt_ad
         variants = VariantCompleter.from_checkpoints(args.vae, args.checkpoint, slt_ad, args.keep_given, args.runtime)
-        completer = variants.slt
+        completer = variants.slt  # its plain SLT's completer: the models are loaded once
+    elif not args.vae_only:
+        completer = Completer.from_checkpoints(args.vae, args.checkpoint, keep_given=args.keep_given,
+                                               runtime=args.runtime)
     resolution = completer.config.resolution
     root = data_root(args.data, resolution) if args.data is not None else embedded_dataset(resolution)
     records = list(open_split(root, args.split, completer.config.resolution))[: args.limit]

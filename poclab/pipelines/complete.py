@@ -46,7 +46,7 @@ import numpy as np
 import torch
 import trimesh
 
-from poclab.errors import CheckpointError, MaskError
+from poclab.errors import CheckpointError, ConfigError, MaskError
 from poclab.geometry.tile_sampling import denormalize_grid_tiles
 from poclab.geometry.tiles import grid_to_tiles, replace_tiles
 from poclab.models.checkpoint import default_checkpoint, file_sha256, load_checkpoint
@@ -55,7 +55,7 @@ from poclab.models.grid_codes import decode_grid, encode_grid
 from poclab.models.masks import task_mask
 from poclab.models.pvae import PVAE
 from poclab.models.slt import SLT
-from poclab.pipelines.onnx_runtime import RUNTIMES, OnnxSLT, RuntimeUnavailableError
+from poclab.pipelines.onnx_runtime import RUNTIMES, OnnxSLT
 from poclab.pipelines.shape_input import check_grid, surface_mesh
 
 UNCONDITIONAL_WARNING = "no tile is given: this is unconditional generation, not completion"
@@ -112,7 +112,7 @@ class Completer:
         if keep_given not in KEEP_GIVEN:
             raise MaskError(f"unknown keep_given {keep_given!r}; choose one of {', '.join(KEEP_GIVEN)}")
         if runtime not in RUNTIMES:
-            raise RuntimeUnavailableError(f"unknown runtime {runtime!r}; choose one of {', '.join(RUNTIMES)}")
+            raise ConfigError(f"unknown runtime {runtime!r}; choose one of {', '.join(RUNTIMES)}")
         self.pvae = pvae.eval()
         self.slt = slt.eval()
         self.config = config

@@ -10,17 +10,17 @@ faster than a graph whose batch size is free; a batch runs shape by shape.
 
 The P-VAE stays in PyTorch: its encoder and decoder on ONNX Runtime (the same export, batch size free) were no
 faster there, 72-108 ms against 55-84 ms to encode the 32 given tiles of a Half task and 53-69 ms against
-58-84 ms to decode the other 32. :func:`exported_session` exports any module this way.
+58-84 ms to decode the other 32.
 
-Each module is exported once with ``torch.onnx.export`` (its ``dynamo`` exporter, torch 2.5 or newer) and cached
+The SLT is exported once with ``torch.onnx.export`` (its ``dynamo`` exporter, torch 2.5 or newer) and cached
 under ``$POCLAB_CACHE/onnx`` (default ``~/.cache/poclab/onnx``), named by a hash of the model's configuration,
-its weights and the graph's input shapes, so later calls only load it; a cached file that cannot be read is
-exported again. Outputs agree with PyTorch's to float32 rounding (tests hold them to 1e-4) and are the same bit
+its weights and the graph's input shapes, so later calls only load it (onnx and onnxscript, which take seconds
+to import, are imported only to export); a cached file that cannot be read is exported again. Outputs agree with PyTorch's to float32 rounding (tests hold them to 1e-4) and are the same bit
 for bit from call to call at a fixed thread count. Sessions do not spin between calls: a spinning session would
 take 5% off the SLT's own time but slows whatever runs next on the same cores (the P-VAE decode, by a quarter).
 
 Needs the optional extra ``onnx`` (``pip install -e ".[onnx]"``: onnxruntime to run the graphs, onnx and onnxscript
-to export them); without it, :class:`OnnxSLT` raises :class:`RuntimeUnavailableError` saying what to install.
+to export them); without them, :class:`OnnxSLT` raises :class:`RuntimeUnavailableError` saying what to install.
 """
 
 from __future__ import annotations
@@ -28,11 +28,11 @@ from __future__ import annotations
 import contextlib
 import copy
 import hashlib
+import importlib
 import io
 import json
 import logging
 import os
-import tempfile
 import warnings
 from pathlib import Path
 
@@ -40,6 +40,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from poclab.atomic import atomic_write
 from poclab.data.dataset import cache_root
 from poclab.errors import PoclabError
 from poclab.models.slt import SLT, check_tokens_and_mask
@@ -65,7 +66,7 @@ class OnnxSLT:
         self.config = slt.config
         example = (torch.zeros(1, self.config.n_tokens, self.config.token_dim),
                    torch.zeros(1, self.config.n_tokens, dtype=torch.bool))
-        self.session = exported_session(slt, example, "slt", batch_free=False, threads=threads, cache_dir=cache_dir)
+        self.session = exported_session(slt, example, "slt", threads=threads, cache_dir=cache_dir)
 
     def __call__(self, tokens: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         check_tokens_and_mask(tokens, mask, self.config)
@@ -79,7 +80,7 @@ class Session:
     """One ONNX Runtime session over an exported graph: ``run(*arrays)`` -> its single output as a numpy array."""
 
     def __init__(self, path: Path, threads: int) -> None:
-        import onnxruntime
+        onnxruntime = _import("onnxruntime")
 
         options = onnxruntime.SessionOptions()
         options.intra_op_num_threads = threads
@@ -89,7 +90,6 @@ class Session:
         self.session = onnxruntime.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
         self.names = [node.name for node in self.session.get_inputs()]
         self.path = path
-        self.threads = threads
 
     def run(self, *arrays: np.ndarray) -> np.ndarray:
         (output,) = self.session.run(None, dict(zip(self.names, arrays)))
@@ -100,39 +100,36 @@ def exported_session(
     module: nn.Module,
     example: tuple[torch.Tensor, ...],
     name: str,
-    batch_free: bool,
     threads: int | None = None,
     cache_dir: str | os.PathLike | None = None,
 ) -> Session:
-    """A session over ``module``'s graph for inputs shaped like ``example``, exported on first use, then cached.
-
-    ``batch_free`` leaves the first dimension of every input free (``example`` must then have a batch of 2 or more,
-    so the exporter does not specialize on 1).
+    """A session over ``module``'s graph for inputs of exactly ``example``'s shapes, exported on first use, then
+    cached.
 
     Raises:
         RuntimeUnavailableError: onnxruntime, onnx or onnxscript is missing, torch is older than 2.5, or the export
             failed.
     """
-    _require_modules()
+    _import("onnxruntime")
     directory = Path(cache_dir) if cache_dir is not None else cache_root() / "onnx"
     directory.mkdir(parents=True, exist_ok=True)
-    path = directory / f"{name}-{graph_key(module, example, batch_free)}.onnx"
+    path = directory / f"{name}-{graph_key(module, example)}.onnx"
     threads = threads or torch.get_num_threads()
     if path.exists():
         try:
             return Session(path, threads)
         except Exception:  # a cached file that ONNX Runtime cannot read (damaged or foreign): export it again
             path.unlink()
-    export_graph(module, example, path, batch_free)
+    export_graph(module, example, path)
     return Session(path, threads)
 
 
-def graph_key(module: nn.Module, example: tuple[torch.Tensor, ...], batch_free: bool) -> str:
+def graph_key(module: nn.Module, example: tuple[torch.Tensor, ...]) -> str:
     """16 hex digits of SHA-256 over the module's type, its ``config`` (if it has one), its weights' bytes, the
-    example inputs' shapes and dtypes, ``batch_free`` and :data:`GRAPH_FORMAT`."""
+    example inputs' shapes and dtypes and :data:`GRAPH_FORMAT`."""
     config = getattr(module, "config", None)
     identity = {"type": type(module).__name__, "config": repr(config), "format": GRAPH_FORMAT,
-                "inputs": [[list(t.shape), str(t.dtype)] for t in example], "batch_free": batch_free}
+                "inputs": [[list(t.shape), str(t.dtype)] for t in example]}
     digest = hashlib.sha256(json.dumps(identity).encode())
     for key, tensor in module.state_dict().items():
         digest.update(key.encode())
@@ -140,33 +137,36 @@ def graph_key(module: nn.Module, example: tuple[torch.Tensor, ...], batch_free: 
     return digest.hexdigest()[:16]
 
 
-def export_graph(module: nn.Module, example: tuple[torch.Tensor, ...], path: Path, batch_free: bool) -> Path:
+def export_graph(module: nn.Module, example: tuple[torch.Tensor, ...], path: Path) -> Path:
     """Export an eval-mode float32 copy of ``module`` to a self-contained ONNX file at ``path``, atomically.
 
     The exporter's progress lines and warnings are kept off the terminal: a command's ``--json`` output is stdout.
 
+    A graph is one protobuf, at most 2 GB: the tiny SLT's is 15 MB, the paper preset's (2.2 GB) does not fit.
+
     Raises:
-        RuntimeUnavailableError: the exporter failed (its message in one line; the cause is chained).
+        RuntimeUnavailableError: onnx or onnxscript is missing, torch is older than 2.5, or the exporter failed
+            (its message in one line; the cause is chained).
     """
+    _import("onnx")
+    _import("onnxscript")
+    if tuple(int(part) for part in torch.__version__.split(".")[:2]) < (2, 5):
+        raise RuntimeUnavailableError(
+            f"exporting to ONNX needs torch 2.5 or newer (this is {torch.__version__}); "
+            "upgrade torch or use the torch runtime"
+        )
     module = copy.deepcopy(module).float().eval()  # dropout off, BatchNorm on its running statistics
-    dynamic = tuple({0: torch.export.Dim("batch", min=1)} for _ in example) if batch_free else None
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
     try:
         quiet = contextlib.redirect_stdout(io.StringIO())
         with torch.no_grad(), warnings.catch_warnings(), quiet, _quiet_logger("torch.onnx"):
             warnings.simplefilter("ignore")
-            program = torch.onnx.export(module, example, dynamic_shapes=dynamic, dynamo=True, verbose=False)
-            program.save(tmp, external_data=False)
-        os.replace(tmp, path)
+            graph = torch.onnx.export(module, example, dynamo=True, verbose=False).model_proto.SerializeToString()
     except Exception as exc:  # an exporter that cannot handle this torch or model: one line, not its traceback
         first = (str(exc).strip().splitlines() or [""])[0][:200]
         raise RuntimeUnavailableError(
             f"exporting to ONNX failed ({type(exc).__name__}: {first}); use the torch runtime"
         ) from exc
-    finally:
-        Path(tmp).unlink(missing_ok=True)
-    return path
+    return atomic_write(path, lambda handle: handle.write(graph))
 
 
 @contextlib.contextmanager
@@ -181,20 +181,12 @@ def _quiet_logger(logger_name: str):
         logger.setLevel(level)
 
 
-def _require_modules() -> None:
-    missing = []
-    for module_name in ("onnxruntime", "onnx", "onnxscript"):
-        try:
-            __import__(module_name)
-        except ImportError:
-            missing.append(module_name)
-    if missing:
+def _import(module_name: str):
+    """The module, or RuntimeUnavailableError saying how to install the ``onnx`` extra."""
+    try:
+        return importlib.import_module(module_name)
+    except ImportError:
         raise RuntimeUnavailableError(
-            f"the ONNX runtime needs {', '.join(missing)}; install them with pip install -e \".[onnx]\" "
+            f"the ONNX runtime needs {module_name}; install it with pip install -e \".[onnx]\" "
             "or use the torch runtime"
-        )
-    if tuple(int(part) for part in torch.__version__.split(".")[:2]) < (2, 5):
-        raise RuntimeUnavailableError(
-            f"exporting to ONNX needs torch 2.5 or newer (this is {torch.__version__}); "
-            "upgrade torch or use the torch runtime"
-        )
+        ) from None
