@@ -314,3 +314,11 @@ def _abs_cosines(normals_a: np.ndarray, normals_b: np.ndarray) -> np.ndarray:
 def _inaccurate_percent(abs_cosines: np.ndarray, angle_deg: float) -> float:
     # angle > threshold  <=>  |cos| < cos(threshold); comparing cosines avoids an arccos per point.
     return 100.0 * float(np.mean(abs_cosines < math.cos(math.radians(angle_deg))))
+
+
+def table_units(metrics: dict[str, float | None]) -> dict[str, float | None]:
+    """Per-shape metrics in the units of the paper's tables: IN from percent (as computed here) to a fraction."""
+    out = dict(metrics)
+    if out.get("in") is not None:
+        out["in"] = out["in"] / 100.0
+    return out

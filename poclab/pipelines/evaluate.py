@@ -42,7 +42,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from poclab.errors import MaskError
-from poclab.geometry.metrics import MetricConfig, compute_metrics
+from poclab.geometry.metrics import MetricConfig, compute_metrics, table_units
 from poclab.geometry.surface_sampling import DEFAULT_POINTS
 from poclab.models.masks import TASKS, task_mask
 from poclab.pipelines.baselines import RetrievalIndex, input_only, retrieval
@@ -206,7 +206,7 @@ def aggregate(scores: Sequence[dict[str, Any]], tasks: Sequence[str]) -> list[Ta
     """
     groups: dict[tuple[str, str], dict[str, list[dict]]] = defaultdict(lambda: defaultdict(list))
     for s in scores:
-        groups[(s["method"], s["task"])][s["category"]].append(_table_units(s["metrics"]))
+        groups[(s["method"], s["task"])][s["category"]].append(table_units(s["metrics"]))
     rows = []
     sections = [("recon", (PVAE_RECON,), PAPER_PVAE)]
     sections += [(task, (SLT, *AD_VARIANTS, INPUT_ONLY, RETRIEVAL), PAPER_COMPLETION[task]) for task in tasks]
@@ -226,14 +226,6 @@ def aggregate(scores: Sequence[dict[str, Any]], tasks: Sequence[str]) -> list[Ta
             numbers = PAPER_SLT_AD[variant][task]
             rows.append(TableRow(f"{PAPER} {variant}", task, {m: numbers.get(m) for m in TABLE_METRICS}, 0))
     return rows
-
-
-def _table_units(metrics: dict[str, float | None]) -> dict[str, float | None]:
-    """Per-shape metrics in the table's units: IN from percent to a fraction, as the paper reports it."""
-    out = dict(metrics)
-    if out.get("in") is not None:
-        out["in"] = out["in"] / 100.0
-    return out
 
 
 def _mean_metrics(items: Sequence[dict[str, float | None]]) -> dict[str, float | None]:

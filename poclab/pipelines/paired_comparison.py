@@ -29,6 +29,7 @@ import numpy as np
 from scipy.stats import binomtest
 
 from poclab.errors import PoclabError
+from poclab.geometry.metrics import table_units
 
 LOWER_IS_BETTER = ("cd", "hd", "uhd", "in")
 HIGHER_IS_BETTER = ("iou", "f1", "nc", "cmp")
@@ -67,8 +68,8 @@ class PairedDifference:
 def shape_values(report: Mapping[str, Any], task: str, method: str, metric: str) -> dict[str, tuple[str, float]]:
     """``{shape_id: (category, value)}`` of one (task, method, metric) in a ``poclab evaluate --json`` report.
 
-    Values are in the table's units: IN, stored per shape in percent, becomes a fraction as the table prints it
-    (:func:`poclab.pipelines.evaluate.aggregate`); the report's ``"inf"`` strings become ``math.inf``.
+    Values are in the table's units (:func:`poclab.geometry.metrics.table_units`: IN, stored per shape in percent,
+    becomes a fraction); the report's ``"inf"`` strings become ``math.inf``.
     """
     if "shapes" not in report:
         raise PoclabError("the report has no per-shape scores ('shapes'); pass the output of poclab evaluate --json")
@@ -79,7 +80,7 @@ def shape_values(report: Mapping[str, Any], task: str, method: str, metric: str)
         value = entry["metrics"].get(metric)
         if value is None:
             raise PoclabError(f"shape {entry['shape_id']} has no {metric!r} for {method} on {task}")
-        found[entry["shape_id"]] = (entry["category"], float(value) / (100.0 if metric == "in" else 1.0))
+        found[entry["shape_id"]] = (entry["category"], float(table_units({metric: float(value)})[metric]))
     if not found:
         raise PoclabError(f"the report has no scores of {method!r} on task {task!r}; "
                           "evaluate that task (and that method) first")
