@@ -15,9 +15,10 @@ faster there, 72-108 ms against 55-84 ms to encode the 32 given tiles of a Half 
 The SLT is exported once with ``torch.onnx.export`` (its ``dynamo`` exporter, torch 2.5 or newer) and cached
 under ``$POCLAB_CACHE/onnx`` (default ``~/.cache/poclab/onnx``), named by a hash of the model's configuration,
 its weights and the graph's input shapes, so later calls only load it (onnx and onnxscript, which take seconds
-to import, are imported only to export); a cached file that cannot be read is exported again. Outputs agree with PyTorch's to float32 rounding (tests hold them to 1e-4) and are the same bit
-for bit from call to call at a fixed thread count. Sessions do not spin between calls: a spinning session would
-take 5% off the SLT's own time but slows whatever runs next on the same cores (the P-VAE decode, by a quarter).
+to import, are imported only to export); a cached file that cannot be read is exported again. Outputs agree with
+PyTorch's to float32 rounding (tests hold them to 1e-4) and are the same bit for bit from call to call at a fixed
+thread count. Sessions do not spin between calls: a spinning session would take 5% off the SLT's own time but
+slows whatever runs next on the same cores (the P-VAE decode, by a quarter).
 
 Needs the optional extra ``onnx`` (``pip install -e ".[onnx]"``: onnxruntime to run the graphs, onnx and onnxscript
 to export them); without them, :class:`OnnxSLT` raises :class:`RuntimeUnavailableError` saying what to install.
