@@ -1,11 +1,12 @@
 """Atomic file writes: the whole new file appears at once, or the old one (if any) stays as it was.
 
 Every file poclab writes for a user (meshes, SDF files, data sets, checkpoints, reports, uploads) goes through
-:func:`atomic_write` (internal caches, such as the latent cache and the tile bank, rename their files the same way): the bytes go to a temporary file beside the target (``.<name>.<random>.tmp``), are flushed to
-disk, get the permissions a plain ``open`` would have given (``0o666`` less the umask; ``mkstemp`` alone makes them
-private), and the file is then moved into place with ``os.replace``. A failure or an interrupt removes the
-temporary file, so a reader never sees half a file and no partial file is left behind. An error of the file system
-(a missing folder, a directory in the way, a full disk) names the target, not the temporary file.
+:func:`atomic_write` (internal caches, such as the latent cache and the tile bank, rename their files the same
+way): the bytes go to a temporary file beside the target (``.<name>.<random>.tmp``), are flushed to disk, get the
+permissions a plain ``open`` would have given (``0o666`` less the umask; ``mkstemp`` alone makes them private),
+and the file is then moved into place with ``os.replace``. A failure or an interrupt removes the temporary file,
+so a reader never sees half a file and no partial file is left behind. An error of the file system (a missing
+folder, a directory in the way, a full disk) names the target, not the temporary file.
 """
 
 from __future__ import annotations

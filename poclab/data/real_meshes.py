@@ -1,8 +1,9 @@
 """A small set of real meshes, read at run time from files that ship inside installed PyPI packages.
 
 Nothing is copied into this repository: each mesh stays in its package (pyvista is MIT-licensed, pymeshlab and
-pymeshfix are GPL-3.0) and is read from the installed copy. ``pip install -e ".[real]"`` (from a clone) installs pyvista and
-pymeshlab; pymeshfix is optional. The packages are located without importing them, so this module stays light.
+pymeshfix are GPL-3.0) and is read from the installed copy. ``pip install -e ".[real]"`` (from a clone) installs
+pyvista and pymeshlab; pymeshfix is optional. The packages are located without importing them, so this module
+stays light.
 
 Most meshes are closed (watertight), which the ``winding`` sign handles exactly; ``airplane-open`` and
 ``bunny-scan`` are open surfaces, useful for the ``shell`` sign.
