@@ -17,8 +17,9 @@ under ``$POCLAB_CACHE/onnx`` (default ``~/.cache/poclab/onnx``), named by a hash
 its weights and the graph's input shapes, so later calls only load it (onnx and onnxscript, which take seconds
 to import, are imported only to export); a cached file that cannot be read is exported again. Outputs agree with
 PyTorch's to float32 rounding (tests hold them to 1e-4) and are the same bit for bit from call to call at a fixed
-thread count. Sessions do not spin between calls: a spinning session would take 5% off the SLT's own time but
-slows whatever runs next on the same cores (the P-VAE decode, by a quarter).
+thread count. A session's threads spin while a call runs and stop when it ends (``session.force_spinning_stop``):
+spinning takes a tenth off the SLT's time (6.5 against 7.3 ms, medians of 8 rounds), but threads left spinning
+after the call would slow what runs next on the same cores (the P-VAE decode, by a quarter).
 
 Needs the optional extra ``onnx`` (``pip install -e ".[onnx]"``: onnxruntime to run the graphs, onnx and onnxscript
 to export them); without them, :class:`OnnxSLT` raises :class:`RuntimeUnavailableError` saying what to install.
@@ -87,7 +88,8 @@ class Session:
         options.intra_op_num_threads = threads
         options.inter_op_num_threads = 1
         options.graph_optimization_level = onnxruntime.GraphOptimizationLevel.ORT_ENABLE_ALL
-        options.add_session_config_entry("session.intra_op.allow_spinning", "0")  # see the module docstring
+        options.add_session_config_entry("session.intra_op.allow_spinning", "1")  # see the module docstring
+        options.add_session_config_entry("session.force_spinning_stop", "1")
         self.session = onnxruntime.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
         self.names = [node.name for node in self.session.get_inputs()]
         self.path = path
