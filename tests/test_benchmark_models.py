@@ -7,6 +7,7 @@ import types
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from completion_helpers import small_completer
 from poclab.geometry.grid import cell_centers
@@ -44,6 +45,9 @@ def test_bench_tiny_report_and_summary(tmp_path, monkeypatch):
     paper = {"weights": "random", "slt_forward_ms": 1.0, "paper_gpu_ms": 8.6}
     text = format_report({"tiny": report | {"weights": "random"}, "paper": paper, "threads": 2})
     assert "slt, 1 thread" in text and "autoregressive" in text and "random" in text and "slt_onnx" in text
+    versions = {"torch": "2.99", "onnxruntime": None, "processor": None}
+    text = format_report({"tiny": report | {"weights": "random"}, "paper": paper, "threads": 2, "versions": versions})
+    assert text.splitlines()[0] == "torch 2.99, onnxruntime not installed, processor unknown"
 
 
 def test_bench_says_why_there_are_no_onnx_rows(monkeypatch):
@@ -67,3 +71,4 @@ def test_run_benchmark_prints_json(monkeypatch, capsys, tmp_path):
     assert benchmark_models.run_benchmark(args) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["tiny"]["weights"].startswith("random") and report["paper"] == {"slt_forward_ms": 1.0}
+    assert report["versions"]["torch"] == torch.__version__ and report["versions"]["onnxruntime"]

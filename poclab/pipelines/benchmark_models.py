@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import json
 import os
+import platform
 import statistics
 import time
 from collections.abc import Callable
@@ -167,6 +168,7 @@ def run_benchmark(args) -> int:
         "tiny": bench_tiny(completer, repeats) | {"weights": weights},
         "threads": torch.get_num_threads(),
         "load_average_1min": round(os.getloadavg()[0], 2),  # other work on the machine slows every number
+        "versions": _versions(),  # the engines behind the numbers
     }
     report["paper"] = bench_paper_slt(max(1, min(repeats, 3)))
     if getattr(args, "json", False):
@@ -176,11 +178,38 @@ def run_benchmark(args) -> int:
     return 0
 
 
+def _versions() -> dict[str, str | None]:
+    """Versions of torch and ONNX Runtime (None where it is not installed), and the processor's name."""
+    try:
+        import onnxruntime
+
+        onnx_version = onnxruntime.__version__
+    except ImportError:
+        onnx_version = None
+    return {"torch": torch.__version__, "onnxruntime": onnx_version, "processor": _processor_name()}
+
+
+def _processor_name() -> str | None:
+    """The CPU's model name: Linux's /proc/cpuinfo (``platform.processor()`` is empty there), else platform's."""
+    try:
+        with open("/proc/cpuinfo") as info:
+            for line in info:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or None
+
+
 def format_report(report: dict[str, Any]) -> str:
     """A few aligned lines for a terminal."""
     tiny, paper = report["tiny"], report["paper"]
     lines = [f"tiny preset, Half task, median ms per shape (weights: {tiny['weights']}; {report['threads']} threads; "
              f"load average {report.get('load_average_1min')}):"]
+    versions = report.get("versions")
+    if versions:
+        lines.insert(0, f"torch {versions['torch']}, onnxruntime {versions['onnxruntime'] or 'not installed'}, "
+                        f"processor {versions['processor'] or 'unknown'}")
     for name, value in tiny["median_ms"].items():
         target = tiny["targets_ms"].get(name)
         cpu = tiny["median_cpu_ms"].get(name)
