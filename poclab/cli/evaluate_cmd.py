@@ -86,9 +86,9 @@ def run(args: argparse.Namespace) -> int:
 
     if args.limit is not None and args.limit <= 0:
         raise PoclabError(f"--limit must be positive, got {args.limit}")
-    if args.out is not None and args.out.is_dir():
-        raise PoclabError(f"-o {args.out} is a directory; give a file name such as {args.out / 'eval.json'}")
     if args.out is not None:
+        if args.out.is_dir():
+            raise PoclabError(f"-o {args.out} is a directory; give a file name such as {args.out / 'eval.json'}")
         check_writable(args.out)  # now, not after the evaluation
     if args.vae_only and (args.slt_ad is not None or args.tasks is not None):
         raise PoclabError("--vae-only scores the P-VAE's reconstructions alone; drop --slt-ad and --tasks, "
