@@ -33,18 +33,20 @@ def test_bench_tiny_report_and_summary(tmp_path, monkeypatch):
     monkeypatch.setenv("POCLAB_CACHE", str(tmp_path))  # the exported ONNX graph goes there
     report = bench_tiny(small_completer(), repeats=1)
     assert set(report["median_ms"]) == {"encode", "slt", "decode", "decode_all_tiles", "marching_cubes",
-                                        "encode_slt_decode", "end_to_end", "slt_onnx", "encode_slt_decode_onnx"}
+                                        "encode_slt_decode", "end_to_end", "slt_onnx", "encode_slt_decode_onnx",
+                                        "slt_onnx_int8", "encode_slt_decode_onnx_int8"}
     assert set(report["median_cpu_ms"]) == set(report["median_ms"])
     assert all(value > 0 for value in report["median_ms"].values())
     assert report["onnx_unavailable"] is None  # the dev extra installs ONNX Runtime
     assert set(report["targets_ms"]) == set(report["meets_targets"]) == {
-        "slt", "encode_slt_decode", "slt_onnx", "encode_slt_decode_onnx"}
-    assert report["meets_targets"]["slt_onnx"] == (report["median_ms"]["slt_onnx"] <= 5.0)
+        "slt", "encode_slt_decode", "slt_onnx", "encode_slt_decode_onnx", "slt_onnx_int8", "encode_slt_decode_onnx_int8"}
+    for name in ("slt_onnx", "slt_onnx_int8"):
+        assert report["meets_targets"][name] == (report["median_ms"][name] <= 5.0)
     assert report["slt_one_thread_ms"] > 0
     assert report["given_tiles"] == 32 and report["autoregressive_ms"] > 0
     paper = {"weights": "random", "slt_forward_ms": 1.0, "paper_gpu_ms": 8.6}
     text = format_report({"tiny": report | {"weights": "random"}, "paper": paper, "threads": 2})
-    assert "slt, 1 thread" in text and "autoregressive" in text and "random" in text and "slt_onnx" in text
+    assert "slt, 1 thread" in text and "autoregressive" in text and "random" in text and "slt_onnx_int8" in text
     versions = {"torch": "2.99", "onnxruntime": None, "processor": None}
     text = format_report({"tiny": report | {"weights": "random"}, "paper": paper, "threads": 2, "versions": versions})
     assert text.splitlines()[0] == "torch 2.99, onnxruntime not installed, processor unknown"

@@ -164,7 +164,76 @@ def test_completer_on_the_onnx_runtime_completes_like_torch(tmp_path, monkeypatc
 
 
 def test_cli_offers_the_same_runtimes():
-    assert CLI_RUNTIMES == RUNTIMES == ("torch", "onnx")
+    assert CLI_RUNTIMES == RUNTIMES == ("torch", "onnx", "onnx-int8")
+
+
+@pytest.fixture(scope="module")
+def quantized(tmp_path_factory):
+    slt = trained_looking_slt(seed=6)
+    return slt, OnnxSLT(slt, threads=2, cache_dir=tmp_path_factory.mktemp("onnx-int8"), int8=True)
+
+
+def test_int8_graph_quantizes_the_inner_weight_products_only(quantized):
+    onnx = pytest.importorskip("onnx")  # installed with the onnx extra, like onnxruntime itself
+    _, fast = quantized
+    float_graph = onnx.load(str(fast.session.path.with_name(fast.session.path.name.replace("slt-int8-", "slt-"))))
+    weights = {initializer.name for initializer in float_graph.graph.initializer}
+    products = [node for node in float_graph.graph.node if node.op_type == "MatMul"]
+    of_weights = [node.name for node in products if any(name in weights for name in node.input)]
+    # the token map, the linear down, in_proj, linear1 and linear2 of each layer, the linear up
+    assert len(of_weights) == 3 + 3 * CONFIG.layers
+    gemms = sum(node.op_type == "Gemm" for node in float_graph.graph.node)  # out_proj of each layer
+    assert gemms == CONFIG.layers
+    graph = onnx.load(str(fast.session.path))
+    integer = [node for node in graph.graph.node if node.op_type in ("MatMulInteger", "DynamicQuantizeMatMul")]
+    assert len(integer) == len(of_weights) - 2 + gemms  # all weight products but the first and the last
+    left_float = {node.name for node in graph.graph.node if node.op_type == "MatMul"}
+    assert {of_weights[0], of_weights[-1]} <= left_float
+    assert left_float.isdisjoint(of_weights[1:-1])
+    assert len(left_float) == len(products) - len(of_weights) + 2  # with the products of two activations
+
+
+@pytest.mark.parametrize("batch", [1, 3])
+def test_int8_outputs_are_close_to_the_torch_model_but_not_the_same(quantized, batch):
+    slt, fast = quantized
+    tokens, mask = inputs(batch, seed=10 + batch)
+    with torch.no_grad():
+        expected = slt(tokens, mask)
+    got = fast(tokens, mask)
+    assert got.shape == expected.shape and got.dtype == torch.float32
+    error = (got - expected).abs().mean() / expected.abs().mean()
+    assert 1e-5 < error < 0.03, error  # quantized (not float32 rounding), and within a few percent
+    assert torch.equal(got, fast(tokens, mask))  # the same bit for bit from call to call
+
+
+def test_int8_graph_is_cached_and_remade_from_the_float_graph_when_damaged(tmp_path, monkeypatch):
+    slt = trained_looking_slt(seed=8)
+    path = OnnxSLT(slt, threads=1, cache_dir=tmp_path, int8=True).session.path
+    names = sorted(p.name for p in tmp_path.iterdir())
+    assert names == sorted([path.name, path.name.replace("slt-int8-", "slt-")])  # no temporary file left behind
+
+    def no_export(*args, **kwargs):
+        raise AssertionError("exported again although the float32 graph is cached")
+
+    monkeypatch.setattr(onnx_module, "export_graph", no_export)
+    monkeypatch.setitem(sys.modules, "onnxscript", None)
+    tokens, mask = inputs(1, seed=4)
+    first = OnnxSLT(slt, threads=1, cache_dir=tmp_path, int8=True)(tokens, mask)
+    path.write_bytes(path.read_bytes()[:1000])  # truncated: quantized again, from the cached float32 graph
+    again = OnnxSLT(slt, threads=1, cache_dir=tmp_path, int8=True)
+    assert again.session.path == path and torch.equal(again(tokens, mask), first)
+
+
+def test_completer_on_the_int8_runtime(tmp_path, monkeypatch):
+    monkeypatch.setenv("POCLAB_CACHE", str(tmp_path))
+    completer = small_completer()
+    fast = completer.with_runtime("onnx-int8")
+    assert fast.runtime == "onnx-int8" and isinstance(fast.slt_forward, OnnxSLT) and fast.slt_forward.int8
+    sdf, mask = sphere_grid(32, 0.6), task_mask("half", 4)
+    expected, got = completer.complete_grid(sdf, mask), fast.complete_grid(sdf, mask)
+    unknown = np.abs(got - expected)
+    assert 0 < unknown.max() < 0.05 * np.abs(expected).max()
+    assert np.array_equal(got, fast.complete_grid(sdf, mask))
 
 
 def test_graph_key_depends_on_the_configuration():

@@ -20,7 +20,10 @@ from poclab.geometry.surface_sampling import DEFAULT_POINTS
 
 TASK_NAMES = ("half", "oct", "r25", "r50", "r75")  # poclab.models.masks.TASKS, lower-cased
 KEEP_GIVEN = ("sdf", "latents", "predicted")  # poclab.pipelines.complete.KEEP_GIVEN (a test keeps them equal)
-RUNTIMES = ("torch", "onnx")  # poclab.pipelines.onnx_runtime.RUNTIMES (the same test)
+RUNTIMES = ("torch", "onnx", "onnx-int8")  # poclab.pipelines.onnx_runtime.RUNTIMES (the same test)
+RUNTIME_HELP = ("engine of the SLT's forward pass: torch (default), onnx (ONNX Runtime, the same outputs) or onnx-int8 "
+                "(its weight products in 8-bit integers: faster, outputs close but not the same); onnx* need the onnx "
+                "extra")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -46,7 +49,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument(
         "--runtime", choices=RUNTIMES, default="torch",
-        help="engine of the SLT's forward pass: torch (default) or onnx (ONNX Runtime; needs the onnx extra)",
+        help=RUNTIME_HELP,
     )
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of a summary")
     parser.set_defaults(func=run)

@@ -26,7 +26,7 @@ from pathlib import Path
 
 from poclab.atomic import atomic_write, check_writable
 from poclab.cli.common import data_root, embedded_dataset
-from poclab.cli.complete_cmd import KEEP_GIVEN, RUNTIMES
+from poclab.cli.complete_cmd import KEEP_GIVEN, RUNTIME_HELP, RUNTIMES
 from poclab.errors import PoclabError
 from poclab.geometry.surface_sampling import DEFAULT_POINTS
 
@@ -57,8 +57,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="what completions keep of the given tiles: the input's SDF (default), its latents, or the SLT's output",
     )
     parser.add_argument(
-        "--runtime", choices=RUNTIMES, default="torch",
-        help="engine of the SLT's forward pass: torch (default) or onnx (ONNX Runtime; needs the onnx extra)",
+        "--runtime", choices=RUNTIMES, default="torch", help=RUNTIME_HELP,
     )
     parser.add_argument("--seed", type=int, default=0, help="seed of the random masks and surface samples")
     parser.add_argument("--limit", type=int,

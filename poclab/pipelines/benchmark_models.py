@@ -12,13 +12,13 @@ shape at a time, batch 1, ``torch.no_grad``):
 - the autoregressive baseline of the same size (:mod:`poclab.models.autoregressive`), which generates the tokens one
   by one (one forward per token), and its ratio to the SLT's single pass;
 - the same SLT forward pass and encode + SLT + decode with the SLT on ONNX Runtime (``slt_onnx``,
-  ``encode_slt_decode_onnx``; :mod:`poclab.pipelines.onnx_runtime`), when the ``onnx`` extra is installed (the
-  report says why not otherwise);
+  ``encode_slt_decode_onnx``; :mod:`poclab.pipelines.onnx_runtime`), and on its 8-bit graph (``slt_onnx_int8``,
+  ``encode_slt_decode_onnx_int8``), when the ``onnx`` extra is installed (the report says why not otherwise);
 - the paper preset's SLT forward pass (64 tokens of 4096 numbers, width 2048, 20 layers). Its weights are random:
   latency does not depend on the values of the weights, and the output says so.
 
 Targets for the tiny preset on 2 CPU cores: SLT forward <= 5 ms, encode + SLT + decode <= 150 ms per shape, with
-either runtime.
+each runtime.
 """
 
 from __future__ import annotations
@@ -99,16 +99,19 @@ def bench_tiny(completer: Completer, repeats: int) -> dict[str, Any]:
         "end_to_end": timed(lambda: completer.complete(sdf, mask), repeats),
     }
     onnx_note = None
-    try:
-        fast = completer.with_runtime("onnx")
-    except RuntimeUnavailableError as exc:
-        onnx_note = str(exc)
-    else:
-        measured["slt_onnx"] = timed(lambda: fast.predict_tokens(tokens, mask), repeats * 5)
-        measured["encode_slt_decode_onnx"] = timed(lambda: fast.complete_grid(sdf, mask), repeats)
+    for runtime in ("onnx", "onnx-int8"):
+        suffix = "_" + runtime.replace("-", "_")
+        try:
+            fast = completer.with_runtime(runtime)
+        except RuntimeUnavailableError as exc:
+            onnx_note = str(exc)
+            break
+        measured["slt" + suffix] = timed(lambda: fast.predict_tokens(tokens, mask), repeats * 5)
+        measured["encode_slt_decode" + suffix] = timed(lambda: fast.complete_grid(sdf, mask), repeats)
     stages = {name: wall for name, (wall, _) in measured.items()}
     targets = {"slt": TARGET_SLT_MS, "encode_slt_decode": TARGET_ENCODE_SLT_DECODE_MS}
-    targets |= {f"{name}_onnx": target for name, target in targets.items() if f"{name}_onnx" in stages}
+    targets |= {name + suffix: target for name, target in targets.items()
+                for suffix in ("_onnx", "_onnx_int8") if name + suffix in stages}
     # With two threads on a busy machine, each op waits for a descheduled worker thread; one thread shows the cost.
     threads = torch.get_num_threads()
     torch.set_num_threads(1)

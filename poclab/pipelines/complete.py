@@ -95,9 +95,11 @@ class Completer:
         config: the shared model configuration (resolution N, tile size p, token size, the SLT's settings).
         pvae_path: the P-VAE's checkpoint file, which names caches of its latents (None for unsaved models).
         keep_given: what the completion keeps of the given tiles, one of :data:`KEEP_GIVEN`.
-        runtime: the engine of the SLT's forward pass, one of :data:`RUNTIMES`: ``"torch"`` (default) or
+        runtime: the engine of the SLT's forward pass, one of :data:`RUNTIMES`: ``"torch"`` (default),
             ``"onnx"`` (ONNX Runtime, :mod:`poclab.pipelines.onnx_runtime`: the same outputs to float32 rounding,
-            faster for one shape on a CPU; needs the ``onnx`` extra). The P-VAE runs in torch either way.
+            faster for one shape on a CPU) or ``"onnx-int8"`` (its weight products in 8-bit integers: faster
+            again, outputs close to but not the same as float32's); both need the ``onnx`` extra. The P-VAE runs in
+            torch either way.
     """
 
     def __init__(
@@ -119,7 +121,8 @@ class Completer:
         self.pvae_path = pvae_path
         self.keep_given = keep_given
         self.runtime = runtime
-        self.slt_forward = OnnxSLT(self.slt) if runtime == "onnx" else self.slt  # (tokens, mask) -> tokens
+        # (tokens, mask) -> tokens
+        self.slt_forward = self.slt if runtime == "torch" else OnnxSLT(self.slt, int8=runtime == "onnx-int8")
 
     @classmethod
     def from_checkpoints(

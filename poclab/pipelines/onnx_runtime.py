@@ -21,6 +21,12 @@ thread count. A session's threads spin while a call runs and stop when it ends (
 spinning takes a tenth off the SLT's time (6.5 against 7.3 ms, medians of 8 rounds), but threads left spinning
 after the call would slow what runs next on the same cores (the P-VAE decode, by a quarter).
 
+``"onnx-int8"`` runs the same graph with its weight products in 8-bit integers (:func:`quantize_graph`:
+dynamic quantization, the weights per output channel ahead of time, the activations per call): about 0.7 of the
+float32 graph's time on these machines, whose AVX2 multiplies int8 pairs twice as fast as float32 ones. Its
+outputs are not PyTorch's to rounding: on validation and test shapes its completions score within noise of the
+float32 ones (the model card gives the table).
+
 Needs the optional extra ``onnx`` (``pip install -e ".[onnx]"``: onnxruntime to run the graphs, onnx and onnxscript
 to export them); without them, :class:`OnnxSLT` raises :class:`RuntimeUnavailableError` saying what to install.
 """
@@ -47,7 +53,7 @@ from poclab.data.dataset import cache_root
 from poclab.errors import PoclabError
 from poclab.models.slt import SLT, check_tokens_and_mask
 
-RUNTIMES = ("torch", "onnx")  # engines of the SLT's forward pass (Completer, poclab complete --runtime)
+RUNTIMES = ("torch", "onnx", "onnx-int8")  # engines of the SLT's forward pass (Completer, poclab complete --runtime)
 GRAPH_FORMAT = 3  # part of every cached graph's name: bump it when an export below changes
 
 
@@ -62,13 +68,16 @@ class OnnxSLT:
         slt: a trained SLT (its weights at this moment are exported; later changes to them are not seen).
         threads: ONNX Runtime's intra-op threads; default ``torch.get_num_threads()``.
         cache_dir: where exported graphs live; default ``$POCLAB_CACHE/onnx``.
+        int8: run the 8-bit graph of :func:`quantize_graph` instead of the float32 one.
     """
 
-    def __init__(self, slt: SLT, threads: int | None = None, cache_dir: str | os.PathLike | None = None) -> None:
+    def __init__(self, slt: SLT, threads: int | None = None, cache_dir: str | os.PathLike | None = None,
+                 int8: bool = False) -> None:
         self.config = slt.config
+        self.int8 = int8
         example = (torch.zeros(1, self.config.n_tokens, self.config.token_dim),
                    torch.zeros(1, self.config.n_tokens, dtype=torch.bool))
-        self.session = exported_session(slt, example, "slt", threads=threads, cache_dir=cache_dir)
+        self.session = exported_session(slt, example, "slt", threads=threads, cache_dir=cache_dir, int8=int8)
 
     def __call__(self, tokens: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         check_tokens_and_mask(tokens, mask, self.config)
@@ -105,9 +114,10 @@ def exported_session(
     name: str,
     threads: int | None = None,
     cache_dir: str | os.PathLike | None = None,
+    int8: bool = False,
 ) -> Session:
     """A session over ``module``'s graph for inputs of exactly ``example``'s shapes, exported on first use, then
-    cached.
+    cached; with ``int8``, over that graph quantized by :func:`quantize_graph` (cached beside it).
 
     Raises:
         RuntimeUnavailableError: onnxruntime, onnx or onnxscript is missing, torch is older than 2.5, or the export
@@ -116,14 +126,18 @@ def exported_session(
     _import("onnxruntime")
     directory = Path(cache_dir) if cache_dir is not None else cache_root() / "onnx"
     directory.mkdir(parents=True, exist_ok=True)
-    path = directory / f"{name}-{graph_key(module, example)}.onnx"
+    stem = f"{name}-int8" if int8 else name
+    path = directory / f"{stem}-{graph_key(module, example)}.onnx"
     threads = threads or torch.get_num_threads()
     if path.exists():
         try:
             return Session(path, threads)
-        except Exception:  # a cached file that ONNX Runtime cannot read (damaged or foreign): export it again
+        except Exception:  # a cached file that ONNX Runtime cannot read (damaged or foreign): make it again
             path.unlink()
-    export_graph(module, example, path)
+    if int8:  # from the float32 graph, exported (or repaired) first
+        quantize_graph(exported_session(module, example, name, threads, cache_dir).path, path)
+    else:
+        export_graph(module, example, path)
     return Session(path, threads)
 
 
@@ -170,6 +184,52 @@ def export_graph(module: nn.Module, example: tuple[torch.Tensor, ...], path: Pat
             f"exporting to ONNX failed ({type(exc).__name__}: {first}); use the torch runtime"
         ) from exc
     return atomic_write(path, lambda handle: handle.write(graph))
+
+
+def quantize_graph(source: Path, target: Path) -> Path:
+    """Write ``source``'s graph with its weight products in 8-bit integers to ``target``, atomically.
+
+    Dynamic quantization (``onnxruntime.quantization.quantize_dynamic``): each weight matrix of a product (MatMul,
+    and Gemm, which it splits into MatMul and Add) is stored as int8 with a scale per output channel; each call
+    quantizes that product's input to uint8 with one scale computed from its values, multiplies in integers and
+    scales back to float32. Left in float32, because quantizing them costs more accuracy than it saves time
+    (measured on one Half completion of the tiny SLT: a mean token error of 0.014 without them, 0.027 with, against
+    the model's own 0.27):
+
+    - the products of two activations (the attention's Q K^T and its weighted sum of V), which have no weights;
+    - the first and the last weight product, the token map and the linear up, whose input and output are the
+      P-VAE's latents themselves.
+
+    ``reduce_range`` keeps the weights to 7 bits: without AVX-VNNI, ONNX Runtime multiplies uint8 by int8 with
+    ``vpmaddubsw``, whose 16-bit sums of two products can saturate with full-range weights.
+
+    Raises:
+        RuntimeUnavailableError: onnx or onnxruntime's quantization tools are missing, or quantization failed.
+    """
+    onnx = _import("onnx")
+    quantization = _import("onnxruntime.quantization")
+    model = onnx.load(str(source))
+    weights = {initializer.name for initializer in model.graph.initializer}
+    products = [node for node in model.graph.node if node.op_type == "MatMul"]  # in topological order
+    of_weights = [node.name for node in products if any(name in weights for name in node.input)]
+    keep_float = [node.name for node in products if node.name not in of_weights] + of_weights[:1] + of_weights[-1:]
+    scratch = target.with_name(f".{target.name}.{os.getpid()}.quantizing")
+    try:
+        with warnings.catch_warnings(), _quiet_logger(""):  # its advice to pre-process goes to the root logger
+            warnings.simplefilter("ignore")
+            quantization.quantize_dynamic(
+                str(source), str(scratch), weight_type=quantization.QuantType.QInt8, per_channel=True,
+                reduce_range=True, nodes_to_exclude=keep_float,
+            )
+        graph = scratch.read_bytes()
+    except Exception as exc:
+        first = (str(exc).strip().splitlines() or [""])[0][:200]
+        raise RuntimeUnavailableError(
+            f"quantizing the ONNX graph failed ({type(exc).__name__}: {first}); use the onnx or torch runtime"
+        ) from exc
+    finally:
+        scratch.unlink(missing_ok=True)
+    return atomic_write(target, lambda handle: handle.write(graph))
 
 
 @contextlib.contextmanager
