@@ -58,20 +58,19 @@ def atomic_write(path: str | os.PathLike, write: Callable[[BinaryIO], object]) -
 
 
 def check_writable(path: str | os.PathLike) -> Path:
-    """Raise OSError naming ``path`` unless a file can be written there now; makes its missing parent folders.
+    """Raise OSError naming ``path`` unless a file can be written there now.
 
     For commands that write their result after long work: the check runs before it, so a typo in an output path
-    does not cost the work.
+    does not cost the work. As for every output file of poclab's commands, its folder must exist already (a
+    mistyped folder is refused rather than made).
     """
     path = Path(path)
     if path.is_dir():
         raise IsADirectoryError(errno.EISDIR, "is a directory; give a file name in it", str(path))
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-    except FileExistsError:
-        raise NotADirectoryError(errno.ENOTDIR, "a part of the folder path is a file", str(path)) from None
-    except OSError as exc:
-        raise _about(exc, path) from None
+    if not path.parent.exists():
+        raise FileNotFoundError(errno.ENOENT, f"directory {path.parent} does not exist; create it first", str(path))
+    if not path.parent.is_dir():
+        raise NotADirectoryError(errno.ENOTDIR, "a part of the folder path is a file", str(path))
     try:
         with tempfile.TemporaryFile(dir=path.parent):  # can a new file be made there now?
             pass

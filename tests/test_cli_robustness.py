@@ -50,8 +50,11 @@ def test_atomic_write_keeps_the_error_of_a_file_the_writer_reads(tmp_path):
 
 
 def test_check_writable(tmp_path):
-    assert check_writable(tmp_path / "new" / "deeper" / "r.json") == tmp_path / "new" / "deeper" / "r.json"
-    assert (tmp_path / "new" / "deeper").is_dir() and list((tmp_path / "new" / "deeper").iterdir()) == []
+    assert check_writable(tmp_path / "r.json") == tmp_path / "r.json" and list(tmp_path.iterdir()) == []
+    with pytest.raises(FileNotFoundError, match="directory .*deeper does not exist; create it first"):
+        check_writable(tmp_path / "new" / "deeper" / "r.json")
+    assert list(tmp_path.iterdir()) == []  # a mistyped folder is not made
+    (tmp_path / "new").mkdir()
     with pytest.raises(IsADirectoryError, match="is a directory"):
         check_writable(tmp_path / "new")
     (tmp_path / "file.obj").write_text("")
@@ -67,6 +70,11 @@ def test_evaluate_refuses_an_unwritable_output_before_evaluating(small_run, tmp_
     err = capsys.readouterr().err
     assert code == 2 and "box.obj" in err and ".tmp" not in err and "evaluate:" not in err  # no progress bar ran
     assert err.count("\n") == 1
+    code = main(["evaluate", "--data", str(root), "--vae", str(pvae), "--checkpoint", str(slt), "--tasks", "half",
+                 "--points", "300", "--no-baselines", "-o", str(tmp_path / "typo" / "eval.json")])
+    err = capsys.readouterr().err
+    assert code == 2 and "typo does not exist; create it first" in err and "evaluate:" not in err and "Errno" not in err
+    assert err.count("\n") == 1 and not (tmp_path / "typo").exists()
 
 
 def test_evaluate_task_list_mistakes(small_run, capsys):

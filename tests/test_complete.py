@@ -193,15 +193,19 @@ def test_cli_complete_on_onnx_runtime_same_mesh_and_clean_json(tmp_path, capsys,
     slt = save_checkpoint(tmp_path / "slt.pt", model.slt, model.config, kind="slt")
     save_sdf_npz(tmp_path / "s.npz", sphere)
     meshes = {}
-    for runtime in ("torch", "onnx"):
+    for runtime in ("torch", "onnx", "onnx-int8"):
         out = tmp_path / f"{runtime}.obj"
         assert main(["complete", str(tmp_path / "s.npz"), "--task", "half", "-o", str(out), "--vae", str(pvae),
                      "--checkpoint", str(slt), "--no-metrics", "--json", "--runtime", runtime]) == 0
         captured = capsys.readouterr()
-        assert json.loads(captured.out)["runtime"] == runtime and captured.err == ""  # the export says nothing
+        assert json.loads(captured.out)["runtime"] == runtime and captured.err == ""  # export, quantization: silent
         meshes[runtime] = trimesh.load(out)
     assert len(meshes["onnx"].faces) == len(meshes["torch"].faces)
     assert np.abs(meshes["onnx"].vertices - meshes["torch"].vertices).max() < 1e-4
+    # 8-bit products: close, not the same. 99% of the vertices lie within a tenth of a voxel (2 / 32) of the float32
+    # surface (a few of a small model's near-zero SDF values change sign and move a vertex by up to a voxel)
+    near = trimesh.proximity.closest_point(meshes["torch"], meshes["onnx-int8"].vertices)[1]
+    assert np.percentile(near, 99) < 0.1 * 2 / 32 and near.mean() < 0.02 * 2 / 32 and near.max() > 0
 
 
 def test_cli_complete_empty_completion_is_one_line(tmp_path, capsys, sphere):

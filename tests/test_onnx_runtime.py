@@ -173,7 +173,7 @@ def quantized(tmp_path_factory):
     return slt, OnnxSLT(slt, threads=2, cache_dir=tmp_path_factory.mktemp("onnx-int8"), int8=True)
 
 
-def test_int8_graph_quantizes_the_inner_weight_products_only(quantized):
+def test_int8_graph_quantizes_the_weight_products_of_the_layers_only(quantized):
     onnx = pytest.importorskip("onnx")  # installed with the onnx extra, like onnxruntime itself
     _, fast = quantized
     float_graph = onnx.load(str(fast.session.path.with_name(fast.session.path.name.replace("slt-int8-", "slt-"))))
@@ -186,11 +186,11 @@ def test_int8_graph_quantizes_the_inner_weight_products_only(quantized):
     assert gemms == CONFIG.layers
     graph = onnx.load(str(fast.session.path))
     integer = [node for node in graph.graph.node if node.op_type in ("MatMulInteger", "DynamicQuantizeMatMul")]
-    assert len(integer) == len(of_weights) - 2 + gemms  # all weight products but the first and the last
+    assert len(integer) == len(of_weights) - 3 + gemms  # those of the layers: not the token map, down and up
     left_float = {node.name for node in graph.graph.node if node.op_type == "MatMul"}
-    assert {of_weights[0], of_weights[-1]} <= left_float
-    assert left_float.isdisjoint(of_weights[1:-1])
-    assert len(left_float) == len(products) - len(of_weights) + 2  # with the products of two activations
+    assert set(of_weights[:2] + of_weights[-1:]) <= left_float
+    assert left_float.isdisjoint(of_weights[2:-1])
+    assert len(left_float) == len(products) - len(of_weights) + 3  # with the products of two activations
 
 
 @pytest.mark.parametrize("batch", [1, 3])

@@ -287,12 +287,14 @@ def test_export_never_writes_over_a_runs_checkpoint_and_weights_only_are_not_res
         (str(tmp_path / "cut.pt"), str(checkpoint), "resumable checkpoint of a run"),
         (str(checkpoint), str(tmp_path / "logged" / "checkpoint.pt"), "resumable checkpoint of a run"),
         (str(checkpoint), str(tmp_path), "is a directory; give a file name"),
+        (str(checkpoint), str(tmp_path / "typo" / "cut.pt"), "directory " + str(tmp_path / "typo") + " does not exist"),
     ]
     for source, out, message in refused:
         assert cli_main(["export", source, "-o", out]) == 2, out
         lines = capsys.readouterr().err.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("poclab: error: ") and message in lines[0], (out, lines)
     assert checkpoint.read_bytes() == before and not (tmp_path / "logged" / "checkpoint.pt").exists()
+    assert not (tmp_path / "typo").exists()
     # weights alone in place of the checkpoint (what an export over it used to leave): a resume refuses them
     # instead of going on with a fresh optimizer
     checkpoint.write_bytes((tmp_path / "cut.pt").read_bytes())

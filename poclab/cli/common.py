@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from poclab.errors import SDFError
+from poclab.errors import PoclabError, SDFError
 
 
 # Minutes the embedded set takes to build at 64^3 on 2 CPU cores; the work grows with the voxels (128^3: about 8x).
@@ -73,3 +73,15 @@ def format_metric(value: float | None) -> str:
     if value is None:
         return "-"
     return "inf" if math.isinf(value) else f"{value:.4f}"
+
+
+def check_output_file(out: Path, example: str) -> None:
+    """PoclabError unless ``out`` (an ``-o`` argument) names a file in a folder that exists.
+
+    Every command's output file follows the same rule: its folder must exist already, so that a mistyped folder
+    is refused in one line rather than made.
+    """
+    if out.is_dir():
+        raise PoclabError(f"-o {out} is a directory; give a file name such as {out / example}")
+    if not out.parent.exists():
+        raise PoclabError(f"-o {out}: directory {out.parent} does not exist; create it first")

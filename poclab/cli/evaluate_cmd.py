@@ -25,7 +25,7 @@ import sys
 from pathlib import Path
 
 from poclab.atomic import atomic_write, check_writable
-from poclab.cli.common import data_root, embedded_dataset
+from poclab.cli.common import check_output_file, data_root, embedded_dataset
 from poclab.cli.complete_cmd import KEEP_GIVEN, RUNTIME_HELP, RUNTIMES
 from poclab.errors import PoclabError
 from poclab.geometry.surface_sampling import DEFAULT_POINTS
@@ -86,8 +86,7 @@ def run(args: argparse.Namespace) -> int:
     if args.limit is not None and args.limit <= 0:
         raise PoclabError(f"--limit must be positive, got {args.limit}")
     if args.out is not None:
-        if args.out.is_dir():
-            raise PoclabError(f"-o {args.out} is a directory; give a file name such as {args.out / 'eval.json'}")
+        check_output_file(args.out, "eval.json")
         check_writable(args.out)  # now, not after the evaluation
     if args.vae_only and (args.slt_ad is not None or args.tasks is not None):
         raise PoclabError("--vae-only scores the P-VAE's reconstructions alone; drop --slt-ad and --tasks, "
@@ -166,5 +165,4 @@ def _note_other_training_set(slt_checkpoint: Path | None, fingerprint: str, coun
 
 
 def _write_json_atomic(path: Path, payload: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write(path, lambda handle: handle.write(json.dumps(payload, indent=2).encode()))

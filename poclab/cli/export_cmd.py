@@ -43,11 +43,11 @@ def check_output(source: Path, out: Path) -> None:
     no longer be resumed exactly (``RunDir`` refuses it), so neither the input itself nor that name in a run
     directory (one holding a checkpoint or a loss log) is written over.
     """
+    from poclab.cli.common import check_output_file
     from poclab.errors import PoclabError
     from poclab.pipelines.run_dir import CHECKPOINT_NAME
 
-    if out.is_dir():
-        raise PoclabError(f"-o {out} is a directory; give a file name such as {out / 'exported.pt'}")
+    check_output_file(out, "exported.pt")
     if out.resolve() == source.resolve():
         raise PoclabError(f"-o {out} is the checkpoint being exported; write the weights to another file, "
                           f"e.g. -o {out.with_name(out.stem + '-weights.pt')}")
