@@ -15,7 +15,7 @@ from poclab.cli.complete_cmd import RUNTIMES as CLI_RUNTIMES
 from poclab.errors import ConfigError, MaskError
 from poclab.models.config import SLTConfig
 from poclab.models.masks import task_mask
-from poclab.models.slt import SLT
+from poclab.models.slt import SLT, folded_for_inference
 from poclab.pipelines import onnx_runtime as onnx_module
 from poclab.pipelines.complete import Completer
 from poclab.pipelines.onnx_runtime import RUNTIMES, OnnxSLT, RuntimeUnavailableError, graph_key
@@ -88,7 +88,7 @@ def test_export_is_cached_by_weights_and_written_atomically(tmp_path, monkeypatc
     assert OnnxSLT(slt, threads=1, cache_dir=tmp_path).session.path == first.session.path
     with torch.no_grad():
         slt.up.bias.add_(1.0)
-    assert graph_key(slt, EXAMPLE) not in first.session.path.name  # changed weights name another graph
+    assert graph_key(folded_for_inference(slt), EXAMPLE) not in first.session.path.name  # changed weights: another graph
     with pytest.raises(AssertionError, match="exported again"):
         OnnxSLT(slt, threads=1, cache_dir=tmp_path)
 
@@ -180,17 +180,17 @@ def test_int8_graph_quantizes_the_weight_products_of_the_layers_only(quantized):
     weights = {initializer.name for initializer in float_graph.graph.initializer}
     products = [node for node in float_graph.graph.node if node.op_type == "MatMul"]
     of_weights = [node.name for node in products if any(name in weights for name in node.input)]
-    # the token map, the linear down, in_proj, linear1 and linear2 of each layer, the linear up
-    assert len(of_weights) == 3 + 3 * CONFIG.layers
+    # the folded token embedding, in_proj, linear1 and linear2 of each layer, the linear up
+    assert len(of_weights) == 2 + 3 * CONFIG.layers
     gemms = sum(node.op_type == "Gemm" for node in float_graph.graph.node)  # out_proj of each layer
     assert gemms == CONFIG.layers
     graph = onnx.load(str(fast.session.path))
     integer = [node for node in graph.graph.node if node.op_type in ("MatMulInteger", "DynamicQuantizeMatMul")]
-    assert len(integer) == len(of_weights) - 3 + gemms  # those of the layers: not the token map, down and up
+    assert len(integer) == len(of_weights) - 2 + gemms  # those of the layers: not the embedding and the linear up
     left_float = {node.name for node in graph.graph.node if node.op_type == "MatMul"}
-    assert set(of_weights[:2] + of_weights[-1:]) <= left_float
-    assert left_float.isdisjoint(of_weights[2:-1])
-    assert len(left_float) == len(products) - len(of_weights) + 3  # with the products of two activations
+    assert {of_weights[0], of_weights[-1]} <= left_float
+    assert left_float.isdisjoint(of_weights[1:-1])
+    assert len(left_float) == len(products) - len(of_weights) + 2  # with the products of two activations
 
 
 @pytest.mark.parametrize("batch", [1, 3])

@@ -10,7 +10,7 @@ from poclab.geometry.tiles import tile_coords
 from poclab.models.autoregressive import AutoregressiveTransformer
 from poclab.models.config import ModelConfig, SLTConfig
 from poclab.models.positional import sinusoidal_encoding_3d
-from poclab.models.slt import SLT, grow_depth, slt_loss
+from poclab.models.slt import SLT, FoldedTokenEmbedding, folded_for_inference, grow_depth, slt_loss
 
 SMALL = SLTConfig(token_dim=24, width=32, heads=4, ff_dim=64, layers=2, dropout=0.0)
 
@@ -178,3 +178,24 @@ def test_grow_depth_refuses_to_shrink_or_grow_post_norm_stacks():
         grow_depth(SLT(SMALL), 1)
     with pytest.raises(ConfigError, match="pre-LayerNorm"):
         grow_depth(SLT(replace(SMALL, norm_first=False)), 3)
+
+
+def test_folded_embedding_is_the_same_function_with_one_product():
+    torch.manual_seed(0)
+    model = SLT(SMALL).train()
+    with torch.no_grad():  # biases away from their initial values, so that each term of the fold is exercised
+        for parameter in (model.embed.token.bias, model.embed.down.bias, model.mask_token):
+            parameter.add_(torch.randn_like(parameter))
+    folded = folded_for_inference(model)
+    assert isinstance(folded.embed, FoldedTokenEmbedding) and not folded.training and model.training
+    assert folded.embed.weight.shape == (SMALL.width, SMALL.token_dim)  # one D -> width product
+    assert folded.embed.bias.shape == (SMALL.n_tokens, SMALL.width)  # a constant per tile position
+    assert n_params(folded) == n_params(model) - n_params(model.embed)  # buffers: nothing left to train
+    tokens, mask = inputs(SMALL, batch=3, seed=4)
+    with torch.no_grad():
+        expected = model.eval()(tokens, mask)
+        torch.testing.assert_close(folded(tokens, mask), expected, rtol=1e-5, atol=1e-5)
+        # the embedding alone, against its definition written out
+        position = sinusoidal_encoding_3d(tile_coords(SMALL.tiles_per_axis), SMALL.token_dim)
+        by_hand = model.embed.down(torch.cat([model.embed.token(tokens), position.expand(3, -1, -1)], dim=-1))
+        torch.testing.assert_close(folded.embed(tokens), by_hand, rtol=1e-5, atol=1e-5)

@@ -49,6 +49,40 @@ class TokenEmbedding(nn.Module):
         return self.down(torch.cat([self.token(tokens), position], dim=-1))  # [B, T, width]
 
 
+class FoldedTokenEmbedding(nn.Module):
+    """A :class:`TokenEmbedding` with its two linear maps folded into one, for inference: [B, T, D] -> [B, T, width].
+
+    With ``down``'s weight split as [W1 | W2] over the token and position halves of its input,
+    ``down([token(x); p_t]) = W1 (Wt x + bt) + W2 p_t + bd = (W1 Wt) x + c_t``: one D -> width product and a
+    constant per tile position ``c_t = W1 bt + W2 p_t + bd``, instead of a D -> D and a 2D -> width product. At the
+    tiny preset that is a tenth of the SLT's multiply-adds. The same function up to float32 rounding (the fold is
+    computed in float64); not for training, whose gradients need the two maps.
+    """
+
+    def __init__(self, embed: TokenEmbedding) -> None:
+        super().__init__()
+        d = embed.token.in_features
+        w_token, b_token = embed.token.weight.double(), embed.token.bias.double()  # [D, D], [D]
+        w_down, b_down = embed.down.weight.double(), embed.down.bias.double()  # [width, 2D], [width]
+        w1, w2 = w_down[:, :d], w_down[:, d:]  # [width, D] each
+        dtype = embed.down.weight.dtype
+        self.register_buffer("weight", (w1 @ w_token).to(dtype).detach())  # [width, D]
+        bias = b_token @ w1.T + embed.position.double() @ w2.T + b_down  # [T, width]
+        self.register_buffer("bias", bias.to(dtype).detach())
+
+    def forward(self, tokens: torch.Tensor) -> torch.Tensor:
+        t = tokens.shape[1]
+        return tokens @ self.weight.T + self.bias[:t]  # [B, T, width]
+
+
+def folded_for_inference(model: "SLT") -> "SLT":
+    """An eval-mode copy of ``model`` whose token embedding is folded (:class:`FoldedTokenEmbedding`): the same
+    outputs up to float32 rounding, a tenth fewer multiply-adds. For exported graphs; not trainable."""
+    folded = copy.deepcopy(model).eval()
+    folded.embed = FoldedTokenEmbedding(model.embed)
+    return folded
+
+
 def transformer_stack(config: SLTConfig) -> nn.TransformerEncoder:
     """``config.layers`` standard encoder layers (batch first) of the configured width, heads and feed-forward size."""
     layer = nn.TransformerEncoderLayer(

@@ -12,6 +12,10 @@ The P-VAE stays in PyTorch: its encoder and decoder on ONNX Runtime (the same ex
 faster there, 72-108 ms against 55-84 ms to encode the 32 given tiles of a Half task and 53-69 ms against
 58-84 ms to decode the other 32.
 
+The graph is the SLT's with its token embedding folded (:class:`~poclab.models.slt.FoldedTokenEmbedding`: the
+token map and the linear down as one product), the same function with a tenth fewer multiply-adds: 3.66 against
+4.04 ms unfolded (medians of 10 interleaved rounds).
+
 The SLT is exported once with ``torch.onnx.export`` (its ``dynamo`` exporter, torch 2.5 or newer) and cached
 under ``$POCLAB_CACHE/onnx`` (default ``~/.cache/poclab/onnx``), named by a hash of the model's configuration,
 its weights and the graph's input shapes, so later calls only load it (onnx and onnxscript, which take seconds
@@ -21,11 +25,10 @@ thread count. A session's threads spin while a call runs and stop when it ends (
 spinning takes a tenth off the SLT's time (6.5 against 7.3 ms, medians of 8 rounds), but threads left spinning
 after the call would slow what runs next on the same cores (the P-VAE decode, by a quarter).
 
-``"onnx-int8"`` runs the same graph with its weight products in 8-bit integers (:func:`quantize_graph`:
-dynamic quantization, the weights per output channel ahead of time, the activations per call): about 0.7 of the
-float32 graph's time on these machines, whose AVX2 multiplies int8 pairs twice as fast as float32 ones. Its
-outputs are not PyTorch's to rounding: on validation and test shapes its completions score within noise of the
-float32 ones (the model card gives the table).
+``"onnx-int8"`` runs the same graph with the weight products of the transformer's layers in 8-bit integers
+(:func:`quantize_graph`: dynamic quantization, the weights per output channel ahead of time, the activations per
+call): 2.61 against 3.66 ms for the float32 graph in the same rounds. Its outputs are close to PyTorch's but not
+the same to rounding; the model card measures what that does to the evaluation table.
 
 Needs the optional extra ``onnx`` (``pip install -e ".[onnx]"``: onnxruntime to run the graphs, onnx and onnxscript
 to export them); without them, :class:`OnnxSLT` raises :class:`RuntimeUnavailableError` saying what to install.
@@ -51,7 +54,7 @@ from torch import nn
 from poclab.atomic import atomic_write
 from poclab.data.dataset import cache_root
 from poclab.errors import PoclabError
-from poclab.models.slt import SLT, check_tokens_and_mask
+from poclab.models.slt import SLT, check_tokens_and_mask, folded_for_inference
 
 RUNTIMES = ("torch", "onnx", "onnx-int8")  # engines of the SLT's forward pass (Completer, poclab complete --runtime)
 GRAPH_FORMAT = 3  # part of every cached graph's name: bump it when an export or the quantization below changes
@@ -77,7 +80,9 @@ class OnnxSLT:
         self.int8 = int8
         example = (torch.zeros(1, self.config.n_tokens, self.config.token_dim),
                    torch.zeros(1, self.config.n_tokens, dtype=torch.bool))
-        self.session = exported_session(slt, example, "slt", threads=threads, cache_dir=cache_dir, int8=int8)
+        # the graph of the folded SLT: the same function, a tenth fewer multiply-adds (FoldedTokenEmbedding)
+        self.session = exported_session(folded_for_inference(slt), example, "slt", threads=threads,
+                                        cache_dir=cache_dir, int8=int8)
 
     def __call__(self, tokens: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         check_tokens_and_mask(tokens, mask, self.config)
@@ -196,10 +201,10 @@ def quantize_graph(source: Path, target: Path) -> Path:
     costs more accuracy than it saves time:
 
     - the products of two activations (the attention's Q K^T and its weighted sum of V), which have no weights;
-    - the products before the layers and after them, the token map and the linear down, and the linear up: their
-      inputs or outputs are the P-VAE's latents themselves. Measured on 48 Half, Oct and R50 completions of
-      validation shapes, the mean change of the unknown tokens is 0.008 with them in float32, 0.012 with only the
-      first and the last of them, against the model's own error of about 0.27.
+    - the first and the last weight product, those before the layers and after them (in the SLT's graph the
+      folded token embedding and the linear up): their inputs or outputs are the P-VAE's latents themselves.
+      Measured on 48 Half, Oct and R50 completions of validation shapes, the mean change of the unknown tokens is
+      0.008 with them in float32 and 0.017 with them quantized too, against the model's own error there of 0.16.
 
     ``reduce_range`` keeps the weights to 7 bits: without AVX-VNNI, ONNX Runtime multiplies uint8 by int8 with
     ``vpmaddubsw``, whose 16-bit sums of two products can saturate with full-range weights (measured as above:
@@ -214,9 +219,9 @@ def quantize_graph(source: Path, target: Path) -> Path:
     weights = {initializer.name for initializer in model.graph.initializer}
     products = [node for node in model.graph.node if node.op_type == "MatMul"]  # in topological order
     of_weights = [node.name for node in products if any(name in weights for name in node.input)]
-    # the SLT's weight products in graph order: token map, linear down, then in_proj (a MatMul), out_proj (a Gemm),
-    # linear1 and linear2 of each layer, then the linear up
-    keep_float = [node.name for node in products if node.name not in of_weights] + of_weights[:2] + of_weights[-1:]
+    # the SLT's weight products in graph order: the folded token embedding, then in_proj (a MatMul), out_proj (a
+    # Gemm), linear1 and linear2 of each layer, then the linear up
+    keep_float = [node.name for node in products if node.name not in of_weights] + of_weights[:1] + of_weights[-1:]
     scratch = target.with_name(f".{target.name}.{os.getpid()}.quantizing")
     try:
         with warnings.catch_warnings(), _quiet_logger(""):  # its advice to pre-process goes to the root logger
