@@ -208,8 +208,8 @@ def quantize_graph(source: Path, target: Path) -> Path:
 
     ``reduce_range`` keeps the weights to 7 bits: without AVX-VNNI, ONNX Runtime multiplies uint8 by int8 with
     ``vpmaddubsw``, whose 16-bit sums of two products can saturate with full-range weights (measured as above on
-    the graph before the fold, with the token map, linear down and linear up in float32: 0.008 with 7-bit weights,
-    0.069 with 8-bit ones; uint8 weights, which cannot saturate, 0.009 but slower).
+    the graph before the fold, with the token map and the linear up in float32: 0.012 with 7-bit weights, 0.069
+    with 8-bit ones; uint8 weights, which cannot saturate, 0.009 but slower).
 
     Raises:
         RuntimeUnavailableError: onnx or onnxruntime's quantization tools are missing, or quantization failed.
