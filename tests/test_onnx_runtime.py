@@ -243,3 +243,17 @@ def test_graph_key_depends_on_the_configuration():
     assert graph_key(slt, EXAMPLE) == graph_key(trained_looking_slt(), EXAMPLE)
     assert graph_key(slt, EXAMPLE) != graph_key(other, EXAMPLE)
     assert graph_key(slt, EXAMPLE) != graph_key(slt, (torch.zeros(2, *EXAMPLE[0].shape[1:]), EXAMPLE[1]))
+
+
+def test_failed_quantization_is_one_line_and_leaves_only_the_float_graph(tmp_path, monkeypatch):
+    quantization = pytest.importorskip("onnxruntime.quantization")
+
+    def broken(*args, **kwargs):
+        raise ValueError("quantizer broke\nsecond line")
+
+    monkeypatch.setattr(quantization, "quantize_dynamic", broken)
+    with pytest.raises(RuntimeUnavailableError, match=r"^quantizing the ONNX graph failed \(ValueError: quantizer "
+                                                      r"broke\); use the onnx or torch runtime$"):
+        OnnxSLT(trained_looking_slt(seed=9), threads=1, cache_dir=tmp_path, int8=True)
+    names = [path.name for path in tmp_path.iterdir()]  # the float32 graph only: no 8-bit one, no scratch file
+    assert len(names) == 1 and names[0].startswith("slt-") and "int8" not in names[0], names
