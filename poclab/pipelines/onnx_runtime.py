@@ -131,19 +131,32 @@ def exported_session(
     _import("onnxruntime")
     directory = Path(cache_dir) if cache_dir is not None else cache_root() / "onnx"
     directory.mkdir(parents=True, exist_ok=True)
-    stem = f"{name}-int8" if int8 else name
-    path = directory / f"{stem}-{graph_key(module, example)}.onnx"
+    key = graph_key(module, example)
+    float_path = directory / f"{name}-{key}.onnx"
+    path = directory / f"{name}-int8-{key}.onnx" if int8 else float_path
     threads = threads or torch.get_num_threads()
-    if path.exists():
-        try:
-            return Session(path, threads)
-        except Exception:  # a cached file that ONNX Runtime cannot read (damaged or foreign): make it again
-            path.unlink()
-    if int8:  # from the float32 graph, exported (or repaired) first
-        quantize_graph(exported_session(module, example, name, threads, cache_dir).path, path)
-    else:
-        export_graph(module, example, path)
+    session = _cached_session(path, threads)
+    if session is not None:
+        return session
+    if not int8:
+        export_graph(module, example, float_path)
+    else:  # from the float32 graph, exported (or repaired) first
+        if _cached_session(float_path, threads) is None:
+            export_graph(module, example, float_path)
+        quantize_graph(float_path, path)
     return Session(path, threads)
+
+
+def _cached_session(path: Path, threads: int) -> Session | None:
+    """A session over the cached graph at ``path``; None when there is none, or when ONNX Runtime cannot read it
+    (damaged or foreign: it is removed, to be made again)."""
+    if not path.exists():
+        return None
+    try:
+        return Session(path, threads)
+    except Exception:
+        path.unlink()
+        return None
 
 
 def graph_key(module: nn.Module, example: tuple[torch.Tensor, ...]) -> str:
