@@ -98,9 +98,9 @@ def bench_tiny(completer: Completer, repeats: int) -> dict[str, Any]:
         "encode_slt_decode": timed(lambda: completer.complete_grid(sdf, mask), repeats),
         "end_to_end": timed(lambda: completer.complete(sdf, mask), repeats),
     }
-    onnx_note = None
+    onnx_note, timed_suffixes = None, []
     for runtime in ("onnx", "onnx-int8"):
-        suffix = "_" + runtime.replace("-", "_")
+        suffix = "_" + runtime.replace("-", "_")  # the rows slt_onnx, encode_slt_decode_onnx_int8, ...
         try:
             fast = completer.with_runtime(runtime)
         except RuntimeUnavailableError as exc:
@@ -108,10 +108,10 @@ def bench_tiny(completer: Completer, repeats: int) -> dict[str, Any]:
             break
         measured["slt" + suffix] = timed(lambda: fast.predict_tokens(tokens, mask), repeats * 5)
         measured["encode_slt_decode" + suffix] = timed(lambda: fast.complete_grid(sdf, mask), repeats)
+        timed_suffixes.append(suffix)
     stages = {name: wall for name, (wall, _) in measured.items()}
     targets = {"slt": TARGET_SLT_MS, "encode_slt_decode": TARGET_ENCODE_SLT_DECODE_MS}
-    targets |= {name + suffix: target for name, target in targets.items()
-                for suffix in ("_onnx", "_onnx_int8") if name + suffix in stages}
+    targets |= {name + suffix: target for name, target in targets.items() for suffix in timed_suffixes}
     # With two threads on a busy machine, each op waits for a descheduled worker thread; one thread shows the cost.
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
