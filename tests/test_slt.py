@@ -206,27 +206,24 @@ def test_folded_embedding_is_the_same_function_with_one_product():
         torch.testing.assert_close(folded.embed(tokens), by_hand, rtol=1e-5, atol=1e-5)
 
 
-def test_several_hypotheses_return_the_best_scored_one_per_tile():
+def test_several_hypotheses_return_the_best_scored_one():
     config = replace(SMALL, hypotheses=3)
     torch.manual_seed(0)
     model = SLT(config).eval()
-    torch.nn.init.normal_(model.score.weight)
-    tokens, mask = inputs(config, batch=2)
-    with torch.no_grad():  # centred, so that each prediction is the best somewhere (the features share a large part)
-        model.score.bias -= model.hypotheses(tokens, mask)[1].mean(dim=(0, 2))
+    torch.nn.init.normal_(model.score.weight, std=30.0)  # scores that differ between examples
+    tokens, mask = inputs(config, batch=5, seed=2)
     preds, scores = model.hypotheses(tokens, mask)
-    assert preds.shape == (2, 3, config.n_tokens, config.token_dim) and scores.shape == (2, 3, config.n_tokens)
+    assert preds.shape == (5, 3, config.n_tokens, config.token_dim) and scores.shape == (5, 3)
     best = model(tokens, mask)
-    for b in range(2):
-        for t in range(config.n_tokens):
-            torch.testing.assert_close(best[b, t], preds[b, int(scores[b, :, t].argmax()), t], rtol=0, atol=0)
-    assert len({int(i) for i in scores.argmax(dim=1).flatten()}) == 3  # the pick is per tile
+    for b in range(5):
+        torch.testing.assert_close(best[b], preds[b, int(scores[b].argmax())], rtol=0, atol=0)
+    assert len({int(i) for i in scores.argmax(dim=1)}) > 1  # the pick is per example
     # the single-prediction SLT keeps the paper's parameters (and so loads every earlier checkpoint)
     single = SLT(SMALL)
     assert single.score is None and tuple(single.up.weight.shape) == (SMALL.token_dim, SMALL.width)
     preds, scores = single.eval().hypotheses(tokens, mask)
     torch.testing.assert_close(preds[:, 0], single(tokens, mask), rtol=0, atol=0)
-    assert scores.shape == (2, 1, SMALL.n_tokens) and not scores.any()
+    assert scores.shape == (5, 1) and not scores.any()
     with pytest.raises(ConfigError, match="hypotheses must be >= 1"):
         replace(SMALL, hypotheses=0)
 
@@ -253,34 +250,27 @@ def test_with_hypotheses_starts_every_prediction_from_the_single_one():
 
 def test_multi_hypothesis_loss_against_manual():
     g = torch.Generator().manual_seed(6)
-    b, k, t, relax, score_weight = 3, 3, 8, 0.1, 0.5
-    preds = torch.randn(b, k, t, 4, generator=g, requires_grad=True)
-    scores = torch.randn(b, k, t, generator=g)
-    target = torch.randn(b, t, 4, generator=g)
-    mask = torch.rand(b, t, generator=g) < 0.5
+    k, relax, score_weight = 3, 0.1, 0.5
+    preds = torch.randn(4, k, 64, 24, generator=g, requires_grad=True)
+    scores = torch.randn(4, k, generator=g)
+    target = torch.randn(4, 64, 24, generator=g)
+    mask = torch.rand(4, 64, generator=g) < 0.3
     loss, logs, winner = multi_hypothesis_loss(preds, scores, target, mask, relax, score_weight, balanced=False)
-    fit, choice, hits, winners = 0.0, [], 0, torch.zeros(b, t, dtype=torch.long)
-    for i in range(b):
-        for j in range(t):
-            errors = [float((preds[i, h, j] - target[i, j]).abs().mean().detach()) for h in range(k)]
-            w = min(range(k), key=errors.__getitem__)
-            winners[i, j] = w
-            fit += sum((1 - relax if h == w else relax / (k - 1)) * e for h, e in enumerate(errors))
-            if mask[i, j]:  # only the masked tiles' scores are trained
-                logits = scores[i, :, j].tolist()
-                choice.append(-logits[w] + math.log(sum(math.exp(x) for x in logits)))
-                hits += max(range(k), key=logits.__getitem__) == w
-    assert torch.equal(winner, winners)
-    assert loss.item() == pytest.approx(fit / (b * t) + score_weight * sum(choice) / len(choice), rel=1e-5)
-    assert logs["choice_acc"] == pytest.approx(hits / len(choice))
+    total, winners = 0.0, []
+    for b in range(4):
+        errors = [manual_loss(preds[b:b + 1, i], target[b:b + 1], mask[b:b + 1]) for i in range(k)]
+        w = min(range(k), key=errors.__getitem__)
+        winners.append(w)
+        fit = sum((1 - relax if i == w else relax / (k - 1)) * e for i, e in enumerate(errors))
+        choice = -scores[b, w].item() + math.log(sum(math.exp(s) for s in scores[b].tolist()))
+        total += fit + score_weight * choice
+    assert winner.tolist() == winners
+    assert loss.item() == pytest.approx(total / 4, rel=1e-5)
+    assert logs["choice_acc"] == pytest.approx(sum(int(scores[b].argmax()) == winners[b] for b in range(4)) / 4)
     # without relaxation only the winners learn
     multi_hypothesis_loss(preds, scores, target, mask, relax=0.0, balanced=False)[0].backward()
-    moved = preds.grad.abs().sum(dim=3) > 0  # [B, K, T]
-    assert torch.equal(moved, torch.nn.functional.one_hot(winners, k).transpose(1, 2).bool())
-    # one prediction, every weight on it: the paper's loss
-    one = preds[:, :1].detach()
-    torch.testing.assert_close(multi_hypothesis_loss(one, scores[:, :1], target, mask)[0],
-                               slt_loss(one[:, 0], target, mask)[0])
+    moved = preds.grad.abs().sum(dim=(2, 3)) > 0  # [B, K]
+    assert moved.tolist() == [[i == w for i in range(k)] for w in winners]
 
 
 def test_balanced_winners_share_the_batch_out():

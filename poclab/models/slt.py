@@ -18,7 +18,6 @@ from __future__ import annotations
 import copy
 from dataclasses import replace
 
-import numpy as np
 import torch
 from torch import nn
 
@@ -123,21 +122,21 @@ class SLT(nn.Module):
             return self.hypotheses(tokens, mask)
         if self.score is None:  # the paper's SLT
             return self.up(self._features(tokens, mask))  # [B, T, D]
-        preds, scores = self.hypotheses(tokens, mask)  # [B, K, T, D], [B, K, T]
-        best = scores.argmax(dim=1)  # [B, T]
-        return torch.take_along_dim(preds, best[:, None, :, None], dim=1)[:, 0]  # [B, T, D]
+        preds, scores = self.hypotheses(tokens, mask)  # [B, K, T, D], [B, K]
+        best = scores.argmax(dim=1)  # [B]
+        return torch.take_along_dim(preds, best[:, None, None, None], dim=1)[:, 0]  # [B, T, D]
 
     def hypotheses(self, tokens: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Every prediction and its score: -> (preds [B, K, T, D], scores [B, K, T]); K = 1 has scores of zero.
+        """Every prediction and its score: -> (preds [B, K, T, D], scores [B, K]); K = 1 has scores of zero.
 
-        Tile by tile, the score of a prediction is a logit of its being the best of the K for that tile (trained
-        by :func:`multi_hypothesis_loss`), read from the tile's final features like the predictions themselves.
+        The score of a prediction is a logit of its being the best of the K (trained by
+        :func:`multi_hypothesis_loss`), read from the mean of the final features over the tiles.
         """
         x = self._features(tokens, mask)  # [B, T, width]
         b, t, _ = x.shape
         k = self.config.hypotheses
         preds = self.up(x).reshape(b, t, k, -1).transpose(1, 2)  # [B, K, T, D]
-        scores = x.new_zeros(b, 1, t) if self.score is None else self.score(x).transpose(1, 2)  # [B, K, T]
+        scores = x.new_zeros(b, 1) if self.score is None else self.score(x.mean(dim=1))  # [B, K]
         return preds, scores
 
     def _features(self, tokens: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -249,58 +248,50 @@ def multi_hypothesis_loss(
     preds: torch.Tensor, scores: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,
     relax: float = 0.05, score_weight: float = 0.1, balanced: bool = True,
 ) -> tuple[torch.Tensor, dict[str, float], torch.Tensor]:
-    """Relaxed winner-takes-all over K predictions per tile, plus a cross-entropy that teaches the scores the winner.
+    """Relaxed winner-takes-all over K predictions, plus a cross-entropy that teaches the scores the winner.
 
-    -> (loss, logs, winner [B, T] long). preds [B, K, T, D] and scores [B, K, T] from :meth:`SLT.hypotheses`;
-    target [B, T, D]; mask [B, T] bool. For every tile the prediction with the lowest L1 wins and weighs
-    ``1 - relax``, the others ``relax / (K - 1)`` each (so none is left behind untrained); the scores of masked
-    tiles learn which one wins, and at inference each tile takes its best-scored prediction. With K = 1 and
-    every weight on the one prediction this is :func:`slt_loss` (whose alpha and beta make every tile weigh 1 / N).
-    ``balanced`` lets each prediction win at most ceil(B T / K) of the batch's tiles (:func:`balanced_winners`):
-    without it, the prediction that starts a little better than the rest wins ever more tiles and the others never
-    learn anything of their own.
+    -> (loss, logs, winner [B] long). preds [B, K, T, D] and scores [B, K] from :meth:`SLT.hypotheses`; target
+    [B, T, D]; mask [B, T] bool. Per example the prediction with the lowest :func:`slt_loss` wins and weighs
+    ``1 - relax``, the others ``relax / (K - 1)`` each (so none is left behind untrained); the scores learn which
+    one wins, and at inference the best-scored prediction is the answer. ``balanced`` lets each prediction win
+    at most ceil(B / K) examples of the batch (:func:`balanced_winners`): without it, the prediction that starts
+    a little better than the rest wins ever more examples and the others never learn anything of their own.
 
-    Why (not the paper's; its loss is :func:`slt_loss` alone): one regression of an ambiguous tile, e.g. of a
+    Why (not the paper's; its loss is :func:`slt_loss` alone): one regression of an ambiguous completion, e.g. a
     table top whose height the given tiles do not show, predicts the average of the possibilities, which decodes to
     no surface at all. K predictions trained this way split the possibilities between them (multiple choice
-    learning), so that each stays a surface, and the score picks the likeliest.
+    learning), so each stays a shape.
     """
-    b, k, t = scores.shape
-    error = (preds - target[:, None]).abs().mean(dim=-1)  # [B, K, T]
-    cost = error.detach().transpose(1, 2).reshape(b * t, k)  # [B T, K]
-    winner = (balanced_winners(cost) if balanced else cost.argmin(dim=1)).reshape(b, t)  # [B, T]
-    weight = torch.full_like(error, relax / max(k - 1, 1))
-    weight.scatter_(1, winner[:, None], 1.0 - relax if k > 1 else 1.0)  # [B, K, T]
-    fit = (weight * error).sum(dim=1).mean()
-    masked_scores = scores.transpose(1, 2)[mask]  # [masked tiles, K]
-    if k > 1 and len(masked_scores):
-        choice = torch.nn.functional.cross_entropy(masked_scores, winner[mask])
-        picked = (masked_scores.detach().argmax(dim=1) == winner[mask]).float().mean().item()
-    else:
-        choice, picked = scores.sum() * 0.0, 1.0
-    loss = fit + score_weight * choice
+    b, k = scores.shape
+    per_pred = torch.stack([_weighted_l1(preds[:, i], target, mask)[0] for i in range(k)], dim=1)  # [B, K]
+    winner = balanced_winners(per_pred.detach()) if balanced else per_pred.detach().argmin(dim=1)  # [B]
+    weight = torch.full_like(per_pred, relax / max(k - 1, 1))
+    weight.scatter_(1, winner[:, None], 1.0 - relax if k > 1 else 1.0)  # [B, K]
+    choice = torch.nn.functional.cross_entropy(scores, winner) if k > 1 else scores.sum() * 0.0
+    loss = (weight * per_pred).sum(dim=1).mean() + score_weight * choice
     _, l1_masked, l1_known, masked_count, known_count = _weighted_l1(
-        torch.take_along_dim(preds, winner[:, None, :, None], dim=1)[:, 0], target, mask)
+        torch.take_along_dim(preds, winner[:, None, None, None], dim=1)[:, 0], target, mask)
+    picked = (scores.detach().argmax(dim=1) == winner).float().mean()
     logs = {"loss": loss.item(), **_l1_logs(l1_masked, l1_known, masked_count, known_count),
-            "choice_ce": choice.item(), "choice_acc": picked}
+            "choice_ce": choice.item(), "choice_acc": picked.item()}
     return loss, logs, winner
 
 
 def balanced_winners(cost: torch.Tensor) -> torch.Tensor:
-    """Each row's prediction, each prediction taking at most ceil(R / K) rows: cost [R, K] -> [R] long.
+    """Each example's prediction, each prediction taking at most ceil(B / K) examples: cost [B, K] -> [B] long.
 
-    Greedy: the (row, prediction) pairs in order of increasing cost, each taken while its row is unassigned and
-    its prediction has room (a balanced assignment, as in balanced k-means).
+    Greedy on the whole batch: the (example, prediction) pairs in order of increasing cost, each taken while its
+    example is unassigned and its prediction has room (a balanced assignment, as in balanced k-means).
     """
-    r, k = cost.shape
-    room = np.full(k, -(-r // k))
-    winner = np.full(r, -1, dtype=np.int64)
-    for flat in np.argsort(cost.flatten().cpu().numpy(), kind="stable"):
-        i, j = divmod(int(flat), k)
+    b, k = cost.shape
+    room = [-(-b // k)] * k
+    winner = torch.full((b,), -1, dtype=torch.long)
+    for flat in torch.argsort(cost.flatten().cpu()).tolist():
+        i, j = divmod(flat, k)
         if winner[i] < 0 and room[j] > 0:
             winner[i] = j
             room[j] -= 1
-    return torch.from_numpy(winner).to(cost.device)
+    return winner.to(cost.device)
 
 
 def _weighted_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor):

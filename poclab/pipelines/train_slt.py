@@ -227,10 +227,10 @@ def train_slt(
             loss, logs = slt_loss(pred, target, on_device)
             logs = {"l1_masked": logs["l1_masked"], "l1_known": logs["l1_known"]}
         else:
-            preds, scores = module(tokens, on_device, all_hypotheses=True)  # [b, K, T, D], [b, K, T]
+            preds, scores = module(tokens, on_device, all_hypotheses=True)  # [b, K, T, D], [b, K]
             loss, logs, winner = multi_hypothesis_loss(preds, scores, target, on_device)
             logs.pop("loss")
-            pred = torch.take_along_dim(preds, winner[:, None, :, None], dim=1)[:, 0]  # the SDF term's: [b, T, D]
+            pred = torch.take_along_dim(preds, winner[:, None, None, None], dim=1)[:, 0]  # the SDF term's: [b, T, D]
         if decoder is not None:
             truth = np.asarray(truth_tiles[indices])  # [b, T, p, p, p], read from the memory map
             has_surface = torch.from_numpy(np.stack([surface_tiles(shape) for shape in truth]))  # [b, T]
