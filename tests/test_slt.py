@@ -10,12 +10,7 @@ from poclab.geometry.tiles import tile_coords
 from poclab.models.autoregressive import AutoregressiveTransformer
 from poclab.models.config import ModelConfig, SLTConfig
 from poclab.models.positional import sinusoidal_encoding_3d
-import math
-
-from poclab.models.slt import (
-    SLT, FoldedTokenEmbedding, balanced_winners, folded_for_inference, grow_depth, multi_hypothesis_loss, slt_loss,
-    with_hypotheses,
-)
+from poclab.models.slt import SLT, FoldedTokenEmbedding, folded_for_inference, grow_depth, slt_loss
 
 SMALL = SLTConfig(token_dim=24, width=32, heads=4, ff_dim=64, layers=2, dropout=0.0)
 
@@ -204,83 +199,3 @@ def test_folded_embedding_is_the_same_function_with_one_product():
         position = sinusoidal_encoding_3d(tile_coords(SMALL.tiles_per_axis), SMALL.token_dim)
         by_hand = model.embed.down(torch.cat([model.embed.token(tokens), position.expand(3, -1, -1)], dim=-1))
         torch.testing.assert_close(folded.embed(tokens), by_hand, rtol=1e-5, atol=1e-5)
-
-
-def test_several_hypotheses_return_the_best_scored_one():
-    config = replace(SMALL, hypotheses=3)
-    torch.manual_seed(0)
-    model = SLT(config).eval()
-    torch.nn.init.normal_(model.score.weight, std=30.0)  # scores that differ between examples
-    tokens, mask = inputs(config, batch=5, seed=2)
-    preds, scores = model.hypotheses(tokens, mask)
-    assert preds.shape == (5, 3, config.n_tokens, config.token_dim) and scores.shape == (5, 3)
-    best = model(tokens, mask)
-    for b in range(5):
-        torch.testing.assert_close(best[b], preds[b, int(scores[b].argmax())], rtol=0, atol=0)
-    assert len({int(i) for i in scores.argmax(dim=1)}) > 1  # the pick is per example
-    # the single-prediction SLT keeps the paper's parameters (and so loads every earlier checkpoint)
-    single = SLT(SMALL)
-    assert single.score is None and tuple(single.up.weight.shape) == (SMALL.token_dim, SMALL.width)
-    preds, scores = single.eval().hypotheses(tokens, mask)
-    torch.testing.assert_close(preds[:, 0], single(tokens, mask), rtol=0, atol=0)
-    assert scores.shape == (5, 1) and not scores.any()
-    with pytest.raises(ConfigError, match="hypotheses must be >= 1"):
-        replace(SMALL, hypotheses=0)
-
-
-def test_with_hypotheses_starts_every_prediction_from_the_single_one():
-    torch.manual_seed(1)
-    single = SLT(SMALL).eval()
-    tokens, mask = inputs(SMALL)
-    same = with_hypotheses(single, 3, 0.0, torch.Generator().manual_seed(0))
-    preds, scores = same.hypotheses(tokens, mask)
-    for k in range(3):
-        torch.testing.assert_close(preds[:, k], single(tokens, mask), rtol=0, atol=1e-6)
-    assert not scores.any()
-    noisy = with_hypotheses(single, 3, 0.1, torch.Generator().manual_seed(0)).hypotheses(tokens, mask)[0]
-    spread = [(noisy[:, k] - single(tokens, mask)).abs().mean().item() for k in range(3)]
-    assert all(0 < s < 0.1 for s in spread) and len(set(spread)) == 3
-    again = with_hypotheses(single, 3, 0.1, torch.Generator().manual_seed(0)).hypotheses(tokens, mask)[0]
-    torch.testing.assert_close(noisy, again, rtol=0, atol=0)
-    with pytest.raises(ConfigError, match=">= 2"):
-        with_hypotheses(single, 1, 0.0, torch.Generator())
-    with pytest.raises(ConfigError, match="single-prediction"):
-        with_hypotheses(same, 4, 0.0, torch.Generator())
-
-
-def test_multi_hypothesis_loss_against_manual():
-    g = torch.Generator().manual_seed(6)
-    k, relax, score_weight = 3, 0.1, 0.5
-    preds = torch.randn(4, k, 64, 24, generator=g, requires_grad=True)
-    scores = torch.randn(4, k, generator=g)
-    target = torch.randn(4, 64, 24, generator=g)
-    mask = torch.rand(4, 64, generator=g) < 0.3
-    loss, logs, winner = multi_hypothesis_loss(preds, scores, target, mask, relax, score_weight, balanced=False)
-    total, winners = 0.0, []
-    for b in range(4):
-        errors = [manual_loss(preds[b:b + 1, i], target[b:b + 1], mask[b:b + 1]) for i in range(k)]
-        w = min(range(k), key=errors.__getitem__)
-        winners.append(w)
-        fit = sum((1 - relax if i == w else relax / (k - 1)) * e for i, e in enumerate(errors))
-        choice = -scores[b, w].item() + math.log(sum(math.exp(s) for s in scores[b].tolist()))
-        total += fit + score_weight * choice
-    assert winner.tolist() == winners
-    assert loss.item() == pytest.approx(total / 4, rel=1e-5)
-    assert logs["choice_acc"] == pytest.approx(sum(int(scores[b].argmax()) == winners[b] for b in range(4)) / 4)
-    # without relaxation only the winners learn
-    multi_hypothesis_loss(preds, scores, target, mask, relax=0.0, balanced=False)[0].backward()
-    moved = preds.grad.abs().sum(dim=(2, 3)) > 0  # [B, K]
-    assert moved.tolist() == [[i == w for i in range(k)] for w in winners]
-
-
-def test_balanced_winners_share_the_batch_out():
-    g = torch.Generator().manual_seed(7)
-    cost = torch.rand(10, 3, generator=g)
-    cost[:, 1] -= 1.0  # one prediction better for every example: plain argmin would give it all ten
-    winner = balanced_winners(cost)
-    counts = torch.bincount(winner, minlength=3)
-    assert (winner >= 0).all() and counts.max() <= 4 and counts[1] == 4  # ceil(10 / 3) = 4 each at most
-    assert set(torch.argsort(cost[:, 1])[:4].tolist()) == set(torch.nonzero(winner == 1).flatten().tolist())
-    # when the best choices already fit, they are the argmin
-    cost = torch.tensor([[0.0, 1.0], [1.0, 0.0], [0.2, 0.9], [0.8, 0.1]])
-    assert balanced_winners(cost).tolist() == cost.argmin(dim=1).tolist()

@@ -211,22 +211,8 @@ def test_slt_init_starts_from_another_run_grows_shallower_ones_and_refuses_other
     tokens, mask = torch.randn(3, config.n_tokens, config.slt.token_dim), torch.rand(3, config.n_tokens) < 0.5
     with torch.no_grad():
         torch.testing.assert_close(grown(tokens, mask), shallow(tokens, mask), atol=1e-5, rtol=0)
-    # A preset with several hypotheses widens a single-prediction SLT (with_hypotheses): each starts near it.
-    several = replace(config, slt=replace(config.slt, hypotheses=2))
-    train_slt(several, records, vae, tmp_path / "h", replace(still, init=str(start)), cache_dir=cache,
-              progress=False)
-    wide = load_checkpoint(tmp_path / "h" / "slt.pt", "slt").model.eval()
-    with torch.no_grad():
-        preds, scores = wide.hypotheses(tokens, mask)
-        single = shallow(tokens, mask)
-    assert preds.shape[1] == 2 and not torch.equal(preds[:, 0], preds[:, 1])
-    for k in range(2):
-        assert 0 < (preds[:, k] - single).abs().mean() < 0.1 * single.abs().mean()
-    assert set(LossLog.read(tmp_path / "h" / "log.csv")[0]) >= {"choice_ce", "choice_acc", "l1_masked"}
     wider = replace(config, slt=replace(config.slt, ff_dim=2 * config.slt.ff_dim))
-    more = replace(config, slt=replace(config.slt, hypotheses=3))
-    for other, init in ((config, tmp_path / "d" / "slt.pt"), (wider, start), (more, tmp_path / "h" / "slt.pt")):
-        # fewer layers; another ff size; other hypotheses than one
+    for other, init in ((config, tmp_path / "d" / "slt.pt"), (wider, start)):  # fewer layers; another ff size
         with pytest.raises(CheckpointError, match="another architecture"):
             train_slt(other, records, vae, tmp_path / "x", replace(still, init=str(init)), cache_dir=cache,
                       progress=False)

@@ -63,9 +63,6 @@ def register(subparsers) -> None:
             p.add_argument("--layers", type=int,
                            help="SLT encoder layers (default: the preset's; tiny 6, paper 20); the 4-layer "
                                 "stages of the shipped tiny SLT and SLT-AD were trained with --layers 4")
-            p.add_argument("--hypotheses", type=int,
-                           help="predictions per shape, each with a score, the best-scored one returned (default "
-                                "1, the paper's; more trains multiple choice learning, see --init)")
             p.add_argument("--targets", choices=("means", "refined"), default="means",
                            help="encoder means (the SLT, default) or refined codes (SLT-AD)")
             p.add_argument("--refine-steps", type=int, default=200, help="SLT-AD: Adam steps per shape (default 200)")
@@ -109,11 +106,6 @@ def _setup(args):
         if layers <= 0:
             raise PoclabError(f"--layers must be positive, got {layers}")
         config = replace(config, slt=replace(config.slt, layers=layers))
-    hypotheses = getattr(args, "hypotheses", None)
-    if hypotheses is not None:
-        if hypotheses <= 0:
-            raise PoclabError(f"--hypotheses must be positive, got {hypotheses}")
-        config = replace(config, slt=replace(config.slt, hypotheses=hypotheses))
     return config
 
 

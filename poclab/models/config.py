@@ -82,9 +82,6 @@ class SLTConfig:
     layers: int = 20
     dropout: float = 0.1
     norm_first: bool = True
-    # > 1: that many predictions of the whole grid and a score for each, the best-scored one returned (not the
-    # paper's: see poclab.models.slt.multi_hypothesis_loss); 1 is the paper's single prediction
-    hypotheses: int = 1
     random_mask_ratio: float = 0.4  # probability that a tile is masked by the Random strategy
     lr: float = 1e-5
     betas: tuple[float, float] = (0.9, 0.99)
@@ -96,16 +93,12 @@ class SLTConfig:
     def __post_init__(self) -> None:
         if self.width % self.heads:
             raise ConfigError(f"width {self.width} must be divisible by heads {self.heads}")
-        if self.hypotheses < 1:
-            raise ConfigError(f"hypotheses must be >= 1, got {self.hypotheses}")
 
     @property
     def n_tokens(self) -> int:
         return self.tiles_per_axis**3
 
-    ARCHITECTURE_FIELDS = (
-        "token_dim", "tiles_per_axis", "width", "heads", "ff_dim", "layers", "norm_first", "hypotheses"
-    )
+    ARCHITECTURE_FIELDS = ("token_dim", "tiles_per_axis", "width", "heads", "ff_dim", "layers", "norm_first")
 
     def architecture(self) -> dict[str, Any]:
         """The fields that shape the network's weights and function (not dropout or the training schedule)."""

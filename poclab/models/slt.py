@@ -108,68 +108,14 @@ class SLT(nn.Module):
         self.embed = TokenEmbedding(config)
         self.blocks = transformer_stack(config)
         self.norm = nn.LayerNorm(config.width)
-        k = config.hypotheses
-        self.up = nn.Linear(config.width, k * config.token_dim)  # the K predictions side by side, [k0 | k1 | ...]
-        self.score = nn.Linear(config.width, k) if k > 1 else None
+        self.up = nn.Linear(config.width, config.token_dim)
 
-    def forward(self, tokens: torch.Tensor, mask: torch.Tensor, all_hypotheses: bool = False):
-        """-> predicted tokens [B, T, D]: the best-scored prediction when there are several.
-
-        ``all_hypotheses=True`` returns :meth:`hypotheses` instead (what training needs, through this method so
-        that a DistributedDataParallel wrapper sees the call).
-        """
-        if all_hypotheses:
-            return self.hypotheses(tokens, mask)
-        if self.score is None:  # the paper's SLT
-            return self.up(self._features(tokens, mask))  # [B, T, D]
-        preds, scores = self.hypotheses(tokens, mask)  # [B, K, T, D], [B, K]
-        best = scores.argmax(dim=1)  # [B]
-        return torch.take_along_dim(preds, best[:, None, None, None], dim=1)[:, 0]  # [B, T, D]
-
-    def hypotheses(self, tokens: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Every prediction and its score: -> (preds [B, K, T, D], scores [B, K]); K = 1 has scores of zero.
-
-        The score of a prediction is a logit of its being the best of the K (trained by
-        :func:`multi_hypothesis_loss`), read from the mean of the final features over the tiles.
-        """
-        x = self._features(tokens, mask)  # [B, T, width]
-        b, t, _ = x.shape
-        k = self.config.hypotheses
-        preds = self.up(x).reshape(b, t, k, -1).transpose(1, 2)  # [B, K, T, D]
-        scores = x.new_zeros(b, 1) if self.score is None else self.score(x.mean(dim=1))  # [B, K]
-        return preds, scores
-
-    def _features(self, tokens: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    def forward(self, tokens: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         check_tokens_and_mask(tokens, mask, self.config)
         x = torch.where(mask[..., None], self.mask_token, tokens)  # [B, T, D]; masked content is gone from here on
         x = self.embed(x)  # [B, T, width]
-        return self.norm(self.blocks(x))  # [B, T, width]
-
-
-def with_hypotheses(model: SLT, hypotheses: int, noise: float, generator: torch.Generator) -> SLT:
-    """A copy of a single-prediction ``model`` with ``hypotheses`` predictions, for :func:`multi_hypothesis_loss`.
-
-    Every prediction starts as ``model``'s own, its linear map perturbed by Gaussian noise of ``noise`` times the
-    map's weight std (so that the first steps' winners, and from them the predictions' specialisations, differ);
-    the scores start at zero (all equally likely). The copy is in ``model``'s training mode.
-    """
-    if model.config.hypotheses != 1:
-        raise ConfigError(f"only a single-prediction SLT can be given hypotheses; this one has {model.config.hypotheses}")
-    if hypotheses < 2:
-        raise ConfigError(f"hypotheses must be >= 2 to widen an SLT, got {hypotheses}")
-    reference = model.up.weight
-    wide = SLT(replace(model.config, hypotheses=hypotheses)).to(device=reference.device, dtype=reference.dtype)
-    state = {k: v for k, v in model.state_dict().items() if not k.startswith("up.")}
-    missing, unexpected = wide.load_state_dict(state, strict=False)
-    assert not unexpected and all(k.startswith(("up.", "score.")) for k in missing), (missing, unexpected)
-    with torch.no_grad():
-        weight = model.up.weight.repeat(hypotheses, 1)  # [K * D, width]
-        weight += noise * reference.std() * torch.randn(weight.shape, generator=generator).to(weight)
-        wide.up.weight.copy_(weight)
-        wide.up.bias.copy_(model.up.bias.repeat(hypotheses))
-        nn.init.zeros_(wide.score.weight)
-        nn.init.zeros_(wide.score.bias)
-    return wide.train(model.training)
+        x = self.norm(self.blocks(x))  # [B, T, width]
+        return self.up(x)  # [B, T, D]
 
 
 def grow_depth(model: SLT, layers: int) -> SLT:
@@ -239,63 +185,6 @@ def slt_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> tu
     alpha = M / N and beta = (N - M) / N, so every tile weighs the same whatever the mask; a term whose token set
     is empty (M = 0 or M = N) contributes zero. The L1 terms are means over their tokens and the D numbers.
     """
-    per_example, l1_masked, l1_known, masked_count, known_count = _weighted_l1(pred, target, mask)
-    loss = per_example.mean()
-    return loss, {"loss": loss.item(), **_l1_logs(l1_masked, l1_known, masked_count, known_count)}
-
-
-def multi_hypothesis_loss(
-    preds: torch.Tensor, scores: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,
-    relax: float = 0.05, score_weight: float = 0.1, balanced: bool = True,
-) -> tuple[torch.Tensor, dict[str, float], torch.Tensor]:
-    """Relaxed winner-takes-all over K predictions, plus a cross-entropy that teaches the scores the winner.
-
-    -> (loss, logs, winner [B] long). preds [B, K, T, D] and scores [B, K] from :meth:`SLT.hypotheses`; target
-    [B, T, D]; mask [B, T] bool. Per example the prediction with the lowest :func:`slt_loss` wins and weighs
-    ``1 - relax``, the others ``relax / (K - 1)`` each (so none is left behind untrained); the scores learn which
-    one wins, and at inference the best-scored prediction is the answer. ``balanced`` lets each prediction win
-    at most ceil(B / K) examples of the batch (:func:`balanced_winners`): without it, the prediction that starts
-    a little better than the rest wins ever more examples and the others never learn anything of their own.
-
-    Why (not the paper's; its loss is :func:`slt_loss` alone): one regression of an ambiguous completion, e.g. a
-    table top whose height the given tiles do not show, predicts the average of the possibilities, which decodes to
-    no surface at all. K predictions trained this way split the possibilities between them (multiple choice
-    learning), so each stays a shape.
-    """
-    b, k = scores.shape
-    per_pred = torch.stack([_weighted_l1(preds[:, i], target, mask)[0] for i in range(k)], dim=1)  # [B, K]
-    winner = balanced_winners(per_pred.detach()) if balanced else per_pred.detach().argmin(dim=1)  # [B]
-    weight = torch.full_like(per_pred, relax / max(k - 1, 1))
-    weight.scatter_(1, winner[:, None], 1.0 - relax if k > 1 else 1.0)  # [B, K]
-    choice = torch.nn.functional.cross_entropy(scores, winner) if k > 1 else scores.sum() * 0.0
-    loss = (weight * per_pred).sum(dim=1).mean() + score_weight * choice
-    _, l1_masked, l1_known, masked_count, known_count = _weighted_l1(
-        torch.take_along_dim(preds, winner[:, None, None, None], dim=1)[:, 0], target, mask)
-    picked = (scores.detach().argmax(dim=1) == winner).float().mean()
-    logs = {"loss": loss.item(), **_l1_logs(l1_masked, l1_known, masked_count, known_count),
-            "choice_ce": choice.item(), "choice_acc": picked.item()}
-    return loss, logs, winner
-
-
-def balanced_winners(cost: torch.Tensor) -> torch.Tensor:
-    """Each example's prediction, each prediction taking at most ceil(B / K) examples: cost [B, K] -> [B] long.
-
-    Greedy on the whole batch: the (example, prediction) pairs in order of increasing cost, each taken while its
-    example is unassigned and its prediction has room (a balanced assignment, as in balanced k-means).
-    """
-    b, k = cost.shape
-    room = [-(-b // k)] * k
-    winner = torch.full((b,), -1, dtype=torch.long)
-    for flat in torch.argsort(cost.flatten().cpu()).tolist():
-        i, j = divmod(flat, k)
-        if winner[i] < 0 and room[j] > 0:
-            winner[i] = j
-            room[j] -= 1
-    return winner.to(cost.device)
-
-
-def _weighted_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor):
-    """(alpha * L1_masked + beta * L1_known [B], L1_masked [B], L1_known [B], M [B], N - M [B]) of :func:`slt_loss`."""
     n = mask.shape[1]
     per_token = (pred - target).abs().mean(dim=-1)  # [B, T]
     weight = mask.to(per_token.dtype)
@@ -304,12 +193,11 @@ def _weighted_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor):
     l1_masked = (per_token * weight).sum(dim=1) / masked_count.clamp_min(1)  # [B]
     l1_known = (per_token * (1 - weight)).sum(dim=1) / known_count.clamp_min(1)  # [B]
     per_example = (masked_count / n) * l1_masked + (known_count / n) * l1_known  # [B]
-    return per_example, l1_masked, l1_known, masked_count, known_count
-
-
-def _l1_logs(l1_masked, l1_known, masked_count, known_count) -> dict[str, float]:
+    loss = per_example.mean()
     # the logged terms average over the examples that have such tokens at all
-    return {
+    logs = {
+        "loss": loss.item(),
         "l1_masked": (l1_masked.sum() / (masked_count > 0).sum().clamp_min(1)).item(),
         "l1_known": (l1_known.sum() / (known_count > 0).sum().clamp_min(1)).item(),
     }
+    return loss, logs

@@ -34,7 +34,7 @@ from poclab.models.checkpoint import file_sha256, load_checkpoint
 from poclab.errors import CheckpointError, ConfigError
 from poclab.models.config import ModelConfig
 from poclab.models.masks import sample_training_masks, surface_tiles
-from poclab.models.slt import SLT, grow_depth, multi_hypothesis_loss, slt_loss, with_hypotheses
+from poclab.models.slt import SLT, grow_depth, slt_loss
 from poclab.models.surface_loss import decoded_sdf_loss, pick_surface_tiles
 from poclab.pipelines.cache_keys import dataset_fingerprint
 from poclab.pipelines.engine import Distributed, LoopConfig, LoopResult, LossLog, run_loop, step_batches, step_seed
@@ -106,25 +106,14 @@ def initial_slt(path: str | os.PathLike, model_config: ModelConfig, grow: bool =
     start_from = load_checkpoint(path, "slt", expect_preset=model_config.name,
                                  expect_resolution=model_config.resolution)
     ours, theirs = slt_config.architecture(), start_from.config.slt.architecture()
-    shallower = theirs["layers"] < ours["layers"]
-    widened = theirs["hypotheses"] == 1 < ours["hypotheses"]
-    if {**theirs, "layers": ours["layers"], "hypotheses": ours["hypotheses"]} != ours or (
-            theirs["layers"] > ours["layers"] or (theirs["hypotheses"] != ours["hypotheses"] and not widened)):
+    shallower = theirs["layers"] < ours["layers"] and {**theirs, "layers": ours["layers"]} == ours
+    if theirs != ours and not shallower:
         diff = ", ".join(f"{k} {theirs[k]} (preset: {ours[k]})" for k in ours if theirs[k] != ours[k])
         raise CheckpointError(f"{path} is an SLT of another architecture than preset {model_config.name!r}'s "
-                              f"({diff}); --init needs one of the same architecture, or one with fewer layers "
-                              "or a single prediction")
-    model = start_from.model
+                              f"({diff}); --init needs one of the same architecture, or one with fewer layers")
     if shallower and grow:
-        model = grow_depth(model, slt_config.layers)  # same function, more layers to learn with
-    if widened and grow:
-        generator = torch.Generator().manual_seed(int(torch.randint(2**31, ())))  # from the seeded global RNG
-        model = with_hypotheses(model, slt_config.hypotheses, HYPOTHESIS_NOISE, generator)
-    return model
-
-
-# Noise of the widened predictions' start (times the linear map's weight std), see with_hypotheses.
-HYPOTHESIS_NOISE = 0.03
+        return grow_depth(start_from.model, slt_config.layers)  # same function, more layers to learn with
+    return start_from.model
 
 
 # What a lineage entry keeps of the training record of each stage before this one.
@@ -221,16 +210,9 @@ def train_slt(
             len(indices), model_config.tiles_per_axis, slt_config.random_mask_ratio, train.seed, step, dist.rank
         )  # [b, T]; kept on the CPU for the picks below
         on_device = mask.to(dist.device)
-        target = targets[rows].to(dist.device)  # [b, T, D]
-        if slt_config.hypotheses == 1:
-            pred = module(tokens, on_device)  # [b, T, D]
-            loss, logs = slt_loss(pred, target, on_device)
-            logs = {"l1_masked": logs["l1_masked"], "l1_known": logs["l1_known"]}
-        else:
-            preds, scores = module(tokens, on_device, all_hypotheses=True)  # [b, K, T, D], [b, K]
-            loss, logs, winner = multi_hypothesis_loss(preds, scores, target, on_device)
-            logs.pop("loss")
-            pred = torch.take_along_dim(preds, winner[:, None, None, None], dim=1)[:, 0]  # the SDF term's: [b, T, D]
+        pred = module(tokens, on_device)  # [b, T, D]
+        loss, logs = slt_loss(pred, targets[rows].to(dist.device), on_device)
+        logs = {"l1_masked": logs["l1_masked"], "l1_known": logs["l1_known"]}
         if decoder is not None:
             truth = np.asarray(truth_tiles[indices])  # [b, T, p, p, p], read from the memory map
             has_surface = torch.from_numpy(np.stack([surface_tiles(shape) for shape in truth]))  # [b, T]
