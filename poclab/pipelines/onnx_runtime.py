@@ -138,11 +138,10 @@ def exported_session(
     session = _cached_session(path, threads)
     if session is not None:
         return session
-    if not int8:
+    # the int8 graph is made from the float32 one, so that is exported (or repaired) first when it is not cached
+    if not int8 or _cached_session(float_path, threads) is None:
         export_graph(module, example, float_path)
-    else:  # from the float32 graph, exported (or repaired) first
-        if _cached_session(float_path, threads) is None:
-            export_graph(module, example, float_path)
+    if int8:
         quantize_graph(float_path, path)
     return Session(path, threads)
 
