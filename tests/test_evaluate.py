@@ -17,6 +17,7 @@ from poclab.pipelines.evaluate import (
     PAPER_COMPLETION, TABLE_METRICS, EvaluationConfig, aggregate, evaluate, mask_seed,
 )
 from poclab.pipelines.shape_input import partial_sdf
+from poclab.pipelines.surface_rescue import DEFAULT_RATIO
 
 
 def _score(category, value):
@@ -114,8 +115,17 @@ def test_cli_evaluate_on_a_small_data_set(tmp_path, capsys):
     table = capsys.readouterr().out
     assert "input only" in table and "retrieval" in table and "0.7466" in table
     report = json.loads(out.read_text())
-    assert [r["method"] for r in report["rows"]] == ["P-VAE recon", "paper", "SLT", "input only", "retrieval", "paper"]
+    assert [r["method"] for r in report["rows"]] == ["P-VAE recon", "paper", "SLT", "SLT + rescue", "input only",
+                                                      "retrieval", "paper"]
+    assert report["rescue_ratio"] == DEFAULT_RATIO and report["rescue_data"] == str(root)
     assert (root / "cache").is_dir()  # the retrieval index went through the latent cache
+
+    code = main(["evaluate", "--data", str(root), "--vae", str(pvae), "--checkpoint", str(slt), "--split", "test",
+                 "--tasks", "Half", "--points", "300", "--limit", "1", "--no-baselines", "--no-rescue", "--json"])
+    assert code == 0
+    report = json.loads(capsys.readouterr().out)
+    assert [r["method"] for r in report["rows"]] == ["P-VAE recon", "paper", "SLT", "paper"]
+    assert report["rescue_ratio"] is None
 
     assert main(["evaluate", "--data", str(root), "--vae", str(pvae), "--checkpoint", str(slt),
                  "--tasks", "quarter"]) == 2

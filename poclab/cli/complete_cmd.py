@@ -4,6 +4,11 @@ The input (a mesh, normalized into the cube, or an SDF ``.npz`` at the model's r
 task's mask hides some of its tiles (known-empty tiles count as given) and the SLT completes them. Because the whole
 shape is at hand, it is also the ground truth: the metrics of the completion are reported unless ``--no-metrics``.
 The mesh is written in cube coordinates, or in the input mesh's coordinates with ``--world``.
+
+``--rescue`` adds the surface rescue of :mod:`poclab.pipelines.surface_rescue` after the SLT: unknown tiles that
+decode to no surface are committed to the nearest training tile with surface, when that is nearer than
+``--rescue-ratio`` times the nearest empty one. Its exemplars are the tiles of the train split of ``--rescue-data``
+(default: the embedded set, built on first use), encoded once into its latent cache.
 """
 
 from __future__ import annotations
@@ -13,13 +18,14 @@ import json
 from pathlib import Path
 
 from poclab.cli.common import check_has_surface, finite_or_none, format_metric
-from poclab.errors import SDFError
+from poclab.errors import DatasetError, PoclabError, SDFError
 from poclab.geometry.metrics import MetricConfig, compute_metrics
 from poclab.geometry.sdf import SIGN_METHODS
 from poclab.geometry.surface_sampling import DEFAULT_POINTS
 
 TASK_NAMES = ("half", "oct", "r25", "r50", "r75")  # poclab.models.masks.TASKS, lower-cased
 KEEP_GIVEN = ("sdf", "latents", "predicted")  # poclab.pipelines.complete.KEEP_GIVEN (a test keeps them equal)
+DEFAULT_RESCUE_RATIO = 1.0  # poclab.pipelines.surface_rescue.DEFAULT_RATIO (the same test)
 RUNTIMES = ("torch", "onnx", "onnx-int8")  # poclab.pipelines.onnx_runtime.RUNTIMES (the same test)
 RUNTIME_HELP = ("engine of the SLT's forward pass: torch (default), onnx (ONNX Runtime, the same outputs) or onnx-int8 "
                 "(its weight products in 8-bit integers: faster, outputs close but not the same); onnx* need the onnx "
@@ -51,6 +57,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--runtime", choices=RUNTIMES, default="torch",
         help=RUNTIME_HELP,
     )
+    parser.add_argument("--rescue", action="store_true",
+                        help="commit unknown tiles that decode to no surface to the nearest training tile with surface")
+    parser.add_argument("--rescue-data", type=Path,
+                        help="data set whose train split gives the rescue's tiles (default: the embedded set)")
+    parser.add_argument("--rescue-ratio", type=float, default=DEFAULT_RESCUE_RATIO,
+                        help=f"the rescue's distance ratio (default {DEFAULT_RESCUE_RATIO})")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of a summary")
     parser.set_defaults(func=run)
 
@@ -64,9 +76,15 @@ def run(args: argparse.Namespace) -> int:
 
     check_mesh_path(args.out)  # before the work, not after it
     metric_config = None if args.no_metrics else MetricConfig(points=args.points, seed=args.seed)  # checks --points
+    if (args.rescue_data is not None or args.rescue_ratio != DEFAULT_RESCUE_RATIO) and not args.rescue:
+        raise PoclabError("--rescue-data and --rescue-ratio set up the surface rescue; add --rescue, or drop them")
+    if not args.rescue_ratio > 0:
+        raise PoclabError(f"--rescue-ratio must be positive, got {args.rescue_ratio}")
 
     completer = Completer.from_checkpoints(args.vae, args.checkpoint, keep_given=args.keep_given,
                                            runtime=args.runtime)
+    if args.rescue:
+        completer = completer.with_rescue(_rescue(completer, args.rescue_data, args.rescue_ratio))
     shape = load_shape_grid(args.input, completer.config.resolution, sign=args.sign)
     if args.world and shape.normalization is None:
         raise SDFError(f"{args.input}: stores no normalization (center, scale), so --world cannot apply; drop --world")
@@ -101,6 +119,8 @@ def run(args: argparse.Namespace) -> int:
         "resolution": completer.config.resolution,
         "tiles": completer.config.n_tokens,
         "given_tiles": list(result.given),
+        "rescue_ratio": args.rescue_ratio if args.rescue else None,
+        "rescued_tiles": list(result.rescued),
         "timings_ms": result.timings,
         "warnings": list(result.warnings),
         "metrics": None if metrics is None else {k: finite_or_none(v) for k, v in metrics.items()},
@@ -113,8 +133,24 @@ def run(args: argparse.Namespace) -> int:
         f"completed {args.input} ({args.task}: {len(result.given)} of {completer.config.n_tokens} tiles given) "
         f"-> {args.out}, {len(mesh.faces)} faces, {result.timings['total']:.0f} ms"
     )
+    if args.rescue:
+        print(f"  surface rescue: {len(result.rescued)} tile(s) committed to training tiles with surface")
     for note in result.warnings:
         print(f"warning: {note}")
     if metrics is not None:
         print("  ".join(f"{k.upper()} {format_metric(v)}" for k, v in metrics.items() if v is not None))
     return 0
+
+
+def _rescue(completer, data: Path | None, ratio: float):
+    """The surface rescue over the train split of ``data`` (None: the embedded set, built first if need be)."""
+    from poclab.cli.common import data_root, embedded_dataset
+    from poclab.data.dataset import open_split
+    from poclab.pipelines.surface_rescue import SurfaceRescue
+
+    resolution = completer.config.resolution
+    root = data_root(data, resolution) if data is not None else embedded_dataset(resolution)
+    records = list(open_split(root, "train", resolution))
+    if not records:
+        raise DatasetError(f"the train split of {root} holds no shapes for the surface rescue; pass --rescue-data")
+    return SurfaceRescue.from_latent_cache(completer, records, Path(root) / "cache", ratio)

@@ -15,6 +15,11 @@ numbers of each; its tasks default to Half and Oct, the two the paper ran::
 
     poclab evaluate --slt-ad                   # the shipped tiny P-VAE, SLT and SLT-AD
     poclab evaluate --vae runs/tiny_pvae/pvae.pt --checkpoint runs/tiny_slt/slt.pt --slt-ad runs/tiny_slt_ad/slt.pt
+
+The row "SLT + rescue" is the same SLT with the surface rescue of :mod:`poclab.pipelines.surface_rescue` (unknown
+tiles that decode to no surface, committed to the nearest training tile with surface when that is nearer than
+``--rescue-ratio`` times the nearest empty one); its exemplars are the tiles of the retrieval baseline's training
+shapes. ``--no-rescue`` leaves the row out.
 """
 
 from __future__ import annotations
@@ -26,7 +31,7 @@ from pathlib import Path
 
 from poclab.atomic import atomic_write, check_writable
 from poclab.cli.common import check_output_file, data_root, embedded_dataset
-from poclab.cli.complete_cmd import KEEP_GIVEN, RUNTIME_HELP, RUNTIMES
+from poclab.cli.complete_cmd import DEFAULT_RESCUE_RATIO, KEEP_GIVEN, RUNTIME_HELP, RUNTIMES
 from poclab.errors import PoclabError
 from poclab.geometry.surface_sampling import DEFAULT_POINTS
 
@@ -69,6 +74,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--vae-only", action="store_true", help="only the P-VAE reconstruction row")
     parser.add_argument("--no-baselines", action="store_true", help="leave out the input-only and retrieval rows")
+    parser.add_argument("--no-rescue", action="store_true", help="leave out the row of the SLT with surface rescue")
+    parser.add_argument("--rescue-ratio", type=float, default=DEFAULT_RESCUE_RATIO,
+                        help=f"the surface rescue's distance ratio (default {DEFAULT_RESCUE_RATIO})")
     parser.add_argument("--json", action="store_true", help="print the report as JSON instead of a table")
     parser.add_argument("-o", "--out", type=Path, help="also write the JSON report to this file")
     parser.set_defaults(func=run)
@@ -82,9 +90,12 @@ def run(args: argparse.Namespace) -> int:
     from poclab.pipelines.complete import Completer
     from poclab.pipelines.evaluate import EvaluationConfig, evaluate
     from poclab.pipelines.slt_ad import SHIPPED_SLT_AD, VariantCompleter
+    from poclab.pipelines.surface_rescue import SurfaceRescue
 
     if args.limit is not None and args.limit <= 0:
         raise PoclabError(f"--limit must be positive, got {args.limit}")
+    if not args.rescue_ratio > 0:
+        raise PoclabError(f"--rescue-ratio must be positive, got {args.rescue_ratio}")
     if args.out is not None:
         check_output_file(args.out, "eval.json")
         check_writable(args.out)  # now, not after the evaluation
@@ -128,19 +139,28 @@ def run(args: argparse.Namespace) -> int:
     if not records:
         raise DatasetError(f"the {args.split} split of {root} holds no shapes; pick another --split or --data")
 
-    index, pool_root, pool = None, data_root(args.retrieval_data, resolution) if args.retrieval_data else root, []
-    if config.baselines:
+    with_rescue = not (args.vae_only or args.no_rescue)
+    index, rescue, pool = None, None, []
+    pool_root = data_root(args.retrieval_data, resolution) if args.retrieval_data else root
+    if config.baselines or with_rescue:
         pool = list(open_split(pool_root, "train", completer.config.resolution))
         fingerprint = dataset_fingerprint(pool)  # hashes every shape: once, for the note and the cache
         _note_other_training_set(args.checkpoint, fingerprint, len(pool), pool_root)
         # The same cache directory as `poclab train slt`, so the latents the SLT trained on are reused.
-        index = RetrievalIndex.from_latent_cache(completer, pool, pool_root / "cache", data_fingerprint=fingerprint)
-    report = evaluate(completer, records, config, retrieval_index=index, slt_ad=variants)
+        cache = pool_root / "cache"
+        if config.baselines:
+            index = RetrievalIndex.from_latent_cache(completer, pool, cache, data_fingerprint=fingerprint)
+        if with_rescue:
+            rescue = SurfaceRescue.from_latent_cache(completer, pool, cache, args.rescue_ratio,
+                                                     data_fingerprint=fingerprint)
+    report = evaluate(completer, records, config, retrieval_index=index, slt_ad=variants, rescue=rescue)
 
     payload = report.to_json() | {
         "split": args.split, "data": str(root), "preset": completer.config.name, "keep_given": completer.keep_given,
         "runtime": completer.runtime,
         "retrieval_data": str(pool_root) if config.baselines else None, "retrieval_shapes": len(pool),
+        "rescue_data": str(pool_root) if with_rescue else None,
+        "rescue_ratio": args.rescue_ratio if with_rescue else None,
     }
     # printed first: should the file still fail to be written (a full disk), the report is not lost
     print(json.dumps(payload, indent=2) if args.json else report.format_table(), flush=True)

@@ -57,6 +57,7 @@ from poclab.models.pvae import PVAE
 from poclab.models.slt import SLT
 from poclab.pipelines.onnx_runtime import RUNTIMES, OnnxSLT
 from poclab.pipelines.shape_input import check_grid, surface_mesh
+from poclab.pipelines.surface_rescue import SurfaceRescue
 
 UNCONDITIONAL_WARNING = "no tile is given: this is unconditional generation, not completion"
 NOTHING_GIVEN_WARNING = ("the given tiles hold no part of the shape (every given sample is outside): the completion "
@@ -74,8 +75,11 @@ class CompletionResult:
         mesh: marching cubes of ``sdf`` in cube coordinates (empty when the completion has no zero crossing).
         mask: (T^3,) bool, True = unknown: the mask the SLT saw.
         given: indices of the given tiles (``~mask``), in token order.
-        timings: milliseconds per stage: ``encode``, ``slt``, ``decode``, ``marching_cubes``, ``total``.
+        timings: milliseconds per stage: ``encode``, ``slt``, (with a surface rescue) ``rescue``, ``decode``,
+            ``marching_cubes``, ``total``.
         warnings: human-readable notes (unconditional generation, empty surface).
+        rescued: indices of the unknown tiles that the completer's surface rescue replaced (token order; empty
+            without a rescue).
     """
 
     sdf: np.ndarray
@@ -84,6 +88,7 @@ class CompletionResult:
     given: tuple[int, ...]
     timings: dict[str, float]
     warnings: tuple[str, ...] = field(default_factory=tuple)
+    rescued: tuple[int, ...] = ()
 
 
 class Completer:
@@ -100,6 +105,8 @@ class Completer:
             faster for one shape on a CPU) or ``"onnx-int8"`` (its weight products in 8-bit integers: faster
             again, outputs close to but not the same as float32's); both need the ``onnx`` extra. The P-VAE runs in
             torch either way.
+        rescue: a :class:`~poclab.pipelines.surface_rescue.SurfaceRescue` to apply to the SLT's unknown tiles
+            before decoding (a step after the paper's single pass), or None (default) for the plain SLT.
     """
 
     def __init__(
@@ -110,6 +117,7 @@ class Completer:
         pvae_path: Path | None = None,
         keep_given: str = "sdf",
         runtime: str = "torch",
+        rescue: SurfaceRescue | None = None,
     ) -> None:
         if keep_given not in KEEP_GIVEN:
             raise MaskError(f"unknown keep_given {keep_given!r}; choose one of {', '.join(KEEP_GIVEN)}")
@@ -121,6 +129,7 @@ class Completer:
         self.pvae_path = pvae_path
         self.keep_given = keep_given
         self.runtime = runtime
+        self.rescue = rescue
         # (tokens, mask) -> tokens
         self.slt_forward = self.slt if runtime == "torch" else OnnxSLT(self.slt, int8=runtime == "onnx-int8")
 
@@ -166,7 +175,11 @@ class Completer:
 
     def with_runtime(self, runtime: str) -> "Completer":
         """The same models and settings with the SLT's forward pass on ``runtime`` (one of :data:`RUNTIMES`)."""
-        return Completer(self.pvae, self.slt, self.config, self.pvae_path, self.keep_given, runtime)
+        return Completer(self.pvae, self.slt, self.config, self.pvae_path, self.keep_given, runtime, self.rescue)
+
+    def with_rescue(self, rescue: SurfaceRescue | None) -> "Completer":
+        """The same models and settings with ``rescue`` applied after the SLT (None: the plain SLT)."""
+        return Completer(self.pvae, self.slt, self.config, self.pvae_path, self.keep_given, self.runtime, rescue)
 
     @property
     def tiles_per_axis(self) -> int:
@@ -210,7 +223,7 @@ class Completer:
             given_min = grid_to_tiles(sdf, self.config.tile_size)[~mask].min()
             notes = [NOTHING_GIVEN_WARNING] if given_min > 0 else []
         timings: dict[str, float] = {}
-        completed = self.complete_grid(sdf, mask, timings)
+        completed, rescued = self._complete(sdf, mask, timings, self.keep_given)
         t3 = time.perf_counter()
         mesh = surface_mesh(completed)
         t4 = time.perf_counter()
@@ -218,7 +231,8 @@ class Completer:
             notes.append("the completed SDF has no zero crossing: the mesh is empty")
         timings.update(marching_cubes=_ms(t4 - t3), total=_ms(t4 - start))
         given = tuple(int(i) for i in np.flatnonzero(~mask))
-        return CompletionResult(completed, mesh, mask, given, timings, tuple(notes))
+        return CompletionResult(completed, mesh, mask, given, timings, tuple(notes),
+                                tuple(int(i) for i in np.flatnonzero(rescued)))
 
     def complete_grid(
         self,
@@ -231,9 +245,14 @@ class Completer:
 
         ``keep_given`` overrides the completer's (a refinement pass with nothing masked needs ``"predicted"``, or it
         would return its input). Adds the milliseconds of each stage to ``timings["encode"|"slt"|"decode"]`` when
-        given (summed, so chained passes accumulate).
+        given (summed, so chained passes accumulate), and ``timings["rescue"]`` with a surface rescue.
         """
-        keep = self.keep_given if keep_given is None else keep_given
+        return self._complete(sdf, mask, timings, self.keep_given if keep_given is None else keep_given)[0]
+
+    def _complete(
+        self, sdf: np.ndarray, mask: np.ndarray, timings: dict[str, float] | None, keep: str
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`complete_grid`, also returning the (T^3,) bool tiles the surface rescue replaced."""
         given = torch.from_numpy(~mask)
         t0 = time.perf_counter()
         tokens = self.encode_grid(sdf, which=~mask)  # [T^3, D], zeros at unknown tiles
@@ -242,12 +261,20 @@ class Completer:
         if keep == "latents":
             predicted[given] = tokens[given]
         t2 = time.perf_counter()
+        rescued = np.zeros(len(mask), bool)
+        if self.rescue is not None:  # decodes the unknown tiles once more, only to see which hold no surface
+            predicted, rescued = self.rescue.rescue_unknown(
+                predicted, mask, lambda unknown: self.pvae.decode_tokens(unknown).numpy())
+        t_rescue = time.perf_counter()
         grid = self.decode_keeping_given(predicted, sdf, mask, keep)
         t3 = time.perf_counter()
         if timings is not None:
-            for key, seconds in (("encode", t1 - t0), ("slt", t2 - t1), ("decode", t3 - t2)):
+            stages = [("encode", t1 - t0), ("slt", t2 - t1), ("decode", t3 - t_rescue)]
+            if self.rescue is not None:
+                stages.append(("rescue", t_rescue - t2))
+            for key, seconds in stages:
                 timings[key] = round(timings.get(key, 0.0) + _ms(seconds), 3)
-        return grid
+        return grid, rescued
 
     def decode_keeping_given(
         self, tokens: torch.Tensor, sdf: np.ndarray, mask: np.ndarray, keep_given: str | None = None

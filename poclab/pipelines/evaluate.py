@@ -22,7 +22,9 @@ scores CD = HD = UHD = inf, which then shows in its row's mean: a failure is not
 
 Given an SLT-AD model, ``evaluate`` adds the three rows of the paper's refined-latent experiment per task
 (``SLT-AD``, ``SLT + SLT-AD``, ``SLT-AD + SLT-AD``, :mod:`poclab.pipelines.slt_ad`) next to the SLT's, and the paper's
-appendix Table 10 rows beside them (Half and Oct only: the paper ran no other task).
+appendix Table 10 rows beside them (Half and Oct only: the paper ran no other task). Given a surface rescue
+(:mod:`poclab.pipelines.surface_rescue`), it adds the row ``SLT + rescue``: the same SLT, its empty-decoding unknown
+tiles committed to training tiles with surface; each of its per-shape scores also says how many tiles were rescued.
 
 Surface metrics use ``points`` samples per mesh (default 100k rather than the paper's 1M, so a split evaluates in
 minutes on a CPU). Fewer points bias F1 down by the sample spacing alone: on one test shape per category, a ground
@@ -49,10 +51,12 @@ from poclab.pipelines.baselines import RetrievalIndex, input_only, retrieval
 from poclab.pipelines.complete import Completer
 from poclab.pipelines.shape_input import partial_mesh, surface_mesh
 from poclab.pipelines.slt_ad import AD_PLUS_AD, PAPER_SLT_AD, SLT_AD, SLT_PLUS_AD, VariantCompleter
+from poclab.pipelines.surface_rescue import SurfaceRescue
 
 TASK_NAMES = tuple(t.lower() for t in TASKS)  # half, oct, r25, r50, r75
 TABLE_METRICS = ("iou", "f1", "cd", "hd", "nc", "in", "cmp", "uhd")
 SLT, INPUT_ONLY, RETRIEVAL, PVAE_RECON, PAPER = "SLT", "input only", "retrieval", "P-VAE recon", "paper"
+SLT_RESCUE = "SLT + rescue"  # the SLT with the surface rescue of poclab.pipelines.surface_rescue
 AD_VARIANTS = (SLT_AD, SLT_PLUS_AD, AD_PLUS_AD)  # the SLT-AD rows of appendix Table 10 (the SLT row is SLT's)
 
 # Paper, Table "Shape Completion" (ShapeNet, 55 categories, 128^3) and Table "P-VAE encode-decode performance".
@@ -156,11 +160,14 @@ def evaluate(
     retrieval_index: RetrievalIndex | None = None,
     progress: bool = True,
     slt_ad: VariantCompleter | None = None,
+    rescue: SurfaceRescue | None = None,
 ) -> EvaluationReport:
     """Score every shape on every task (see the module docstring) and aggregate the table.
 
-    ``slt_ad`` (over the same P-VAE and SLT as ``completer``) adds the rows of the SLT-AD variants.
+    ``slt_ad`` (over the same P-VAE and SLT as ``completer``) adds the rows of the SLT-AD variants; ``rescue`` adds
+    the row of the SLT with that surface rescue.
     """
+    rescuer = None if rescue is None else completer.with_rescue(rescue)
     metric_config = MetricConfig(points=config.points, seed=config.seed)
     t = completer.tiles_per_axis
     scores: list[dict[str, Any]] = []
@@ -168,9 +175,10 @@ def evaluate(
         gt_sdf = shape.sdf
         gt_mesh = surface_mesh(gt_sdf)
 
-        def score(method: str, task: str, pred_sdf: np.ndarray, pred_mesh, partial=None) -> None:
+        def score(method: str, task: str, pred_sdf: np.ndarray, pred_mesh, partial=None, **extra) -> None:
             metrics = compute_metrics(pred_mesh, gt_mesh, partial, pred_sdf, gt_sdf, metric_config)
-            scores.append(dict(shape_id=shape.id, category=shape.category, method=method, task=task, metrics=metrics))
+            scores.append(dict(shape_id=shape.id, category=shape.category, method=method, task=task, metrics=metrics,
+                               **extra))
 
         if config.vae_recon:
             recon = completer.reconstruct(gt_sdf)
@@ -181,6 +189,9 @@ def evaluate(
             if config.slt:
                 result = completer.complete(gt_sdf, mask)
                 score(SLT, task, result.sdf, result.mesh, partial)
+            if rescuer is not None:
+                result = rescuer.complete(gt_sdf, mask)
+                score(SLT_RESCUE, task, result.sdf, result.mesh, partial, rescued_tiles=len(result.rescued))
             for variant in () if slt_ad is None else AD_VARIANTS:
                 result = slt_ad.complete(gt_sdf, mask, variant)
                 score(variant, task, result.sdf, result.mesh, partial)
@@ -209,7 +220,7 @@ def aggregate(scores: Sequence[dict[str, Any]], tasks: Sequence[str]) -> list[Ta
         groups[(s["method"], s["task"])][s["category"]].append(table_units(s["metrics"]))
     rows = []
     sections = [("recon", (PVAE_RECON,), PAPER_PVAE)]
-    sections += [(task, (SLT, *AD_VARIANTS, INPUT_ONLY, RETRIEVAL), PAPER_COMPLETION[task]) for task in tasks]
+    sections += [(task, (SLT, SLT_RESCUE, *AD_VARIANTS, INPUT_ONLY, RETRIEVAL), PAPER_COMPLETION[task]) for task in tasks]
     for task, methods, paper in sections:
         present = [m for m in methods if (m, task) in groups]
         for method in present:

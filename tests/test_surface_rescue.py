@@ -1,0 +1,165 @@
+"""Surface rescue: the rule against a naive loop, the exemplars of analytic grids, and the completer and table paths."""
+
+from __future__ import annotations
+
+import types
+
+import numpy as np
+import pytest
+import torch
+
+from completion_helpers import small_completer, sphere_grid, with_surface
+from poclab.errors import ConfigError, DatasetError, ResolutionError
+from poclab.geometry.grid import cell_centers
+from poclab.geometry.tile_sampling import denormalize_grid_tiles
+from poclab.geometry.tiles import grid_to_tiles
+from poclab.models.masks import surface_tiles, task_mask
+from poclab.pipelines.evaluate import SLT_RESCUE, EvaluationConfig, evaluate
+from poclab.pipelines.surface_rescue import DEFAULT_RATIO, SurfaceRescue
+
+
+def _naive_rule(latents, has_surface, surface, empty, ratio):
+    """One query at a time, distances by an explicit loop over the exemplars."""
+    out, rescued = latents.clone(), []
+    for m, q in enumerate(latents):
+        d_s = [float(torch.sqrt(((q - b) ** 2).sum())) for b in surface]
+        d_e = min(float(torch.sqrt(((q - b) ** 2).sum())) for b in empty)
+        hit = not bool(has_surface[m]) and min(d_s) < ratio * d_e
+        if hit:
+            out[m] = surface[int(np.argmin(d_s))]
+        rescued.append(hit)
+    return out, torch.tensor(rescued)
+
+
+@pytest.mark.parametrize("ratio", [0.8, 1.0, 1.5])
+def test_rule_matches_a_naive_loop(ratio):
+    g = torch.Generator().manual_seed(0)
+    surface, empty = torch.randn(40, 6, generator=g), torch.randn(30, 6, generator=g) + 0.5
+    latents = torch.randn(25, 6, generator=g)
+    has_surface = torch.rand(25, generator=g) < 0.3
+    result = SurfaceRescue(surface, empty, ratio).rescue(latents, has_surface)
+    expected, rescued = _naive_rule(latents, has_surface, surface, empty, ratio)
+    assert torch.equal(result.rescued, rescued)
+    assert torch.allclose(result.latents, expected)
+    assert 0 < int(rescued.sum()) < 25  # the case is not trivial either way
+
+
+def test_tiles_with_surface_and_tiles_at_an_empty_exemplar_are_kept():
+    surface, empty = torch.eye(4)[:2] * 3.0, torch.eye(4)[2:] * 3.0
+    latents = torch.stack([surface[0], surface[1], empty[0], surface[0] * 0.5])
+    has_surface = torch.tensor([True, False, False, False])
+    result = SurfaceRescue(surface, empty, ratio=100.0).rescue(latents, has_surface)
+    # row 0 decodes to surface: kept; row 1 sits on a surface exemplar; row 2 on an empty one (d_e = 0: never)
+    assert result.rescued.tolist() == [False, True, False, True]
+    assert torch.equal(result.latents[3], surface[0]) and torch.equal(result.latents[0], latents[0])
+
+
+def test_ratio_leans_towards_surface():
+    surface, empty = torch.tensor([[0.0, 0.0]]), torch.tensor([[4.0, 0.0]])
+    query = torch.tensor([[2.5, 0.0]])  # d_s = 2.5, d_e = 1.5: nearer the empty exemplar
+    no = torch.tensor([False])
+    assert not SurfaceRescue(surface, empty, 1.0).rescue(query, no).rescued.item()
+    assert not SurfaceRescue(surface, empty, 1.6).rescue(query, no).rescued.item()  # 2.5 < 2.4 is false
+    assert SurfaceRescue(surface, empty, 1.7).rescue(query, no).rescued.item()  # 2.5 < 2.55
+
+
+def test_exemplars_of_a_sphere_are_the_tiles_it_crosses():
+    n, p, radius = 32, 8, 0.55
+    sdf = sphere_grid(n, radius)
+    tokens = np.random.default_rng(0).normal(size=(1, 64, 5)).astype(np.float32)
+    rescue = SurfaceRescue.from_training_shapes(tokens, [sdf], p)
+    # analytic: a tile holds surface when its samples' distances from the centre straddle the radius
+    c = cell_centers(n)
+    x, y, z = np.meshgrid(c, c, c, indexing="ij")
+    r = grid_to_tiles(np.sqrt(x**2 + y**2 + z**2), p).reshape(64, -1)
+    crosses = (r.min(1) <= radius) & (r.max(1) >= radius)
+    assert 0 < crosses.sum() < 64
+    assert torch.equal(rescue.surface, torch.from_numpy(tokens[0][crosses]))
+    assert torch.equal(rescue.empty, torch.from_numpy(tokens[0][~crosses]))
+
+
+def test_bad_settings_are_specific_errors():
+    a = torch.zeros(3, 4)
+    with pytest.raises(ConfigError, match="positive"):
+        SurfaceRescue(a, a, ratio=0.0)
+    with pytest.raises(DatasetError, match="with and without surface"):
+        SurfaceRescue(a, torch.zeros(0, 4))
+    with pytest.raises(ResolutionError, match="one D"):
+        SurfaceRescue(a, torch.zeros(3, 5))
+    with pytest.raises(ResolutionError, match="do not match"):
+        SurfaceRescue.from_training_shapes(np.zeros((2, 64, 4)), [sphere_grid(32, 0.5)], 8)
+
+
+def _bank_from(completer, sdf):
+    """Exemplars of one sphere: its own encoded tiles, split by the tiles that hold surface."""
+    tokens = completer.encode_grid(sdf).numpy()[None]
+    return SurfaceRescue.from_training_shapes(tokens, [sdf], completer.config.tile_size)
+
+
+def _some_tiles_empty(completer, sdf, mask):
+    """Shift the decoder's output bias so that about half of the unknown tiles decode without a zero crossing."""
+    tiles = grid_to_tiles(completer.complete(sdf, mask).sdf / completer.config.tile_side, 8)[mask]
+    final = completer.pvae.decoder.layers[-1]
+    with torch.no_grad():
+        final.bias -= float(np.median(tiles.reshape(len(tiles), -1).min(1)))
+    return completer
+
+
+def test_completer_rescues_only_unknown_tiles_that_decode_empty():
+    sdf, mask = sphere_grid(32, 0.5), task_mask("Half", 4)
+    completer = _some_tiles_empty(small_completer(), sdf, mask)
+    plain = completer.complete(sdf, mask)
+    assert plain.rescued == ()
+    bank = _bank_from(completer, sdf)
+
+    nothing = completer.with_rescue(bank.with_ratio(1e-9)).complete(sdf, mask)
+    assert nothing.rescued == () and np.array_equal(nothing.sdf, plain.sdf)
+
+    every = completer.with_rescue(bank.with_ratio(1e9)).complete(sdf, mask)
+    decoded_empty = ~surface_tiles(grid_to_tiles(plain.sdf, 8))
+    assert 0 < len(every.rescued) < mask.sum()
+    assert set(every.rescued) == set(np.flatnonzero(mask & decoded_empty))  # given tiles are never candidates
+    assert "rescue" in every.timings
+    tiles, before = grid_to_tiles(every.sdf, 8), grid_to_tiles(plain.sdf, 8)
+    exemplars = denormalize_grid_tiles(completer.pvae.decode_tokens(bank.surface).numpy(), 32)  # [Ms, p, p, p]
+    for t in range(64):  # untouched tiles are bit for bit the plain completion's; rescued ones a surface exemplar's
+        if t in every.rescued:
+            assert min(np.abs(tiles[t] - e).max() for e in exemplars) < 1e-5
+        else:
+            assert np.array_equal(tiles[t], before[t])
+    again = completer.with_rescue(bank.with_ratio(1e9)).complete(sdf, mask)
+    assert np.array_equal(again.sdf, every.sdf) and again.rescued == every.rescued
+
+
+def test_evaluate_adds_the_rescue_row():
+    shapes = [types.SimpleNamespace(id=f"s{i}", category="ball", sdf=sphere_grid(32, 0.45 + 0.1 * i))
+              for i in range(2)]
+    completer = _some_tiles_empty(small_completer(), shapes[0].sdf, task_mask("Half", 4))
+    bank = _bank_from(completer, shapes[1].sdf).with_ratio(1e9)
+    report = evaluate(completer, shapes, EvaluationConfig(tasks=("half",), points=300, vae_recon=False,
+                                                          baselines=False), progress=False, rescue=bank)
+    assert [(r.method, r.task) for r in report.rows] == [("SLT", "half"), (SLT_RESCUE, "half"), ("paper", "half")]
+    rows = [s for s in report.shapes if s["method"] == SLT_RESCUE]
+    assert any(s["rescued_tiles"] > 0 for s in rows)
+    assert len(rows) == 2 and all(s["rescued_tiles"] == len(completer.with_rescue(bank).complete(
+        next(x.sdf for x in shapes if x.id == s["shape_id"]), task_mask("Half", 4)).rescued) for s in rows)
+
+
+def test_cli_defaults_match_the_library():
+    from poclab.cli.complete_cmd import DEFAULT_RESCUE_RATIO
+
+    assert DEFAULT_RESCUE_RATIO == DEFAULT_RATIO
+
+
+def test_cli_rescue_options_are_checked_first(tmp_path, capsys):
+    from poclab.cli import main
+
+    out = tmp_path / "out.obj"
+    assert main(["complete", str(tmp_path / "absent.npz"), "--task", "half", "-o", str(out),
+                 "--rescue-ratio", "2"]) == 2
+    assert "add --rescue" in capsys.readouterr().err
+    assert main(["complete", str(tmp_path / "absent.npz"), "--task", "half", "-o", str(out), "--rescue",
+                 "--rescue-ratio", "-1"]) == 2
+    assert "--rescue-ratio must be positive" in capsys.readouterr().err
+    assert main(["evaluate", "--rescue-ratio", "0"]) == 2
+    assert "--rescue-ratio must be positive" in capsys.readouterr().err
