@@ -33,7 +33,8 @@ def test_bench_tiny_report_and_summary(tmp_path, monkeypatch):
     monkeypatch.setenv("POCLAB_CACHE", str(tmp_path))  # the exported ONNX graph goes there
     report = bench_tiny(small_completer(), repeats=1)
     assert set(report["median_ms"]) == {"encode", "slt", "decode", "decode_all_tiles", "marching_cubes",
-                                        "encode_slt_decode", "end_to_end", "slt_onnx", "encode_slt_decode_onnx",
+                                        "encode_slt_decode", "end_to_end", "rescue", "encode_slt_rescue_decode",
+                                        "slt_onnx", "encode_slt_decode_onnx",
                                         "slt_onnx_int8", "encode_slt_decode_onnx_int8"}
     assert set(report["median_cpu_ms"]) == set(report["median_ms"])
     assert all(value > 0 for value in report["median_ms"].values())

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import json
 import types
 
 import numpy as np
 import pytest
 import torch
 
-from completion_helpers import small_completer, sphere_grid, with_surface
+from completion_helpers import small_completer, sphere_grid
 from poclab.errors import ConfigError, DatasetError, ResolutionError
 from poclab.geometry.grid import cell_centers
 from poclab.geometry.tile_sampling import denormalize_grid_tiles
@@ -163,3 +164,35 @@ def test_cli_rescue_options_are_checked_first(tmp_path, capsys):
     assert "--rescue-ratio must be positive" in capsys.readouterr().err
     assert main(["evaluate", "--rescue-ratio", "0"]) == 2
     assert "--rescue-ratio must be positive" in capsys.readouterr().err
+
+
+def test_cli_complete_with_rescue_reports_the_rescued_tiles(tmp_path, capsys):
+    from poclab.cli import main
+    from poclab.data.dataset import ShapeDataset, build_dataset
+    from poclab.geometry.sdf import save_sdf_npz
+    from poclab.models.checkpoint import save_checkpoint
+    from poclab.pipelines.complete import Completer
+
+    root = build_dataset(tmp_path / "ds", count=4, resolution=32, categories=("vase", "mug"),
+                         splits=(0.5, 0.0, 0.5), progress=False)
+    sdf, mask = sphere_grid(32, 0.5), task_mask("Half", 4)
+    model = _some_tiles_empty(small_completer(), sdf, mask)
+    pvae = save_checkpoint(tmp_path / "pvae.pt", model.pvae, model.config, kind="pvae")
+    slt = save_checkpoint(tmp_path / "slt.pt", model.slt, model.config, kind="slt")
+    save_sdf_npz(tmp_path / "s.npz", sdf)
+    common = ["complete", str(tmp_path / "s.npz"), "--task", "half", "-o", str(tmp_path / "o.obj"), "--vae", str(pvae),
+              "--checkpoint", str(slt), "--no-metrics", "--json"]
+    assert main(common) == 0
+    plain = json.loads(capsys.readouterr().out)
+    assert plain["rescue_ratio"] is None and plain["rescued_tiles"] == []
+
+    assert main([*common, "--rescue", "--rescue-data", str(root), "--rescue-ratio", "1e9"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    # the library's answer over the same exemplars (the train split's tiles, through its latent cache)
+    loaded = Completer(model.pvae, model.slt, model.config, pvae_path=pvae)  # the cache is keyed by the file
+    bank = SurfaceRescue.from_latent_cache(loaded, list(ShapeDataset(root, "train")), root / "cache", 1e9,
+                                           progress=False)
+    reference = loaded.with_rescue(bank).complete(sdf, mask)
+    assert report["rescue_ratio"] == 1e9 and report["rescued_tiles"] == list(reference.rescued)
+    assert len(report["rescued_tiles"]) > 0 and "rescue" in report["timings_ms"]
+

@@ -9,6 +9,11 @@ shape at a time, batch 1, ``torch.no_grad``):
   only, when the given ones keep their SDF, the default; ``decode_all_tiles`` times all 64, the work of the other
   ``keep_given`` settings), marching cubes of that completed grid, encode + SLT + decode as one
   :meth:`Completer.complete_grid` call, and the whole :meth:`Completer.complete` call end to end;
+- the surface rescue (:mod:`poclab.pipelines.surface_rescue`) after that SLT pass (``rescue``: the search of the
+  unknown tiles' nearest exemplars and the decode that finds which tiles hold no surface) and encode + SLT + rescue
+  + decode as one call (``encode_slt_rescue_decode``), over :data:`RESCUE_BANK_TILES` random exemplars, as many as
+  the tiles of the embedded set's 512 training shapes (the values do not change the search's cost, so the bench
+  needs no data set);
 - the autoregressive baseline of the same size (:mod:`poclab.models.autoregressive`), which generates the tokens one
   by one (one forward per token), and its ratio to the SLT's single pass;
 - the same SLT forward pass and encode + SLT + decode with the SLT on ONNX Runtime (``slt_onnx``,
@@ -43,9 +48,11 @@ from poclab.models.slt import SLT
 from poclab.pipelines.complete import Completer
 from poclab.pipelines.onnx_runtime import RuntimeUnavailableError
 from poclab.pipelines.shape_input import surface_mesh
+from poclab.pipelines.surface_rescue import SurfaceRescue
 
 TARGET_SLT_MS = 5.0
 TARGET_ENCODE_SLT_DECODE_MS = 150.0
+RESCUE_BANK_TILES = 512 * 64  # the tiles of the embedded set's training shapes, the rescue's default exemplars
 
 
 def median_ms(fn: Callable[[], Any], repeats: int, warmup: int = 1) -> float:
@@ -98,6 +105,13 @@ def bench_tiny(completer: Completer, repeats: int) -> dict[str, Any]:
         "encode_slt_decode": timed(lambda: completer.complete_grid(sdf, mask), repeats),
         "end_to_end": timed(lambda: completer.complete(sdf, mask), repeats),
     }
+    generator = torch.Generator().manual_seed(0)
+    exemplars = torch.randn(RESCUE_BANK_TILES, config.slt.token_dim, generator=generator)  # [M, D]
+    half = RESCUE_BANK_TILES // 2  # the embedded set's tiles are about half surface, half empty
+    rescuer = completer.with_rescue(SurfaceRescue(exemplars[:half], exemplars[half:]))
+    measured["rescue"] = timed(lambda: rescuer.rescue.rescue_unknown(
+        predicted, mask, lambda unknown: completer.pvae.decode_tokens(unknown).numpy()), repeats)
+    measured["encode_slt_rescue_decode"] = timed(lambda: rescuer.complete_grid(sdf, mask), repeats)
     onnx_note, timed_suffixes = None, []
     for runtime in ("onnx", "onnx-int8"):
         suffix = "_" + runtime.replace("-", "_")  # the rows slt_onnx, encode_slt_decode_onnx_int8, ...
