@@ -25,7 +25,7 @@ from poclab.geometry.surface_sampling import DEFAULT_POINTS
 
 TASK_NAMES = ("half", "oct", "r25", "r50", "r75")  # poclab.models.masks.TASKS, lower-cased
 KEEP_GIVEN = ("sdf", "latents", "predicted")  # poclab.pipelines.complete.KEEP_GIVEN (a test keeps them equal)
-DEFAULT_RESCUE_RATIO = 1.0  # poclab.pipelines.surface_rescue.DEFAULT_RATIO (the same test)
+DEFAULT_RESCUE_RATIO = 1.2  # poclab.pipelines.surface_rescue.DEFAULT_RATIO (the same test)
 RUNTIMES = ("torch", "onnx", "onnx-int8")  # poclab.pipelines.onnx_runtime.RUNTIMES (the same test)
 RUNTIME_HELP = ("engine of the SLT's forward pass: torch (default), onnx (ONNX Runtime, the same outputs) or onnx-int8 "
                 "(its weight products in 8-bit integers: faster, outputs close but not the same); onnx* need the onnx "

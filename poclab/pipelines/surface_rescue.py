@@ -17,9 +17,12 @@ spurious patch next to the shape does. Tiles that decode to a surface are never 
 adds surface where the SLT's own decoding has none.
 
 This is a step after the paper's single pass, not part of it: ``poclab evaluate`` scores it as its own row
-(``SLT + rescue``) beside the plain SLT, and ``poclab complete --rescue`` applies it. The default ``ratio`` was chosen
-on the validation split (the model card has the sweep). The search is exact (one matrix product per shape): 56
-queries against the 32768 tiles of the 512 embedded training shapes take milliseconds.
+(``SLT + rescue``) beside the plain SLT, and ``poclab complete --rescue`` applies it. The default ``ratio``, 1.2, was
+chosen on validation shapes, never on test shapes: of the ratios 1.0-2.0 that raise no task's mean CD on the
+embedded validation split, the one with the lowest Oct mean CD on the 614 validation shapes of the 6144-shape set
+(the model card has the sweep). The search is exact, one matrix product per shape: 56 queries against the 32768
+tiles of the 512 embedded training shapes (``poclab bench``: ``rescue``). The exemplars take memory: S * T * D *
+4 bytes (67 MB for those 512 shapes of the tiny preset; 645 MB for 4917).
 """
 
 from __future__ import annotations
@@ -36,7 +39,7 @@ from poclab.geometry.tiles import grid_to_tiles
 from poclab.models.masks import surface_tiles
 from poclab.pipelines.latent_cache import build_latent_cache
 
-DEFAULT_RATIO = 1.0  # chosen on the validation split, see the model card
+DEFAULT_RATIO = 1.2  # chosen on the validation split, see the model card
 
 
 @dataclass(frozen=True)
