@@ -19,8 +19,8 @@ adds surface where the SLT's own decoding has none.
 This is a step after the paper's single pass, not part of it: ``poclab evaluate`` scores it as its own row
 (``SLT + rescue``) beside the plain SLT, and ``poclab complete --rescue`` applies it. The default ``ratio``, 1.2, was
 chosen on validation shapes, never on test shapes: of the ratios 1.0-2.0 that raise no task's mean CD on the
-embedded validation split, the one with the lowest Oct mean CD on the 614 validation shapes of the 6144-shape set
-(the model card has the sweep). The search is exact, one matrix product per shape: 56 queries against the 32768
+embedded validation split by more than 0.005, the one with the lowest Oct mean CD on the 614 validation shapes of
+the 6144-shape set (the model card has the sweep). The search is exact, one matrix product per shape: 56 queries against the 32768
 tiles of the 512 embedded training shapes (``poclab bench``: ``rescue``). The exemplars take memory: S * T * D *
 4 bytes (67 MB for those 512 shapes of the tiny preset; 645 MB for 4917).
 """
