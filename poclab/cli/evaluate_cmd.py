@@ -144,6 +144,12 @@ def run(args: argparse.Namespace) -> int:
     pool_root = data_root(args.retrieval_data, resolution) if args.retrieval_data else root
     if config.baselines or with_rescue:
         pool = list(open_split(pool_root, "train", completer.config.resolution))
+        if not pool:
+            needs = " and ".join(n for n, on in (("the retrieval baseline", config.baselines),
+                                                  ("the surface rescue", with_rescue)) if on)
+            raise DatasetError(f"the train split of {pool_root} holds no shapes for {needs}; pass --retrieval-data "
+                               "with a data set that has training shapes, or leave them out (--no-baselines, "
+                               "--no-rescue)")
         fingerprint = dataset_fingerprint(pool)  # hashes every shape: once, for the note and the cache
         _note_other_training_set(args.checkpoint, fingerprint, len(pool), pool_root)
         # The same cache directory as `poclab train slt`, so the latents the SLT trained on are reused.
