@@ -261,12 +261,19 @@ class Completer:
         if keep == "latents":
             predicted[given] = tokens[given]
         t2 = time.perf_counter()
-        rescued = np.zeros(len(mask), bool)
-        if self.rescue is not None:  # decodes the unknown tiles once more, only to see which hold no surface
-            predicted, rescued = self.rescue.rescue_unknown(
-                predicted, mask, lambda unknown: self.pvae.decode_tokens(unknown).numpy())
+        rescued, decoded_unknown = np.zeros(len(mask), bool), []
+        if self.rescue is not None:  # the rescue decodes the unknown tiles to see which hold no surface
+
+            def decode(unknown: torch.Tensor) -> np.ndarray:
+                decoded_unknown.append(self.pvae.decode_tokens(unknown).numpy())  # [M, p, p, p]
+                return decoded_unknown[-1]
+
+            predicted, rescued = self.rescue.rescue_unknown(predicted, mask, decode)
         t_rescue = time.perf_counter()
-        grid = self.decode_keeping_given(predicted, sdf, mask, keep)
+        if keep == "sdf" and decoded_unknown and not rescued.any():  # the tokens it decoded are final: reuse them
+            grid = self._paste_unknown(decoded_unknown[0], sdf, mask)
+        else:
+            grid = self.decode_keeping_given(predicted, sdf, mask, keep)
         t3 = time.perf_counter()
         if timings is not None:
             stages = [("encode", t1 - t0), ("slt", t2 - t1), ("decode", t3 - t_rescue)]
@@ -291,7 +298,10 @@ class Completer:
         if not mask.any():
             return np.asarray(sdf, dtype=np.float32).copy()
         unknown = tokens[torch.from_numpy(mask)]
-        decoded = self.pvae.decode_tokens(unknown).numpy()  # [M, p, p, p], tile-normalized
+        return self._paste_unknown(self.pvae.decode_tokens(unknown).numpy(), sdf, mask)
+
+    def _paste_unknown(self, decoded: np.ndarray, sdf: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        """``sdf`` with its unknown tiles (``mask`` True) replaced by ``decoded`` [M, p, p, p], tile-normalized."""
         return replace_tiles(sdf, mask, denormalize_grid_tiles(decoded, self.config.resolution), self.config.tile_size)
 
     @classmethod
