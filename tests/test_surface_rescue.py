@@ -156,14 +156,19 @@ def test_cli_rescue_options_are_checked_first(tmp_path, capsys):
     from poclab.cli import main
 
     out = tmp_path / "out.obj"
-    assert main(["complete", str(tmp_path / "absent.npz"), "--task", "half", "-o", str(out),
-                 "--rescue-ratio", "2"]) == 2
-    assert "add --rescue" in capsys.readouterr().err
+    for ratio in ("2", "1.2"):  # 1.2 is the default: given without --rescue, it is refused all the same
+        assert main(["complete", str(tmp_path / "absent.npz"), "--task", "half", "-o", str(out),
+                     "--rescue-ratio", ratio]) == 2
+        assert "add --rescue" in capsys.readouterr().err
     assert main(["complete", str(tmp_path / "absent.npz"), "--task", "half", "-o", str(out), "--rescue",
                  "--rescue-ratio", "-1"]) == 2
     assert "--rescue-ratio must be positive" in capsys.readouterr().err
     assert main(["evaluate", "--rescue-ratio", "0"]) == 2
     assert "--rescue-ratio must be positive" in capsys.readouterr().err
+    for flag in ("--no-rescue", "--vae-only"):
+        assert main(["evaluate", flag, "--rescue-ratio", "1.2"]) == 2
+        err = capsys.readouterr().err
+        assert f"which {flag} leaves out" in err and len(err.strip().splitlines()) == 1
 
 
 def test_cli_complete_with_rescue_reports_the_rescued_tiles(tmp_path, capsys):

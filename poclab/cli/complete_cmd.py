@@ -61,8 +61,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="commit unknown tiles that decode to no surface to the nearest training tile with surface")
     parser.add_argument("--rescue-data", type=Path,
                         help="data set whose train split gives the rescue's tiles (default: the embedded set)")
-    parser.add_argument("--rescue-ratio", type=float, default=DEFAULT_RESCUE_RATIO,
-                        help=f"the rescue's distance ratio (default {DEFAULT_RESCUE_RATIO})")
+    parser.add_argument("--rescue-ratio", type=float,
+                        help=f"the rescue's distance ratio (default {DEFAULT_RESCUE_RATIO}; only with --rescue)")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of a summary")
     parser.set_defaults(func=run)
 
@@ -76,15 +76,17 @@ def run(args: argparse.Namespace) -> int:
 
     check_mesh_path(args.out)  # before the work, not after it
     metric_config = None if args.no_metrics else MetricConfig(points=args.points, seed=args.seed)  # checks --points
-    if (args.rescue_data is not None or args.rescue_ratio != DEFAULT_RESCUE_RATIO) and not args.rescue:
+    # None means "not given", so that even the default value, given without --rescue, is refused.
+    if (args.rescue_data is not None or args.rescue_ratio is not None) and not args.rescue:
         raise PoclabError("--rescue-data and --rescue-ratio set up the surface rescue; add --rescue, or drop them")
-    if not args.rescue_ratio > 0:
-        raise PoclabError(f"--rescue-ratio must be positive, got {args.rescue_ratio}")
+    rescue_ratio = DEFAULT_RESCUE_RATIO if args.rescue_ratio is None else args.rescue_ratio
+    if not rescue_ratio > 0:
+        raise PoclabError(f"--rescue-ratio must be positive, got {rescue_ratio}")
 
     completer = Completer.from_checkpoints(args.vae, args.checkpoint, keep_given=args.keep_given,
                                            runtime=args.runtime)
     if args.rescue:
-        completer = completer.with_rescue(_rescue(completer, args.rescue_data, args.rescue_ratio))
+        completer = completer.with_rescue(_rescue(completer, args.rescue_data, rescue_ratio))
     shape = load_shape_grid(args.input, completer.config.resolution, sign=args.sign)
     if args.world and shape.normalization is None:
         raise SDFError(f"{args.input}: stores no normalization (center, scale), so --world cannot apply; drop --world")
@@ -119,7 +121,7 @@ def run(args: argparse.Namespace) -> int:
         "resolution": completer.config.resolution,
         "tiles": completer.config.n_tokens,
         "given_tiles": list(result.given),
-        "rescue_ratio": args.rescue_ratio if args.rescue else None,
+        "rescue_ratio": rescue_ratio if args.rescue else None,
         "rescued_tiles": list(result.rescued),
         "timings_ms": result.timings,
         "warnings": list(result.warnings),

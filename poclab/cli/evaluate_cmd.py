@@ -75,7 +75,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--vae-only", action="store_true", help="only the P-VAE reconstruction row")
     parser.add_argument("--no-baselines", action="store_true", help="leave out the input-only and retrieval rows")
     parser.add_argument("--no-rescue", action="store_true", help="leave out the row of the SLT with surface rescue")
-    parser.add_argument("--rescue-ratio", type=float, default=DEFAULT_RESCUE_RATIO,
+    parser.add_argument("--rescue-ratio", type=float,
                         help=f"the surface rescue's distance ratio (default {DEFAULT_RESCUE_RATIO})")
     parser.add_argument("--json", action="store_true", help="print the report as JSON instead of a table")
     parser.add_argument("-o", "--out", type=Path, help="also write the JSON report to this file")
@@ -94,8 +94,15 @@ def run(args: argparse.Namespace) -> int:
 
     if args.limit is not None and args.limit <= 0:
         raise PoclabError(f"--limit must be positive, got {args.limit}")
-    if not args.rescue_ratio > 0:
-        raise PoclabError(f"--rescue-ratio must be positive, got {args.rescue_ratio}")
+    with_rescue = not (args.vae_only or args.no_rescue)
+    # None means "not given": a ratio for a rescue row that will not be scored is refused, the default value too.
+    if args.rescue_ratio is not None and not with_rescue:
+        dropped_by = "--vae-only" if args.vae_only else "--no-rescue"
+        raise PoclabError(f"--rescue-ratio sets up the row of the SLT with surface rescue, which {dropped_by} leaves "
+                          f"out; drop one of them")
+    rescue_ratio = DEFAULT_RESCUE_RATIO if args.rescue_ratio is None else args.rescue_ratio
+    if not rescue_ratio > 0:
+        raise PoclabError(f"--rescue-ratio must be positive, got {rescue_ratio}")
     if args.out is not None:
         check_output_file(args.out, "eval.json")
         check_writable(args.out)  # now, not after the evaluation
@@ -139,7 +146,6 @@ def run(args: argparse.Namespace) -> int:
     if not records:
         raise DatasetError(f"the {args.split} split of {root} holds no shapes; pick another --split or --data")
 
-    with_rescue = not (args.vae_only or args.no_rescue)
     index, rescue, pool = None, None, []
     pool_root = data_root(args.retrieval_data, resolution) if args.retrieval_data else root
     if config.baselines or with_rescue:
@@ -157,7 +163,7 @@ def run(args: argparse.Namespace) -> int:
         if config.baselines:
             index = RetrievalIndex.from_latent_cache(completer, pool, cache, data_fingerprint=fingerprint)
         if with_rescue:
-            rescue = SurfaceRescue.from_latent_cache(completer, pool, cache, args.rescue_ratio,
+            rescue = SurfaceRescue.from_latent_cache(completer, pool, cache, rescue_ratio,
                                                      data_fingerprint=fingerprint)
     report = evaluate(completer, records, config, retrieval_index=index, slt_ad=variants, rescue=rescue)
 
@@ -166,7 +172,7 @@ def run(args: argparse.Namespace) -> int:
         "runtime": completer.runtime,
         "retrieval_data": str(pool_root) if config.baselines else None, "retrieval_shapes": len(pool),
         "rescue_data": str(pool_root) if with_rescue else None,
-        "rescue_ratio": args.rescue_ratio if with_rescue else None,
+        "rescue_ratio": rescue_ratio if with_rescue else None,
     }
     # printed first: should the file still fail to be written (a full disk), the report is not lost
     print(json.dumps(payload, indent=2) if args.json else report.format_table(), flush=True)
