@@ -93,12 +93,15 @@ def test_evaluate_without_training_shapes_says_which_rows_need_them(small_run, c
     root, pvae, slt = small_run  # its two shapes are both in the test split
     common = ["evaluate", "--data", str(root), "--vae", str(pvae), "--checkpoint", str(slt), "--tasks", "half",
               "--points", "300"]
-    assert main([*common, "--no-baselines"]) == 2
+    assert main([*common, "--no-baselines", "--rescue"]) == 2
     err = capsys.readouterr().err
-    assert "holds no shapes for the surface rescue;" in err and "--no-rescue" in err and len(err.splitlines()) == 1
+    assert "holds no shapes for the surface rescue;" in err and "(drop --rescue)" in err and len(err.splitlines()) == 1
     assert main(common) == 2
-    assert "for the retrieval baseline and the surface rescue;" in capsys.readouterr().err
-    assert main([*common, "--no-baselines", "--no-rescue"]) == 0
+    assert "for the retrieval baseline;" in capsys.readouterr().err
+    assert main([*common, "--rescue"]) == 2
+    err = capsys.readouterr().err
+    assert "for the retrieval baseline and the surface rescue;" in err and "(--no-baselines, drop --rescue)" in err
+    assert main([*common, "--no-baselines"]) == 0
 
 
 def test_evaluate_prints_its_report_before_writing_it(small_run, tmp_path, capsys, monkeypatch):
@@ -111,7 +114,7 @@ def test_evaluate_prints_its_report_before_writing_it(small_run, tmp_path, capsy
 
     monkeypatch.setattr(evaluate_cmd, "_write_json_atomic", full_disk)
     code = main(["evaluate", "--data", str(root), "--vae", str(pvae), "--checkpoint", str(slt), "--tasks", "half",
-                 "--points", "300", "--no-baselines", "--no-rescue", "--json", "-o", str(tmp_path / "r.json")])
+                 "--points", "300", "--no-baselines", "--json", "-o", str(tmp_path / "r.json")])
     out = capsys.readouterr()
     assert code == 2 and "No space left" in out.err
     assert json.loads(out.out)["rows"]  # the report reached stdout all the same

@@ -110,7 +110,7 @@ def test_cli_evaluate_on_a_small_data_set(tmp_path, capsys):
     pvae, slt = save_small_models(tmp_path)
     out = tmp_path / "table.json"
     code = main(["evaluate", "--data", str(root), "--vae", str(pvae), "--checkpoint", str(slt), "--split", "test",
-                 "--tasks", "Half", "--points", "300", "--limit", "1", "-o", str(out)])
+                 "--tasks", "Half", "--points", "300", "--limit", "1", "--rescue", "-o", str(out)])
     assert code == 0
     table = capsys.readouterr().out
     assert "input only" in table and "retrieval" in table and "0.7466" in table
@@ -121,7 +121,7 @@ def test_cli_evaluate_on_a_small_data_set(tmp_path, capsys):
     assert (root / "cache").is_dir()  # the retrieval index went through the latent cache
 
     code = main(["evaluate", "--data", str(root), "--vae", str(pvae), "--checkpoint", str(slt), "--split", "test",
-                 "--tasks", "Half", "--points", "300", "--limit", "1", "--no-baselines", "--no-rescue", "--json"])
+                 "--tasks", "Half", "--points", "300", "--limit", "1", "--no-baselines", "--json"])
     assert code == 0
     report = json.loads(capsys.readouterr().out)
     assert [r["method"] for r in report["rows"]] == ["P-VAE recon", "paper", "SLT", "paper"]

@@ -175,7 +175,7 @@ def test_cli_evaluates_the_four_rows(tmp_path, capsys):
                              extra={"targets": "refined"})
     report_path = tmp_path / "table.json"
     assert main(["evaluate", "--data", str(root), "--vae", str(pvae), "--checkpoint", str(slt),
-                 "--slt-ad", str(slt_ad), "--points", "300", "--limit", "1", "--no-baselines", "--no-rescue",
+                 "--slt-ad", str(slt_ad), "--points", "300", "--limit", "1", "--no-baselines",
                  "-o", str(report_path)]) == 0
     table = capsys.readouterr().out
     assert "SLT-AD + SLT-AD" in table and "0.6127" in table

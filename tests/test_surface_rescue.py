@@ -45,6 +45,18 @@ def test_rule_matches_a_naive_loop(ratio):
     assert 0 < int(rescued.sum()) < 25  # the case is not trivial either way
 
 
+def test_distances_are_the_nearest_exemplars_of_each_kind():
+    g = torch.Generator().manual_seed(1)
+    surface, empty = torch.randn(20, 5, generator=g), torch.randn(15, 5, generator=g)
+    latents = torch.randn(9, 5, generator=g)
+    d_surface, nearest, d_empty = SurfaceRescue(surface, empty).distances(latents)
+    to_surface = torch.cdist(latents.double(), surface.double())  # [9, 20], an independent route
+    assert torch.allclose(d_surface.double(), to_surface.min(dim=1).values, atol=1e-5)
+    assert torch.equal(nearest, to_surface.argmin(dim=1))
+    assert torch.allclose(d_empty.double(), torch.cdist(latents.double(), empty.double()).min(dim=1).values,
+                          atol=1e-5)
+
+
 def test_tiles_with_surface_and_tiles_at_an_empty_exemplar_are_kept():
     surface, empty = torch.eye(4)[:2] * 3.0, torch.eye(4)[2:] * 3.0
     latents = torch.stack([surface[0], surface[1], empty[0], surface[0] * 0.5])
@@ -163,12 +175,14 @@ def test_cli_rescue_options_are_checked_first(tmp_path, capsys):
     assert main(["complete", str(tmp_path / "absent.npz"), "--task", "half", "-o", str(out), "--rescue",
                  "--rescue-ratio", "-1"]) == 2
     assert "--rescue-ratio must be positive" in capsys.readouterr().err
-    assert main(["evaluate", "--rescue-ratio", "0"]) == 2
+    assert main(["evaluate", "--rescue", "--rescue-ratio", "0"]) == 2
     assert "--rescue-ratio must be positive" in capsys.readouterr().err
-    for flag in ("--no-rescue", "--vae-only"):
-        assert main(["evaluate", flag, "--rescue-ratio", "1.2"]) == 2
+    for flags in ([], ["--no-rescue"]):  # the row is off by default
+        assert main(["evaluate", *flags, "--rescue-ratio", "1.2"]) == 2
         err = capsys.readouterr().err
-        assert f"which {flag} leaves out" in err and len(err.strip().splitlines()) == 1
+        assert "add --rescue, or drop --rescue-ratio" in err and len(err.strip().splitlines()) == 1
+    assert main(["evaluate", "--vae-only", "--rescue"]) == 2
+    assert "drop --rescue, or drop --vae-only" in capsys.readouterr().err
 
 
 def test_cli_complete_with_rescue_reports_the_rescued_tiles(tmp_path, capsys):
@@ -201,3 +215,31 @@ def test_cli_complete_with_rescue_reports_the_rescued_tiles(tmp_path, capsys):
     assert report["rescue_ratio"] == 1e9 and report["rescued_tiles"] == list(reference.rescued)
     assert len(report["rescued_tiles"]) > 0 and "rescue" in report["timings_ms"]
 
+
+
+def test_diagnosis_sees_what_the_completer_does():
+    from poclab.pipelines.rescue_diagnosis import diagnose_rescue
+    from poclab.widgets import plot_rescue
+
+    sdf, mask = sphere_grid(32, 0.5), task_mask("Half", 4)
+    completer = _some_tiles_empty(small_completer(), sdf, mask)
+    bank = _bank_from(completer, sdf).with_ratio(1.5)
+    diagnosis = diagnose_rescue(completer, bank, sdf, mask)
+    flat = np.asarray(mask).reshape(-1)
+    assert diagnosis.tiles.tolist() == np.flatnonzero(flat).tolist()
+    # the rule's verdict is the completer's
+    assert tuple(diagnosis.tiles[diagnosis.rescued]) == completer.with_rescue(bank).complete(sdf, mask).rescued
+    assert 0 < diagnosis.rescued.sum() and not (diagnosis.rescued & diagnosis.predicted_surface).any()
+    # depths against the plain completion's decoded tiles and the analytic sphere, in voxels of 2/32
+    voxel = 2.0 / 32
+    plain = grid_to_tiles(completer.complete(sdf, mask).sdf, 8)[flat]
+    assert np.allclose(diagnosis.predicted_min, plain.reshape(len(plain), -1).min(1) / voxel, atol=1e-4)
+    truth = grid_to_tiles(sdf, 8)[flat]
+    assert np.allclose(diagnosis.truth_min, truth.reshape(len(truth), -1).min(1) / voxel)
+    assert diagnosis.truth_min.min() < -0.4 / voxel  # the sphere's centre tiles reach 0.5 - sqrt(3) * 0.125 deep
+    assert np.array_equal(diagnosis.truth_surface, surface_tiles(truth))
+    d_s, _, d_e = bank.distances(completer.predict_tokens(completer.encode_grid(sdf, which=~flat), flat)[flat])
+    assert np.allclose(diagnosis.d_surface, d_s.numpy()) and np.allclose(diagnosis.d_empty, d_e.numpy())
+    assert f"commits {int(diagnosis.rescued.sum())} tile(s)" in diagnosis.summary()
+    figure = plot_rescue(diagnosis)
+    assert len(figure.axes) == 2

@@ -16,10 +16,12 @@ numbers of each; its tasks default to Half and Oct, the two the paper ran::
     poclab evaluate --slt-ad                   # the shipped tiny P-VAE, SLT and SLT-AD
     poclab evaluate --vae runs/tiny_pvae/pvae.pt --checkpoint runs/tiny_slt/slt.pt --slt-ad runs/tiny_slt_ad/slt.pt
 
-The row "SLT + rescue" is the same SLT with the surface rescue of :mod:`poclab.pipelines.surface_rescue` (unknown
-tiles that decode to no surface, committed to the nearest training tile with surface when that is nearer than
-``--rescue-ratio`` times the nearest empty one); its exemplars are the tiles of the retrieval baseline's training
-shapes. ``--no-rescue`` leaves the row out.
+``--rescue`` adds the row "SLT + rescue": the same SLT with the surface rescue of
+:mod:`poclab.pipelines.surface_rescue` (unknown tiles that decode to no surface, committed to the nearest training
+tile with surface when that is nearer than ``--rescue-ratio`` times the nearest empty one); its exemplars are the
+tiles of the retrieval baseline's training shapes. It is off by default: the tiles it commits mostly hold slivers
+of surface, which lower the Chamfer distance of a completion that left a part out without restoring the part (F1
+and IoU do not move; the model card has the measurements).
 """
 
 from __future__ import annotations
@@ -74,9 +76,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--vae-only", action="store_true", help="only the P-VAE reconstruction row")
     parser.add_argument("--no-baselines", action="store_true", help="leave out the input-only and retrieval rows")
-    parser.add_argument("--no-rescue", action="store_true", help="leave out the row of the SLT with surface rescue")
+    parser.add_argument("--rescue", action=argparse.BooleanOptionalAction, default=False,
+                        help="add the row of the SLT with surface rescue (default: --no-rescue, left out)")
     parser.add_argument("--rescue-ratio", type=float,
-                        help=f"the surface rescue's distance ratio (default {DEFAULT_RESCUE_RATIO})")
+                        help=f"the surface rescue's distance ratio (default {DEFAULT_RESCUE_RATIO}; with --rescue)")
     parser.add_argument("--json", action="store_true", help="print the report as JSON instead of a table")
     parser.add_argument("-o", "--out", type=Path, help="also write the JSON report to this file")
     parser.set_defaults(func=run)
@@ -94,12 +97,13 @@ def run(args: argparse.Namespace) -> int:
 
     if args.limit is not None and args.limit <= 0:
         raise PoclabError(f"--limit must be positive, got {args.limit}")
-    with_rescue = not (args.vae_only or args.no_rescue)
+    if args.vae_only and args.rescue:
+        raise PoclabError("--vae-only scores the P-VAE's reconstructions alone; drop --rescue, or drop --vae-only")
+    with_rescue = args.rescue and not args.vae_only
     # None means "not given": a ratio for a rescue row that will not be scored is refused, the default value too.
     if args.rescue_ratio is not None and not with_rescue:
-        dropped_by = "--vae-only" if args.vae_only else "--no-rescue"
-        raise PoclabError(f"--rescue-ratio sets up the row of the SLT with surface rescue, which {dropped_by} leaves "
-                          f"out; drop one of them")
+        raise PoclabError("--rescue-ratio sets up the row of the SLT with surface rescue; add --rescue, or drop "
+                          "--rescue-ratio")
     rescue_ratio = DEFAULT_RESCUE_RATIO if args.rescue_ratio is None else args.rescue_ratio
     if not rescue_ratio > 0:
         raise PoclabError(f"--rescue-ratio must be positive, got {rescue_ratio}")
@@ -151,11 +155,11 @@ def run(args: argparse.Namespace) -> int:
     if config.baselines or with_rescue:
         pool = list(open_split(pool_root, "train", completer.config.resolution))
         if not pool:
-            needs = " and ".join(n for n, on in (("the retrieval baseline", config.baselines),
-                                                  ("the surface rescue", with_rescue)) if on)
-            raise DatasetError(f"the train split of {pool_root} holds no shapes for {needs}; pass --retrieval-data "
-                               "with a data set that has training shapes, or leave them out (--no-baselines, "
-                               "--no-rescue)")
+            rows = [(n, fix) for n, fix, on in (("the retrieval baseline", "--no-baselines", config.baselines),
+                                                 ("the surface rescue", "drop --rescue", with_rescue)) if on]
+            raise DatasetError(f"the train split of {pool_root} holds no shapes for {' and '.join(n for n, _ in rows)}; "
+                               "pass --retrieval-data with a data set that has training shapes, or leave "
+                               f"{'them' if len(rows) > 1 else 'it'} out ({', '.join(fix for _, fix in rows)})")
         fingerprint = dataset_fingerprint(pool)  # hashes every shape: once, for the note and the cache
         _note_other_training_set(args.checkpoint, fingerprint, len(pool), pool_root)
         # The same cache directory as `poclab train slt`, so the latents the SLT trained on are reused.

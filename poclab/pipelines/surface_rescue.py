@@ -16,13 +16,20 @@ kinds of tile; above 1 it leans towards surface, as a missing part costs a Chamf
 spurious patch next to the shape does. Tiles that decode to a surface are never touched, so the rescue only ever
 adds surface where the SLT's own decoding has none.
 
-This is a step after the paper's single pass, not part of it: ``poclab evaluate`` scores it as its own row
-(``SLT + rescue``) beside the plain SLT, and ``poclab complete --rescue`` applies it. The default ``ratio``, 1.2, was
-chosen on validation shapes, never on test shapes: of the ratios 1.0-2.0 that raise no task's mean CD on the
+What it does not do. The surface exemplar nearest to an in-between latent is usually a tile with little surface in
+it, so a rescued tile mostly holds a sliver, not the missing part (table 000449 of the test split on Oct, with the
+exemplars of the 512 embedded training shapes: each of the four rescued tiles of its top holds 2 samples inside,
+where the ground truth's plate holds 512). A mean Chamfer distance still falls a lot, because the ground truth's
+points on a missing part are far nearer a sliver in its middle than anything else; F1 and IoU, which count matched
+surface, do not move. The model card has the figures.
+
+This is a step after the paper's single pass, not part of it: ``poclab evaluate --rescue`` scores it as its own row
+(``SLT + rescue``) beside the plain SLT, and ``poclab complete --rescue`` applies it. The default ``ratio``, 1.2,
+was chosen on validation shapes, never on test shapes: of the ratios 1.0-2.0 that raise no task's mean CD on the
 embedded validation split by more than 0.005, the one with the lowest Oct mean CD on the 614 validation shapes of
-the 6144-shape set (the model card has the sweep). The search is exact, one matrix product per shape: 56 queries against the 32768
-tiles of the 512 embedded training shapes (``poclab bench``: ``rescue``). The exemplars take memory: S * T * D *
-4 bytes (67 MB for those 512 shapes of the tiny preset; 645 MB for 4917).
+the 6144-shape set (the model card has the sweep). The search is exact, one matrix product per shape: 56 queries
+against the 32768 tiles of the 512 embedded training shapes (``poclab bench``: ``rescue``). The exemplars take
+memory: S * T * D * 4 bytes (67 MB for those 512 shapes of the tiny preset; 645 MB for 4917).
 """
 
 from __future__ import annotations
@@ -114,12 +121,20 @@ class SurfaceRescue:
         return SurfaceRescue(self.surface, self.empty, ratio)
 
     @torch.no_grad()
+    def distances(self, latents: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """What the rule reads: latents [M, D] -> (d_surface [M], nearest_surface [M], d_empty [M]), the L2
+        distances to the nearest surface and empty exemplar and the row of ``surface`` that is nearest."""
+        latents = latents.float()
+        d_surface, nearest_surface = _nearest(latents, self.surface, self._surface_sq)  # [M], [M]
+        d_empty, _ = _nearest(latents, self.empty, self._empty_sq)  # [M]
+        return d_surface, nearest_surface, d_empty
+
+    @torch.no_grad()
     def rescue(self, latents: torch.Tensor, has_surface: torch.Tensor) -> RescueResult:
         """Apply the rule to predicted ``latents`` [M, D] whose decoded tiles hold surface where ``has_surface``
         [M] bool is True (those are kept as they are)."""
         latents = latents.float()
-        d_surface, nearest_surface = _nearest(latents, self.surface, self._surface_sq)  # [M], [M]
-        d_empty, _ = _nearest(latents, self.empty, self._empty_sq)  # [M]
+        d_surface, nearest_surface, d_empty = self.distances(latents)
         rescued = ~has_surface.bool() & (d_surface < self.ratio * d_empty)
         out = latents.clone()
         out[rescued] = self.surface[nearest_surface[rescued]]

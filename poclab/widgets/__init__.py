@@ -44,6 +44,7 @@ _LAZY = {
     "plot_metric_by_task": "evaluation_plots",
     "plot_metric_by_category": "evaluation_plots",
     "plot_cd_by_tile": "tile_shares",
+    "plot_rescue": "rescue_plot",
     "text_table": "tables",
     "save_upload": "upload",
 }
