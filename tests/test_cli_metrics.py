@@ -126,9 +126,38 @@ def test_a_prediction_in_cube_coordinates_against_a_world_ground_truth_gets_a_hi
     in_world = write_sphere(tmp_path / "world.obj", 4.5, center=(20.0, 0.0, 0.0))
     assert main(["metrics", str(in_cube), str(gt), "--points", "5000", "--json"]) == 0
     err = capsys.readouterr().err
-    assert "lies in the cube [-1, 1]^3 and barely overlaps" in err and "--world" in err
+    assert "fits" in err and "--pred-in-cube" in err and "--world" in err
     assert main(["metrics", str(in_world), str(gt), "--points", "5000", "--json"]) == 0
     assert "warning" not in capsys.readouterr().err
-    # both already in cube coordinates (a GT that is itself normalized): nothing to say either
-    assert main(["metrics", str(in_cube), str(write_sphere(tmp_path / "gt_cube.obj", 0.8)), "--points", "5000"]) == 0
+    # both already in cube coordinates (a GT that normalize_mesh leaves as it is): nothing to say either
+    assert main(["metrics", str(in_cube), str(write_sphere(tmp_path / "gt_cube.obj", 0.95)), "--points", "5000"]) == 0
     assert "warning" not in capsys.readouterr().err
+
+
+def test_a_prediction_in_cube_coordinates_is_caught_when_the_world_overlaps_the_cube(tmp_path, capsys):
+    # A ground truth in coordinates of its own that overlap the cube (a unit-size scan off centre), and the mesh
+    # `poclab complete` writes for it without --world: the GT's normalized box, in cube coordinates.
+    gt = write_sphere(tmp_path / "gt.obj", 0.5, center=(0.3, 0.1, 0.0))
+    in_cube = write_sphere(tmp_path / "completion.obj", 0.95)  # normalize_mesh maps the GT to radius 0.95
+    common = ["--points", "20000", "--json"]
+    assert main(["metrics", str(in_cube), str(gt), *common]) == 0
+    out = capsys.readouterr()
+    assert "warning:" in out.err and "--pred-in-cube" in out.err and len(out.err.strip().splitlines()) == 1
+    wrong = json.loads(out.out)
+    assert main(["metrics", str(in_cube), str(gt), "--pred-in-cube", *common]) == 0
+    out = capsys.readouterr()
+    assert "warning" not in out.err
+    right = json.loads(out.out)
+    assert right["f1"] > 0.8 > 0.3 > wrong["f1"]  # the same sphere in the right frame (20k points: F1 ~0.9)
+    # the same prediction moved back to the GT file's coordinates needs no flag, and scores the same
+    world = write_sphere(tmp_path / "world.obj", 0.5, center=(0.3, 0.1, 0.0))
+    assert main(["metrics", str(world), str(gt), *common]) == 0
+    out = capsys.readouterr()
+    assert "warning" not in out.err and json.loads(out.out)["f1"] == pytest.approx(right["f1"], abs=0.05)
+
+
+def test_pred_in_cube_is_for_mesh_files(tmp_path, capsys):
+    pred = write_sphere_npz(tmp_path / "pred.npz", 16, 0.4)
+    assert main(["metrics", str(pred), str(write_sphere(tmp_path / "gt.obj", 0.6)), "--pred-in-cube"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--pred-in-cube is for mesh files" in err and len(err.splitlines()) == 1

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import collections
 import json
 import types
 
@@ -243,3 +244,31 @@ def test_diagnosis_sees_what_the_completer_does():
     assert f"commits {int(diagnosis.rescued.sum())} tile(s)" in diagnosis.summary()
     figure = plot_rescue(diagnosis)
     assert len(figure.axes) == 2
+
+
+def test_completion_gaps_says_what_the_rescued_tiles_hold():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "tools" / "completion_gaps.py"
+    spec = importlib.util.spec_from_file_location("completion_gaps", path)
+    gaps = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(gaps)
+
+    sdf = sphere_grid(32, 0.5)
+    completer = _some_tiles_empty(small_completer(), sdf, task_mask("Half", 4))
+    rescuer = completer.with_rescue(_bank_from(completer, sdf).with_ratio(1e9))  # every empty-decoding tile
+    records = [types.SimpleNamespace(id="s0", category="ball", sdf=sdf)]
+    row, _ = gaps.task_gaps(rescuer, records, "half", points=500, seed=0)
+    from poclab.pipelines.evaluate import mask_seed
+
+    mask = np.asarray(task_mask("half", 4, mask_seed(0, 0))).reshape(-1)
+    result = rescuer.complete(sdf, mask)
+    truth = surface_tiles(grid_to_tiles(sdf, 8))
+    empty = sum(not truth[k] for k in result.rescued)
+    assert len(result.rescued) > 0
+    assert row["rescued"].startswith(f"{len(result.rescued)} tiles rescued, {empty} of them without ground-truth")
+    assert "rescued" not in gaps.task_gaps(completer, records, "half", points=500, seed=0)[0]
+    inside = [(3, 30), (40, 50), (1, 20)]
+    line = gaps.rescue_line(collections.Counter(rescued=4, rescued_empty=1), inside)
+    assert "median 3 samples inside in the completion against 30" in line and "(median ratio 0.10; under a tenth of the truth's in 33%)" in line  # 3/30 is not under a tenth

@@ -14,16 +14,23 @@ directions (completion -> ground truth, which spurious parts raise; ground truth
 raise) and the tiles that hold most of it, each labelled ``given``, ``vanished``, ``spurious`` or ``surface``
 (unknown, surface in both). Completion points in a ``given`` tile lie on a seam: where unknown tiles' surface meets
 a given tile's face, marching cubes closes it up to half a voxel into the given tile. A mean CD over 64 shapes is
-often set by a few of them. The model card quotes this script's output:
+often set by a few of them.
+
+``--rescue [DIR]`` completes with the surface rescue (:mod:`poclab.pipelines.surface_rescue`, exemplars from the
+train split of DIR, default the embedded set) and also says what the rescued tiles hold: how many hold surface in
+the ground truth, and of those, how many samples inside (SDF < 0) the completion has against the ground truth. The
+model card quotes this script's output:
 
     python tools/completion_gaps.py --tasks half,oct,r25,r50,r75 --split test
     python tools/completion_gaps.py --tasks oct,r75 --split test --worst 5
+    python tools/completion_gaps.py --tasks oct --split test --rescue ~/.cache/poclab/shapes-r64-s0-n6144
 """
 
 from __future__ import annotations
 
 import argparse
 import collections
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -37,6 +44,7 @@ from poclab.models.masks import surface_tiles, task_mask
 from poclab.pipelines.complete import Completer
 from poclab.pipelines.evaluate import mask_seed
 from poclab.pipelines.shape_input import surface_mesh
+from poclab.pipelines.surface_rescue import SurfaceRescue
 
 THIN = 0.02  # cube units: 2/3 of a voxel at 64^3
 
@@ -68,13 +76,14 @@ def task_gaps(completer: Completer, records, task: str, points: int, seed: int,
               by_tile: bool = False) -> tuple[dict[str, float], list]:
     """The table row of ``task``, and with ``by_tile`` each shape's CD split by tile (for :func:`worst_lines`)."""
     p, t = completer.config.tile_size, completer.config.n_tokens
-    found = []
+    found, rescued_inside = [], []  # rescued_inside: (completion, truth) inside samples of rescued surface tiles
     counts = collections.Counter()
     scores = {"as is": collections.defaultdict(list), "oracle": collections.defaultdict(list)}
     config = MetricConfig(points=points, seed=seed)
     for i, record in enumerate(tqdm(records, desc=task, unit="shape")):
         mask = np.asarray(task_mask(task, completer.tiles_per_axis, mask_seed(seed, i))).reshape(-1)
-        completed = completer.complete_grid(record.sdf, mask)
+        result = completer.complete(record.sdf, mask)
+        completed = result.sdf
         truth_tiles = grid_to_tiles(record.sdf, p)
         ours_tiles = grid_to_tiles(completed, p)
         truth, ours = surface_tiles(truth_tiles), surface_tiles(ours_tiles)
@@ -83,16 +92,21 @@ def task_gaps(completer: Completer, records, task: str, points: int, seed: int,
         counts.update(surface=int((mask & truth).sum()), vanished=int(vanished.sum()),
                       thin=int((mask & truth & thin).sum()), thin_vanished=int((vanished & thin).sum()),
                       empty=int((mask & ~truth).sum()), spurious=int((mask & ~truth & ours).sum()))
+        for k in result.rescued:
+            counts.update(rescued=1, rescued_empty=int(not truth[k]))
+            if truth[k]:
+                rescued_inside.append((int((ours_tiles[k] < 0).sum()), int((truth_tiles[k] < 0).sum())))
         fixed_tiles = ours_tiles.copy()
         fixed_tiles[vanished] = truth_tiles[vanished]
         fixed = replace_tiles(completed, np.ones(t, bool), fixed_tiles, p)
         truth_mesh = surface_mesh(record.sdf)
         if by_tile:
-            to_truth, to_ours = chamfer_by_tile(surface_mesh(completed), truth_mesh, completer.tiles_per_axis, config)
+            to_truth, to_ours = chamfer_by_tile(result.mesh, truth_mesh, completer.tiles_per_axis, config)
             found.append((to_truth.sum() + to_ours.sum(), record.id, to_truth, to_ours,
                           tile_labels(mask, truth, ours)))
-        for name, grid in (("as is", completed), ("oracle", fixed)):
-            metrics = compute_metrics(surface_mesh(grid), truth_mesh, None, grid, record.sdf, config)
+        for name, grid, mesh in (("as is", completed, result.mesh), ("oracle", fixed, None)):
+            mesh = surface_mesh(grid) if mesh is None else mesh
+            metrics = compute_metrics(mesh, truth_mesh, None, grid, record.sdf, config)
             scores[name][record.category].append((metrics["f1"], metrics["cd"]))
     row = {"vanished": counts["vanished"] / max(counts["surface"], 1),
            "thin vanished": counts["thin_vanished"] / max(counts["thin"], 1),
@@ -101,7 +115,21 @@ def task_gaps(completer: Completer, records, task: str, points: int, seed: int,
     for name, per_category in scores.items():
         row[f"F1 {name}"] = float(np.mean([np.mean([f1 for f1, _ in v]) for v in per_category.values()]))
         row[f"CD {name}"] = float(np.mean([np.mean([cd for _, cd in v]) for v in per_category.values()]))
+    if completer.rescue is not None:
+        row["rescued"] = rescue_line(counts, rescued_inside)
     return row, found
+
+
+def rescue_line(counts: collections.Counter, inside: list[tuple[int, int]]) -> str:
+    """What the rescued tiles hold, in one line (``inside``: (completion, truth) inside samples per rescued tile
+    that holds ground-truth surface)."""
+    line = (f"{counts['rescued']} tiles rescued, {counts['rescued_empty']} of them without ground-truth surface")
+    if not inside:
+        return line
+    ours, truth = np.array(inside, dtype=float).T
+    return (f"{line}; the other {len(inside)}: median {np.median(ours):g} samples inside in the completion against "
+            f"{np.median(truth):g} in the ground truth (median ratio {np.median(ours / truth):.2f}; under a tenth "
+            f"of the truth's in {np.mean(ours < 0.1 * truth):.0%})")
 
 
 def main() -> None:
@@ -113,21 +141,31 @@ def main() -> None:
     parser.add_argument("--vae", default=None, help="P-VAE checkpoint (default: the shipped one)")
     parser.add_argument("--checkpoint", default=None, help="SLT checkpoint (default: the shipped one)")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--rescue", nargs="?", const="embedded", default=None, metavar="DIR",
+                        help="complete with the surface rescue, exemplars from the train split of DIR (alone: the "
+                             "embedded set), and say what the rescued tiles hold")
     parser.add_argument("--worst", type=int, default=0, metavar="N",
                         help="also list the N shapes with the largest CD per task and the tiles that hold it")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     completer = Completer.from_checkpoints(args.vae, args.checkpoint)
-    records = list(open_split(ensure_dataset(resolution=completer.config.resolution), args.split,
-                              completer.config.resolution))
+    resolution = completer.config.resolution
+    records = list(open_split(ensure_dataset(resolution=resolution), args.split, resolution))
+    if args.rescue is not None:
+        root = ensure_dataset(resolution=resolution) if args.rescue == "embedded" else Path(args.rescue).expanduser()
+        pool = list(open_split(root, "train", resolution))
+        completer = completer.with_rescue(SurfaceRescue.from_latent_cache(completer, pool, root / "cache"))
     results = {task: task_gaps(completer, records, task, args.points, args.seed, by_tile=args.worst > 0)
                for task in args.tasks.split(",")}
     rows = {task: row for task, (row, _) in results.items()}
+    rescued = {task: row.pop("rescued") for task, row in rows.items() if "rescued" in row}
     columns = list(next(iter(rows.values())))
     print("task  " + "  ".join(f"{c:>14}" for c in columns))
     for task, row in rows.items():
         print(f"{task:<5} " + "  ".join(f"{row[c]:>14.1%}" if c.endswith(("vanished", "spurious")) else
                                       f"{row[c]:>14.3f}" for c in columns))
+    for task, line in rescued.items():
+        print(f"{task}: {line}")
     for task, (_, found) in results.items() if args.worst > 0 else ():
         print("\n".join(worst_lines(task, found, args.worst, len(records))))
 

@@ -8,7 +8,10 @@ All shapes are compared in one frame, the ground truth's normalized cube:
   as PRED or ``--partial`` are moved with that same normalization, so they must be in the GT file's coordinates;
 - a GT ``.npz`` already lives in its cube; its stored normalization (if any) moves mesh files into it, and without
   one, mesh files are taken to be in cube coordinates already;
-- an ``.npz`` given as PRED or ``--partial`` is moved from its own normalization into the GT's when both are stored.
+- an ``.npz`` given as PRED or ``--partial`` is moved from its own normalization into the GT's when both are stored;
+- ``--pred-in-cube`` takes a PRED mesh file as it is, already in the GT's cube: what ``poclab complete`` and
+  ``poclab mesh`` write without ``--world``. Without the flag, such a file is detected when its own coordinates fit
+  the GT's box in the cube far better than the same file moved by the GT's normalization, and a warning says so.
 
 IoU needs two grids: it is reported when both inputs are ``.npz`` files, or when ``-r RES`` voxelizes mesh inputs
 at RES^3 (in the GT's frame) to match.
@@ -25,6 +28,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from poclab.errors import PoclabError
 from poclab.geometry.grid import Normalization, check_resolution
 from poclab.geometry.metrics import METRIC_NAMES, MetricConfig, compute_metrics
 from poclab.geometry.surface_sampling import DEFAULT_POINTS
@@ -65,6 +69,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "-r", "--resolution", type=int, help="voxelize mesh inputs at RES^3 so that IoU can be reported"
     )
     parser.add_argument(
+        "--pred-in-cube", action="store_true",
+        help="PRED is a mesh in the GT's cube already (written by `poclab complete`/`poclab mesh` without --world)",
+    )
+    parser.add_argument(
         "--json", action="store_true", help="print one JSON object (null: not computed, or infinite)"
     )
     parser.set_defaults(func=run)
@@ -74,13 +82,18 @@ def run(args: argparse.Namespace) -> int:
     config = MetricConfig(points=args.points, seed=args.seed)
     resolution = None if args.resolution is None else check_resolution(args.resolution)
 
+    if args.pred_in_cube and _is_sdf_file(args.pred):
+        raise PoclabError(f"{args.pred}: --pred-in-cube is for mesh files; an SDF .npz carries its own frame, "
+                          "drop --pred-in-cube")
     gt_mesh, gt_sdf, frame = _load_ground_truth(args.gt, resolution)
-    pred_mesh, pred_sdf = _load_in_frame(args.pred, frame, resolution)
+    pred_mesh, pred_sdf = _load_in_frame(args.pred, None if args.pred_in_cube else frame, resolution)
     partial_mesh = None if args.partial is None else _load_in_frame(args.partial, frame, None)[0]
-    if frame is not None and not _is_sdf_file(args.pred) and _looks_like_cube_coordinates(pred_mesh, gt_mesh, frame):
-        print(f"warning: {args.pred} lies in the cube [-1, 1]^3 and barely overlaps {args.gt} in that file's "
-              "coordinates: if it was written by `poclab complete` without --world, complete again with --world "
-              "or give the ground truth as an SDF .npz", file=sys.stderr)
+    if (frame is not None and not args.pred_in_cube and not _is_sdf_file(args.pred)
+            and _looks_like_cube_coordinates(pred_mesh, gt_mesh, frame)):
+        print(f"warning: {args.pred} fits {args.gt}'s box in the cube [-1, 1]^3 as it is, and not once moved from "
+              f"that file's coordinates: if `poclab complete` or `poclab mesh` wrote it without --world, pass "
+              "--pred-in-cube (or write it with --world); these scores assume the GT file's coordinates",
+              file=sys.stderr)
     if pred_sdf is None or gt_sdf is None:
         pred_sdf = gt_sdf = None  # IoU needs both grids
     metrics = compute_metrics(pred_mesh, gt_mesh, partial_mesh, pred_sdf=pred_sdf, gt_sdf=gt_sdf, config=config)
@@ -151,17 +164,24 @@ def _load_in_frame(path: Path, frame: Normalization | None, resolution: int | No
 
 def _looks_like_cube_coordinates(pred: trimesh.Trimesh, gt: trimesh.Trimesh, frame: Normalization) -> bool:
     """Whether ``pred`` (moved into GT's cube by ``frame``) was in cube coordinates already: a mesh file of poclab's
-    own output compared with a GT file in world coordinates. True when its file coordinates lie inside [-1, 1]^3
-    while the GT's do not, and the two boxes in the cube overlap by less than a tenth of the smaller one."""
+    own output compared with a GT file in other coordinates. True when the file's own coordinates fit the GT's box
+    in the cube (volume IoU of the two boxes) above one half, and better by more than 0.1 than once moved by
+    ``frame`` (a shift of a tenth of the box already costs most of F1). A ``frame`` near the identity (a GT already
+    in the cube) makes both fits equal: then nothing is wrong and it is False."""
     if len(pred.vertices) == 0 or len(gt.vertices) == 0:
         return False
-    raw_pred, raw_gt = frame.invert(np.asarray(pred.vertices)), frame.invert(np.asarray(gt.vertices))
-    if np.abs(raw_pred).max() > 1.0 + 1e-6 or np.abs(raw_gt).max() <= 1.0 + 1e-6:
-        return False
-    (lo_a, hi_a), (lo_b, hi_b) = pred.bounds, gt.bounds
-    overlap = np.prod(np.clip(np.minimum(hi_a, hi_b) - np.maximum(lo_a, lo_b), 0.0, None))
-    smaller = min(np.prod(hi_a - lo_a), np.prod(hi_b - lo_b))
-    return bool(overlap < 0.1 * smaller)
+    raw = frame.invert(np.asarray(pred.vertices))
+    as_is = _box_iou((raw.min(axis=0), raw.max(axis=0)), gt.bounds)
+    moved = _box_iou(pred.bounds, gt.bounds)
+    return bool(as_is > 0.5 and as_is > moved + 0.1)
+
+
+def _box_iou(a, b) -> float:
+    """Volume IoU of two axis-aligned boxes, each (lower corner, upper corner)."""
+    (lo_a, hi_a), (lo_b, hi_b) = (np.asarray(a[0]), np.asarray(a[1])), (np.asarray(b[0]), np.asarray(b[1]))
+    inter = float(np.prod(np.clip(np.minimum(hi_a, hi_b) - np.maximum(lo_a, lo_b), 0.0, None)))
+    union = float(np.prod(hi_a - lo_a) + np.prod(hi_b - lo_b)) - inter
+    return inter / union if union > 0 else 0.0
 
 
 def _same_frame(a: Normalization, b: Normalization) -> bool:
