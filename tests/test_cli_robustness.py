@@ -183,3 +183,12 @@ def test_check_writable_names_the_target_when_the_folder_refuses(tmp_path, monke
     with pytest.raises(PermissionError) as error:
         check_writable(tmp_path / "eval.json")
     assert error.value.filename == str(tmp_path / "eval.json")
+
+
+def test_version_is_the_package_version(capsys):
+    import poclab
+
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--version"])
+    assert exit_info.value.code == 0
+    assert capsys.readouterr().out.strip() == f"poclab {poclab.__version__}"

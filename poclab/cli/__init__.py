@@ -13,6 +13,8 @@ import signal
 import sys
 import threading
 
+from poclab import __version__
+
 # Sub-command modules, in the order `poclab --help` lists them.
 COMMAND_MODULES = (
     "sdf_cmd",
@@ -33,6 +35,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="poclab",
         description="Partial object completion with SDF latent transformers: SDFs, tiles, P-VAE, SLT, metrics.",
     )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMAND_MODULES:
         try:

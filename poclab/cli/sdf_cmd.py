@@ -30,7 +30,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("-r", "--resolution", type=int, default=64, help="grid size N (default 64)")
     parser.add_argument(
         "--sign", choices=SIGN_METHODS, default="winding",
-        help="winding: exact distance, winding-number sign (closed meshes); shell: paper's flood fill (open meshes)",
+        help="winding (default): exact distance, winding-number sign (closed meshes); shell: the paper's flood fill "
+             "(open meshes)",
     )
     parser.add_argument(
         "--tile-size", type=int, default=16, help="tile size p; the resolution must be a multiple of it (default 16)"

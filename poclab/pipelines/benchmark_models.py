@@ -32,6 +32,7 @@ import json
 import os
 import platform
 import statistics
+import sys
 import time
 from collections.abc import Callable
 from typing import Any
@@ -181,12 +182,17 @@ def run_benchmark(args) -> int:
     else:
         completer = Completer.from_checkpoints(getattr(args, "vae", None), slt_path)
         weights = "trained"
+    # stderr, so that --json stays one object on stdout; the two parts take about half a minute each on 2 cores
+    print(f"bench: the tiny models, median of {repeats} runs per stage (the autoregressive baseline is the slow "
+          "one) ...", file=sys.stderr, flush=True)
     report = {
         "tiny": bench_tiny(completer, repeats) | {"weights": weights},
         "threads": torch.get_num_threads(),
         "load_average_1min": round(os.getloadavg()[0], 2),  # other work on the machine slows every number
         "versions": _versions(),  # the engines behind the numbers
     }
+    print("bench: one forward pass of the paper-size SLT on this CPU (random weights, about 2 GB) ...",
+          file=sys.stderr, flush=True)
     report["paper"] = bench_paper_slt(max(1, min(repeats, 3)))
     if getattr(args, "json", False):
         print(json.dumps(report, indent=2))
