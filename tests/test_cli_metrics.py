@@ -161,3 +161,13 @@ def test_pred_in_cube_is_for_mesh_files(tmp_path, capsys):
     assert main(["metrics", str(pred), str(write_sphere(tmp_path / "gt.obj", 0.6)), "--pred-in-cube"]) == 2
     err = capsys.readouterr().err.strip()
     assert "--pred-in-cube is for mesh files" in err and len(err.splitlines()) == 1
+
+
+def test_a_partial_input_without_surface_is_flagged(tmp_path, capsys):
+    empty = tmp_path / "empty.npz"
+    np.savez(empty, sdf=np.ones((16, 16, 16), dtype=np.float32), resolution=np.int64(16))
+    gt = write_sphere(tmp_path / "gt.obj", 0.6)
+    assert main(["metrics", str(gt), str(gt), "--partial", str(empty), "--points", "2000", "--json"]) == 0
+    out = capsys.readouterr()
+    assert json.loads(out.out)["uhd"] == 0.0
+    assert "has no surface, so UHD" in out.err and len(out.err.strip().splitlines()) == 1

@@ -88,6 +88,9 @@ def run(args: argparse.Namespace) -> int:
     gt_mesh, gt_sdf, frame = _load_ground_truth(args.gt, resolution)
     pred_mesh, pred_sdf = _load_in_frame(args.pred, None if args.pred_in_cube else frame, resolution)
     partial_mesh = None if args.partial is None else _load_in_frame(args.partial, frame, None)[0]
+    if partial_mesh is not None and len(partial_mesh.faces) == 0:
+        print(f"warning: {args.partial} has no surface, so UHD (partial input -> completion) has no points to "
+              "measure and is 0 by convention", file=sys.stderr)
     if (frame is not None and not args.pred_in_cube and not _is_sdf_file(args.pred)
             and _looks_like_cube_coordinates(pred_mesh, gt_mesh, frame)):
         print(f"warning: {args.pred} fits {args.gt}'s box in the cube [-1, 1]^3 as it is, and not once moved from "

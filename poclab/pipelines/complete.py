@@ -281,6 +281,7 @@ class Completer:
                 stages.append(("rescue", t_rescue - t2))
             for key, seconds in stages:
                 timings[key] = round(timings.get(key, 0.0) + _ms(seconds), 3)
+        check_model_output(grid, self.pvae_path)
         return grid, rescued
 
     def decode_keeping_given(
@@ -328,6 +329,15 @@ class Completer:
                 f"({self.tiles_per_axis}^3 tiles, True = unknown), got shape {mask.shape} of {mask.dtype}"
             )
         return mask.reshape(-1).astype(bool)
+
+
+def check_model_output(grid: np.ndarray, pvae_path: Path | None) -> None:
+    """Raise CheckpointError when a decoded grid holds NaN or infinite values: the input was checked to be finite,
+    so the weights are at fault (a damaged file, or a training run that diverged), not the user's shape."""
+    if not np.isfinite(grid).all():
+        named = f" (P-VAE {pvae_path})" if pvae_path is not None else ""
+        raise CheckpointError(f"the models produced NaN or infinite values{named}: a checkpoint is damaged or its "
+                              "training diverged; use other weights (--vae, --checkpoint) or retrain")
 
 
 def _ms(seconds: float) -> float:

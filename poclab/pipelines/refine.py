@@ -28,7 +28,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from poclab.errors import ConfigError, ResolutionError, SDFError
+from poclab.errors import CheckpointError, ConfigError, ResolutionError, SDFError
 from poclab.geometry.metrics import MetricConfig, compute_metrics
 from poclab.geometry.surface_sampling import DEFAULT_POINTS
 from poclab.geometry.tile_sampling import normalize_grid_tiles
@@ -38,6 +38,8 @@ from poclab.models.pvae import PVAE, tokens_from_latents
 from poclab.pipelines.shape_input import check_grid, surface_mesh
 
 RECON_METRICS = ("iou", "f1", "cd", "hd")
+MAX_LR = 10.0  # bounds of RefineSettings (see there)
+MAX_NOISE = 1e3
 
 
 @dataclass(frozen=True)
@@ -61,12 +63,14 @@ class RefineSettings:
         if not isinstance(self.steps, int) or self.steps <= 0:
             raise ConfigError(f"refinement needs a positive number of steps, got {self.steps!r}; "
                               f"e.g. {flag_prefix}steps 200")
-        if not self.lr > 0:
-            raise ConfigError(f"the refinement learning rate must be positive, got {self.lr!r}; "
+        # The bounds also refuse NaN and inf. Far larger rates overflow Adam's float32 step; rates that work are
+        # 5e-3 (the paper's) to 5e-2, so 10 leaves room to experiment. Codes are O(1), and so is any useful noise.
+        if not 0 < self.lr <= MAX_LR:
+            raise ConfigError(f"the refinement learning rate must be in (0, {MAX_LR:g}], got {self.lr!r}; "
                               f"e.g. {flag_prefix}lr 5e-3")
-        if not self.noise >= 0:
-            raise ConfigError(f"the start noise must be a standard deviation >= 0, got {self.noise!r}; "
-                              f"e.g. {flag_prefix}noise 1e-2")
+        if not 0 <= self.noise <= MAX_NOISE:
+            raise ConfigError(f"the start noise must be a standard deviation in [0, {MAX_NOISE:g}], got "
+                              f"{self.noise!r}; e.g. {flag_prefix}noise 1e-2")
         if self.record_every <= 0:
             raise ConfigError(f"record_every must be positive, got {self.record_every!r}")
 
@@ -163,6 +167,9 @@ def refine_codes(
         target = pvae.clip(tiles)
         with torch.no_grad():
             encoder_errors = _tile_errors(pvae.decode(start), target)
+        if not torch.isfinite(encoder_errors).all():  # the input was checked to be finite: the weights are not
+            raise CheckpointError("the P-VAE decodes its own codes of this shape to NaN or infinite values: its "
+                                  "checkpoint is damaged or its training diverged; use other weights (--vae)")
         generator = torch.Generator().manual_seed(settings.seed)
         codes = start + settings.noise * torch.randn(start.shape, generator=generator).to(device)
         codes.requires_grad_(True)
@@ -186,6 +193,7 @@ def refine_codes(
             bar.update()
         bar.close()
         t3 = time.perf_counter()
+
     timings = {
         "encode": _ms(t1 - t0),
         "refine": _ms(t3 - t2),
