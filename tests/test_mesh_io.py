@@ -90,8 +90,10 @@ def test_missing_path_and_unknown_extension(tmp_path):
     with pytest.raises(MeshError, match="unknown mesh extension"):
         save_mesh(trimesh.creation.box(), tmp_path / "box.dae")
     (tmp_path / "out.obj").mkdir()
-    with pytest.raises(MeshError, match="is a directory; give a file name"):
-        check_mesh_path(tmp_path / "out.obj")
+    (tmp_path / "results").mkdir()
+    for folder in ("out.obj", "results"):  # a folder without an extension is still named as a folder
+        with pytest.raises(MeshError, match="is a directory; give a file name"):
+            check_mesh_path(tmp_path / folder)
     with pytest.raises(MeshError, match="does not exist; create it first"):
         check_mesh_path(tmp_path / "absent" / "box.obj")
     assert check_mesh_path(tmp_path / "Box.PLY") == ".ply" and not list(tmp_path.glob("Box*"))

@@ -56,3 +56,13 @@ def test_refinement_says_which_setting_or_file_is_at_fault():
     _poison(completer.pvae)
     with pytest.raises(CheckpointError, match="the P-VAE decodes its own codes of this shape to NaN"):
         refine_codes(completer.pvae, sdf, steps=2, resolution=32)
+
+
+def test_checkpoint_paths_are_paths():
+    from poclab.pipelines.complete import Completer
+
+    for bad in ("", 123):
+        with pytest.raises(CheckpointError, match="must be a file path"):
+            Completer.from_checkpoints(bad)
+        with pytest.raises(CheckpointError, match="the slt checkpoint must be a file path"):
+            Completer.from_checkpoints(None, bad)

@@ -78,6 +78,8 @@ def test_variant_errors(variants, tmp_path):
     pvae, slt = save_small_models(tmp_path)
     with pytest.raises(CheckpointError, match="--targets refined"):
         VariantCompleter.from_checkpoints(pvae, slt, slt)  # a plain SLT is not SLT-AD
+    with pytest.raises(CheckpointError, match="holds a pvae checkpoint but a slt one is needed"):
+        VariantCompleter.from_checkpoints(pvae, slt, pvae)  # nor is a P-VAE, and the error says which it is
 
 
 def test_paper_table_10_has_four_variants_on_half_and_oct():

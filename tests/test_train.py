@@ -288,6 +288,8 @@ def test_export_never_writes_over_a_runs_checkpoint_and_weights_only_are_not_res
         (str(checkpoint), str(tmp_path / "logged" / "checkpoint.pt"), "resumable checkpoint of a run"),
         (str(checkpoint), str(tmp_path), "is a directory; give a file name"),
         (str(checkpoint), str(tmp_path / "typo" / "cut.pt"), "directory " + str(tmp_path / "typo") + " does not exist"),
+        (str(checkpoint), str(tmp_path / "cut.npz"), "give a name ending in .pt, e.g. -o " + str(tmp_path / "cut.pt")),
+        (str(checkpoint), str(tmp_path / "weights"), "give a name ending in .pt"),
     ]
     for source, out, message in refused:
         assert cli_main(["export", source, "-o", out]) == 2, out
@@ -384,3 +386,19 @@ def test_report_of_a_stopped_run_shows_losses_only_when_there_are_some(logs, lin
     monkeypatch.delenv("RANK", raising=False)
     _report(Path("r_resumed"), SimpleNamespace(step=2, finished=False, last_logs=logs), "pvae")
     assert capsys.readouterr().out.strip() == line
+
+
+def test_a_run_that_cannot_start_says_why_and_leaves_no_directory(records, tmp_path):
+    from poclab.errors import DatasetError
+
+    for name, start in (("vae", lambda out: train_vae(small_config(), [], out, vae_settings(steps=1), progress=False)),
+                        ("slt", lambda out: train_slt(small_config(), [], tmp_path / "absent.pt", out,
+                                                      SLTTrainConfig(steps=1), progress=False))):
+        out = tmp_path / name
+        with pytest.raises(DatasetError, match="train split holds no shapes; build one that has some"):
+            start(out)
+        assert not out.exists()
+    a_file = tmp_path / "box.obj"
+    a_file.write_text("not a run")
+    with pytest.raises(CheckpointError, match="--out .*box.obj is a file, not a run directory"):
+        train_vae(small_config(), records, a_file, vae_settings(steps=1), progress=False)

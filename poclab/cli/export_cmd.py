@@ -48,6 +48,9 @@ def check_output(source: Path, out: Path) -> None:
     from poclab.pipelines.run_dir import CHECKPOINT_NAME
 
     check_output_file(out, "exported.pt")
+    if out.suffix.lower() != ".pt":  # every poclab command that reads weights looks for a torch .pt file
+        raise PoclabError(f"-o {out}: exported weights are a torch file; give a name ending in .pt, e.g. "
+                          f"-o {out.with_suffix('.pt')}")
     if out.resolve() == source.resolve():
         raise PoclabError(f"-o {out} is the checkpoint being exported; write the weights to another file, "
                           f"e.g. -o {out.with_name(out.stem + '-weights.pt')}")

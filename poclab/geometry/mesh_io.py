@@ -127,9 +127,9 @@ def check_mesh_path(path: str | os.PathLike) -> str:
         MeshError: the extension names no mesh format, ``path`` is a directory, or its directory does not exist.
     """
     path = Path(path)
-    suffix = _check_extension(path)
-    if path.is_dir():
+    if path.is_dir():  # first: a folder has no extension, and "unknown extension" would mislead
         raise MeshError(f"{path} is a directory; give a file name such as {path / 'completed.obj'}")
+    suffix = _check_extension(path)
     if not path.parent.exists():
         raise MeshError(f"{path}: directory {path.parent} does not exist; create it first")
     return suffix

@@ -38,6 +38,7 @@ Everything runs on the CPU in eval mode under ``torch.no_grad``, so the same inp
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -150,10 +151,11 @@ class Completer:
                 SLT was trained on the latents of another P-VAE (preset, resolution, architecture or, when the SLT
                 checkpoint records it, the P-VAE file's SHA-256).
         """
-        pvae_path = Path(pvae_path or default_checkpoint("pvae"))
+        # None means "the shipped file"; anything else is a path (an empty string is no path, not the default)
+        pvae_path, slt_path = (_checkpoint_path(p, kind) for p, kind in ((pvae_path, "pvae"), (slt_path, "slt")))
         pvae_ckpt = load_checkpoint(pvae_path, "pvae", expect_preset=preset)
         slt_ckpt = load_checkpoint(
-            slt_path or default_checkpoint("slt"),
+            slt_path,
             "slt",
             expect_preset=pvae_ckpt.config.name,
             expect_resolution=pvae_ckpt.config.resolution,
@@ -329,6 +331,16 @@ class Completer:
                 f"({self.tiles_per_axis}^3 tiles, True = unknown), got shape {mask.shape} of {mask.dtype}"
             )
         return mask.reshape(-1).astype(bool)
+
+
+def _checkpoint_path(path, kind: str) -> Path:
+    """``path`` as a Path, the shipped checkpoint of ``kind`` for None; CheckpointError for what is no path."""
+    if path is None:
+        return default_checkpoint(kind)
+    if not isinstance(path, (str, os.PathLike)) or str(path) == "":
+        raise CheckpointError(f"the {kind} checkpoint must be a file path (str or os.PathLike), got {path!r}; "
+                              "pass None for the shipped one")
+    return Path(path)
 
 
 def check_model_output(grid: np.ndarray, pvae_path: Path | None) -> None:

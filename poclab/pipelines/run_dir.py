@@ -28,6 +28,9 @@ IDENTITY_KEYS = {
     "init_sha256": "the --init checkpoint",
     "targets": "the targets (--targets)",
 }
+# Both trainers say this before they make a run directory, so that a run that cannot start leaves none behind.
+NO_TRAINING_SHAPES = ("the data set's train split holds no shapes; build one that has some "
+                      "(`poclab dataset synthetic --out DIR --count N`, or --splits with a train share above 0)")
 
 
 class RunDir:
@@ -44,6 +47,8 @@ class RunDir:
         create: bool = True,
     ):
         self.path = Path(path)
+        if self.path.exists() and not self.path.is_dir():
+            raise CheckpointError(f"--out {self.path} is a file, not a run directory; pick another --out")
         self.kind = kind
         self.model_config = model_config
         self.settings = dict(settings)

@@ -101,13 +101,15 @@ class VariantCompleter:
                 trained on refined targets.
         """
         base = Completer.from_checkpoints(pvae_path, slt_path, keep_given=keep_given, runtime=runtime)
+        # Loaded first, so that a file of the wrong kind (a P-VAE, say) is named as such, not as an SLT that was
+        # trained on the wrong targets.
+        slt_ad = Completer.from_checkpoints(base.pvae_path, slt_ad_path).slt
         targets = read_checkpoint(slt_ad_path).get("extra", {}).get("targets")
         if targets != "refined":
             raise CheckpointError(
                 f"{slt_ad_path} was not trained on refined codes (targets {targets or 'means'!r}); "
                 "train SLT-AD with `poclab train slt --targets refined`"
             )
-        slt_ad = Completer.from_checkpoints(base.pvae_path, slt_ad_path).slt
         return cls(base, slt_ad)
 
     def complete(self, sdf: np.ndarray, mask: np.ndarray, variant: str) -> CompletionResult:

@@ -117,7 +117,8 @@ def build_tile_bank(records: Sequence, config: TileBankConfig, cache_dir: str | 
     """
     if len(records) == 0:
         raise DatasetError(
-            "no training shapes to cut tiles from; build the data set first (`poclab dataset synthetic DIR`)"
+            "no training shapes to cut tiles from; build a data set that has some (`poclab dataset synthetic --out DIR "
+            "--count N`, or --splits with a train share above 0)"
         )
     fingerprint = fingerprint or dataset_fingerprint(records)
     settings = {"fingerprint": fingerprint, **asdict(config)}

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from poclab.models.checkpoint import file_sha256, load_checkpoint
-from poclab.errors import CheckpointError, ConfigError
+from poclab.errors import CheckpointError, ConfigError, DatasetError
 from poclab.models.config import ModelConfig
 from poclab.models.masks import sample_training_masks, surface_tiles
 from poclab.models.slt import SLT, grow_depth, slt_loss
@@ -41,7 +41,7 @@ from poclab.pipelines.engine import Distributed, LoopConfig, LoopResult, LossLog
 from poclab.pipelines.latent_cache import build_latent_cache, load_frozen_pvae
 from poclab.pipelines.refine import RefineSettings
 from poclab.pipelines.truth_tile_cache import build_truth_tile_cache
-from poclab.pipelines.run_dir import RunDir, portable_settings
+from poclab.pipelines.run_dir import NO_TRAINING_SHAPES, RunDir, portable_settings
 
 
 @dataclass(frozen=True)
@@ -151,6 +151,8 @@ def train_slt(
 
     ``on_log(row)`` receives every row of ``log.csv`` as it is written (a live loss plot).
     """
+    if len(train_records) == 0:  # before the run directory is made: a failed start leaves nothing behind
+        raise DatasetError(NO_TRAINING_SHAPES)
     slt_config = model_config.slt
     train = _resolved(train, model_config)
     dist = Distributed.from_env()

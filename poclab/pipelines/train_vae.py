@@ -24,12 +24,13 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 
+from poclab.errors import DatasetError
 from poclab.geometry.metrics import MetricConfig, compute_metrics, iou
 from poclab.models.config import ModelConfig
 from poclab.models.grid_codes import reconstruct_grid
 from poclab.models.pvae import PVAE, pvae_loss
 from poclab.pipelines.engine import Distributed, LoopConfig, LoopResult, LossLog, run_loop, step_batches
-from poclab.pipelines.run_dir import RunDir
+from poclab.pipelines.run_dir import NO_TRAINING_SHAPES, RunDir
 from poclab.pipelines.shape_input import surface_mesh
 from poclab.pipelines.cache_keys import dataset_fingerprint
 from poclab.pipelines.tile_bank import TileBank, TileBankConfig, build_tile_bank, shape_mesh
@@ -94,6 +95,8 @@ def train_vae(
     and replays exactly what an uninterrupted run would have done. ``on_log(row)`` receives every row of
     ``log.csv`` as it is written (a live loss plot, :class:`poclab.widgets.training_plot.LossPlot`).
     """
+    if len(train_records) == 0:  # before the run directory is made: a failed start leaves nothing behind
+        raise DatasetError(NO_TRAINING_SHAPES)
     train = _resolved(train, model_config)
     dist = Distributed.from_env()
     fingerprint = dataset_fingerprint(train_records)  # hashes every shape: once, for the checkpoint and the bank
