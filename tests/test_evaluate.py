@@ -171,6 +171,8 @@ def test_cli_retrieval_searches_the_data_set_it_is_given_and_notes_another(tmp_p
 
     assert main([*common, "--retrieval-data", str(tmp_path / "absent")]) == 2
     assert "does not exist" in capsys.readouterr().err
+    assert main([*common, "--retrieval-data", str(large), "--no-baselines"]) == 2  # nothing would search it
+    assert "neither is scored here; drop it" in capsys.readouterr().err
 
 
 def test_cli_vae_only_needs_no_slt_checkpoint(tmp_path, capsys):
@@ -182,8 +184,11 @@ def test_cli_vae_only_needs_no_slt_checkpoint(tmp_path, capsys):
                          progress=False)
     pvae, _ = save_small_models(tmp_path)
     out = tmp_path / "recon.json"
-    code = main(["evaluate", "--data", str(root), "--vae", str(pvae), "--checkpoint", str(tmp_path / "absent.pt"),
-                 "--vae-only", "--points", "300", "-o", str(out)])
+    for unused in (["--checkpoint", str(tmp_path / "absent.pt")], ["--runtime", "onnx"]):  # the SLT's: refused
+        assert main(["evaluate", "--data", str(root), "--vae", str(pvae), "--vae-only", *unused]) == 2
+        err = capsys.readouterr().err
+        assert f"without the SLT; drop {unused[0]}, or drop --vae-only" in err and len(err.splitlines()) == 1
+    code = main(["evaluate", "--data", str(root), "--vae", str(pvae), "--vae-only", "--points", "300", "-o", str(out)])
     assert code == 0
     report = json.loads(out.read_text())
     assert [r["method"] for r in report["rows"]][0] == "P-VAE recon"

@@ -97,9 +97,17 @@ def run(args: argparse.Namespace) -> int:
 
     if args.limit is not None and args.limit <= 0:
         raise PoclabError(f"--limit must be positive, got {args.limit}")
-    if args.vae_only and args.rescue:
-        raise PoclabError("--vae-only scores the P-VAE's reconstructions alone; drop --rescue, or drop --vae-only")
+    if args.vae_only:
+        unused = [flag for flag, given in (("--checkpoint", args.checkpoint is not None), ("--rescue", args.rescue),
+                                           ("--runtime", args.runtime != "torch")) if given]
+        if unused:
+            raise PoclabError(f"--vae-only scores the P-VAE's reconstructions alone, without the SLT; drop "
+                              f"{' and '.join(unused)}, or drop --vae-only")
     with_rescue = args.rescue and not args.vae_only
+    if args.retrieval_data is not None and (args.vae_only or args.no_baselines) and not with_rescue:
+        raise PoclabError("--retrieval-data names the training shapes of the retrieval baseline and the surface "
+                          "rescue, and neither is scored here; drop it, or score one of them (no --no-baselines, "
+                          "or --rescue)")
     # None means "not given": a ratio for a rescue row that will not be scored is refused, the default value too.
     if args.rescue_ratio is not None and not with_rescue:
         raise PoclabError("--rescue-ratio sets up the row of the SLT with surface rescue; add --rescue, or drop "

@@ -65,19 +65,19 @@ def register(subparsers) -> None:
                                 "stages of the shipped tiny SLT and SLT-AD were trained with --layers 4")
             p.add_argument("--targets", choices=("means", "refined"), default="means",
                            help="encoder means (the SLT, default) or refined codes (SLT-AD)")
-            p.add_argument("--refine-steps", type=int, default=200, help="SLT-AD: Adam steps per shape (default 200)")
-            p.add_argument("--refine-lr", type=float, default=5e-3, help="SLT-AD: refinement learning rate")
+            p.add_argument("--refine-steps", type=int, help="SLT-AD: Adam steps per shape (default 200)")
+            p.add_argument("--refine-lr", type=float, help="SLT-AD: refinement learning rate (default 5e-3)")
             p.add_argument("--init", type=Path,
                            help="start from the weights of this SLT checkpoint (fine-tuning; fresh optimizer); "
                                 "a shallower one is grown to the preset's depth")
-            p.add_argument("--refine-noise", type=float, default=1e-2, help="SLT-AD: std of the start's noise")
+            p.add_argument("--refine-noise", type=float, help="SLT-AD: std of the start's noise (default 1e-2)")
             p.add_argument("--sdf-loss-weight", type=float, default=0.0,
                            help="weight of an extra loss on masked surface tiles decoded by the P-VAE, against "
                                 "the shape's SDF (default 0: the paper's latent L1 alone; the shipped SLT: 1)")
-            p.add_argument("--sdf-inside-weight", type=float, default=2.0,
+            p.add_argument("--sdf-inside-weight", type=float,
                            help="with --sdf-loss-weight: extra weight of voxels inside the shape (default 2; the "
                                 "shipped SLT's last two stages: 5, then 10, which leave fewer parts out)")
-            p.add_argument("--sdf-tiles", type=int, default=4,
+            p.add_argument("--sdf-tiles", type=int,
                            help="with --sdf-loss-weight: decoded tiles per shape and step (default 4)")
         p.set_defaults(func=run_vae if name == "vae" else run_slt)
 
@@ -151,8 +151,14 @@ def run_slt(args) -> int:
 
     config = _setup(args)
     refined = args.targets == "refined"
-    refine = RefineSettings(args.refine_steps, args.refine_lr, args.refine_noise, args.seed,
-                            flag_prefix="--refine-") if refined else None
+    # Flags default to None ("not given"), so that one given for a part of training that is off is refused
+    # rather than silently ignored; then None becomes the default value.
+    _refuse_unused(args, ("refine_steps", "refine_lr", "refine_noise"), refined, "SLT-AD's refined targets",
+                   "add --targets refined")
+    _refuse_unused(args, ("sdf_inside_weight", "sdf_tiles"), args.sdf_loss_weight > 0, "the decoded-SDF loss",
+                   "add --sdf-loss-weight W (e.g. 1)")
+    refine = RefineSettings(_given(args.refine_steps, 200), _given(args.refine_lr, 5e-3),
+                            _given(args.refine_noise, 1e-2), args.seed, flag_prefix="--refine-") if refined else None
     vae = args.vae or default_checkpoint("pvae")
     load_frozen_pvae(vae, config)  # a bad --vae fails here, before any data set is built
     settings = SLTTrainConfig(
@@ -167,8 +173,8 @@ def run_slt(args) -> int:
         refine=refine,
         init=None if args.init is None else str(args.init),
         sdf_weight=args.sdf_loss_weight,
-        sdf_inside_weight=args.sdf_inside_weight,
-        sdf_tiles=args.sdf_tiles,
+        sdf_inside_weight=_given(args.sdf_inside_weight, 2.0),
+        sdf_tiles=_given(args.sdf_tiles, 4),
     )
     out = args.out or Path("runs") / f"{config.name}_{'slt_ad' if refined else 'slt'}"
     check_run(config, vae, out, settings, args.resume)  # likewise (and a bad --init), before the data set
@@ -190,3 +196,16 @@ def _report(out: Path, result, kind: str) -> None:
         print(f"trained {kind}: {result.step} steps{losses}; weights in {out / (kind + '.pt')}")
     else:
         print(f"stopped at step {result.step}{losses}; continue with --resume --out {out}")
+
+
+def _given(value, default):
+    """A flag's value, or ``default`` where it was not given (None)."""
+    return default if value is None else value
+
+
+def _refuse_unused(args, names: tuple[str, ...], used: bool, what: str, fix: str) -> None:
+    """PoclabError when one of the flags ``names`` was given although ``what`` is off (``used`` False)."""
+    given = [f"--{name.replace('_', '-')}" for name in names if getattr(args, name) is not None]
+    if given and not used:
+        raise PoclabError(f"{' and '.join(given)} set up {what}, which this run does not use; {fix}, or drop "
+                          f"{'it' if len(given) == 1 else 'them'}")
