@@ -102,6 +102,17 @@ def test_bad_grid_and_mask_raise(completer, sphere):
         completer.complete(sphere_grid(16, 0.5), task_mask("Half", 4))
     with pytest.raises(MaskError, match="64 boolean"):
         completer.complete(sphere, np.ones(8, bool))
+    half = task_mask("Half", 4)
+    with pytest.raises(MaskError, match=r"shaped \(64,\) or \(4, 4, 4\).*got shape \(8, 8\)"):
+        completer.complete(sphere, half.reshape(8, 8))  # 64 entries, but no tile grid
+    with pytest.raises(MaskError, match="with values other than 0 and 1"):
+        completer.complete(sphere, np.arange(64))
+    as_ints = completer.complete(sphere, half.astype(np.int64)).sdf  # 0/1 integers and (T, T, T) are masks
+    assert np.array_equal(as_ints, completer.complete(sphere, half.reshape(4, 4, 4)).sdf)
+    with pytest.raises(MaskError, match="64 boolean"):
+        completer.encode_grid(sphere, np.ones(3, bool))
+    with pytest.raises(MaskError, match="a mask seed must be an integer >= 0, got -1"):
+        completer.complete_task(sphere, "r25", seed=-1)
 
 
 def test_partial_sdf_and_mesh_keep_only_given_tiles(sphere):

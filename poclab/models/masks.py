@@ -120,7 +120,10 @@ def sample_training_masks(
 
 
 def task_mask(task: str, tiles_per_axis: int = 4, seed: int = 0) -> np.ndarray:
-    """The mask [T^3] bool (True = unknown) of an evaluation task in TASKS; ``seed`` only matters for R25/R50/R75."""
+    """The mask [T^3] bool (True = unknown) of an evaluation task in TASKS; ``seed`` (an integer >= 0) only matters
+    for R25/R50/R75."""
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise MaskError(f"a mask seed must be an integer >= 0, got {seed!r}")
     coords = _coords(tiles_per_axis)
     upper = coords >= int(tiles_per_axis) // 2
     name = str(task).upper()

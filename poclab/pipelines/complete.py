@@ -193,6 +193,7 @@ class Completer:
         ``which`` (T^3,) bool selects the tiles to encode; the others are left as zero tokens (they are unknown and
         the SLT replaces them by its mask token). All tiles are encoded when it is None.
         """
+        which = None if which is None else self.check_mask(which)  # the same shapes a mask may take
         return encode_grid(self.pvae, check_grid(sdf, self.config.resolution), self.config.resolution, which)
 
     def decode_tokens(self, tokens: torch.Tensor) -> np.ndarray:
@@ -323,12 +324,17 @@ class Completer:
         return self.decode_tokens(self.encode_grid(sdf))
 
     def check_mask(self, mask: np.ndarray) -> np.ndarray:
-        """``mask`` as a flat (T^3,) bool array, or MaskError if it has the wrong size."""
+        """``mask`` as a flat (T^3,) bool array: (T^3,) or (T, T, T) [i, j, k], bool or 0/1 integers; else
+        MaskError."""
         mask = np.asarray(mask)
-        if mask.size != self.config.n_tokens or mask.dtype.kind not in "bui":
+        t, n = self.tiles_per_axis, self.config.n_tokens
+        shaped = mask.shape in ((n,), (t, t, t))
+        binary = mask.dtype == bool or (mask.dtype.kind in "ui" and np.isin(mask, (0, 1)).all())
+        if not (shaped and binary):
             raise MaskError(
-                f"a tile mask for this model needs {self.config.n_tokens} boolean entries "
-                f"({self.tiles_per_axis}^3 tiles, True = unknown), got shape {mask.shape} of {mask.dtype}"
+                f"a tile mask for this model needs {n} boolean entries, shaped ({n},) or ({t}, {t}, {t}) "
+                f"({t}^3 tiles, True = unknown), got shape {mask.shape} of {mask.dtype}"
+                + ("" if binary or not shaped else " with values other than 0 and 1")
             )
         return mask.reshape(-1).astype(bool)
 
