@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 from poclab.cli.common import check_has_surface, finite_or_none, format_metric
@@ -152,6 +153,9 @@ def _rescue(completer, data: Path | None, ratio: float):
 
     resolution = completer.config.resolution
     root = data_root(data, resolution) if data is not None else embedded_dataset(resolution)
+    # Reading every training shape and its latents takes seconds (more for a large set): say what is going on.
+    print(f"surface rescue: reading the exemplars, every tile of the training shapes of {root} ...",
+          file=sys.stderr, flush=True)
     records = list(open_split(root, "train", resolution))
     if not records:
         raise DatasetError(f"the train split of {root} holds no shapes for the surface rescue; pass --rescue-data")

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import math
 import os
 import zipfile
 import zlib
@@ -97,9 +98,16 @@ def shape_split(seed: int, category: str, rank: int, splits: Sequence[float]) ->
 
 
 def _check_splits(splits: Sequence[float]) -> tuple[float, float, float]:
-    values = tuple(float(s) for s in splits)
-    if len(values) != 3 or min(values) < 0 or abs(sum(values) - 1.0) > 1e-6 or values[0] <= 0:
-        raise DatasetError(f"splits {splits!r} must be three fractions (train, val, test) >= 0 summing to 1, e.g. 0.8,0.1,0.1")
+    message = (f"splits {splits!r} must be three finite fractions (train, val, test) summing to 1, train > 0 and "
+               "val, test >= 0, e.g. 0.8,0.1,0.1")
+    try:
+        values = tuple(float(s) for s in splits)
+    except (TypeError, ValueError):
+        raise DatasetError(message) from None
+    # every comparison with NaN is false, so finiteness is checked first: a NaN would pass the others
+    if (len(values) != 3 or not all(math.isfinite(v) for v in values) or min(values) < 0
+            or abs(sum(values) - 1.0) > 1e-6 or values[0] <= 0):
+        raise DatasetError(message)
     return values
 
 
@@ -133,7 +141,54 @@ def read_index(root: str | os.PathLike) -> dict:
     if index.get("format_version") != FORMAT_VERSION:
         raise DatasetError(f"{root} uses data set format {index.get('format_version')}, this poclab reads "
                            f"{FORMAT_VERSION}; delete it and rebuild")
+    problem = _index_problem(index)
+    if problem:
+        raise DatasetError(f"{path} is damaged ({problem}); delete {root} and rebuild it")
     return index
+
+
+# What the readers of an index take from it (``poclab dataset info``, ShapeDataset, the builders' resume checks);
+# both builders write all of them from the first index on, interrupted builds included.
+_INDEX_KEYS = ("generator_version", "sdf_sign", "resolution", "seed", "categories", "splits", "count", "complete",
+               "shapes")
+_ENTRY_KEYS = ("id", "category", "split", "file")
+
+
+def _index_problem(index: dict) -> str | None:
+    """What is wrong with the fields of an index that the readers use, or None: checked here once, so that a
+    hand-edited or damaged index.json gives one clear error instead of a KeyError deep inside a reader."""
+    def whole(value) -> bool:  # a JSON true is a Python int too, but no count or seed
+        return isinstance(value, int) and not isinstance(value, bool)
+
+    missing = [key for key in _INDEX_KEYS if key not in index]
+    if missing:
+        return f"no {', '.join(repr(k) for k in missing)}"
+    if not whole(index["resolution"]) or index["resolution"] <= 0:
+        return f"'resolution' {index['resolution']!r} is not a positive integer"
+    if not whole(index["seed"]):
+        return f"'seed' {index['seed']!r} is not an integer"
+    if not whole(index["count"]) or index["count"] < 0:
+        return f"'count' {index['count']!r} is not a number of shapes"
+    if not isinstance(index["complete"], bool):
+        return f"'complete' {index['complete']!r} is not true or false"
+    if not isinstance(index["sdf_sign"], str):
+        return f"'sdf_sign' {index['sdf_sign']!r} is not a name"
+    if not isinstance(index["splits"], dict):
+        return f"'splits' {index['splits']!r} is not a mapping of split names to fractions"
+    categories = index["categories"]
+    if not isinstance(categories, list) or not categories or not all(isinstance(c, str) for c in categories):
+        return "'categories' is not a non-empty list of names"
+    if not isinstance(index["shapes"], list):
+        return f"'shapes' is a {type(index['shapes']).__name__}, not a list of shape entries"
+    for k, entry in enumerate(index["shapes"]):
+        if not isinstance(entry, dict):
+            return f"shape entry {k} is not a mapping of id, category, split and file"
+        lacking = [key for key in _ENTRY_KEYS if not isinstance(entry.get(key), str)]
+        if lacking:
+            return f"shape entry {k} has no {' or '.join(repr(key) for key in lacking)} name"
+        if entry["split"] not in SPLITS:
+            return f"shape entry {k} has the unknown split {entry['split']!r}"
+    return None
 
 
 def holds_source_files(root: Path, look_at: int = 10_000) -> bool:

@@ -313,16 +313,31 @@ def load_sdf_npz(path: str | os.PathLike) -> tuple[np.ndarray, Normalization | N
     if "sdf" not in arrays:
         raise SDFError(f"{path}: has no 'sdf' array (keys: {', '.join(arrays) or 'none'}); write it with `poclab sdf`")
     grid = check_sdf_grid(arrays["sdf"], str(path))
-    if "resolution" in arrays and int(arrays["resolution"]) != grid.shape[0]:
-        raise SDFError(f"{path}: 'resolution' {int(arrays['resolution'])} does not match the grid {grid.shape}")
+    if "resolution" in arrays:
+        resolution = arrays["resolution"]
+        # a string or a list of sizes is no resolution (int() of them fails), nor is 64.5 (int() would round it)
+        if resolution.size != 1 or not _is_real(resolution) or not float(resolution.item()).is_integer():
+            found = repr(resolution.tolist()) if resolution.size <= 3 else f"an array of shape {resolution.shape}"
+            raise SDFError(f"{path}: 'resolution' must be one whole number, got {found}; write the file with "
+                           "`poclab sdf`")
+        if int(resolution.item()) != grid.shape[0]:
+            raise SDFError(f"{path}: 'resolution' {int(resolution.item())} does not match the grid {grid.shape}")
     if ("center" in arrays) != ("scale" in arrays):
         raise SDFError(f"{path}: stores only one of 'center' and 'scale'; store both or neither")
     if "center" not in arrays:
         return grid, None
-    center, scale = np.asarray(arrays["center"], dtype=np.float64), np.asarray(arrays["scale"], dtype=np.float64)
-    if center.shape != (3,) or scale.size != 1 or not np.isfinite(center).all() or not float(scale) > 0:
-        raise SDFError(f"{path}: 'center' must be 3 finite numbers and 'scale' one positive number")
-    return grid, Normalization(center=tuple(float(c) for c in center), scale=float(scale))
+    center, scale = arrays["center"], arrays["scale"]
+    # numeric dtypes only: a string array would give a ValueError in the cast, or worse, "3" would read as 3.0
+    if center.shape != (3,) or not _is_real(center) or not np.isfinite(center.astype(np.float64)).all():
+        raise SDFError(f"{path}: 'center' must be 3 finite numbers; write the file with `poclab sdf`")
+    if scale.size != 1 or not _is_real(scale) or not 0 < float(scale.item()) < np.inf:
+        raise SDFError(f"{path}: 'scale' must be one positive number; write the file with `poclab sdf`")
+    return grid, Normalization(center=tuple(float(c) for c in center), scale=float(scale.item()))
+
+
+def _is_real(array: np.ndarray) -> bool:
+    """Whether an array read from a file holds integer or floating-point numbers (no strings, booleans, complex)."""
+    return np.issubdtype(array.dtype, np.integer) or np.issubdtype(array.dtype, np.floating)
 
 
 def check_sdf_grid(grid: np.ndarray, name: str = "sdf") -> np.ndarray:
@@ -331,6 +346,10 @@ def check_sdf_grid(grid: np.ndarray, name: str = "sdf") -> np.ndarray:
         raise SDFError(f"{name}: the SDF must be a cubic (N, N, N) grid, got shape {grid.shape}")
     if not np.issubdtype(grid.dtype, np.floating):
         raise SDFError(f"{name}: the SDF must hold floating-point values, got {grid.dtype}")
+    # checked after the cast: a float64 value beyond float32's range (1e300) is finite until it becomes inf
+    with np.errstate(over="ignore"):  # the overflow is reported below, as an SDFError, not as a numpy warning
+        grid = grid.astype(np.float32, copy=False)
     if not np.isfinite(grid).all():
-        raise SDFError(f"{name}: the SDF contains NaN or infinite values; recompute it")
-    return grid.astype(np.float32, copy=False)
+        raise SDFError(f"{name}: the SDF contains NaN or infinite values (or values too large for float32); "
+                       "recompute it")
+    return grid

@@ -128,7 +128,13 @@ def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise CheckpointError(f"{path} is not a poclab checkpoint (no '{FORMAT}' header); pass a file saved by poclab")
     version = payload.get("format_version")
-    if not isinstance(version, int) or version > FORMAT_VERSION:
+    # only a newer version is worth upgrading for: '1', True or 0 were never written by any poclab
+    if isinstance(version, bool) or not isinstance(version, int) or version < 1:
+        raise CheckpointError(
+            f"checkpoint {path} has the format version {version!r}, which no poclab writes; it is damaged or not a "
+            "poclab checkpoint: pass a file saved by poclab"
+        )
+    if version > FORMAT_VERSION:
         raise CheckpointError(
             f"checkpoint {path} has format version {version!r}, this poclab reads up to {FORMAT_VERSION}; "
             "upgrade poclab"
@@ -136,7 +142,34 @@ def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     missing = [k for k in ("kind", "config", "model", "step") if k not in payload]
     if missing:
         raise CheckpointError(f"checkpoint {path} lacks {', '.join(missing)}; it is damaged, save it again")
+    problem = _payload_problem(payload)
+    if problem:
+        raise CheckpointError(f"checkpoint {path} is damaged ({problem}); save it again or pass another file")
     return payload
+
+
+def _payload_problem(payload: dict[str, Any]) -> str | None:
+    """What is wrong with the fields that readers use (the loaders, ``RunDir``'s resume, export), or None.
+
+    Checked once here so that a damaged or hand-made file fails with one CheckpointError rather than a TypeError
+    from ``int(step)``, ``load_state_dict`` or ``dict(extra)`` deep inside a command.
+    """
+    if not isinstance(payload["kind"], str) or payload["kind"] not in KINDS:
+        return f"kind {payload['kind']!r} is none of {', '.join(KINDS)}"
+    step = payload["step"]
+    if isinstance(step, bool) or not isinstance(step, int) or step < 0:
+        return f"step {step!r} is not a count of optimizer steps"
+    if not isinstance(payload["config"], dict):
+        return f"config is a {type(payload['config']).__name__}, not a mapping"
+    model = payload["model"]
+    if not isinstance(model, dict) or not all(isinstance(k, str) and isinstance(v, torch.Tensor)
+                                              for k, v in model.items()):
+        return "model is not a state dict of named tensors"
+    if payload.get("optimizer") is not None and not isinstance(payload["optimizer"], dict):
+        return f"optimizer is a {type(payload['optimizer']).__name__}, not an optimizer state dict"
+    if "extra" in payload and not isinstance(payload["extra"], dict):
+        return f"extra is a {type(payload['extra']).__name__}, not a mapping"
+    return None
 
 
 def load_checkpoint(

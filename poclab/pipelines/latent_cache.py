@@ -3,7 +3,9 @@
 The SLT learns to predict the encoder means of complete shapes (SPEC section 6); the P-VAE is frozen, so encoding
 every shape again at every step would only burn time. ``<cache>/latents-<key>.npy`` holds an (S, T, D) float32 array:
 S shapes in the order given, T = (N/p)^3 tokens in row-major tile order, D = token size. ``key`` hashes the P-VAE
-checkpoint's bytes and the data set's contents, so retraining either gives a new cache instead of a stale one.
+checkpoint's bytes and the data set's contents, so retraining either gives a new cache instead of a stale one. A
+cache file that cannot be read or holds another array (truncated by a full disk, overwritten) is said on stderr and
+computed again.
 
 SLT-AD trains towards *refined* codes instead (paper appendix C.1): with ``refine`` settings, the cache holds the
 codes of :func:`poclab.pipelines.refine.refine_codes` in ``<cache>/refined-<key>.npy``, the key also hashing the
@@ -14,6 +16,7 @@ the cache is reproducible. Refinement takes seconds per shape, so every shape is
 from __future__ import annotations
 
 import os
+import sys
 from dataclasses import asdict
 from pathlib import Path
 from typing import Sequence
@@ -21,6 +24,7 @@ from typing import Sequence
 import numpy as np
 from tqdm.auto import tqdm
 
+from poclab.atomic import atomic_write
 from poclab.errors import CheckpointError, DatasetError
 from poclab.models.checkpoint import file_sha256, load_checkpoint
 from poclab.models.config import ModelConfig
@@ -79,24 +83,32 @@ def build_latent_cache(
     prefix, chunk = ("latents", CHUNK_SHAPES) if refine is None else ("refined", 1)
     cache_dir = Path(cache_dir)
     final = cache_dir / f"{prefix}-{key}.npy"
+    token_shape = (config.n_tokens, config.vae.token_dim)
     if final.is_file():
-        return np.load(final)
+        cached = _read_cached(final, (len(records), *token_shape))
+        if cached is not None:
+            return cached
     parts = cache_dir / f"{prefix}-{key}.parts"
     parts.mkdir(parents=True, exist_ok=True)
     model = load_frozen_pvae(vae_checkpoint, config)
     chunks = range(0, len(records), chunk)
     desc = "encode shapes" if refine is None else "refine shapes"
+    pieces = []
     for start in tqdm(chunks, desc=desc, unit="chunk" if refine is None else "shape", disable=not progress):
         part = parts / f"{start:06d}.npy"
-        if part.is_file():
-            continue
-        if refine is None:  # encoder means (encode_tiles runs without gradients)
-            latents = np.stack([encode_grid(model, r.sdf, config.resolution).numpy()
-                                for r in records[start : start + chunk]])
-        else:
-            latents = refined_shape_latents(model, records[start].sdf, config, refine, start)[None]
-        _atomic_save(part, latents)
-    latents = np.concatenate([np.load(parts / f"{start:06d}.npy") for start in chunks])
+        size = min(chunk, len(records) - start)
+        latents = _read_cached(part, (size, *token_shape)) if part.is_file() else None
+        if latents is None:
+            if refine is None:  # encoder means (encode_tiles runs without gradients)
+                latents = np.stack([encode_grid(model, r.sdf, config.resolution).numpy()
+                                    for r in records[start : start + chunk]])
+            else:
+                latents = refined_shape_latents(model, records[start].sdf, config, refine, start)[None]
+            # float32 whatever the model computed in, or the next read would refuse the file as the wrong dtype
+            latents = np.asarray(latents, np.float32)
+            _atomic_save(part, latents)
+        pieces.append(latents)
+    latents = np.concatenate(pieces)
     _atomic_save(final, latents)
     for start in chunks:
         (parts / f"{start:06d}.npy").unlink()
@@ -104,7 +116,25 @@ def build_latent_cache(
     return latents
 
 
+def _read_cached(path: Path, shape: tuple[int, ...]) -> np.ndarray | None:
+    """The float32 array of ``shape`` in a cache file, or None (said on stderr) when the file is unreadable or holds
+    anything else: a cache can always be computed again, so a damaged file (truncated by a full disk, overwritten,
+    emptied) costs the time to recompute it, not the run."""
+    try:
+        loaded = np.load(path, allow_pickle=False)
+    except Exception as exc:  # numpy raises ValueError, EOFError, OSError, UnpicklingError... for damaged files
+        problem = f"is unreadable ({type(exc).__name__})"
+    else:
+        if isinstance(loaded, np.ndarray) and loaded.dtype == np.float32 and loaded.shape == shape:
+            return loaded
+        if isinstance(loaded, np.lib.npyio.NpzFile):  # a zip archive, not one .npy array
+            loaded.close()
+            problem = "is an .npz archive, not an array"
+        else:
+            problem = f"holds a {loaded.dtype} array of shape {loaded.shape}, not float32 {shape}"
+    print(f"poclab: latent cache file {path} {problem}; computing it again", file=sys.stderr)
+    return None
+
+
 def _atomic_save(path: Path, array: np.ndarray) -> None:
-    tmp = path.with_name(f".{path.name}.tmp.npy")
-    np.save(tmp, array)
-    os.replace(tmp, path)
+    atomic_write(path, lambda handle: np.save(handle, array))
