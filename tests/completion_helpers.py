@@ -6,6 +6,7 @@ N = 32, p = 8, 4 x 4 x 4 tiles.
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -68,3 +69,13 @@ def keep_given_tiles(completed: np.ndarray, sdf: np.ndarray, mask: np.ndarray, t
     given = ~np.asarray(mask, bool).reshape(-1)
     tiles[given] = grid_to_tiles(np.asarray(sdf, np.float32), tile_size)[given]
     return tiles_to_grid(tiles)
+
+
+@dataclass(frozen=True)
+class Record:
+    """A training shape as the latent cache and the trainers read it: an id and its SDF (no mesh needed)."""
+
+    id: str
+    sdf: np.ndarray
+    vertices: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    faces: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.int64))

@@ -7,14 +7,13 @@ import json
 import os
 import shutil
 import warnings
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from completion_helpers import save_small_models, small_config, sphere_grid
+from completion_helpers import Record, save_small_models, small_config, sphere_grid
 from poclab.cli import main
 from poclab.data.dataset import ShapeDataset, build_dataset, read_index
 from poclab.errors import CheckpointError, DatasetError, SDFError
@@ -203,14 +202,6 @@ def test_the_unaltered_checkpoint_copy_loads_and_a_newer_version_asks_for_an_upg
 
 
 # --- latent cache ----------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class Record:
-    id: str
-    sdf: np.ndarray
-    vertices: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
-    faces: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.int64))
 
 
 @pytest.fixture(scope="module")

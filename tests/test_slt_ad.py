@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import json
 import types
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 
 import numpy as np
 import pytest
 import torch
 
-from completion_helpers import save_small_models, small_completer, small_config, sphere_grid, with_surface
+from completion_helpers import Record, save_small_models, small_completer, small_config, sphere_grid, with_surface
 from poclab.cli import main
 from poclab.errors import CheckpointError, MaskError
 from poclab.geometry.metrics import iou
@@ -28,14 +28,6 @@ from poclab.pipelines.slt_ad import PAPER_SLT_AD, SLT_AD, VARIANTS, VariantCompl
 from poclab.pipelines.train_slt import SLTTrainConfig, train_slt
 
 RESOLUTION = 32
-
-
-@dataclass(frozen=True)
-class Record:
-    id: str
-    sdf: np.ndarray
-    vertices: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
-    faces: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.int64))
 
 
 @pytest.fixture(scope="module")
