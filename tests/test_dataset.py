@@ -272,3 +272,19 @@ def test_the_cli_tile_size_divides_every_presets_tiles():
     from poclab.models.config import PRESETS
 
     assert TILE_SIZE == math.gcd(*(config.tile_size for config in PRESETS.values()))
+
+
+def test_cli_info_without_a_directory_describes_the_embedded_set(tmp_path, capsys, monkeypatch):
+    from poclab.data.dataset import default_dataset_dir
+
+    monkeypatch.setenv("POCLAB_CACHE", str(tmp_path / "cache"))
+    assert main(["dataset", "info"]) == 2  # not built yet: it says where it would be, and builds nothing
+    err = capsys.readouterr().err
+    assert str(default_dataset_dir(64)) in err and "holds no data set" in err
+    assert not default_dataset_dir(64).exists()
+    args = ["dataset", "synthetic", "--out", str(default_dataset_dir(64)), "--count", "2", "-r", "64",
+            "--categories", "vase", "--no-progress"]
+    assert main(args) == 0
+    capsys.readouterr()
+    assert main(["dataset", "info"]) == 0
+    assert f"{default_dataset_dir(64)}: 2 shapes, complete" in capsys.readouterr().out

@@ -51,7 +51,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     files.set_defaults(func=_meshes)
 
     info = actions.add_parser("info", help="print a data set's settings and shapes per split and category")
-    info.add_argument("directory", help="a directory built by `poclab dataset synthetic` or `meshes`")
+    info.add_argument("directory", nargs="?",
+                      help="a directory built by `poclab dataset synthetic` or `meshes` (default: the embedded set "
+                           "at 64^3, where the commands build it)")
     info.set_defaults(func=_info)
 
 
@@ -99,8 +101,10 @@ def _meshes(args: argparse.Namespace) -> int:
 
 
 def _info(args: argparse.Namespace) -> int:
-    from poclab.data.dataset import SPLITS, read_index
+    from poclab.data.dataset import SPLITS, default_dataset_dir, read_index
 
+    if args.directory is None:  # the embedded set is never built here: say where it would be instead
+        args.directory = str(default_dataset_dir(64))
     index = read_index(args.directory)
     state = "complete" if index.get("complete") else f"INCOMPLETE ({len(index['shapes'])} of {index['count']} indexed)"
     print(f"{args.directory}: {index['count']} shapes, {state}")
