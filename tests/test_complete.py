@@ -111,8 +111,9 @@ def test_bad_grid_and_mask_raise(completer, sphere):
     assert np.array_equal(as_ints, completer.complete(sphere, half.reshape(4, 4, 4)).sdf)
     with pytest.raises(MaskError, match="64 boolean"):
         completer.encode_grid(sphere, np.ones(3, bool))
-    with pytest.raises(MaskError, match="a mask seed must be an integer >= 0, got -1"):
+    with pytest.raises(MaskError, match="the mask seed of R25 must be an integer >= 0, got -1"):
         completer.complete_task(sphere, "r25", seed=-1)
+    assert np.array_equal(task_mask("Half", 4, seed=-1), half)  # a task that draws nothing ignores its seed
 
 
 def test_partial_sdf_and_mesh_keep_only_given_tiles(sphere):

@@ -184,7 +184,8 @@ def test_cli_vae_only_needs_no_slt_checkpoint(tmp_path, capsys):
                          progress=False)
     pvae, _ = save_small_models(tmp_path)
     out = tmp_path / "recon.json"
-    for unused in (["--checkpoint", str(tmp_path / "absent.pt")], ["--runtime", "onnx"]):  # the SLT's: refused
+    for unused in (["--checkpoint", str(tmp_path / "absent.pt")], ["--runtime", "onnx"], ["--rescue-ratio", "1.5"],
+                   ["--retrieval-data", str(root)]):  # the SLT's, the rescue's and retrieval's: refused
         assert main(["evaluate", "--data", str(root), "--vae", str(pvae), "--vae-only", *unused]) == 2
         err = capsys.readouterr().err
         assert f"without the SLT; drop {unused[0]}, or drop --vae-only" in err and len(err.splitlines()) == 1

@@ -1,4 +1,4 @@
-"""Inputs that are fine and weights that are not: the errors blame the right one (the checkpoint, a setting, the grid)."""
+"""Inputs that are fine and weights that are not: the errors blame the right one (a checkpoint, a setting, a grid)."""
 
 from __future__ import annotations
 

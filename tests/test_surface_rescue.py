@@ -16,7 +16,7 @@ from poclab.geometry.grid import cell_centers
 from poclab.geometry.tile_sampling import denormalize_grid_tiles
 from poclab.geometry.tiles import grid_to_tiles
 from poclab.models.masks import surface_tiles, task_mask
-from poclab.pipelines.evaluate import SLT_RESCUE, EvaluationConfig, evaluate
+from poclab.pipelines.evaluate import SLT_RESCUE, EvaluationConfig, evaluate, mask_seed
 from poclab.pipelines.surface_rescue import DEFAULT_RATIO, SurfaceRescue
 
 
@@ -217,7 +217,6 @@ def test_cli_complete_with_rescue_reports_the_rescued_tiles(tmp_path, capsys):
     assert len(report["rescued_tiles"]) > 0 and "rescue" in report["timings_ms"]
 
 
-
 def test_diagnosis_sees_what_the_completer_does():
     from poclab.pipelines.rescue_diagnosis import diagnose_rescue
     from poclab.widgets import plot_rescue
@@ -260,8 +259,6 @@ def test_completion_gaps_says_what_the_rescued_tiles_hold():
     rescuer = completer.with_rescue(_bank_from(completer, sdf).with_ratio(1e9))  # every empty-decoding tile
     records = [types.SimpleNamespace(id="s0", category="ball", sdf=sdf)]
     row, _ = gaps.task_gaps(rescuer, records, "half", points=500, seed=0)
-    from poclab.pipelines.evaluate import mask_seed
-
     mask = np.asarray(task_mask("half", 4, mask_seed(0, 0))).reshape(-1)
     result = rescuer.complete(sdf, mask)
     truth = surface_tiles(grid_to_tiles(sdf, 8))
@@ -271,4 +268,15 @@ def test_completion_gaps_says_what_the_rescued_tiles_hold():
     assert "rescued" not in gaps.task_gaps(completer, records, "half", points=500, seed=0)[0]
     inside = [(3, 30), (40, 50), (1, 20)]
     line = gaps.rescue_line(collections.Counter(rescued=4, rescued_empty=1), inside)
-    assert "median 3 samples inside in the completion against 30" in line and "(median ratio 0.10; under a tenth of the truth's in 33%)" in line  # 3/30 is not under a tenth
+    assert "median 3 samples inside in the completion against 30" in line
+    assert "(median ratio 0.10; under a tenth of the truth's in 33%)" in line  # 3/30 is not under a tenth
+
+
+def test_diagnosis_of_a_mask_with_nothing_unknown_is_empty():
+    from poclab.pipelines.rescue_diagnosis import diagnose_rescue
+
+    sdf = sphere_grid(32, 0.5)
+    completer = small_completer()
+    diagnosis = diagnose_rescue(completer, _bank_from(completer, sdf), sdf, np.zeros(64, bool))
+    assert len(diagnosis.tiles) == 0 and not diagnosis.rescued.any()
+    assert diagnosis.summary().startswith("0 unknown tiles")

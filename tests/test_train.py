@@ -376,10 +376,10 @@ def test_refinement_errors_of_train_slt_name_its_flags(no_data_set, capsys):
 
 def test_train_slt_refuses_flags_of_parts_it_does_not_run(no_data_set, capsys):
     refused = [
-        (["--refine-steps", "0"], "--refine-steps set up SLT-AD's refined targets", "add --targets refined"),
+        (["--refine-steps", "0"], "--refine-steps sets up SLT-AD's refined targets", "add --targets refined"),
         (["--refine-lr", "1e-3", "--refine-noise", "0"], "--refine-lr and --refine-noise set up", "drop them"),
-        (["--sdf-tiles", "8"], "--sdf-tiles set up the decoded-SDF loss", "add --sdf-loss-weight W"),
-        (["--sdf-inside-weight", "10", "--sdf-loss-weight", "0"], "--sdf-inside-weight set up", "drop it"),
+        (["--sdf-tiles", "8"], "--sdf-tiles sets up the decoded-SDF loss", "add --sdf-loss-weight W"),
+        (["--sdf-inside-weight", "10", "--sdf-loss-weight", "0"], "--sdf-inside-weight sets up", "drop it"),
     ]
     for flags, says, fix in refused:
         assert cli_main(["train", "slt", *flags, "--threads", "1", "--quiet"]) == 2

@@ -127,9 +127,11 @@ def rescue_line(counts: collections.Counter, inside: list[tuple[int, int]]) -> s
     if not inside:
         return line
     ours, truth = np.array(inside, dtype=float).T
+    deep = truth > 0  # a tile whose surface is only samples at exactly 0 has nothing inside to compare with
+    ratio = np.median(ours[deep] / truth[deep]) if deep.any() else float("nan")
     return (f"{line}; the other {len(inside)}: median {np.median(ours):g} samples inside in the completion against "
-            f"{np.median(truth):g} in the ground truth (median ratio {np.median(ours / truth):.2f}; under a tenth "
-            f"of the truth's in {np.mean(ours < 0.1 * truth):.0%})")
+            f"{np.median(truth):g} in the ground truth (median ratio {ratio:.2f}; under a tenth of the truth's in "
+            f"{np.mean(ours < 0.1 * truth):.0%})")
 
 
 def main() -> None:

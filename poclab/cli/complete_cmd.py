@@ -46,9 +46,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("-o", "--out", type=Path, required=True, help="output mesh (.obj, .ply, .stl, .off, .glb)")
     parser.add_argument("--checkpoint", type=Path, help="SLT checkpoint (default: the shipped tiny model)")
     parser.add_argument("--vae", type=Path, help="P-VAE checkpoint (default: the shipped tiny model)")
-    parser.add_argument("--sign", choices=SIGN_METHODS, default="winding", help="SDF sign method for mesh inputs (default winding)")
+    parser.add_argument("--sign", choices=SIGN_METHODS, default="winding",
+                        help="SDF sign method for mesh inputs (default winding)")
     parser.add_argument("--world", action="store_true", help="write the mesh in the input mesh's coordinates")
-    parser.add_argument("--points", type=int, default=DEFAULT_POINTS, help=f"surface samples per mesh for metrics (default {DEFAULT_POINTS})")
+    parser.add_argument("--points", type=int, default=DEFAULT_POINTS,
+                        help=f"surface samples per mesh for metrics (default {DEFAULT_POINTS})")
     parser.add_argument("--no-metrics", action="store_true", help="skip scoring against the input shape")
     parser.add_argument(
         "--keep-given", choices=KEEP_GIVEN, default="sdf",

@@ -19,9 +19,9 @@ numbers of each; its tasks default to Half and Oct, the two the paper ran::
 ``--rescue`` adds the row "SLT + rescue": the same SLT with the surface rescue of
 :mod:`poclab.pipelines.surface_rescue` (unknown tiles that decode to no surface, committed to the nearest training
 tile with surface when that is nearer than ``--rescue-ratio`` times the nearest empty one); its exemplars are the
-tiles of the retrieval baseline's training shapes. It is off by default: the tiles it commits mostly hold slivers
-of surface, which lower the Chamfer distance of a completion that left a part out without restoring the part (F1
-and IoU do not move; the model card has the measurements).
+tiles of the retrieval baseline's training shapes. It is off by default: half the tiles it commits lie where the
+shape has none and the others hold little of the missing part, which lowers the Chamfer distance of a completion
+that left a part out without restoring the part (F1 does not move; the model card has the measurements).
 """
 
 from __future__ import annotations
@@ -99,12 +99,14 @@ def run(args: argparse.Namespace) -> int:
         raise PoclabError(f"--limit must be positive, got {args.limit}")
     if args.vae_only:
         unused = [flag for flag, given in (("--checkpoint", args.checkpoint is not None), ("--rescue", args.rescue),
+                                           ("--rescue-ratio", args.rescue_ratio is not None),
+                                           ("--retrieval-data", args.retrieval_data is not None),
                                            ("--runtime", args.runtime != "torch")) if given]
         if unused:
             raise PoclabError(f"--vae-only scores the P-VAE's reconstructions alone, without the SLT; drop "
                               f"{' and '.join(unused)}, or drop --vae-only")
     with_rescue = args.rescue and not args.vae_only
-    if args.retrieval_data is not None and (args.vae_only or args.no_baselines) and not with_rescue:
+    if args.retrieval_data is not None and args.no_baselines and not with_rescue:
         raise PoclabError("--retrieval-data names the training shapes of the retrieval baseline and the surface "
                           "rescue, and neither is scored here; drop it, or score one of them (no --no-baselines, "
                           "or --rescue)")
@@ -165,7 +167,8 @@ def run(args: argparse.Namespace) -> int:
         if not pool:
             rows = [(n, fix) for n, fix, on in (("the retrieval baseline", "--no-baselines", config.baselines),
                                                  ("the surface rescue", "drop --rescue", with_rescue)) if on]
-            raise DatasetError(f"the train split of {pool_root} holds no shapes for {' and '.join(n for n, _ in rows)}; "
+            needs = " and ".join(n for n, _ in rows)
+            raise DatasetError(f"the train split of {pool_root} holds no shapes for {needs}; "
                                "pass --retrieval-data with a data set that has training shapes, or leave "
                                f"{'them' if len(rows) > 1 else 'it'} out ({', '.join(fix for _, fix in rows)})")
         fingerprint = dataset_fingerprint(pool)  # hashes every shape: once, for the note and the cache

@@ -170,7 +170,9 @@ def _looks_like_cube_coordinates(pred: trimesh.Trimesh, gt: trimesh.Trimesh, fra
     own output compared with a GT file in other coordinates. True when the file's own coordinates fit the GT's box
     in the cube (volume IoU of the two boxes) above one half, and better by more than 0.1 than once moved by
     ``frame`` (a shift of a tenth of the box already costs most of F1). A ``frame`` near the identity (a GT already
-    in the cube) makes both fits equal: then nothing is wrong and it is False."""
+    normalized) makes both fits equal: then nothing is wrong and it is False. A GT inside the cube but not normalized
+    (a sphere of radius 0.8, which normalization scales to 0.95) against a prediction near its box warns too:
+    which frame the prediction is in cannot be told there, and the warning names the flag that settles it."""
     if len(pred.vertices) == 0 or len(gt.vertices) == 0:
         return False
     raw = frame.invert(np.asarray(pred.vertices))

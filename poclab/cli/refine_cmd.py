@@ -35,7 +35,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--noise", type=float, default=1e-2, help="std of the start's noise (default 1e-2)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the start's noise and the surface samples")
     parser.add_argument("--vae", type=Path, help="P-VAE checkpoint (default: the shipped tiny model)")
-    parser.add_argument("--sign", choices=SIGN_METHODS, default="winding", help="SDF sign method for mesh inputs (default winding)")
+    parser.add_argument("--sign", choices=SIGN_METHODS, default="winding",
+                        help="SDF sign method for mesh inputs (default winding)")
     parser.add_argument(
         "--points", type=int, default=DEFAULT_POINTS, help=f"surface samples per mesh (default {DEFAULT_POINTS})"
     )

@@ -157,8 +157,9 @@ def run_slt(args) -> int:
                    "add --targets refined")
     _refuse_unused(args, ("sdf_inside_weight", "sdf_tiles"), args.sdf_loss_weight > 0, "the decoded-SDF loss",
                    "add --sdf-loss-weight W (e.g. 1)")
-    refine = RefineSettings(_given(args.refine_steps, 200), _given(args.refine_lr, 5e-3),
-                            _given(args.refine_noise, 1e-2), args.seed, flag_prefix="--refine-") if refined else None
+    refine = RefineSettings(_given(args.refine_steps, RefineSettings.steps), _given(args.refine_lr, RefineSettings.lr),
+                            _given(args.refine_noise, RefineSettings.noise), args.seed,
+                            flag_prefix="--refine-") if refined else None
     vae = args.vae or default_checkpoint("pvae")
     load_frozen_pvae(vae, config)  # a bad --vae fails here, before any data set is built
     settings = SLTTrainConfig(
@@ -173,8 +174,8 @@ def run_slt(args) -> int:
         refine=refine,
         init=None if args.init is None else str(args.init),
         sdf_weight=args.sdf_loss_weight,
-        sdf_inside_weight=_given(args.sdf_inside_weight, 2.0),
-        sdf_tiles=_given(args.sdf_tiles, 4),
+        sdf_inside_weight=_given(args.sdf_inside_weight, SLTTrainConfig.sdf_inside_weight),
+        sdf_tiles=_given(args.sdf_tiles, SLTTrainConfig.sdf_tiles),
     )
     out = args.out or Path("runs") / f"{config.name}_{'slt_ad' if refined else 'slt'}"
     check_run(config, vae, out, settings, args.resume)  # likewise (and a bad --init), before the data set
@@ -207,5 +208,6 @@ def _refuse_unused(args, names: tuple[str, ...], used: bool, what: str, fix: str
     """PoclabError when one of the flags ``names`` was given although ``what`` is off (``used`` False)."""
     given = [f"--{name.replace('_', '-')}" for name in names if getattr(args, name) is not None]
     if given and not used:
-        raise PoclabError(f"{' and '.join(given)} set up {what}, which this run does not use; {fix}, or drop "
-                          f"{'it' if len(given) == 1 else 'them'}")
+        one = len(given) == 1
+        raise PoclabError(f"{' and '.join(given)} set{'s' if one else ''} up {what}, which this run does not use; "
+                          f"{fix}, or drop {'it' if one else 'them'}")

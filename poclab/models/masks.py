@@ -121,9 +121,7 @@ def sample_training_masks(
 
 def task_mask(task: str, tiles_per_axis: int = 4, seed: int = 0) -> np.ndarray:
     """The mask [T^3] bool (True = unknown) of an evaluation task in TASKS; ``seed`` (an integer >= 0) only matters
-    for R25/R50/R75."""
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise MaskError(f"a mask seed must be an integer >= 0, got {seed!r}")
+    for R25/R50/R75, and only there is it checked."""
     coords = _coords(tiles_per_axis)
     upper = coords >= int(tiles_per_axis) // 2
     name = str(task).upper()
@@ -132,6 +130,8 @@ def task_mask(task: str, tiles_per_axis: int = 4, seed: int = 0) -> np.ndarray:
     if name == "OCT":
         return ~np.all(upper == np.array(OCT_GIVEN_HALVES, dtype=bool), axis=1)
     if name in GIVEN_FRACTION:
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise MaskError(f"the mask seed of {name} must be an integer >= 0, got {seed!r}")
         n = len(coords)
         given = np.random.default_rng(seed).permutation(n)[: round(GIVEN_FRACTION[name] * n)]
         mask = np.ones(n, dtype=bool)

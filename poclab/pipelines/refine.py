@@ -193,7 +193,6 @@ def refine_codes(
             bar.update()
         bar.close()
         t3 = time.perf_counter()
-
     timings = {
         "encode": _ms(t1 - t0),
         "refine": _ms(t3 - t2),

@@ -84,6 +84,10 @@ def diagnose_rescue(completer: Completer, rescue: SurfaceRescue, sdf: np.ndarray
     sdf = check_grid(sdf, resolution)
     mask = completer.check_mask(mask)
     voxel = 2.0 / resolution
+    if not mask.any():  # nothing unknown: nothing for the rescue to look at
+        none = np.zeros(0)
+        return RescueDiagnosis(np.zeros(0, np.int64), none, none, none.astype(bool), none.astype(bool), none, none,
+                               none.astype(bool), rescue.ratio)
     tokens = completer.encode_grid(sdf, which=~mask)  # [T^3, D], zeros at unknown tiles
     unknown = completer.predict_tokens(tokens, mask)[torch.from_numpy(mask)]  # [M, D]
     decoded = denormalize_grid_tiles(completer.pvae.decode_tokens(unknown).numpy(), resolution)  # [M, p, p, p]

@@ -16,12 +16,13 @@ kinds of tile; above 1 it leans towards surface, as a missing part costs a Chamf
 spurious patch next to the shape does. Tiles that decode to a surface are never touched, so the rescue only ever
 adds surface where the SLT's own decoding has none.
 
-What it does not do. The surface exemplar nearest to an in-between latent is usually a tile with little surface in
-it, so a rescued tile mostly holds a sliver, not the missing part (table 000449 of the test split on Oct, with the
+What it does not do. The surface exemplar nearest to an in-between latent is often a tile with little surface in
+it, so a rescued tile often holds a sliver, not the missing part (table 000449 of the test split on Oct, with the
 exemplars of the 512 embedded training shapes: each of the four rescued tiles of its top holds 2 samples inside,
 where the ground truth's plate holds 512). A mean Chamfer distance still falls a lot, because the ground truth's
-points on a missing part are far nearer a sliver in its middle than anything else; F1 and IoU, which count matched
-surface, do not move. The model card has the figures.
+points on a missing part are far nearer a sliver in its middle than anything else; F1 and CMP, which count matched
+surface, barely move. Over the 64 test shapes on Oct, half the rescued tiles lie where the ground truth is empty.
+The model card has the figures.
 
 This is a step after the paper's single pass, not part of it: ``poclab evaluate --rescue`` scores it as its own row
 (``SLT + rescue``) beside the plain SLT, and ``poclab complete --rescue`` applies it. The default ``ratio``, 1.2,
