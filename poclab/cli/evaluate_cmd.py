@@ -177,7 +177,10 @@ def run(args: argparse.Namespace) -> int:
         cache = pool_root / "cache"
         if config.baselines:
             index = RetrievalIndex.from_latent_cache(completer, pool, cache, data_fingerprint=fingerprint)
-        if with_rescue:
+        if with_rescue and index is not None:  # the same latents: read the cache once (645 MB for 4917 shapes)
+            rescue = SurfaceRescue.from_training_shapes(index.tokens, (r.sdf for r in pool),
+                                                        completer.config.tile_size, rescue_ratio)
+        elif with_rescue:
             rescue = SurfaceRescue.from_latent_cache(completer, pool, cache, rescue_ratio,
                                                      data_fingerprint=fingerprint)
     report = evaluate(completer, records, config, retrieval_index=index, slt_ad=variants, rescue=rescue)

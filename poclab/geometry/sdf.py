@@ -341,11 +341,16 @@ def _is_real(array: np.ndarray) -> bool:
 
 
 def check_sdf_grid(grid: np.ndarray, name: str = "sdf") -> np.ndarray:
-    """Return ``grid`` as float32, or raise SDFError unless it is a finite, cubic (N, N, N) floating-point grid."""
+    """Return ``grid`` as float32, or raise SDFError unless it is a finite, cubic (N, N, N) floating-point grid.
+
+    Booleans and integers are refused: an occupancy grid (True or 1 inside) read as signed distances would be all
+    "outside", its sign inverted.
+    """
     if grid.ndim != 3 or len(set(grid.shape)) != 1 or grid.shape[0] == 0:
         raise SDFError(f"{name}: the SDF must be a cubic (N, N, N) grid, got shape {grid.shape}")
     if not np.issubdtype(grid.dtype, np.floating):
-        raise SDFError(f"{name}: the SDF must hold floating-point values, got {grid.dtype}")
+        raise SDFError(f"{name} holds {grid.dtype} values, not floating-point signed distances (negative inside); "
+                       "compute an SDF from the mesh (`poclab sdf`, or poclab.geometry.sdf.mesh_to_sdf)")
     # checked after the cast: a float64 value beyond float32's range (1e300) is finite until it becomes inf
     with np.errstate(over="ignore"):  # the overflow is reported below, as an SDFError, not as a numpy warning
         grid = grid.astype(np.float32, copy=False)

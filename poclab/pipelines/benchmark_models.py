@@ -110,8 +110,10 @@ def bench_tiny(completer: Completer, repeats: int) -> dict[str, Any]:
     exemplars = torch.randn(RESCUE_BANK_TILES, config.slt.token_dim, generator=generator)  # [M, D]
     half = RESCUE_BANK_TILES // 2  # the embedded set's tiles are about half surface, half empty
     rescuer = completer.with_rescue(SurfaceRescue(exemplars[:half], exemplars[half:]))
+    unknown = torch.from_numpy(mask)
+    # the decode that tells which unknown tiles hold no surface is part of the rescue's cost, as in a completion
     measured["rescue"] = timed(lambda: rescuer.rescue.rescue_unknown(
-        predicted, mask, lambda unknown: completer.pvae.decode_tokens(unknown).numpy()), repeats)
+        predicted, mask, completer.pvae.decode_tokens(predicted[unknown]).numpy()), repeats)
     measured["encode_slt_rescue_decode"] = timed(lambda: rescuer.complete_grid(sdf, mask), repeats)
     onnx_note, timed_suffixes = None, []
     for runtime in ("onnx", "onnx-int8"):

@@ -264,17 +264,13 @@ class Completer:
         if keep == "latents":
             predicted[given] = tokens[given]
         t2 = time.perf_counter()
-        rescued, decoded_unknown = np.zeros(len(mask), bool), []
-        if self.rescue is not None:  # the rescue decodes the unknown tiles to see which hold no surface
-
-            def decode(unknown: torch.Tensor) -> np.ndarray:
-                decoded_unknown.append(self.pvae.decode_tokens(unknown).numpy())  # [M, p, p, p]
-                return decoded_unknown[-1]
-
-            predicted, rescued = self.rescue.rescue_unknown(predicted, mask, decode)
+        rescued, decoded_unknown = np.zeros(len(mask), bool), None
+        if self.rescue is not None and mask.any():  # the rule reads which unknown tiles decode to no surface
+            decoded_unknown = self.pvae.decode_tokens(predicted[torch.from_numpy(mask)]).numpy()  # [M, p, p, p]
+            predicted, rescued = self.rescue.rescue_unknown(predicted, mask, decoded_unknown)
         t_rescue = time.perf_counter()
-        if keep == "sdf" and decoded_unknown and not rescued.any():  # the tokens it decoded are final: reuse them
-            grid = self._paste_unknown(decoded_unknown[0], sdf, mask)
+        if keep == "sdf" and decoded_unknown is not None and not rescued.any():  # those tiles are final: reuse them
+            grid = self._paste_unknown(decoded_unknown, sdf, mask)
         else:
             grid = self.decode_keeping_given(predicted, sdf, mask, keep)
         t3 = time.perf_counter()

@@ -93,11 +93,11 @@ def diagnose_rescue(completer: Completer, rescue: SurfaceRescue, sdf: np.ndarray
     decoded = denormalize_grid_tiles(completer.pvae.decode_tokens(unknown).numpy(), resolution)  # [M, p, p, p]
     truth = grid_to_tiles(sdf, p)[mask]  # [M, p, p, p]
     predicted_surface = surface_tiles(decoded)
-    d_surface, _, d_empty = rescue.distances(unknown)
-    rescued = rescue.rescue(unknown, torch.from_numpy(predicted_surface)).rescued
+    rule = rescue.rescue(unknown, torch.from_numpy(predicted_surface))  # its verdict and the distances it compared
     return RescueDiagnosis(
         tiles=np.flatnonzero(mask), truth_min=truth.reshape(len(truth), -1).min(axis=1) / voxel,
         predicted_min=decoded.reshape(len(decoded), -1).min(axis=1) / voxel,
         truth_surface=surface_tiles(truth), predicted_surface=predicted_surface,
-        d_surface=d_surface.numpy(), d_empty=d_empty.numpy(), rescued=rescued.numpy(), ratio=rescue.ratio,
+        d_surface=rule.d_surface.numpy(), d_empty=rule.d_empty.numpy(), rescued=rule.rescued.numpy(),
+        ratio=rescue.ratio,
     )

@@ -22,11 +22,11 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from poclab.errors import MaskError, ResolutionError, SDFError
+from poclab.errors import MaskError, ResolutionError
 from poclab.geometry.grid import Normalization
 from poclab.geometry.marching import sdf_to_mesh
 from poclab.geometry.mesh_io import load_mesh, normalize_mesh
-from poclab.geometry.sdf import load_sdf_npz, mesh_to_sdf
+from poclab.geometry.sdf import check_sdf_grid, load_sdf_npz, mesh_to_sdf
 from poclab.geometry.tiles import point_tiles, replace_tiles
 
 FAR_OUTSIDE = 2.0 * math.sqrt(3.0)  # the cube's diagonal: farther than any surface inside [-1, 1]^3
@@ -62,9 +62,8 @@ def load_shape_grid(path: str | Path, resolution: int, sign: str = "winding", pa
 
 
 def check_grid(sdf: np.ndarray, resolution: int, what: str = "the SDF grid") -> np.ndarray:
-    """``sdf`` as float32 if it is a finite floating-point (N, N, N) grid for ``N = resolution``; else
-    ResolutionError / SDFError. Booleans and integers are refused: an occupancy grid (True or 1 inside) read as
-    signed distances would be all "outside", its sign inverted."""
+    """``sdf`` as float32 if it is an (N, N, N) grid for ``N = resolution`` (else ResolutionError) that
+    :func:`~poclab.geometry.sdf.check_sdf_grid` accepts: finite floating-point signed distances (else SDFError)."""
     grid = np.asarray(sdf)
     n = int(resolution)
     if grid.shape != (n, n, n):
@@ -72,14 +71,7 @@ def check_grid(sdf: np.ndarray, resolution: int, what: str = "the SDF grid") -> 
             f"{what} has shape {grid.shape} but the model works on {n}^3 grids; "
             f"resample it at that resolution (e.g. `poclab sdf MESH -r {n}`)"
         )
-    if not np.issubdtype(grid.dtype, np.floating):
-        raise SDFError(f"{what} holds {grid.dtype} values, not floating-point signed distances (negative inside); "
-                       "compute an SDF from the mesh (poclab.geometry.sdf.mesh_to_sdf, or `poclab sdf`)")
-    with np.errstate(over="ignore"):  # a float64 value beyond float32's range becomes inf here, and is refused
-        grid = grid.astype(np.float32, copy=False)
-    if not np.isfinite(grid).all():
-        raise SDFError(f"{what} holds NaN or infinite values; recompute it from a valid mesh")
-    return grid
+    return check_sdf_grid(grid, what)
 
 
 def surface_mesh(sdf: np.ndarray, normalization: Normalization | None = None) -> trimesh.Trimesh:

@@ -36,7 +36,7 @@ memory: S * T * D * 4 bytes (67 MB for those 512 shapes of the tiny preset; 645 
 from __future__ import annotations
 
 import os
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -52,10 +52,19 @@ DEFAULT_RATIO = 1.2  # chosen on the validation split, see the model card
 
 @dataclass(frozen=True)
 class RescueResult:
-    """``latents`` [M, D] after the rescue and ``rescued`` [M] bool, True where a surface exemplar replaced one."""
+    """What the rule did to M predicted latents.
+
+    Attributes:
+        latents: [M, D] after the rescue.
+        rescued: [M] bool, True where a surface exemplar replaced the latent.
+        d_surface, d_empty: [M] the L2 distances the rule compared, to the nearest exemplar with surface and
+            without (for plots and diagnosis: :mod:`poclab.pipelines.rescue_diagnosis`).
+    """
 
     latents: torch.Tensor
     rescued: torch.Tensor
+    d_surface: torch.Tensor
+    d_empty: torch.Tensor
 
 
 class SurfaceRescue:
@@ -139,20 +148,20 @@ class SurfaceRescue:
         rescued = ~has_surface.bool() & (d_surface < self.ratio * d_empty)
         out = latents.clone()
         out[rescued] = self.surface[nearest_surface[rescued]]
-        return RescueResult(out, rescued)
+        return RescueResult(out, rescued, d_surface, d_empty)
 
     def rescue_unknown(
-        self, tokens: torch.Tensor, mask: np.ndarray, decode: Callable[[torch.Tensor], np.ndarray]
+        self, tokens: torch.Tensor, mask: np.ndarray, decoded_unknown: np.ndarray
     ) -> tuple[torch.Tensor, np.ndarray]:
         """A completion's tokens [T, D] with the rule applied to its unknown tiles (``mask`` (T,) bool, True =
-        unknown), whose decoded tiles ``decode`` gives ([M, D] -> [M, p, p, p], negative inside):
-        -> (tokens [T, D], rescued (T,) bool)."""
+        unknown), given those tiles decoded, ``decoded_unknown`` [M, p, p, p] (negative inside; the caller decodes
+        them, so that it can keep the decode where nothing is rescued): -> (tokens [T, D], rescued (T,) bool)."""
         mask = np.asarray(mask, bool)
         rescued = np.zeros(len(mask), bool)
         if not mask.any():
             return tokens, rescued
         unknown = torch.from_numpy(mask)
-        has_surface = torch.from_numpy(surface_tiles(decode(tokens[unknown])))
+        has_surface = torch.from_numpy(surface_tiles(decoded_unknown))
         result = self.rescue(tokens[unknown], has_surface)
         out = tokens.clone()
         out[unknown] = result.latents
