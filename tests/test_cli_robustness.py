@@ -13,6 +13,7 @@ import torch
 from completion_helpers import save_small_models, small_config
 from poclab.atomic import atomic_write, check_writable
 from poclab.cli import main
+from poclab.cli.common import format_json
 from poclab.errors import CheckpointError
 from poclab.models.checkpoint import build_model, load_checkpoint, read_checkpoint, save_checkpoint
 
@@ -192,3 +193,11 @@ def test_version_is_the_package_version(capsys):
         main(["--version"])
     assert exit_info.value.code == 0
     assert capsys.readouterr().out.strip() == f"poclab {poclab.__version__}"
+
+
+def test_format_json_parses_back_and_keeps_plain_lists_on_one_line():
+    value = {"given": [0, 1, 2], "rows": [{"m": [1.5, None]}, {}], "empty": [], "nested": {"x": "y"},
+             "inf": float("inf")}
+    text = format_json(value)
+    assert json.loads(text) == value
+    assert '"given": [0, 1, 2]' in text and '"m": [1.5, null]' in text

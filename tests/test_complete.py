@@ -191,8 +191,10 @@ def test_cli_complete_writes_mesh_and_json(tmp_path, capsys, sphere):
     code = main(["complete", str(tmp_path / "s.npz"), "--task", "Half", "-o", str(out), "--vae", str(pvae),
                  "--checkpoint", str(slt), "--points", "500", "--json"])
     assert code == 0 and out.is_file()
-    report = json.loads(capsys.readouterr().out)
+    text = capsys.readouterr().out
+    report = json.loads(text)
     assert report["task"] == "half" and report["given_tiles"] == list(np.flatnonzero(~task_mask("Half", 4)))
+    assert f'"given_tiles": {report["given_tiles"]}' in text  # the 32 tiles on one line, not 32 lines
     assert set(report["metrics"]) >= {"iou", "f1", "cd", "hd", "uhd"} and report["timings_ms"]["total"] > 0
     assert report["faces"] == len(trimesh.load(out).faces) > 0
     assert report["runtime"] == "torch"

@@ -24,7 +24,7 @@ from poclab.pipelines.engine import LossLog
 from poclab.pipelines.evaluate import PAPER_COMPLETION, EvaluationConfig, evaluate
 from poclab.pipelines.latent_cache import build_latent_cache, load_frozen_pvae, refined_shape_latents
 from poclab.pipelines.refine import RefineSettings
-from poclab.pipelines.slt_ad import PAPER_SLT_AD, SLT_AD, VARIANTS, VariantCompleter
+from poclab.pipelines.slt_ad import PAPER_SLT_AD, SHIPPED_SLT_AD, SLT_AD, VARIANTS, VariantCompleter
 from poclab.pipelines.train_slt import SLTTrainConfig, train_slt
 
 RESOLUTION = 32
@@ -72,6 +72,16 @@ def test_variant_errors(variants, tmp_path):
         VariantCompleter.from_checkpoints(pvae, slt, slt)  # a plain SLT is not SLT-AD
     with pytest.raises(CheckpointError, match="holds a pvae checkpoint but a slt one is needed"):
         VariantCompleter.from_checkpoints(pvae, slt, pvae)  # nor is a P-VAE, and the error says which it is
+    with pytest.raises(CheckpointError, match="must be a file path"):
+        VariantCompleter.from_checkpoints(pvae, slt, "")
+
+
+def test_shipped_slt_ad_is_the_default():
+    shipped = VariantCompleter.from_checkpoints(None, None)
+    named = VariantCompleter.from_checkpoints(None, None, SHIPPED_SLT_AD)
+    for a, b in zip(shipped.slt_ad.slt.state_dict().values(), named.slt_ad.slt.state_dict().values()):
+        assert torch.equal(a, b)
+    assert shipped.slt_ad.pvae is shipped.slt.pvae  # one P-VAE under both transformers
 
 
 def test_paper_table_10_has_four_variants_on_half_and_oct():

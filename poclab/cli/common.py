@@ -3,6 +3,7 @@ values are printed."""
 
 from __future__ import annotations
 
+import json
 import math
 import sys
 from pathlib import Path
@@ -85,3 +86,20 @@ def check_output_file(out: Path, example: str) -> None:
         raise PoclabError(f"-o {out} is a directory; give a file name such as {out / example}")
     if not out.parent.exists():
         raise PoclabError(f"-o {out}: directory {out.parent} does not exist; create it first")
+
+
+def format_json(value, indent: int = 2, _depth: int = 0) -> str:
+    """``value`` as indented JSON, with each list of plain values (tile indices, say) kept on one line.
+
+    ``json.dumps(value, indent=2)`` puts every element of a list on a line of its own, so a report's 32 given tiles
+    would take 32 lines; the text parses back to the same value either way.
+    """
+    pad, inner = " " * (indent * _depth), " " * (indent * (_depth + 1))
+    if isinstance(value, dict) and value:
+        items = (f"{inner}{json.dumps(str(key))}: {format_json(item, indent, _depth + 1)}"
+                 for key, item in value.items())
+        return "{\n" + ",\n".join(items) + f"\n{pad}}}"
+    if isinstance(value, (list, tuple)) and any(isinstance(item, (dict, list, tuple)) for item in value):
+        items = (f"{inner}{format_json(item, indent, _depth + 1)}" for item in value)
+        return "[\n" + ",\n".join(items) + f"\n{pad}]"
+    return json.dumps(value)

@@ -14,11 +14,10 @@ decode to no surface are committed to the nearest training tile with surface, wh
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
-from poclab.cli.common import check_has_surface, finite_or_none, format_metric
+from poclab.cli.common import check_has_surface, finite_or_none, format_json, format_metric
 from poclab.errors import DatasetError, PoclabError, SDFError
 from poclab.geometry.metrics import MetricConfig, compute_metrics
 from poclab.geometry.sdf import SIGN_METHODS
@@ -132,7 +131,7 @@ def run(args: argparse.Namespace) -> int:
         "faces": int(len(mesh.faces)),
     }
     if args.json:
-        print(json.dumps(report, indent=2))
+        print(format_json(report))
         return 0
     print(
         f"completed {args.input} ({args.task}: {len(result.given)} of {completer.config.n_tokens} tiles given) "

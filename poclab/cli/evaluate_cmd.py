@@ -27,12 +27,11 @@ that left a part out without restoring the part (F1 does not move; the model car
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
 from poclab.atomic import atomic_write, check_writable
-from poclab.cli.common import check_output_file, data_root, embedded_dataset
+from poclab.cli.common import check_output_file, data_root, embedded_dataset, format_json
 from poclab.cli.complete_cmd import DEFAULT_RESCUE_RATIO, KEEP_GIVEN, RUNTIME_HELP, RUNTIMES
 from poclab.errors import PoclabError
 from poclab.geometry.surface_sampling import DEFAULT_POINTS
@@ -193,7 +192,7 @@ def run(args: argparse.Namespace) -> int:
         "rescue_ratio": rescue_ratio if with_rescue else None,
     }
     # printed first: should the file still fail to be written (a full disk), the report is not lost
-    print(json.dumps(payload, indent=2) if args.json else report.format_table(), flush=True)
+    print(format_json(payload) if args.json else report.format_table(), flush=True)
     if args.out is not None:
         _write_json_atomic(args.out, payload)
     return 0
@@ -215,4 +214,4 @@ def _note_other_training_set(slt_checkpoint: Path | None, fingerprint: str, coun
 
 
 def _write_json_atomic(path: Path, payload: dict) -> None:
-    atomic_write(path, lambda handle: handle.write(json.dumps(payload, indent=2).encode()))
+    atomic_write(path, lambda handle: handle.write(format_json(payload).encode()))

@@ -10,10 +10,9 @@ normalization, when it has one) or a mesh (.obj, .ply, .stl, .off, .glb) in cube
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
-from poclab.cli.common import check_has_surface, finite_or_none, format_metric
+from poclab.cli.common import check_has_surface, finite_or_none, format_json, format_metric
 from poclab.errors import SDFError
 from poclab.geometry.sdf import SIGN_METHODS
 from poclab.geometry.surface_sampling import DEFAULT_POINTS
@@ -84,7 +83,7 @@ def run(args: argparse.Namespace) -> int:
                   "seed": settings.seed, "timings_ms": result.timings,
                   "errors": [float(e) for e in result.history.errors],
                   "metrics": {k: {m: finite_or_none(v) for m, v in row.items()} for k, row in metrics.items()}}
-        print(json.dumps(report, indent=2))
+        print(format_json(report))
         return 0
     print(f"refined {args.input} ({checkpoint.config.n_tokens} tiles, {settings.steps} steps) -> {args.out}")
     print("codes    " + "  ".join(f"{m.upper():>8}" for m in RECON_METRICS) + "      time")

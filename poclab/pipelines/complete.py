@@ -50,7 +50,7 @@ import trimesh
 from poclab.errors import CheckpointError, ConfigError, MaskError
 from poclab.geometry.tile_sampling import denormalize_grid_tiles
 from poclab.geometry.tiles import grid_to_tiles, replace_tiles
-from poclab.models.checkpoint import default_checkpoint, file_sha256, load_checkpoint
+from poclab.models.checkpoint import Checkpoint, default_checkpoint, file_sha256, load_checkpoint
 from poclab.models.config import ModelConfig
 from poclab.models.grid_codes import decode_grid, encode_grid
 from poclab.models.masks import task_mask
@@ -152,25 +152,9 @@ class Completer:
                 checkpoint records it, the P-VAE file's SHA-256).
         """
         # None means "the shipped file"; anything else is a path (an empty string is no path, not the default)
-        pvae_path, slt_path = (_checkpoint_path(p, kind) for p, kind in ((pvae_path, "pvae"), (slt_path, "slt")))
+        pvae_path, slt_path = (checkpoint_path(p, kind) for p, kind in ((pvae_path, "pvae"), (slt_path, "slt")))
         pvae_ckpt = load_checkpoint(pvae_path, "pvae", expect_preset=preset)
-        slt_ckpt = load_checkpoint(
-            slt_path,
-            "slt",
-            expect_preset=pvae_ckpt.config.name,
-            expect_resolution=pvae_ckpt.config.resolution,
-        )
-        if slt_ckpt.config.vae != pvae_ckpt.config.vae:
-            raise CheckpointError(
-                f"the SLT {slt_ckpt.path} was trained on latents of another P-VAE configuration than "
-                f"{pvae_ckpt.path}; pass the P-VAE checkpoint it was trained with"
-            )
-        recorded = slt_ckpt.extra.get("pvae_sha256")
-        if recorded is not None and recorded != file_sha256(pvae_path):
-            raise CheckpointError(
-                f"the SLT {slt_ckpt.path} was trained on latents of another P-VAE file than {pvae_path}; "
-                "pass the P-VAE checkpoint it was trained with (--vae)"
-            )
+        slt_ckpt = load_slt_over(pvae_ckpt.config, pvae_path, slt_path)
         # the grid and the P-VAE from the P-VAE's checkpoint, the transformer's settings from the SLT's own
         config = replace(pvae_ckpt.config, slt=slt_ckpt.config.slt)
         return cls(pvae_ckpt.model, slt_ckpt.model, config, pvae_path, keep_given, runtime)
@@ -335,10 +319,35 @@ class Completer:
         return mask.reshape(-1).astype(bool)
 
 
-def _checkpoint_path(path, kind: str) -> Path:
-    """``path`` as a Path, the shipped checkpoint of ``kind`` for None; CheckpointError for what is no path."""
+def load_slt_over(pvae_config: ModelConfig, pvae_path: Path, slt_path: Path) -> Checkpoint:
+    """The SLT checkpoint at ``slt_path``, checked to read the tokens of the P-VAE of ``pvae_config`` saved at
+    ``pvae_path``: the same preset, resolution and P-VAE architecture, and, when the SLT records it, the P-VAE
+    file's SHA-256.
+
+    Raises:
+        CheckpointError: the file is missing, truncated or foreign, or was trained on another P-VAE's latents.
+    """
+    slt_ckpt = load_checkpoint(slt_path, "slt", expect_preset=pvae_config.name,
+                               expect_resolution=pvae_config.resolution)
+    if slt_ckpt.config.vae != pvae_config.vae:
+        raise CheckpointError(
+            f"the SLT {slt_ckpt.path} was trained on latents of another P-VAE configuration than "
+            f"{pvae_path}; pass the P-VAE checkpoint it was trained with"
+        )
+    recorded = slt_ckpt.extra.get("pvae_sha256")
+    if recorded is not None and recorded != file_sha256(pvae_path):
+        raise CheckpointError(
+            f"the SLT {slt_ckpt.path} was trained on latents of another P-VAE file than {pvae_path}; "
+            "pass the P-VAE checkpoint it was trained with (--vae)"
+        )
+    return slt_ckpt
+
+
+def checkpoint_path(path, kind: str, shipped: Path | None = None) -> Path:
+    """``path`` as a Path; for None, ``shipped`` or else the shipped checkpoint of ``kind``; CheckpointError for
+    what is no path."""
     if path is None:
-        return default_checkpoint(kind)
+        return shipped if shipped is not None else default_checkpoint(kind)
     if not isinstance(path, (str, os.PathLike)) or str(path) == "":
         raise CheckpointError(f"the {kind} checkpoint must be a file path (str or os.PathLike), got {path!r}; "
                               "pass None for the shipped one")

@@ -29,9 +29,15 @@ from pathlib import Path
 import numpy as np
 
 from poclab.errors import CheckpointError, MaskError
-from poclab.models.checkpoint import WEIGHTS_DIR, read_checkpoint
+from poclab.models.checkpoint import WEIGHTS_DIR
 from poclab.models.slt import SLT as SLTModel
-from poclab.pipelines.complete import UNCONDITIONAL_WARNING, CompletionResult, Completer
+from poclab.pipelines.complete import (
+    UNCONDITIONAL_WARNING,
+    CompletionResult,
+    Completer,
+    checkpoint_path,
+    load_slt_over,
+)
 from poclab.pipelines.shape_input import check_grid, surface_mesh
 
 # The tiny SLT-AD shipped beside the tiny P-VAE and SLT (poclab/weights/MODEL_CARD.md).
@@ -89,11 +95,11 @@ class VariantCompleter:
         cls,
         pvae_path: str | Path | None,
         slt_path: str | Path | None,
-        slt_ad_path: str | Path,
+        slt_ad_path: str | Path | None = None,
         keep_given: str = "sdf",
         runtime: str = "torch",
     ) -> "VariantCompleter":
-        """Load the P-VAE, the SLT (shipped tiny weights when a path is None) and SLT-AD; ``keep_given`` and
+        """Load the P-VAE, the SLT and SLT-AD (shipped tiny weights when a path is None); ``keep_given`` and
         ``runtime`` as in :class:`~poclab.pipelines.complete.Completer`.
 
         Raises:
@@ -101,16 +107,16 @@ class VariantCompleter:
                 trained on refined targets.
         """
         base = Completer.from_checkpoints(pvae_path, slt_path, keep_given=keep_given, runtime=runtime)
-        # Loaded first, so that a file of the wrong kind (a P-VAE, say) is named as such, not as an SLT that was
-        # trained on the wrong targets.
-        slt_ad = Completer.from_checkpoints(base.pvae_path, slt_ad_path).slt
-        targets = read_checkpoint(slt_ad_path).get("extra", {}).get("targets")
+        # Loaded and checked first, so that a file of the wrong kind (a P-VAE, say) is named as such, not as an SLT
+        # that was trained on the wrong targets.
+        slt_ad = load_slt_over(base.config, base.pvae_path, checkpoint_path(slt_ad_path, "SLT-AD", SHIPPED_SLT_AD))
+        targets = slt_ad.extra.get("targets")
         if targets != "refined":
             raise CheckpointError(
-                f"{slt_ad_path} was not trained on refined codes (targets {targets or 'means'!r}); "
+                f"{slt_ad.path} was not trained on refined codes (targets {targets or 'means'!r}); "
                 "train SLT-AD with `poclab train slt --targets refined`"
             )
-        return cls(base, slt_ad)
+        return cls(base, slt_ad.model)
 
     def complete(self, sdf: np.ndarray, mask: np.ndarray, variant: str) -> CompletionResult:
         """Complete ``sdf`` from its given tiles (``mask`` True = unknown) with one of :data:`VARIANTS`.

@@ -33,6 +33,7 @@ from tqdm.auto import tqdm
 from poclab.errors import DatasetError
 from poclab.geometry.tile_sampling import normalized_grid_tiles, sample_surface_tiles
 from poclab.pipelines.cache_keys import cache_key, dataset_fingerprint
+from poclab.pipelines.run_dir import NO_TRAINING_SHAPES
 
 SOURCE_GRID, SOURCE_SURFACE = 0, 1
 
@@ -116,10 +117,7 @@ def build_tile_bank(records: Sequence, config: TileBankConfig, cache_dir: str | 
     ``fingerprint`` is ``dataset_fingerprint(records)`` when the caller has it already (it hashes every shape).
     """
     if len(records) == 0:
-        raise DatasetError(
-            "no training shapes to cut tiles from; build a data set that has some (`poclab dataset synthetic --out DIR "
-            "--count N`, or --splits with a train share above 0)"
-        )
+        raise DatasetError(NO_TRAINING_SHAPES)
     fingerprint = fingerprint or dataset_fingerprint(records)
     settings = {"fingerprint": fingerprint, **asdict(config)}
     directory = Path(cache_dir) / f"tiles-{cache_key(settings)}"
