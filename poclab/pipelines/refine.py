@@ -10,8 +10,10 @@ Conventions:
 - Tiles are tile-normalized SDFs (cube units divided by the tile side 2p/N, SPEC section 4), [T, p, p, p] in token
   order; the error of a tile is the mean over its p^3 samples of ``|decode(code) - clip(tile)|`` in these units,
   with :meth:`~poclab.models.pvae.PVAE.clip` applied to the target exactly as in P-VAE training.
-- ``noise`` is the standard deviation of the start's perturbation (the paper's N(0, 1e-2)), drawn from a
-  ``torch.Generator`` seeded with ``seed``: the same seed gives the same codes, bit for bit.
+- ``noise`` is the standard deviation of the start's perturbation, drawn from a ``torch.Generator``. The paper
+  writes N(0, 1e-2) and is read here as a standard deviation of 1e-2; in its own N(mu, sigma^2) notation that
+  would be a variance, a standard deviation of 0.1 (``--noise 0.1``). The generator is seeded with ``seed``: the
+  same seed gives the same codes, bit for bit.
 - All tiles of a shape are optimized in one batch. The decoder runs in eval mode (BatchNorm uses its running
   statistics), so tiles do not interact; the loss is the *sum* of the per-tile errors, so the gradient each code
   gets is the gradient of its own tile's error, and Adam (element-wise) moves it exactly as if that tile were
