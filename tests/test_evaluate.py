@@ -194,3 +194,27 @@ def test_cli_vae_only_needs_no_slt_checkpoint(tmp_path, capsys):
     report = json.loads(out.read_text())
     assert [r["method"] for r in report["rows"]][0] == "P-VAE recon"
     assert "SLT" not in [r["method"] for r in report["rows"]]
+
+
+def test_cli_bar_checks_the_report_and_fails_when_a_check_is_missed(tmp_path, capsys):
+    from completion_helpers import save_small_models
+    from poclab.cli import main
+    from poclab.data.dataset import build_dataset, open_split
+
+    root = build_dataset(tmp_path / "ds", count=4, resolution=32, categories=("vase", "mug"),
+                         splits=(0.5, 0.0, 0.5), progress=False)
+    pvae, slt = save_small_models(tmp_path)
+    common = ["evaluate", "--data", str(root), "--vae", str(pvae), "--checkpoint", str(slt), "--split", "test",
+              "--tasks", "half", "--points", "300", "--limit", "1", "--bar"]
+    code = main([*common, "--json"])
+    captured = capsys.readouterr()
+    bar = json.loads(captured.out)["quality_bar"]
+    assert bar["retrieval_shapes"] == len(list(open_split(root, "train", 32))) > 0
+    half_checks = [c for c in bar["checks"] if c["criterion"].startswith("half ")]
+    assert len(half_checks) == 5 and all(c["met"] is not None for c in half_checks)
+    assert bar["measured"] == 2 + 5  # the recon floors and Half's checks; the other tasks were not evaluated
+    # untrained models miss something (the floors at least): status 1 and the missed checks on stderr
+    assert bar["missed"] and code == 1 and "quality bar:" in captured.err
+    assert main([*common, "--no-baselines"]) == 1
+    text = capsys.readouterr().out
+    assert "half SLT CD < retrieval" in text and "not measured" in text

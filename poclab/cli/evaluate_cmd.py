@@ -22,6 +22,13 @@ tile with surface when that is nearer than ``--rescue-ratio`` times the nearest 
 tiles of the retrieval baseline's training shapes. It is off by default: half the tiles it commits lie where the
 shape has none and the others hold little of the missing part, which lowers the Chamfer distance of a completion
 that left a part out without restoring the part (F1 does not move; the model card has the measurements).
+
+``--bar`` checks the project's quality bar for the shipped tiny models on the report
+(:mod:`poclab.pipelines.quality_bar`: the P-VAE's IoU and F1, the SLT's F1 on Half and R50, and on every task a
+lower mean CD and a higher F1 than both baselines), prints one line per check after the table (``quality_bar`` in
+the JSON) and exits with status 1 when a measured check is missed, like a failing test::
+
+    poclab evaluate --split test --bar --retrieval-data ~/.cache/poclab/shapes-r64-s0-n6144
 """
 
 from __future__ import annotations
@@ -79,6 +86,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="add the row of the SLT with surface rescue (default: --no-rescue, left out)")
     parser.add_argument("--rescue-ratio", type=float,
                         help=f"the surface rescue's distance ratio (default {DEFAULT_RESCUE_RATIO}; with --rescue)")
+    parser.add_argument("--bar", action="store_true",
+                        help="also check the project's quality bar for the shipped tiny models (model card, "
+                             "'Quality'); exit status 1 when a check is missed")
     parser.add_argument("--json", action="store_true", help="print the report as JSON instead of a table")
     parser.add_argument("-o", "--out", type=Path, help="also write the JSON report to this file")
     parser.set_defaults(func=run)
@@ -91,6 +101,7 @@ def run(args: argparse.Namespace) -> int:
     from poclab.pipelines.cache_keys import dataset_fingerprint
     from poclab.pipelines.complete import Completer
     from poclab.pipelines.evaluate import EvaluationConfig, evaluate
+    from poclab.pipelines.quality_bar import check_quality_bar
     from poclab.pipelines.slt_ad import SHIPPED_SLT_AD, VariantCompleter
     from poclab.pipelines.surface_rescue import SurfaceRescue
 
@@ -191,10 +202,17 @@ def run(args: argparse.Namespace) -> int:
         "rescue_data": str(pool_root) if with_rescue else None,
         "rescue_ratio": rescue_ratio if with_rescue else None,
     }
+    bar = check_quality_bar(report.rows, len(pool) if index is not None else None) if args.bar else None
+    if bar is not None:
+        payload["quality_bar"] = bar.to_json()
+    text = report.format_table() if bar is None else f"{report.format_table()}\n\n{bar.format()}"
     # printed first: should the file still fail to be written (a full disk), the report is not lost
-    print(format_json(payload) if args.json else report.format_table(), flush=True)
+    print(format_json(payload) if args.json else text, flush=True)
     if args.out is not None:
         _write_json_atomic(args.out, payload)
+    if bar is not None and bar.missed:
+        print(f"poclab evaluate: {bar.summary()}", file=sys.stderr)
+        return 1
     return 0
 
 
