@@ -90,7 +90,7 @@ def test_mesh_bad_inputs(tmp_path, capsys):
     assert "no such SDF file" in _error_line(capsys, ["mesh", str(tmp_path / "absent.npz"), "-o", "x.obj"])
     flat = tmp_path / "flat.npz"
     np.savez(flat, sdf=np.ones((8, 8, 8), dtype=np.float32))
-    assert "never crosses" in _error_line(capsys, ["mesh", str(flat), "-o", str(tmp_path / "x.obj")])
+    assert f"{flat}: the SDF never crosses" in _error_line(capsys, ["mesh", str(flat), "-o", str(tmp_path / "x.obj")])
     grid = tmp_path / "cube_only.npz"
     np.savez(grid, sdf=np.linspace(-1, 1, 512, dtype=np.float32).reshape(8, 8, 8))
     assert "--world" in _error_line(capsys, ["mesh", str(grid), "-o", str(tmp_path / "x.obj"), "--world"])

@@ -120,6 +120,14 @@ def test_prediction_without_surface_scores_worst(tmp_path, capsys):
     assert m["cd"] is None and m["hd"] is None  # infinite distances print as null in strict JSON
 
 
+def test_a_ground_truth_without_surface_is_named(tmp_path, capsys):
+    gt = tmp_path / "flat.npz"
+    np.savez(gt, sdf=np.ones((16, 16, 16), dtype=np.float32), resolution=np.int64(16))
+    assert main(["metrics", str(write_sphere(tmp_path / "pred.obj", 0.6)), str(gt)]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"poclab: error: {gt}: the SDF never crosses"), lines
+
+
 def test_a_prediction_in_cube_coordinates_against_a_world_ground_truth_gets_a_hint(tmp_path, capsys):
     gt = write_sphere(tmp_path / "gt.obj", 5.0, center=(20.0, 0.0, 0.0))  # world coordinates: a scan, say
     in_cube = write_sphere(tmp_path / "completion.obj", 0.9)  # what `poclab complete` writes without --world

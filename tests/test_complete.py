@@ -107,6 +107,8 @@ def test_bad_grid_and_mask_raise(completer, sphere):
         completer.complete(sphere, half.reshape(8, 8))  # 64 entries, but no tile grid
     with pytest.raises(MaskError, match="with values other than 0 and 1"):
         completer.complete(sphere, np.arange(64))
+    with pytest.raises(MaskError, match=r"of float64; pass a bool or 0/1 integer array"):
+        completer.complete(sphere, half.astype(float))  # the values are 0 and 1: the dtype is what is refused
     as_ints = completer.complete(sphere, half.astype(np.int64)).sdf  # 0/1 integers and (T, T, T) are masks
     assert np.array_equal(as_ints, completer.complete(sphere, half.reshape(4, 4, 4)).sdf)
     with pytest.raises(MaskError, match="64 boolean"):

@@ -288,3 +288,14 @@ def test_cli_info_without_a_directory_describes_the_embedded_set(tmp_path, capsy
     capsys.readouterr()
     assert main(["dataset", "info"]) == 0
     assert f"{default_dataset_dir(64)}: 2 shapes, complete" in capsys.readouterr().out
+
+
+def test_open_split_names_a_file_or_a_missing_directory(tmp_path):
+    from poclab.data.dataset import open_split
+
+    mesh_file = tmp_path / "u.obj"
+    mesh_file.write_text("v 0 0 0\n")
+    with pytest.raises(DatasetError, match="u.obj is a file, not a data set directory"):
+        open_split(mesh_file, "train", 64)
+    with pytest.raises(DatasetError, match="absent does not exist"):
+        open_split(tmp_path / "absent", "train", 64)

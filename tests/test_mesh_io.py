@@ -22,6 +22,18 @@ def test_save_then_load_keeps_the_shape(box_mesh, tmp_path, suffix):
     np.testing.assert_allclose(loaded.bounds, box_mesh.bounds, atol=1e-5)
 
 
+@pytest.mark.parametrize("suffix", [".obj", ".off"])
+@pytest.mark.parametrize("size", [1e-6, 1.0, 1e6])
+def test_text_formats_keep_small_meshes_to_their_own_precision(tmp_path, suffix, size):
+    """A mesh in its own units (a part 1e-6 across, away from the origin) comes back to 1e-6 of its size, with no
+    vertices merged by rounding: OBJ's fixed 8 decimals alone would keep only 1e-2 of it."""
+    mesh = trimesh.creation.icosphere(3, radius=0.5 * size)
+    mesh.apply_translation([5 * size, -3 * size, 2 * size])
+    loaded = load_mesh(save_mesh(mesh, tmp_path / f"part{suffix}"))
+    assert len(loaded.vertices) == len(mesh.vertices)
+    assert np.abs(np.sort(loaded.vertices, axis=0) - np.sort(mesh.vertices, axis=0)).max() <= 1e-6 * size
+
+
 def test_save_is_atomic_and_replaces(box_mesh, sphere_mesh, tmp_path):
     path = tmp_path / "shape.ply"
     save_mesh(box_mesh, path)

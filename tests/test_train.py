@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import signal
 import socket
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -94,6 +95,46 @@ def test_resume_replays_the_uninterrupted_run_bit_for_bit(records, tmp_path):
     train_vae(config, records, tmp_path / "seed1", vae_settings(steps=1, seed=1), cache_dir=cache, progress=False)
     first = LossLog.read(tmp_path / "full" / "log.csv")[0]
     assert LossLog.read(tmp_path / "seed1" / "log.csv")[0]["loss"] != first["loss"]
+
+
+@pytest.fixture
+def python_sigint():
+    """SIGINT raises KeyboardInterrupt during the test, whatever the test runner set (a worker may ignore it)."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)
+
+
+def test_ctrl_c_checkpoints_the_steps_done_then_interrupts_and_the_run_resumes_exactly(records, tmp_path,
+                                                                                      python_sigint):
+    config, cache = small_config(), tmp_path / "cache"
+    full = train_vae(config, records, tmp_path / "full", vae_settings(), cache_dir=cache, progress=False)
+
+    def ctrl_c_in_the_second_step(row):
+        if row["step"] == 1:
+            signal.raise_signal(signal.SIGINT)
+
+    with pytest.raises(KeyboardInterrupt):
+        train_vae(config, records, tmp_path / "cut", vae_settings(), cache_dir=cache, progress=False,
+                  on_log=ctrl_c_in_the_second_step)
+    assert read_checkpoint(tmp_path / "cut" / "checkpoint.pt")["step"] == 2  # not the periodic one (every 100)
+    assert not (tmp_path / "cut" / "pvae.pt").exists()
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the previous handler is back
+    train_vae(config, records, tmp_path / "cut", vae_settings(), cache_dir=cache, resume=True, progress=False)
+    a, b = weights(tmp_path / "full" / "pvae.pt", "pvae"), weights(tmp_path / "cut" / "pvae.pt", "pvae")
+    assert full.finished and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_a_second_ctrl_c_interrupts_at_once(records, tmp_path, python_sigint):
+    def two_ctrl_c(row):
+        signal.raise_signal(signal.SIGINT)
+        signal.raise_signal(signal.SIGINT)  # acts now, inside this step: no checkpoint is written
+
+    with pytest.raises(KeyboardInterrupt):
+        train_vae(small_config(), records, tmp_path / "run", vae_settings(), cache_dir=tmp_path / "cache",
+                  progress=False, on_log=two_ctrl_c)
+    assert not (tmp_path / "run" / "checkpoint.pt").exists()
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
 
 
 def test_stop_at_cuts_a_run_that_resumes_exactly_and_exports_to_weights(records, tmp_path):
@@ -388,8 +429,8 @@ def test_train_slt_refuses_flags_of_parts_it_does_not_run(no_data_set, capsys):
 
 
 @pytest.mark.parametrize("logs, line", [
-    ({}, "stopped at step 2; continue with --resume --out r_resumed"),
-    ({"loss": 0.25, "l1": 0.125}, "stopped at step 2 (loss 0.25, l1 0.125); continue with --resume --out r_resumed"),
+    ({}, "stopped at step 2; to continue, rerun the same command with --resume"),
+    ({"loss": 0.25, "l1": 0.125}, "stopped at step 2 (loss 0.25, l1 0.125); to continue, rerun the same command with --resume"),
 ])
 def test_report_of_a_stopped_run_shows_losses_only_when_there_are_some(logs, line, capsys, monkeypatch):
     from types import SimpleNamespace
@@ -415,3 +456,21 @@ def test_a_run_that_cannot_start_says_why_and_leaves_no_directory(records, tmp_p
     a_file.write_text("not a run")
     with pytest.raises(CheckpointError, match="--out .*box.obj is a file, not a run directory"):
         train_vae(small_config(), records, a_file, vae_settings(steps=1), progress=False)
+
+
+def test_cli_resume_keeps_the_runs_own_steps_and_says_when_they_change(tmp_path, capsys):
+    from poclab.data.dataset import build_dataset
+
+    root = build_dataset(tmp_path / "ds", count=2, resolution=64, categories=("vase", "mug"), splits=(1.0, 0.0, 0.0),
+                         progress=False)
+    argv = ["train", "vae", "--data", str(root), "--out", str(tmp_path / "run"), "--batch", "2",
+            "--surface-tiles", "2", "--threads", "1", "--quiet"]
+    assert cli_main([*argv, "--steps", "3", "--stop-at", "1"]) == 0
+    assert "stopped at step 1" in capsys.readouterr().out
+    assert cli_main([*argv, "--resume", "--steps", "4", "--stop-at", "2"]) == 0  # a longer run, on purpose
+    captured = capsys.readouterr()
+    assert "scheduled for 3 steps and now goes to 4" in captured.err and "stopped at step 2" in captured.out
+    assert cli_main([*argv, "--resume"]) == 0  # no --steps: the run's own 4, not the default 20000
+    captured = capsys.readouterr()
+    assert captured.out.startswith("trained pvae: 4 steps") and "scheduled" not in captured.err
+    assert read_checkpoint(tmp_path / "run" / "pvae.pt")["extra"]["train"]["steps"] == 4

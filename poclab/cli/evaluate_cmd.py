@@ -74,8 +74,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--seed", type=int, default=0, help="seed of the random masks and surface samples")
     parser.add_argument("--limit", type=int,
-                        help="evaluate only the first LIMIT shapes of the split (the retrieval baseline still encodes "
-                             "and searches the whole train split once; --no-baselines skips it)")
+                        help="evaluate only the first LIMIT shapes of the split (the embedded data set is still "
+                             "built whole on first use, about 6-15 min, and the retrieval baseline encodes and "
+                             "searches the whole train split once; --no-baselines skips that)")
     parser.add_argument(
         "--slt-ad", type=Path, nargs="?", const=Path("shipped"),
         help="SLT-AD checkpoint (alone: the shipped tiny one): add the rows of its chained variants",

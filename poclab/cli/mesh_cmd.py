@@ -33,7 +33,10 @@ def run(args: argparse.Namespace) -> int:
     sdf, normalization = load_sdf_npz(args.sdf)
     if args.world and normalization is None:
         raise SDFError(f"{args.sdf}: stores no normalization (center, scale), so --world cannot apply; drop --world")
-    mesh = sdf_to_mesh(sdf, level=args.level, normalization=normalization if args.world else None)
+    try:
+        mesh = sdf_to_mesh(sdf, level=args.level, normalization=normalization if args.world else None)
+    except SDFError as exc:  # e.g. no zero crossing: say which file
+        raise SDFError(f"{args.sdf}: {exc}") from None
     save_mesh(mesh, args.output)
     frame = "mesh" if args.world else "cube"
     print(

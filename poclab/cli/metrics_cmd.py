@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from poclab.errors import PoclabError
+from poclab.errors import PoclabError, SDFError
 from poclab.geometry.grid import Normalization, check_resolution
 from poclab.geometry.metrics import METRIC_NAMES, MetricConfig, compute_metrics
 from poclab.geometry.surface_sampling import DEFAULT_POINTS
@@ -139,7 +139,10 @@ def _load_ground_truth(path: Path, resolution: int | None):
 
     if _is_sdf_file(path):
         sdf, normalization = load_sdf_npz(path)
-        return sdf_to_mesh(sdf), sdf, normalization
+        try:
+            return sdf_to_mesh(sdf), sdf, normalization
+        except SDFError as exc:  # e.g. a ground truth with no zero crossing: say which file
+            raise SDFError(f"{path}: {exc}") from None
     mesh, normalization = normalize_mesh(load_mesh(path))
     return mesh, None if resolution is None else mesh_to_sdf(mesh, resolution), normalization
 

@@ -44,7 +44,9 @@ def register(subparsers) -> None:
         p.add_argument("--data", type=Path,
                        help="data set directory, or a folder of meshes / SDF .npz files (default: the embedded set)")
         p.add_argument("--out", type=Path, help=f"run directory (default runs/<preset>_{name})")
-        p.add_argument("--steps", type=int, help="optimizer steps (default: the preset's or 20000 for the P-VAE)")
+        p.add_argument("--steps", type=int,
+                       help="optimizer steps of the whole run (default: 20000 for the P-VAE, the preset's for the "
+                            "SLT; with --resume, the run's own)")
         p.add_argument("--batch", type=int, help="global batch size, split over processes (default: the preset's)")
         p.add_argument("--lr", type=float, help="peak learning rate (default: the preset's)")
         p.add_argument("--seed", type=int, default=0, help="seed of initial weights, data order and noise")
@@ -124,8 +126,9 @@ def run_vae(args) -> int:
     from poclab.pipelines.train_vae import VAETrainConfig, check_run, train_vae
 
     config = _setup(args)
+    out = args.out or Path("runs") / f"{config.name}_vae"
     settings = VAETrainConfig(
-        steps=args.steps or VAETrainConfig.steps,
+        steps=_steps(args, out) or VAETrainConfig.steps,
         batch=args.batch,
         lr=args.lr,
         seed=args.seed,
@@ -134,7 +137,6 @@ def run_vae(args) -> int:
         max_minutes=args.max_minutes,
         stop_at=args.stop_at,
     )
-    out = args.out or Path("runs") / f"{config.name}_vae"
     check_run(config, out, settings, args.resume)  # a wrong --out, --resume or preset fails before the data set
     root, train, val = _records(args, config)
     result = train_vae(config, train, out, settings, val_records=val, cache_dir=root / "cache",
@@ -162,8 +164,9 @@ def run_slt(args) -> int:
                             flag_prefix="--refine-") if refined else None
     vae = args.vae or default_checkpoint("pvae")
     load_frozen_pvae(vae, config)  # a bad --vae fails here, before any data set is built
+    out = args.out or Path("runs") / f"{config.name}_{'slt_ad' if refined else 'slt'}"
     settings = SLTTrainConfig(
-        steps=args.steps,
+        steps=_steps(args, out),
         batch=args.batch,
         lr=args.lr,
         seed=args.seed,
@@ -177,7 +180,6 @@ def run_slt(args) -> int:
         sdf_inside_weight=_given(args.sdf_inside_weight, SLTTrainConfig.sdf_inside_weight),
         sdf_tiles=_given(args.sdf_tiles, SLTTrainConfig.sdf_tiles),
     )
-    out = args.out or Path("runs") / f"{config.name}_{'slt_ad' if refined else 'slt'}"
     check_run(config, vae, out, settings, args.resume)  # likewise (and a bad --init), before the data set
     root, train, _ = _records(args, config)
     result = train_slt(config, train, vae, out, settings, cache_dir=root / "cache", resume=args.resume,
@@ -196,7 +198,26 @@ def _report(out: Path, result, kind: str) -> None:
     if result.finished:
         print(f"trained {kind}: {result.step} steps{losses}; weights in {out / (kind + '.pt')}")
     else:
-        print(f"stopped at step {result.step}{losses}; continue with --resume --out {out}")
+        print(f"stopped at step {result.step}{losses}; to continue, rerun the same command with --resume")
+
+
+def _steps(args, out: Path) -> int | None:
+    """``--steps``; on ``--resume`` without it, the run's own (the preset's default would silently lengthen or
+    shorten the run and recompute its learning-rate schedule). None leaves it to the preset."""
+    import os
+    import sys
+
+    from poclab.pipelines.run_dir import recorded_settings
+
+    if not args.resume:
+        return args.steps
+    recorded = recorded_settings(out).get("steps")
+    if args.steps is None:
+        return recorded
+    if recorded is not None and recorded != args.steps and int(os.environ.get("RANK", "0")) == 0:
+        print(f"note: the run was scheduled for {recorded} steps and now goes to {args.steps}; its cosine learning "
+              f"rate is recomputed for {args.steps} steps from here on (a warm restart)", file=sys.stderr)
+    return args.steps
 
 
 def _given(value, default):

@@ -344,6 +344,9 @@ def dataset_ready(root: str | os.PathLike | None = None, count: int = DEFAULT_CO
 
 def open_split(root: str | os.PathLike, split: str, resolution: int) -> "ShapeDataset":
     """The ``split`` of the data set in ``root``, checked to exist and to hold ``resolution``^3 SDFs (DatasetError)."""
+    if Path(root).is_file():
+        raise DatasetError(f"{root} is a file, not a data set directory; pass the directory that `poclab dataset "
+                           "synthetic` or `poclab dataset meshes` wrote (its index.json is inside)")
     if not Path(root).is_dir():
         raise DatasetError(f"data set directory {root} does not exist; build one with `poclab dataset synthetic`")
     shapes = ShapeDataset(root, split=split)

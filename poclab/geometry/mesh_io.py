@@ -11,6 +11,7 @@ longest side to [-1 + pad, 1 - pad]); :func:`save_mesh` writes any of the format
 
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
 
@@ -135,6 +136,19 @@ def check_mesh_path(path: str | os.PathLike) -> str:
     return suffix
 
 
+# Text formats write a fixed number of decimals; this many significant digits of the mesh's size are kept.
+SIGNIFICANT_DIGITS = 8
+
+
+def text_digits(mesh: trimesh.Trimesh) -> int:
+    """Decimals for OBJ/OFF vertices: 8 (trimesh's default) for meshes of size 1 or more, and more for smaller ones,
+    so that a mesh in its own small units (1e-6 across) keeps :data:`SIGNIFICANT_DIGITS` of its size."""
+    size = float(np.max(mesh.extents)) if len(mesh.vertices) else 1.0
+    if not np.isfinite(size) or size <= 0:
+        return SIGNIFICANT_DIGITS
+    return SIGNIFICANT_DIGITS + max(0, -math.floor(math.log10(size)))
+
+
 def save_mesh(mesh: trimesh.Trimesh, path: str | os.PathLike) -> Path:
     """Write ``mesh`` to ``path`` in the format its extension names (OBJ, PLY, STL, OFF, GLB); returns the path.
 
@@ -144,6 +158,7 @@ def save_mesh(mesh: trimesh.Trimesh, path: str | os.PathLike) -> Path:
     path = Path(path)
     suffix = check_mesh_path(path)
     validate_mesh(mesh, str(path))
-    data = mesh.export(file_type=suffix[1:])
+    options = {"digits": text_digits(mesh)} if suffix in (".obj", ".off") else {}
+    data = mesh.export(file_type=suffix[1:], **options)
     payload = data.encode() if isinstance(data, str) else data
     return atomic_write(path, lambda handle: handle.write(payload))

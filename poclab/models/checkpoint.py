@@ -123,7 +123,7 @@ def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     except Exception as exc:  # torch raises RuntimeError, EOFError, UnpicklingError... for damaged files
         raise CheckpointError(
             f"checkpoint {path} is truncated or not a torch file ({type(exc).__name__}); "
-            "re-download it or resume training from an earlier checkpoint"
+            "copy or export it again (`poclab export`), or train it again"
         ) from None
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise CheckpointError(f"{path} is not a poclab checkpoint (no '{FORMAT}' header); pass a file saved by poclab")

@@ -314,7 +314,8 @@ class Completer:
             raise MaskError(
                 f"a tile mask for this model needs {n} boolean entries, shaped ({n},) or ({t}, {t}, {t}) "
                 f"({t}^3 tiles, True = unknown), got shape {mask.shape} of {mask.dtype}"
-                + ("" if binary or not shaped else " with values other than 0 and 1")
+                + ("" if binary or not shaped else " with values other than 0 and 1" if mask.dtype.kind in "ui"
+                   else "; pass a bool or 0/1 integer array (True or 1 = unknown)")
             )
         return mask.reshape(-1).astype(bool)
 

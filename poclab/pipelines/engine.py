@@ -28,6 +28,7 @@ from torch.utils.data import DistributedSampler
 from tqdm.auto import tqdm
 
 from poclab.errors import ConfigError
+from poclab.pipelines.stop_request import StopRequest
 
 
 def step_seed(seed: int, step: int, rank: int = 0) -> int:
@@ -234,7 +235,9 @@ def run_loop(
     ``loss_fn(module, step, indices)`` returns the scalar loss of this rank's share of the batch and floats to log;
     ``module`` is the (possibly DDP-wrapped) model. ``save_fn(step, finished)`` writes a checkpoint holding ``step``
     completed steps; it is called on rank 0 every ``checkpoint_every`` steps, when ``max_minutes`` runs out, at
-    ``stop_at`` (a run cut short at a fixed step, so that it can be reproduced and resumed exactly), and at the end.
+    ``stop_at`` (a run cut short at a fixed step, so that it can be reproduced and resumed exactly), on Ctrl-C or
+    SIGTERM (:class:`~poclab.pipelines.stop_request.StopRequest`: after the step in flight, and then the signal is
+    raised again, e.g. as ``KeyboardInterrupt``), and at the end.
     ``on_log(row)`` receives every logged row (``step``, ``lr`` and the losses, as written to ``log``) on rank 0, e.g.
     to draw a live loss plot.
     """
@@ -245,52 +248,57 @@ def run_loop(
     step = start_step
     quiet = not (dist.is_main and progress)
     bar = tqdm(total=loop.steps, initial=start_step, desc=desc, disable=quiet, dynamic_ncols=True)
-    try:
-        for step, indices in batches:
-            if step >= loop.steps:
-                break
-            lr = cosine_lr(step, loop.lr, loop.warmup, loop.steps, loop.lr_floor)
-            for group in optimizer.param_groups:
-                group["lr"] = lr
-            torch.manual_seed(step_seed(loop.seed, step, dist.rank))  # draws inside the model (dropout, VAE sampling)
-            loss, logs = loss_fn(module, step, indices)
-            if not torch.isfinite(loss):
-                raise ConfigError(
-                    f"loss became {loss.item()} at step {step}; lower the learning rate (--lr) and start a new run"
-                )
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            if loop.grad_clip:
-                torch.nn.utils.clip_grad_norm_(model.parameters(), loop.grad_clip)
-            optimizer.step()
-            bar.update(1)
-            done = step + 1
-            if done % loop.log_every == 0 or done == loop.steps:
-                last_logs = dist.mean({"loss": float(loss.detach()), **logs})
-                if dist.is_main:
-                    bar.set_postfix(loss=f"{last_logs['loss']:.4g}")
-                    row = {"step": step, "lr": lr, **last_logs}
-                    if log is not None:
-                        log.write(row)
-                    if on_log is not None:
-                        on_log(row)
-            out_of_time = loop.max_minutes is not None and (time.monotonic() - started) / 60.0 >= loop.max_minutes
-            stop_here = loop.stop_at is not None and done >= loop.stop_at
-            if (dist.any(out_of_time) or stop_here) and done < loop.steps:
-                dist.sync_buffers(model)
-                if dist.is_main:
-                    save_fn(done, False)
-                dist.barrier()
-                return LoopResult(step=done, finished=False, last_logs=last_logs, model=model)
-            if done % loop.checkpoint_every == 0 and done < loop.steps:
-                dist.sync_buffers(model)
-                if dist.is_main:
-                    save_fn(done, False)
-                dist.barrier()
-    finally:
-        bar.close()
-    dist.sync_buffers(model)
-    if dist.is_main:
-        save_fn(loop.steps, True)
-    dist.barrier()
+    # Ctrl-C or SIGTERM: the step in flight finishes and a checkpoint is written, then the signal goes on as usual
+    # (leaving the block raises it again), so an interrupt loses no completed step.
+    with StopRequest() as stop:
+        try:
+            for step, indices in batches:
+                if step >= loop.steps:
+                    break
+                lr = cosine_lr(step, loop.lr, loop.warmup, loop.steps, loop.lr_floor)
+                for group in optimizer.param_groups:
+                    group["lr"] = lr
+                torch.manual_seed(step_seed(loop.seed, step, dist.rank))  # draws inside the model (dropout, sampling)
+                loss, logs = loss_fn(module, step, indices)
+                if not torch.isfinite(loss):
+                    raise ConfigError(
+                        f"loss became {loss.item()} at step {step}; lower the learning rate (--lr) and start a new run"
+                    )
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                if loop.grad_clip:
+                    torch.nn.utils.clip_grad_norm_(model.parameters(), loop.grad_clip)
+                optimizer.step()
+                bar.update(1)
+                done = step + 1
+                if done % loop.log_every == 0 or done == loop.steps:
+                    last_logs = dist.mean({"loss": float(loss.detach()), **logs})
+                    if dist.is_main:
+                        bar.set_postfix(loss=f"{last_logs['loss']:.4g}")
+                        row = {"step": step, "lr": lr, **last_logs}
+                        if log is not None:
+                            log.write(row)
+                        if on_log is not None:
+                            on_log(row)
+                out_of_time = loop.max_minutes is not None and (time.monotonic() - started) / 60.0 >= loop.max_minutes
+                stop_here = loop.stop_at is not None and done >= loop.stop_at
+                if (dist.any(out_of_time or stop.requested) or stop_here) and done < loop.steps:
+                    dist.sync_buffers(model)
+                    if dist.is_main:
+                        save_fn(done, False)
+                        if stop.requested:
+                            bar.write(f"checkpoint written at step {done}; --resume continues from there")
+                    dist.barrier()
+                    return LoopResult(step=done, finished=False, last_logs=last_logs, model=model)
+                if done % loop.checkpoint_every == 0 and done < loop.steps:
+                    dist.sync_buffers(model)
+                    if dist.is_main:
+                        save_fn(done, False)
+                    dist.barrier()
+        finally:
+            bar.close()
+        dist.sync_buffers(model)
+        if dist.is_main:
+            save_fn(loop.steps, True)
+        dist.barrier()
     return LoopResult(step=loop.steps, finished=True, last_logs=last_logs, model=model)

@@ -33,6 +33,15 @@ NO_TRAINING_SHAPES = ("the data set's train split holds no shapes; build one tha
                       "(`poclab dataset synthetic --out DIR --count N`, or --splits with a train share above 0)")
 
 
+def recorded_settings(run_dir: str | os.PathLike) -> dict[str, Any]:
+    """The training settings recorded in ``run_dir``'s checkpoint ({} when it has none yet): what a ``--resume``
+    continues, e.g. the run's own ``steps`` where the command line gives none."""
+    path = Path(run_dir) / CHECKPOINT_NAME
+    if not path.is_file():
+        return {}
+    return dict(read_checkpoint(path).get("extra", {}).get("train", {}))
+
+
 class RunDir:
     """The directory of one run of ``kind`` ("pvae" or "slt"), opened fresh or for ``resume``."""
 
