@@ -430,7 +430,8 @@ def test_train_slt_refuses_flags_of_parts_it_does_not_run(no_data_set, capsys):
 
 @pytest.mark.parametrize("logs, line", [
     ({}, "stopped at step 2; to continue, rerun the same command with --resume"),
-    ({"loss": 0.25, "l1": 0.125}, "stopped at step 2 (loss 0.25, l1 0.125); to continue, rerun the same command with --resume"),
+    ({"loss": 0.25, "l1": 0.125},
+     "stopped at step 2 (loss 0.25, l1 0.125); to continue, rerun the same command with --resume"),
 ])
 def test_report_of_a_stopped_run_shows_losses_only_when_there_are_some(logs, line, capsys, monkeypatch):
     from types import SimpleNamespace
