@@ -144,7 +144,9 @@ def step_batches(
 
 
 class LossLog:
-    """A CSV loss log, ``step,lr,<loss terms>...``, appended as training goes (rank 0 only).
+    """A CSV loss log, ``step,lr,<loss terms>...``, appended as training goes (rank 0 only). ``step`` is the 0-based
+    index of the logged step, with that step's learning rate: the row of step 9 is written once 10 steps are done
+    (a validation log such as the P-VAE's ``val.csv`` counts completed steps instead: its row 10 follows it).
 
     On resume from step ``s`` rows with step >= ``s`` are dropped first (they were written after the checkpoint the
     run resumes from), so the log of a resumed run equals the log of an uninterrupted one.

@@ -9,8 +9,9 @@ capacity on the voxels that decide where marching cubes puts the surface. Tiles 
 are drawn ``far_weight`` times as often as the others (they only have to come out as one constant sign).
 
 A run directory holds ``checkpoint.pt`` (model + optimizer, written every ``checkpoint_every`` steps and when
-``max_minutes`` runs out), ``log.csv`` (step, lr, loss, l1, kl), ``val.csv`` (reconstruction IoU / F1 of a few
-validation shapes at every checkpoint) and, once all steps are done, ``pvae.pt`` (weights only, the file to ship).
+``max_minutes`` runs out), ``log.csv`` (step index, lr, loss, l1, kl: :class:`~poclab.pipelines.engine.LossLog`),
+``val.csv`` (reconstruction IoU / F1 of a few validation shapes at every checkpoint, by completed steps) and,
+once all steps are done, ``pvae.pt`` (weights only, the file to ship). Ctrl-C also writes a checkpoint first.
 """
 
 from __future__ import annotations
