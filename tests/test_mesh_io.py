@@ -32,6 +32,10 @@ def test_text_formats_keep_small_meshes_to_their_own_precision(tmp_path, suffix,
     loaded = load_mesh(save_mesh(mesh, tmp_path / f"part{suffix}"))
     assert len(loaded.vertices) == len(mesh.vertices)
     assert np.abs(np.sort(loaded.vertices, axis=0) - np.sort(mesh.vertices, axis=0)).max() <= 1e-6 * size
+    text = (tmp_path / f"part{suffix}").read_text().splitlines()
+    vertex = next(line for line in text if line.startswith("v ")) if suffix == ".obj" else text[2]
+    decimals = len(vertex.split()[-1].split(".")[1])
+    assert decimals == ({".obj": 8, ".off": 10}[suffix] if size >= 1 else 14)  # never fewer than trimesh writes
 
 
 def test_save_is_atomic_and_replaces(box_mesh, sphere_mesh, tmp_path):

@@ -79,8 +79,9 @@ def test_variant_errors(variants, tmp_path):
 def test_shipped_slt_ad_is_the_default():
     shipped = VariantCompleter.from_checkpoints(None, None)
     named = VariantCompleter.from_checkpoints(None, None, SHIPPED_SLT_AD)
-    for a, b in zip(shipped.slt_ad.slt.state_dict().values(), named.slt_ad.slt.state_dict().values()):
-        assert torch.equal(a, b)
+    a, b = shipped.slt_ad.slt.state_dict(), named.slt_ad.slt.state_dict()
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert a.keys() != shipped.slt.slt.state_dict().keys()  # SLT-AD (4 layers), not the plain SLT (6)
     assert shipped.slt_ad.pvae is shipped.slt.pvae  # one P-VAE under both transformers
 
 

@@ -125,6 +125,21 @@ def test_ctrl_c_checkpoints_the_steps_done_then_interrupts_and_the_run_resumes_e
     assert full.finished and all(torch.equal(a[k], b[k]) for k in a)
 
 
+def test_ctrl_c_in_the_last_step_ends_a_finished_run_and_an_ignored_sigint_stays_ignored(records, tmp_path,
+                                                                                          python_sigint):
+    def ctrl_c_in_step(index):
+        return lambda row: signal.raise_signal(signal.SIGINT) if row["step"] == index else None
+
+    config, cache = small_config(), tmp_path / "cache"
+    last = train_vae(config, records, tmp_path / "last", vae_settings(), cache_dir=cache, progress=False,
+                     on_log=ctrl_c_in_step(3))  # the last of 4 steps: nothing is left to resume
+    assert last.finished and (tmp_path / "last" / "pvae.pt").exists()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # as for a job a script started with `&`
+    ignored = train_vae(config, records, tmp_path / "ignored", vae_settings(), cache_dir=cache, progress=False,
+                        on_log=ctrl_c_in_step(1))
+    assert ignored.finished and signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+
+
 def test_a_second_ctrl_c_interrupts_at_once(records, tmp_path, python_sigint):
     def two_ctrl_c(row):
         signal.raise_signal(signal.SIGINT)
@@ -467,7 +482,9 @@ def test_cli_resume_keeps_the_runs_own_steps_and_says_when_they_change(tmp_path,
     argv = ["train", "vae", "--data", str(root), "--out", str(tmp_path / "run"), "--batch", "2",
             "--surface-tiles", "2", "--threads", "1", "--quiet"]
     assert cli_main([*argv, "--steps", "3", "--stop-at", "1"]) == 0
-    assert "stopped at step 1" in capsys.readouterr().out
+    assert "stopped at step 1" in capsys.readouterr().out.replace("\n", " ")
+    assert cli_main([*argv, "--resume", "--steps", "3", "--stop-at", "1"]) == 0  # already there: nothing to do
+    assert "without --stop-at (or with a later one)" in capsys.readouterr().out
     assert cli_main([*argv, "--resume", "--steps", "4", "--stop-at", "2"]) == 0  # a longer run, on purpose
     captured = capsys.readouterr()
     assert "scheduled for 3 steps and now goes to 4" in captured.err and "stopped at step 2" in captured.out

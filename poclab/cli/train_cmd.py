@@ -141,7 +141,7 @@ def run_vae(args) -> int:
     root, train, val = _records(args, config)
     result = train_vae(config, train, out, settings, val_records=val, cache_dir=root / "cache",
                        resume=args.resume, progress=not args.quiet)
-    _report(out, result, "pvae")
+    _report(out, result, "pvae", args.stop_at)
     return 0
 
 
@@ -184,11 +184,11 @@ def run_slt(args) -> int:
     root, train, _ = _records(args, config)
     result = train_slt(config, train, vae, out, settings, cache_dir=root / "cache", resume=args.resume,
                        progress=not args.quiet)
-    _report(out, result, "slt")
+    _report(out, result, "slt", args.stop_at)
     return 0
 
 
-def _report(out: Path, result, kind: str) -> None:
+def _report(out: Path, result, kind: str, stop_at: int | None = None) -> None:
     import os
 
     if int(os.environ.get("RANK", "0")) != 0:
@@ -198,7 +198,8 @@ def _report(out: Path, result, kind: str) -> None:
     if result.finished:
         print(f"trained {kind}: {result.step} steps{losses}; weights in {out / (kind + '.pt')}")
     else:
-        print(f"stopped at step {result.step}{losses}; to continue, rerun the same command with --resume")
+        again = " and without --stop-at (or with a later one)" if stop_at is not None else ""
+        print(f"stopped at step {result.step}{losses}; to continue, rerun the same command with --resume{again}")
 
 
 def _steps(args, out: Path) -> int | None:

@@ -136,17 +136,21 @@ def check_mesh_path(path: str | os.PathLike) -> str:
     return suffix
 
 
-# Text formats write a fixed number of decimals; this many significant digits of the mesh's size are kept.
+# Text formats write a fixed number of decimals (trimesh's defaults: OBJ 8, OFF 10); at least this many significant
+# digits of the mesh's size are kept.
+TEXT_DECIMALS = {".obj": 8, ".off": 10}
 SIGNIFICANT_DIGITS = 8
 
 
-def text_digits(mesh: trimesh.Trimesh) -> int:
-    """Decimals for OBJ/OFF vertices: 8 (trimesh's default) for meshes of size 1 or more, and more for smaller ones,
-    so that a mesh in its own small units (1e-6 across) keeps :data:`SIGNIFICANT_DIGITS` of its size."""
+def text_digits(mesh: trimesh.Trimesh, suffix: str) -> int:
+    """Decimals for the vertices of an OBJ or OFF file: the format's default (:data:`TEXT_DECIMALS`) for meshes of
+    size 1 or more, and more for smaller ones, so that a mesh in its own small units (1e-6 across) keeps
+    :data:`SIGNIFICANT_DIGITS` of its size."""
+    default = TEXT_DECIMALS[suffix]
     size = float(np.max(mesh.extents)) if len(mesh.vertices) else 1.0
     if not np.isfinite(size) or size <= 0:
-        return SIGNIFICANT_DIGITS
-    return SIGNIFICANT_DIGITS + max(0, -math.floor(math.log10(size)))
+        return default
+    return max(default, SIGNIFICANT_DIGITS - math.floor(math.log10(size)))
 
 
 def save_mesh(mesh: trimesh.Trimesh, path: str | os.PathLike) -> Path:
@@ -158,7 +162,7 @@ def save_mesh(mesh: trimesh.Trimesh, path: str | os.PathLike) -> Path:
     path = Path(path)
     suffix = check_mesh_path(path)
     validate_mesh(mesh, str(path))
-    options = {"digits": text_digits(mesh)} if suffix in (".obj", ".off") else {}
+    options = {"digits": text_digits(mesh, suffix)} if suffix in TEXT_DECIMALS else {}
     data = mesh.export(file_type=suffix[1:], **options)
     payload = data.encode() if isinstance(data, str) else data
     return atomic_write(path, lambda handle: handle.write(payload))

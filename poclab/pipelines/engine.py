@@ -16,6 +16,7 @@ from __future__ import annotations
 import csv
 import math
 import os
+import sys
 import time
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -243,6 +244,8 @@ def run_loop(
     ``on_log(row)`` receives every logged row (``step``, ``lr`` and the losses, as written to ``log``) on rank 0, e.g.
     to draw a live loss plot.
     """
+    if loop.stop_at is not None and loop.stop_at <= start_step < loop.steps:
+        return LoopResult(step=start_step, finished=False, last_logs={}, model=model)  # already there: no step more
     module = dist.wrap(model)
     module.train()
     started = time.monotonic()
@@ -303,4 +306,9 @@ def run_loop(
         if dist.is_main:
             save_fn(loop.steps, True)
         dist.barrier()
+        if stop.requested:  # it came during the last step: the run is complete, so it ends as a finished run
+            if dist.is_main:
+                print("the signal came during the last step: the run finished and its weights are written",
+                      file=sys.stderr)
+            stop.cancel()
     return LoopResult(step=loop.steps, finished=True, last_logs=last_logs, model=model)

@@ -8,7 +8,10 @@ exactly, see :mod:`poclab.pipelines.engine`), and then the signal is delivered a
 finishes is not held back: it interrupts at once, as usual.
 
 Signal handlers belong to the main thread; elsewhere (a training started from a worker thread) the request is a
-no-op and signals behave as they always do.
+no-op and signals behave as they always do. A signal that is ignored (``SIG_IGN``, e.g. SIGINT of a job that a
+script started with ``&``) stays ignored. The second signal may be of either kind, so a launcher that signals each
+process twice (a scheduler's cancel that the process launcher forwards once more) stops it at once, without the
+checkpoint: stop such runs with ``--max-minutes``, or send one signal.
 """
 
 from __future__ import annotations
@@ -38,14 +41,22 @@ class StopRequest:
 
     def __enter__(self) -> "StopRequest":
         if threading.current_thread() is threading.main_thread():
-            self._previous = {s: signal.signal(s, self._catch) for s in SIGNALS}
+            self._previous = {s: signal.signal(s, self._catch) for s in SIGNALS
+                              if signal.getsignal(s) is not signal.SIG_IGN}
         return self
+
+    def cancel(self) -> None:
+        """Forget a request that came too late to matter (the run had just finished): nothing is raised on exit."""
+        self.signum = None
 
     def _catch(self, signum: int, frame: FrameType | None) -> None:
         self.signum = signum
         self._restore()  # a second signal acts at once
-        print(f"\n{signal.Signals(signum).name}: finishing this step and writing a checkpoint; send it again to "
-              "stop at once", file=sys.stderr, flush=True)
+        try:
+            print(f"\n{signal.Signals(signum).name}: finishing this step and writing a checkpoint; send it again to "
+                  "stop at once", file=sys.stderr, flush=True)
+        except (OSError, ValueError, RuntimeError):  # stderr closed, a broken pipe, a write it interrupted
+            pass
 
     def _restore(self) -> None:
         for s, handler in self._previous.items():
