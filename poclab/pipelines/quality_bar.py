@@ -80,8 +80,8 @@ class QualityBar:
             lines.append(f"{c.criterion.ljust(width)}  {_number(c.value):>8}  vs {_number(c.reference):>8}  "
                          f"{verdict}")
         if self.retrieval_shapes is not None:
-            lines.append(f"retrieval searched {self.retrieval_shapes} training shapes; the bar means the SLT's own "
-                         "training set (--retrieval-data)")
+            lines.append(f"retrieval searched {self.retrieval_shapes} training shapes (for the bar, the shapes the "
+                         "SLT learned from: --retrieval-data)")
         lines.append(self.summary())
         return "\n".join(lines)
 
