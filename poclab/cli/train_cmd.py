@@ -188,10 +188,15 @@ def run_slt(args) -> int:
     return 0
 
 
-def _report(out: Path, result, kind: str, stop_at: int | None = None) -> None:
+def _is_main_process() -> bool:
+    """Rank 0 of a torchrun launch (or a plain run): the one process that speaks."""
     import os
 
-    if int(os.environ.get("RANK", "0")) != 0:
+    return int(os.environ.get("RANK", "0")) == 0
+
+
+def _report(out: Path, result, kind: str, stop_at: int | None = None) -> None:
+    if not _is_main_process():
         return
     losses = ", ".join(f"{k} {v:.4g}" for k, v in result.last_logs.items())
     losses = f" ({losses})" if losses else ""  # a run stopped before its first log row has none to show
@@ -205,7 +210,6 @@ def _report(out: Path, result, kind: str, stop_at: int | None = None) -> None:
 def _steps(args, out: Path) -> int | None:
     """``--steps``; on ``--resume`` without it, the run's own (the preset's default would silently lengthen or
     shorten the run and recompute its learning-rate schedule). None leaves it to the preset."""
-    import os
     import sys
 
     from poclab.pipelines.run_dir import recorded_settings
@@ -215,7 +219,7 @@ def _steps(args, out: Path) -> int | None:
     recorded = recorded_settings(out).get("steps")
     if args.steps is None:
         return recorded
-    if recorded is not None and recorded != args.steps and int(os.environ.get("RANK", "0")) == 0:
+    if recorded is not None and recorded != args.steps and _is_main_process():
         print(f"note: the run was scheduled for {recorded} steps and now goes to {args.steps}; its cosine learning "
               f"rate is recomputed for {args.steps} steps from here on (a warm restart)", file=sys.stderr)
     return args.steps

@@ -109,8 +109,9 @@ def save_checkpoint(
     return atomic_write(path, lambda handle: torch.save(payload, handle))
 
 
-def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
-    """The raw payload of a checkpoint file after format checks (no model is built)."""
+def read_checkpoint(path: str | os.PathLike, mmap: bool = False) -> dict[str, Any]:
+    """The raw payload of a checkpoint file after format checks (no model is built). ``mmap`` maps the tensors
+    from the file instead of reading them, for a caller that only wants the metadata of a large checkpoint."""
     path = Path(path)
     if path.is_dir():
         raise CheckpointError(f"checkpoint {path} is a directory; give the .pt file in it (e.g. {path / 'slt.pt'})")
@@ -119,7 +120,7 @@ def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     try:
         with warnings.catch_warnings():  # torch warns about what its safe unpickler refuses: the error below says it
             warnings.simplefilter("ignore")
-            payload = torch.load(path, map_location="cpu", weights_only=True)
+            payload = torch.load(path, map_location="cpu", weights_only=True, mmap=mmap)
     except Exception as exc:  # torch raises RuntimeError, EOFError, UnpicklingError... for damaged files
         raise CheckpointError(
             f"checkpoint {path} is truncated or not a torch file ({type(exc).__name__}); "

@@ -130,9 +130,9 @@ class EvaluationReport:
             "in_unit": "fraction (0-1) in rows; percent in per-shape scores",
             "points": self.config.points,
             "seed": self.config.seed,
-            "rows": [_json_clean(row.__dict__) for row in self.rows],
+            "rows": [json_safe(row.__dict__) for row in self.rows],
             "paper_uhd_13_categories": PAPER_UHD_13_CATEGORIES,
-            "shapes": [_json_clean(s) for s in self.shapes],
+            "shapes": [json_safe(s) for s in self.shapes],
         }
 
     def format_table(self) -> str:
@@ -256,11 +256,12 @@ def _format_value(value: float | None) -> str:
     return f"{value:.4f}"
 
 
-def _json_clean(value: Any) -> Any:
+def json_safe(value: Any) -> Any:
+    """``value`` with every non-finite float (inf, NaN) as a string, nested dicts and lists included: valid JSON."""
     if isinstance(value, dict):
-        return {k: _json_clean(v) for k, v in value.items()}
+        return {k: json_safe(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_json_clean(v) for v in value]
+        return [json_safe(v) for v in value]
     if isinstance(value, float) and not math.isfinite(value):
         return str(value)
     return value

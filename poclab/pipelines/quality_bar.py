@@ -20,10 +20,10 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from typing import Any
 
-from poclab.pipelines.evaluate import INPUT_ONLY, PVAE_RECON, RETRIEVAL, SLT, TASK_NAMES, TableRow
+from poclab.pipelines.evaluate import INPUT_ONLY, PVAE_RECON, RETRIEVAL, SLT, TASK_NAMES, TableRow, json_safe
 
 RECON_FLOORS: dict[str, float] = {"iou": 0.85, "f1": 0.95}  # P-VAE reconstruction, at least
 COMPLETION_F1_FLOORS: dict[str, float] = {"half": 0.75, "r50": 0.90}  # the SLT's F1, at least
@@ -39,11 +39,6 @@ class BarCheck:
     value: float | None
     reference: float | None
     met: bool | None
-
-    def to_json(self) -> dict[str, Any]:
-        finite = lambda x: x if x is None or math.isfinite(x) else str(x)  # noqa: E731 (JSON has no inf)
-        return dict(criterion=self.criterion, value=finite(self.value), reference=finite(self.reference),
-                    met=self.met)
 
 
 @dataclass(frozen=True)
@@ -86,9 +81,9 @@ class QualityBar:
         return "\n".join(lines)
 
     def to_json(self) -> dict[str, Any]:
-        return dict(checks=[c.to_json() for c in self.checks], met=len(self.measured) - len(self.missed),
-                    measured=len(self.measured), missed=[c.criterion for c in self.missed],
-                    retrieval_shapes=self.retrieval_shapes)
+        return json_safe(dict(checks=[asdict(c) for c in self.checks], met=len(self.measured) - len(self.missed),
+                              measured=len(self.measured), missed=[c.criterion for c in self.missed],
+                              retrieval_shapes=self.retrieval_shapes))
 
 
 def check_quality_bar(rows: Sequence[TableRow], retrieval_shapes: int | None = None) -> QualityBar:

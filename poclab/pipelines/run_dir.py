@@ -39,13 +39,8 @@ def recorded_settings(run_dir: str | os.PathLike) -> dict[str, Any]:
     path = Path(run_dir) / CHECKPOINT_NAME
     if not path.is_file():
         return {}
-    try:  # memory-mapped: a paper-size checkpoint is gigabytes, and only its settings are read here
-        payload = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
-    except Exception:  # damaged or foreign: RunDir's checks, which come next, say what is wrong with it
-        return {}
-    extra = payload.get("extra") if isinstance(payload, dict) else None
-    train = extra.get("train") if isinstance(extra, dict) else None
-    return dict(train) if isinstance(train, dict) else {}
+    # memory-mapped: a paper-size checkpoint is gigabytes, and only its settings are read here
+    return dict(read_checkpoint(path, mmap=True).get("extra", {}).get("train", {}))
 
 
 class RunDir:
