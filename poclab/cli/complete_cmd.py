@@ -65,6 +65,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="data set whose train split gives the rescue's tiles (default: the embedded set)")
     parser.add_argument("--rescue-ratio", type=float,
                         help=f"the rescue's distance ratio (default {DEFAULT_RESCUE_RATIO}; only with --rescue)")
+    parser.add_argument("--hint-data", type=Path,
+                        help="for an SLT trained with --retrieval-hint: data set whose train split its retrieval "
+                             "hints come from (default: the embedded set)")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of a summary")
     parser.set_defaults(func=run)
 
@@ -87,6 +90,11 @@ def run(args: argparse.Namespace) -> int:
 
     completer = Completer.from_checkpoints(args.vae, args.checkpoint, keep_given=args.keep_given,
                                            runtime=args.runtime)
+    if args.hint_data is not None and not completer.takes_hint:
+        raise PoclabError("--hint-data gives retrieval hints to an SLT trained with --retrieval-hint, and this SLT "
+                          "takes none; drop --hint-data, or pass such an SLT with --checkpoint")
+    if completer.takes_hint:
+        completer = completer.with_hints(_hints(completer, args.hint_data))
     if args.rescue:
         completer = completer.with_rescue(_rescue(completer, args.rescue_data, rescue_ratio))
     shape = load_shape_grid(args.input, completer.config.resolution, sign=args.sign)
@@ -125,6 +133,7 @@ def run(args: argparse.Namespace) -> int:
         "given_tiles": list(result.given),
         "rescue_ratio": rescue_ratio if args.rescue else None,
         "rescued_tiles": list(result.rescued),
+        "hint_shapes": None if completer.hints is None else len(completer.hints.shape_ids),
         "timings_ms": result.timings,
         "warnings": list(result.warnings),
         "metrics": None if metrics is None else {k: finite_or_none(v) for k, v in metrics.items()},
@@ -161,3 +170,18 @@ def _rescue(completer, data: Path | None, ratio: float):
     if not records:
         raise DatasetError(f"the train split of {root} holds no shapes for the surface rescue; pass --rescue-data")
     return SurfaceRescue.from_latent_cache(completer, records, Path(root) / "cache", ratio)
+
+
+def _hints(completer, data: Path | None):
+    """The retrieval index of the train split of ``data`` (None: the embedded set) for an SLT's retrieval hints."""
+    from poclab.cli.common import data_root, embedded_dataset
+    from poclab.data.dataset import open_split
+    from poclab.pipelines.baselines import RetrievalIndex
+
+    resolution = completer.config.resolution
+    root = data_root(data, resolution) if data is not None else embedded_dataset(resolution)
+    print(f"retrieval hints: reading the latents of the training shapes of {root} ...", file=sys.stderr, flush=True)
+    records = list(open_split(root, "train", resolution))
+    if not records:
+        raise DatasetError(f"the train split of {root} holds no shapes for the retrieval hints; pass --hint-data")
+    return RetrievalIndex.from_latent_cache(completer, records, Path(root) / "cache")

@@ -117,10 +117,6 @@ def run(args: argparse.Namespace) -> int:
             raise PoclabError(f"--vae-only scores the P-VAE's reconstructions alone, without the SLT; drop "
                               f"{' and '.join(unused)}, or drop --vae-only")
     with_rescue = args.rescue and not args.vae_only
-    if args.retrieval_data is not None and args.no_baselines and not with_rescue:
-        raise PoclabError("--retrieval-data names the training shapes of the retrieval baseline and the surface "
-                          "rescue, and neither is scored here; drop it, or score one of them (no --no-baselines, "
-                          "or --rescue)")
     # None means "not given": a ratio for a rescue row that will not be scored is refused, the default value too.
     if args.rescue_ratio is not None and not with_rescue:
         raise PoclabError("--rescue-ratio sets up the row of the SLT with surface rescue; add --rescue, or drop "
@@ -165,6 +161,11 @@ def run(args: argparse.Namespace) -> int:
     elif not args.vae_only:
         completer = Completer.from_checkpoints(args.vae, args.checkpoint, keep_given=args.keep_given,
                                                runtime=args.runtime)
+    hinted = not args.vae_only and completer.takes_hint
+    if args.retrieval_data is not None and args.no_baselines and not (with_rescue or hinted):
+        raise PoclabError("--retrieval-data names the training shapes of the retrieval baseline and the surface "
+                          "rescue, and neither is scored here; drop it, or score one of them (no --no-baselines, "
+                          "or --rescue)")
     resolution = completer.config.resolution
     root = data_root(args.data, resolution) if args.data is not None else embedded_dataset(resolution)
     records = list(open_split(root, args.split, completer.config.resolution))[: args.limit]
@@ -173,11 +174,13 @@ def run(args: argparse.Namespace) -> int:
 
     index, rescue, pool = None, None, []
     pool_root = data_root(args.retrieval_data, resolution) if args.retrieval_data else root
-    if config.baselines or with_rescue:
+    if config.baselines or with_rescue or hinted:
         pool = list(open_split(pool_root, "train", completer.config.resolution))
         if not pool:
             rows = [(n, fix) for n, fix, on in (("the retrieval baseline", "--no-baselines", config.baselines),
-                                                 ("the surface rescue", "drop --rescue", with_rescue)) if on]
+                                                 ("the surface rescue", "drop --rescue", with_rescue),
+                                                 ("the SLT's retrieval hint", "--checkpoint a plain SLT", hinted))
+                    if on]
             needs = " and ".join(n for n, _ in rows)
             raise DatasetError(f"the train split of {pool_root} holds no shapes for {needs}; "
                                "pass --retrieval-data with a data set that has training shapes, or leave "
@@ -186,24 +189,31 @@ def run(args: argparse.Namespace) -> int:
         _note_other_training_set(args.checkpoint, fingerprint, len(pool), pool_root)
         # The same cache directory as `poclab train slt`, so the latents the SLT trained on are reused.
         cache = pool_root / "cache"
-        if config.baselines:
+        if config.baselines or hinted:
             index = RetrievalIndex.from_latent_cache(completer, pool, cache, data_fingerprint=fingerprint)
+        if hinted:  # the SLT's hints are the retrieval baseline's picks, from the same index
+            completer = completer.with_hints(index)
+            print(f"note: this SLT reads retrieval hints (not the paper's model): the tokens of the nearest of the "
+                  f"{len(pool)} training shapes of {pool_root}, the retrieval baseline's pick", file=sys.stderr)
         if with_rescue and index is not None:  # the same latents: read the cache once (645 MB for 4917 shapes)
             rescue = SurfaceRescue.from_training_shapes(index.tokens, (r.sdf for r in pool),
                                                         completer.config.tile_size, rescue_ratio)
         elif with_rescue:
             rescue = SurfaceRescue.from_latent_cache(completer, pool, cache, rescue_ratio,
                                                      data_fingerprint=fingerprint)
-    report = evaluate(completer, records, config, retrieval_index=index, slt_ad=variants, rescue=rescue)
+    report = evaluate(completer, records, config, retrieval_index=index if config.baselines else None,
+                      slt_ad=variants, rescue=rescue)
 
     payload = report.to_json() | {
         "split": args.split, "data": str(root), "preset": completer.config.name, "keep_given": completer.keep_given,
         "runtime": completer.runtime,
         "retrieval_data": str(pool_root) if config.baselines else None, "retrieval_shapes": len(pool),
         "rescue_data": str(pool_root) if with_rescue else None,
+        "hint_data": str(pool_root) if hinted else None,
         "rescue_ratio": rescue_ratio if with_rescue else None,
     }
-    bar = check_quality_bar(report.rows, len(pool) if index is not None else None) if args.bar else None
+    searched = len(pool) if config.baselines and index is not None else None
+    bar = check_quality_bar(report.rows, searched) if args.bar else None
     if bar is not None:
         payload["quality_bar"] = bar.to_json()
     text = report.format_table() if bar is None else f"{report.format_table()}\n\n{bar.format()}"

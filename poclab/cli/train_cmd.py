@@ -81,6 +81,13 @@ def register(subparsers) -> None:
                                 "shipped SLT's last two stages: 5, then 10, which leave fewer parts out)")
             p.add_argument("--sdf-tiles", type=int,
                            help="with --sdf-loss-weight: decoded tiles per shape and step (default 4)")
+            p.add_argument("--retrieval-hint", action="store_true",
+                           help="give the SLT the tokens of the training shape nearest at the given tiles as an "
+                                "extra input (not the paper's; poclab.pipelines.retrieval_hint); --init may be a "
+                                "plain SLT")
+            p.add_argument("--hint-drop", type=float,
+                           help="with --retrieval-hint: share of examples trained without a hint, so that the "
+                                "model also completes without one (default 0.25)")
         p.set_defaults(func=run_vae if name == "vae" else run_slt)
 
 
@@ -108,6 +115,8 @@ def _setup(args):
         if layers <= 0:
             raise PoclabError(f"--layers must be positive, got {layers}")
         config = replace(config, slt=replace(config.slt, layers=layers))
+    if getattr(args, "retrieval_hint", False):
+        config = replace(config, slt=replace(config.slt, retrieval_hint=True))
     return config
 
 
@@ -159,6 +168,7 @@ def run_slt(args) -> int:
                    "add --targets refined")
     _refuse_unused(args, ("sdf_inside_weight", "sdf_tiles"), args.sdf_loss_weight > 0, "the decoded-SDF loss",
                    "add --sdf-loss-weight W (e.g. 1)")
+    _refuse_unused(args, ("hint_drop",), args.retrieval_hint, "the retrieval hint", "add --retrieval-hint")
     refine = RefineSettings(_given(args.refine_steps, RefineSettings.steps), _given(args.refine_lr, RefineSettings.lr),
                             _given(args.refine_noise, RefineSettings.noise), args.seed,
                             flag_prefix="--refine-") if refined else None
@@ -179,6 +189,7 @@ def run_slt(args) -> int:
         sdf_weight=args.sdf_loss_weight,
         sdf_inside_weight=_given(args.sdf_inside_weight, SLTTrainConfig.sdf_inside_weight),
         sdf_tiles=_given(args.sdf_tiles, SLTTrainConfig.sdf_tiles),
+        hint_drop=_given(args.hint_drop, SLTTrainConfig.hint_drop),
     )
     check_run(config, vae, out, settings, args.resume)  # likewise (and a bad --init), before the data set
     root, train, _ = _records(args, config)

@@ -82,6 +82,8 @@ class SLTConfig:
     layers: int = 20
     dropout: float = 0.1
     norm_first: bool = True
+    # an extra input of the retrieved training shape's tokens (poclab.pipelines.retrieval_hint); not the paper's
+    retrieval_hint: bool = False
     random_mask_ratio: float = 0.4  # probability that a tile is masked by the Random strategy
     lr: float = 1e-5
     betas: tuple[float, float] = (0.9, 0.99)
@@ -101,8 +103,15 @@ class SLTConfig:
     ARCHITECTURE_FIELDS = ("token_dim", "tiles_per_axis", "width", "heads", "ff_dim", "layers", "norm_first")
 
     def architecture(self) -> dict[str, Any]:
-        """The fields that shape the network's weights and function (not dropout or the training schedule)."""
-        return {name: getattr(self, name) for name in self.ARCHITECTURE_FIELDS}
+        """The fields that shape the network's weights and function (not dropout or the training schedule).
+
+        ``retrieval_hint`` is one of them only when set, so that every SLT without the hint input, including those
+        saved before it existed, keeps the architecture it was saved with.
+        """
+        fields = {name: getattr(self, name) for name in self.ARCHITECTURE_FIELDS}
+        if self.retrieval_hint:
+            fields["retrieval_hint"] = True
+        return fields
 
 
 @dataclass(frozen=True)

@@ -9,6 +9,14 @@ Pipeline of :meth:`SLT.forward` (paper section 3.2, Figure 3; SPEC section 6):
 3. a standard TransformerEncoder (pre-LayerNorm, see :class:`SLTConfig`) and a final LayerNorm;
 4. a linear map back to token size (width -> D) predicts every token, masked or not.
 
+Not the paper's: with ``config.retrieval_hint`` the SLT also takes a *hint*, the tokens of the training shape
+whose given tiles are nearest to the query's (the retrieval baseline's pick, :mod:`poclab.pipelines.retrieval_hint`),
+at every tile position. A linear map of the hint (D -> width, zero-initialised, so that a plain SLT's weights start
+the same function) is added to the embedded tokens before the encoder. The hint at the given tiles tells the model
+how well the retrieved shape fits the query; at the unknown ones, what it would paste in. The model learns when to
+follow it: the L1 regression alone averages over every shape the given tiles allow, which leaves out parts where
+they say little (an octant of a lamp), while a retrieved shape is one whole shape.
+
 Tokens are the flattened P-VAE posterior means, [C, 2, 2, 2] -> C * 8 numbers, in the row-major [x, y, z] tile
 order of :func:`poclab.geometry.tiles.tile_coords`.
 """
@@ -109,13 +117,31 @@ class SLT(nn.Module):
         self.blocks = transformer_stack(config)
         self.norm = nn.LayerNorm(config.width)
         self.up = nn.Linear(config.width, config.token_dim)
+        self.hint = None
+        if config.retrieval_hint:
+            self.hint = nn.Linear(config.token_dim, config.width)
+            nn.init.zeros_(self.hint.weight)  # starts as "no hint": an --init SLT keeps its function
+            nn.init.zeros_(self.hint.bias)
 
-    def forward(self, tokens: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    def forward(self, tokens: torch.Tensor, mask: torch.Tensor, hint: torch.Tensor | None = None) -> torch.Tensor:
+        """``hint`` [B, T, D] (only for an SLT with ``config.retrieval_hint``; None: no hint, which such an SLT is
+        trained to take too) is the retrieved shape's tokens; rows of all zeros also mean "no hint"."""
         check_tokens_and_mask(tokens, mask, self.config)
         x = torch.where(mask[..., None], self.mask_token, tokens)  # [B, T, D]; masked content is gone from here on
         x = self.embed(x)  # [B, T, width]
+        if hint is not None:
+            x = x + self.embed_hint(hint, tokens.shape)  # [B, T, width]
         x = self.norm(self.blocks(x))  # [B, T, width]
         return self.up(x)  # [B, T, D]
+
+    def embed_hint(self, hint: torch.Tensor, shape: torch.Size) -> torch.Tensor:
+        """[B, T, D] hint -> [B, T, width]; an example whose hint is all zeros gets zeros (no hint, not the bias)."""
+        if self.hint is None:
+            raise MaskError("this SLT takes no retrieval hint (its config has retrieval_hint=False); pass hint=None")
+        if tuple(hint.shape) != tuple(shape):
+            raise MaskError(f"the hint must have the tokens' shape {tuple(shape)}, got {tuple(hint.shape)}")
+        present = hint.flatten(1).ne(0).any(dim=1).to(hint.dtype)[:, None, None]  # [B, 1, 1]
+        return self.hint(hint) * present
 
 
 def grow_depth(model: SLT, layers: int) -> SLT:

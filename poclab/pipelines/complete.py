@@ -33,6 +33,11 @@ A mask with no given tile at all is unconditional generation: it still completes
 then knows only where the shape is not, and what it draws is a guess (on the test split's Oct task, the lamp whose
 given octant is empty has the largest CD of all 64 shapes).
 
+An SLT with the retrieval hint input (not the paper's, :mod:`poclab.pipelines.retrieval_hint`) reads the hint from
+the completer's ``hints``, a :class:`~poclab.pipelines.baselines.RetrievalIndex` of training shapes: the tokens of
+the shape the retrieval baseline picks for the same given tiles. Without an index it completes without a hint (it
+was trained to) and says so in its ``warnings``.
+
 Everything runs on the CPU in eval mode under ``torch.no_grad``, so the same input gives the same output, bit for bit.
 """
 
@@ -42,6 +47,7 @@ import os
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -57,13 +63,19 @@ from poclab.models.masks import task_mask
 from poclab.models.pvae import PVAE
 from poclab.models.slt import SLT
 from poclab.pipelines.onnx_runtime import RUNTIMES, OnnxSLT
+from poclab.pipelines.retrieval_hint import index_hint
 from poclab.pipelines.shape_input import check_grid, surface_mesh
 from poclab.pipelines.surface_rescue import SurfaceRescue
+
+if TYPE_CHECKING:  # baselines imports this module
+    from poclab.pipelines.baselines import RetrievalIndex
 
 UNCONDITIONAL_WARNING = "no tile is given: this is unconditional generation, not completion"
 NOTHING_GIVEN_WARNING = ("the given tiles hold no part of the shape (every given sample is outside): the completion "
                          "is a guess, close to unconditional generation")
 KEEP_GIVEN = ("sdf", "latents", "predicted")  # what a completion keeps of the given tiles (module docstring)
+NO_HINT_WARNING = ("this SLT takes a retrieval hint and none was given (no retrieval index): it completes without "
+                   "one; pass --retrieval-data (Python: Completer.with_hints) for the hint")
 
 
 @dataclass(frozen=True)
@@ -108,6 +120,9 @@ class Completer:
             torch either way.
         rescue: a :class:`~poclab.pipelines.surface_rescue.SurfaceRescue` to apply to the SLT's unknown tiles
             before decoding (a step after the paper's single pass), or None (default) for the plain SLT.
+        hints: for an SLT with the retrieval hint input, the
+            :class:`~poclab.pipelines.baselines.RetrievalIndex` its hints come from (module docstring); torch
+            runtime only.
     """
 
     def __init__(
@@ -119,7 +134,13 @@ class Completer:
         keep_given: str = "sdf",
         runtime: str = "torch",
         rescue: SurfaceRescue | None = None,
+        hints: "RetrievalIndex | None" = None,
     ) -> None:
+        if hints is not None and slt.hint is None:
+            raise ConfigError("this SLT takes no retrieval hint (it was trained without --retrieval-hint); "
+                              "drop the hint index")
+        if hints is not None and runtime != "torch":
+            raise ConfigError(f"retrieval hints run on the torch runtime only, not {runtime!r}; use --runtime torch")
         if keep_given not in KEEP_GIVEN:
             raise MaskError(f"unknown keep_given {keep_given!r}; choose one of {', '.join(KEEP_GIVEN)}")
         if runtime not in RUNTIMES:
@@ -131,6 +152,7 @@ class Completer:
         self.keep_given = keep_given
         self.runtime = runtime
         self.rescue = rescue
+        self.hints = hints
         # (tokens, mask) -> tokens
         self.slt_forward = self.slt if runtime == "torch" else OnnxSLT(self.slt, int8=runtime == "onnx-int8")
 
@@ -161,11 +183,23 @@ class Completer:
 
     def with_runtime(self, runtime: str) -> "Completer":
         """The same models and settings with the SLT's forward pass on ``runtime`` (one of :data:`RUNTIMES`)."""
-        return Completer(self.pvae, self.slt, self.config, self.pvae_path, self.keep_given, runtime, self.rescue)
+        return Completer(self.pvae, self.slt, self.config, self.pvae_path, self.keep_given, runtime, self.rescue,
+                         self.hints)
 
     def with_rescue(self, rescue: SurfaceRescue | None) -> "Completer":
         """The same models and settings with ``rescue`` applied after the SLT (None: the plain SLT)."""
-        return Completer(self.pvae, self.slt, self.config, self.pvae_path, self.keep_given, self.runtime, rescue)
+        return Completer(self.pvae, self.slt, self.config, self.pvae_path, self.keep_given, self.runtime, rescue,
+                         self.hints)
+
+    def with_hints(self, hints: "RetrievalIndex | None") -> "Completer":
+        """The same models and settings with the SLT's retrieval hints read from ``hints`` (None: no hint)."""
+        return Completer(self.pvae, self.slt, self.config, self.pvae_path, self.keep_given, self.runtime,
+                         self.rescue, hints)
+
+    @property
+    def takes_hint(self) -> bool:
+        """Whether the SLT has the retrieval hint input."""
+        return self.slt.hint is not None
 
     @property
     def tiles_per_axis(self) -> int:
@@ -185,17 +219,25 @@ class Completer:
         return decode_grid(self.pvae, tokens, self.config.resolution)
 
     @torch.no_grad()
-    def predict_tokens(self, tokens: torch.Tensor, mask: np.ndarray) -> torch.Tensor:
-        """One SLT forward pass: tokens [T^3, D] and mask (T^3,) bool (True = unknown) -> tokens [T^3, D]."""
-        mask_t = torch.from_numpy(np.asarray(mask, bool))[None]  # [1, T^3]
-        return self.slt_forward(tokens[None], mask_t)[0]
+    def predict_tokens(self, tokens: torch.Tensor, mask: np.ndarray, exclude_id: str | None = None) -> torch.Tensor:
+        """One SLT forward pass: tokens [T^3, D] and mask (T^3,) bool (True = unknown) -> tokens [T^3, D].
 
-    def complete(self, sdf: np.ndarray, mask: np.ndarray) -> CompletionResult:
+        With hints, the hint is the retrieval index's pick for the given tiles, never the shape ``exclude_id``.
+        """
+        mask_t = torch.from_numpy(np.asarray(mask, bool))[None]  # [1, T^3]
+        if self.hints is None or not self.takes_hint:
+            return self.slt_forward(tokens[None], mask_t)[0]
+        hint = index_hint(self.hints, tokens.numpy(), mask, exclude_id)  # [T^3, D]
+        return self.slt(tokens[None], mask_t, hint[None])[0]
+
+    def complete(self, sdf: np.ndarray, mask: np.ndarray, exclude_id: str | None = None) -> CompletionResult:
         """Complete ``sdf`` from its given tiles.
 
         Args:
             sdf: (N, N, N) SDF in cube units; only the tiles with ``mask == False`` are read.
             mask: (T^3,) bool in token order, True = unknown (or (T, T, T), indexed [i, j, k]).
+            exclude_id: with retrieval hints, the id of a shape the hint must not come from (the query's own,
+                when it may be among the index's shapes).
 
         Raises:
             ResolutionError: the grid is not N^3 for this model's N.
@@ -209,8 +251,10 @@ class Completer:
         else:  # the given tiles' samples, all of them, outside the shape?
             given_min = grid_to_tiles(sdf, self.config.tile_size)[~mask].min()
             notes = [NOTHING_GIVEN_WARNING] if given_min > 0 else []
+        if self.takes_hint and self.hints is None:
+            notes.append(NO_HINT_WARNING)
         timings: dict[str, float] = {}
-        completed, rescued = self._complete(sdf, mask, timings, self.keep_given)
+        completed, rescued = self._complete(sdf, mask, timings, self.keep_given, exclude_id)
         t3 = time.perf_counter()
         mesh = surface_mesh(completed)
         t4 = time.perf_counter()
@@ -237,14 +281,15 @@ class Completer:
         return self._complete(sdf, mask, timings, self.keep_given if keep_given is None else keep_given)[0]
 
     def _complete(
-        self, sdf: np.ndarray, mask: np.ndarray, timings: dict[str, float] | None, keep: str
+        self, sdf: np.ndarray, mask: np.ndarray, timings: dict[str, float] | None, keep: str,
+        exclude_id: str | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`complete_grid`, also returning the (T^3,) bool tiles the surface rescue replaced."""
         given = torch.from_numpy(~mask)
         t0 = time.perf_counter()
         tokens = self.encode_grid(sdf, which=~mask)  # [T^3, D], zeros at unknown tiles
         t1 = time.perf_counter()
-        predicted = self.predict_tokens(tokens, mask)  # [T^3, D]
+        predicted = self.predict_tokens(tokens, mask, exclude_id)  # [T^3, D]
         if keep == "latents":
             predicted[given] = tokens[given]
         t2 = time.perf_counter()

@@ -187,10 +187,10 @@ def evaluate(
             mask = task_mask(task, t, mask_seed(config.seed, index))
             partial = partial_mesh(gt_mesh, mask, t)
             if config.slt:
-                result = completer.complete(gt_sdf, mask)
+                result = completer.complete(gt_sdf, mask, exclude_id=shape.id)
                 score(SLT, task, result.sdf, result.mesh, partial)
             if rescuer is not None:
-                result = rescuer.complete(gt_sdf, mask)
+                result = rescuer.complete(gt_sdf, mask, exclude_id=shape.id)
                 score(SLT_RESCUE, task, result.sdf, result.mesh, partial, rescued_tiles=len(result.rescued))
             for variant in () if slt_ad is None else AD_VARIANTS:
                 result = slt_ad.complete(gt_sdf, mask, variant)

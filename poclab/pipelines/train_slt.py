@@ -16,6 +16,10 @@ shape's SDF (:mod:`poclab.models.surface_loss`; logged as ``l1_sdf``). The laten
 predicts a compromise that decodes to no surface); this term charges every voxel that should be inside and is not.
 Its ground-truth tiles are cached once beside the latents (:mod:`poclab.pipelines.truth_tile_cache`).
 
+An SLT whose config has ``retrieval_hint`` (also not the paper's) gets with every example the tokens of the other
+training shape nearest at its given tiles (:class:`~poclab.pipelines.retrieval_hint.TrainingHints`, leave-one-out),
+none for a ``hint_drop`` share of the examples.
+
 The run directory has ``checkpoint.pt``, ``log.csv`` (step, lr, loss, l1_masked, l1_known) and, when done,
 ``slt.pt``; its ``extra`` records the SHA-256 of the P-VAE the latents came from and the ``targets``.
 """
@@ -40,6 +44,7 @@ from poclab.pipelines.cache_keys import dataset_fingerprint
 from poclab.pipelines.engine import Distributed, LoopConfig, LoopResult, LossLog, run_loop, step_batches, step_seed
 from poclab.pipelines.latent_cache import build_latent_cache, load_frozen_pvae
 from poclab.pipelines.refine import RefineSettings
+from poclab.pipelines.retrieval_hint import TrainingHints
 from poclab.pipelines.truth_tile_cache import build_truth_tile_cache
 from poclab.pipelines.run_dir import NO_TRAINING_SHAPES, RunDir, portable_settings
 
@@ -71,6 +76,7 @@ class SLTTrainConfig:
     sdf_weight: float = 0.0
     sdf_inside_weight: float = 2.0
     sdf_tiles: int = 4
+    hint_drop: float = 0.25
 
     def __post_init__(self) -> None:
         if self.targets not in TARGETS:
@@ -78,6 +84,8 @@ class SLTTrainConfig:
         if not (self.sdf_weight >= 0 and self.sdf_inside_weight >= 0):
             raise ConfigError("the SDF loss weights (--sdf-loss-weight, --sdf-inside-weight) must be >= 0, got "
                               f"sdf_weight={self.sdf_weight}, sdf_inside_weight={self.sdf_inside_weight}")
+        if not 0 <= self.hint_drop <= 1:
+            raise ConfigError(f"hint_drop (--hint-drop) must lie in [0, 1], got {self.hint_drop}")
         if self.sdf_tiles <= 0:
             raise ConfigError(f"sdf_tiles (--sdf-tiles) must be positive, got {self.sdf_tiles}")
 
@@ -106,14 +114,23 @@ def initial_slt(path: str | os.PathLike, model_config: ModelConfig, grow: bool =
     start_from = load_checkpoint(path, "slt", expect_preset=model_config.name,
                                  expect_resolution=model_config.resolution)
     ours, theirs = slt_config.architecture(), start_from.config.slt.architecture()
+    # a plain SLT may start an SLT with the hint input, whose zero-initialised map keeps the plain one's function
+    adds_hint = ours.pop("retrieval_hint", False) and not theirs.get("retrieval_hint", False)
+    theirs.pop("retrieval_hint", None) if adds_hint else None
     shallower = theirs["layers"] < ours["layers"] and {**theirs, "layers": ours["layers"]} == ours
     if theirs != ours and not shallower:
         diff = ", ".join(f"{k} {theirs[k]} (preset: {ours[k]})" for k in ours if theirs[k] != ours[k])
         raise CheckpointError(f"{path} is an SLT of another architecture than preset {model_config.name!r}'s "
                               f"({diff}); --init needs one of the same architecture, or one with fewer layers")
+    model = start_from.model
     if shallower and grow:
-        return grow_depth(start_from.model, slt_config.layers)  # same function, more layers to learn with
-    return start_from.model
+        model = grow_depth(model, slt_config.layers)  # same function, more layers to learn with
+    if adds_hint and grow:
+        with_hint = SLT(replace(model.config, retrieval_hint=True))
+        missing, unexpected = with_hint.load_state_dict(model.state_dict(), strict=False)
+        assert not unexpected and all(k.startswith("hint.") for k in missing), (missing, unexpected)
+        model = with_hint
+    return model
 
 
 # What a lineage entry keeps of the training record of each stage before this one.
@@ -156,7 +173,7 @@ def train_slt(
     slt_config = model_config.slt
     train = _resolved(train, model_config)
     dist = Distributed.from_env()
-    settings = _recorded_settings(train)
+    settings = _recorded_settings(train, slt_config.retrieval_hint)
     # What the SLT learned from, so that an evaluation can tell whether its retrieval baseline searches the same.
     fingerprint = dataset_fingerprint(train_records)  # hashes every shape: once, for the checkpoint and the cache
     extra = {**_inputs(vae_checkpoint, train), "train_shapes": len(train_records), "train_data_sha256": fingerprint}
@@ -201,6 +218,8 @@ def train_slt(
     start = run.restore(model, optimizer)
     batches = step_batches(len(latents), train.batch, train.seed, start, dist)
 
+    hints = TrainingHints(latents, train.hint_drop) if slt_config.retrieval_hint else None
+
     decoder = None
     if train.sdf_weight > 0:
         decoder = load_frozen_pvae(vae_checkpoint, model_config).to(dist.device).eval()
@@ -212,7 +231,11 @@ def train_slt(
             len(indices), model_config.tiles_per_axis, slt_config.random_mask_ratio, train.seed, step, dist.rank
         )  # [b, T]; kept on the CPU for the picks below
         on_device = mask.to(dist.device)
-        pred = module(tokens, on_device)  # [b, T, D]
+        hint = None
+        if hints is not None:  # its own stream too; drawn before the SDF term's picks
+            hint = hints.hints(rows, mask, np.random.default_rng([step_seed(train.seed, step, dist.rank), 2]))
+            hint = hint.to(dist.device)  # [b, T, D]
+        pred = module(tokens, on_device, hint)  # [b, T, D]
         loss, logs = slt_loss(pred, targets[rows].to(dist.device), on_device)
         logs = {"l1_masked": logs["l1_masked"], "l1_known": logs["l1_known"]}
         if decoder is not None:
@@ -257,7 +280,7 @@ def check_run(
         with torch.random.fork_rng():  # building the model draws weights; the run's own draws stay as they were
             initial_slt(train.init, model_config, grow=False)
         inputs["init_sha256"] = file_sha256(train.init)
-    RunDir(run_dir, "slt", model_config, _recorded_settings(train), resume, extra=inputs, create=False)
+    RunDir(run_dir, "slt", model_config, _recorded_settings(train, model_config.slt.retrieval_hint), resume, extra=inputs, create=False)
 
 
 def _resolved(train: SLTTrainConfig, model_config: ModelConfig) -> SLTTrainConfig:
@@ -273,8 +296,9 @@ def _resolved(train: SLTTrainConfig, model_config: ModelConfig) -> SLTTrainConfi
     )
 
 
-def _recorded_settings(train: SLTTrainConfig) -> dict:
-    """The settings a run's checkpoint records (and a resume compares) for the resolved ``train``."""
+def _recorded_settings(train: SLTTrainConfig, hint: bool) -> dict:
+    """The settings a run's checkpoint records (and a resume compares) for the resolved ``train`` of an SLT with
+    (``hint``) or without the retrieval hint input."""
     settings = asdict(train)
     if train.targets == "means":
         # runs of the plain SLT record exactly the settings they did before SLT-AD existed, so they still resume
@@ -284,6 +308,8 @@ def _recorded_settings(train: SLTTrainConfig) -> dict:
     if train.sdf_weight == 0:
         for key in ("sdf_weight", "sdf_inside_weight", "sdf_tiles"):
             del settings[key]  # likewise for runs with the paper's loss alone
+    if not hint:
+        del settings["hint_drop"]  # likewise for SLTs without the hint input
     return settings
 
 

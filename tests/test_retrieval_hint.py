@@ -1,0 +1,186 @@
+"""The retrieval hint: leave-one-out retrieval in training against the baseline's search, the SLT's hint input
+(zero-initialised: a plain SLT's function), training with it, and completion reading hints from an index."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from completion_helpers import small_completer, sphere_grid, with_surface
+from poclab.errors import ConfigError, MaskError
+from poclab.models.checkpoint import load_checkpoint
+from poclab.models.masks import task_mask
+from poclab.models.slt import SLT
+from poclab.pipelines.baselines import RetrievalIndex, retrieval
+from poclab.pipelines.complete import NO_HINT_WARNING, Completer
+from poclab.pipelines.engine import LossLog
+from poclab.pipelines.retrieval_hint import TrainingHints
+from poclab.pipelines.train_slt import SLTTrainConfig, initial_slt, train_slt
+from poclab.pipelines.train_vae import train_vae
+from test_checkpoint import small_config
+from test_train import records, vae_settings, weights  # noqa: F401 (records is a fixture)
+
+
+def test_training_hints_are_the_baselines_leave_one_out_picks():
+    rng = np.random.default_rng(0)
+    bank = rng.normal(size=(9, 64, 6)).astype(np.float32)
+    index = RetrievalIndex(bank, tuple(f"s{i}" for i in range(9)))
+    hints = TrainingHints(torch.from_numpy(bank), drop=0.0)
+    rows = torch.tensor([0, 3, 3, 8, 5])
+    masks = torch.from_numpy(np.stack([task_mask(t, 4, seed) for seed, t in
+                                       enumerate(("Half", "Oct", "R50", "R25", "R75"))]))
+    picks = hints.nearest(rows, masks)
+    for b, row in enumerate(rows.tolist()):
+        assert picks[b] != row  # never the query itself
+        assert picks[b] == index.nearest(bank[row], masks[b].numpy(), exclude_id=f"s{row}")
+    got = hints.hints(rows, masks, np.random.default_rng(1))
+    assert torch.equal(got, torch.from_numpy(bank)[picks])
+
+
+def test_dropped_hints_are_zero_and_seeded():
+    bank = torch.randn(6, 64, 3) + 5  # no token is zero
+    masks = torch.rand(40, 64) < 0.5
+    rows = torch.arange(40) % 6
+    a = TrainingHints(bank, drop=0.3).hints(rows, masks, np.random.default_rng(7))
+    b = TrainingHints(bank, drop=0.3).hints(rows, masks, np.random.default_rng(7))
+    dropped = (a == 0).flatten(1).all(dim=1)
+    assert torch.equal(a, b) and 3 <= int(dropped.sum()) <= 25  # about 12 of 40
+    assert not (a[~dropped] == 0).any()
+    assert (TrainingHints(bank, drop=1.0).hints(rows, masks, np.random.default_rng(0)) == 0).all()
+    with pytest.raises(Exception, match="at least 2"):
+        TrainingHints(bank[:1])
+
+
+def test_hint_input_starts_as_the_plain_slt_and_all_zero_hints_are_no_hint():
+    config = small_config()
+    torch.manual_seed(0)
+    plain = SLT(config.slt).eval()
+    hinted = SLT(replace(config.slt, retrieval_hint=True)).eval()
+    missing, unexpected = hinted.load_state_dict(plain.state_dict(), strict=False)
+    assert sorted(missing) == ["hint.bias", "hint.weight"] and not unexpected
+    tokens, mask = torch.randn(3, 64, config.slt.token_dim), torch.rand(3, 64) < 0.5
+    hint = torch.randn(3, 64, config.slt.token_dim)
+    with torch.no_grad():
+        torch.testing.assert_close(hinted(tokens, mask, hint), plain(tokens, mask), atol=0, rtol=0)
+        torch.nn.init.normal_(hinted.hint.weight)
+        torch.nn.init.normal_(hinted.hint.bias)
+        assert not torch.allclose(hinted(tokens, mask, hint), plain(tokens, mask), atol=1e-3)
+        none = hint.clone()
+        none[1] = 0  # example 1 has no hint: it gets the plain output, not the bias
+        out = hinted(tokens, mask, none)
+        torch.testing.assert_close(out[1], plain(tokens, mask)[1], atol=1e-6, rtol=0)
+        torch.testing.assert_close(hinted(tokens, mask), plain(tokens, mask), atol=0, rtol=0)
+    with pytest.raises(MaskError, match="takes no retrieval hint"):
+        plain(tokens, mask, hint)
+    with pytest.raises(MaskError, match="the tokens' shape"):
+        hinted(tokens, mask, hint[:, :8])
+    assert hinted.config.architecture()["retrieval_hint"] is True
+    assert "retrieval_hint" not in plain.config.architecture()  # plain SLTs keep their recorded architecture
+
+
+def test_training_with_hints_starts_from_a_plain_slt_learns_and_resumes_exactly(records, tmp_path):  # noqa: F811
+    config = small_config()
+    hinted_config = replace(config, slt=replace(config.slt, retrieval_hint=True))
+    train_vae(config, records, tmp_path / "vae", vae_settings(steps=2), progress=False)
+    vae, cache = tmp_path / "vae" / "pvae.pt", tmp_path / "cache"
+    plain = SLTTrainConfig(steps=3, batch=2, lr=3e-3, warmup=1, log_every=1)
+    train_slt(config, records, vae, tmp_path / "plain", plain, cache_dir=cache, progress=False)
+    start = tmp_path / "plain" / "slt.pt"
+    grown = initial_slt(start, hinted_config)
+    assert grown.hint is not None and not grown.hint.weight.any()
+
+    settings = SLTTrainConfig(steps=6, batch=2, lr=3e-3, warmup=1, log_every=1, init=str(start), hint_drop=0.5)
+    train_slt(hinted_config, records, vae, tmp_path / "a", settings, cache_dir=cache, progress=False)
+    saved = load_checkpoint(tmp_path / "a" / "slt.pt", "slt")
+    assert saved.config.slt.retrieval_hint and saved.extra["train"]["hint_drop"] == 0.5
+    assert saved.model.hint.weight.abs().sum() > 0  # the hint's map learned something
+    assert np.isfinite([row["loss"] for row in LossLog.read(tmp_path / "a" / "log.csv")]).all()
+    train_slt(hinted_config, records, vae, tmp_path / "b", replace(settings, stop_at=3), cache_dir=cache,
+              progress=False)
+    train_slt(hinted_config, records, vae, tmp_path / "b", settings, cache_dir=cache, resume=True, progress=False)
+    a, b = weights(tmp_path / "a" / "slt.pt", "slt"), weights(tmp_path / "b" / "slt.pt", "slt")
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert "hint_drop" not in load_checkpoint(start, "slt").extra["train"]  # plain runs record what they did
+
+
+def hinted_completer() -> Completer:
+    plain = small_completer()
+    slt = SLT(replace(plain.config.slt, retrieval_hint=True))
+    slt.load_state_dict(plain.slt.state_dict(), strict=False)
+    with torch.no_grad():
+        torch.nn.init.normal_(slt.hint.weight, std=0.5)
+    return Completer(plain.pvae, slt, replace(plain.config, slt=slt.config))
+
+
+def test_completion_reads_the_retrieval_baselines_pick_as_its_hint():
+    completer = hinted_completer()
+    shapes = [(f"s{i}", sphere_grid(32, r)) for i, r in enumerate((0.3, 0.45, 0.6))]
+    index = RetrievalIndex.from_grids(completer, shapes, progress=False)
+    query, mask = sphere_grid(32, 0.47), task_mask("Half", 4)
+    picked = retrieval(completer, index, query, mask).retrieved_id
+    with_hints = completer.with_hints(index)
+    tokens = completer.encode_grid(query, which=~mask)
+    mask_t = torch.from_numpy(mask)[None]
+    expected = index.tokens[index.shape_ids.index(picked)]
+    with torch.no_grad():
+        reference = completer.slt(tokens[None], mask_t, torch.from_numpy(expected)[None])[0]
+    torch.testing.assert_close(with_hints.predict_tokens(tokens, mask), reference, atol=0, rtol=0)
+    assert not torch.allclose(with_hints.predict_tokens(tokens, mask), completer.predict_tokens(tokens, mask))
+    # leave-one-out as the baseline does: excluding the pick gives another hint
+    excluded = with_hints.predict_tokens(tokens, mask, exclude_id=picked)
+    assert not torch.allclose(excluded, reference)
+    assert NO_HINT_WARNING in completer.complete(query, mask).warnings
+    assert NO_HINT_WARNING not in with_hints.complete(query, mask).warnings
+    r1, r2 = with_hints.complete(query, mask), with_hints.complete(query, mask)
+    assert np.array_equal(r1.sdf, r2.sdf)  # same input, same output
+
+
+def test_hints_need_an_slt_that_takes_them_and_the_torch_runtime():
+    plain = small_completer()
+    index = RetrievalIndex(np.ones((2, 64, plain.config.slt.token_dim), np.float32), ("a", "b"))
+    with pytest.raises(ConfigError, match="takes no retrieval hint"):
+        plain.with_hints(index)
+    with pytest.raises(ConfigError, match="torch runtime only"):
+        Completer(plain.pvae, hinted_completer().slt, hinted_completer().config, runtime="onnx", hints=index)
+
+
+def test_cli_evaluate_and_complete_give_a_hinted_slt_its_hints(tmp_path, capsys):
+    import json
+
+    from poclab.cli import main
+    from poclab.data.dataset import build_dataset
+    from poclab.data.dataset import ShapeDataset
+    from poclab.geometry.sdf import save_sdf_npz
+    from poclab.models.checkpoint import save_checkpoint
+
+    root = build_dataset(tmp_path / "ds", count=4, resolution=32, categories=("vase", "mug"),
+                         splits=(0.5, 0.0, 0.5), progress=False)
+    completer = hinted_completer()
+    ball, half = sphere_grid(32, 0.5), task_mask("Half", 4)
+    shapes = [(r.id, r.sdf) for r in ShapeDataset(root, "train")]
+    # the decoder centred on the hinted completion of the ball, so that it has a surface to write
+    with_surface(completer.with_hints(RetrievalIndex.from_grids(completer, shapes, progress=False)), ball, half)
+    pvae = save_checkpoint(tmp_path / "pvae.pt", completer.pvae, completer.config, kind="pvae")
+    slt = save_checkpoint(tmp_path / "slt.pt", completer.slt, completer.config, kind="slt")
+    plain = save_checkpoint(tmp_path / "plain.pt", small_completer().slt, small_completer().config, kind="slt")
+    common = ["evaluate", "--data", str(root), "--vae", str(pvae), "--split", "test", "--tasks", "Half",
+              "--points", "300", "--limit", "1", "--json"]
+    assert main([*common, "--checkpoint", str(slt), "--no-baselines"]) == 0  # hints without the baseline rows
+    out = capsys.readouterr()
+    report = json.loads(out.out)
+    assert report["hint_data"] == str(root) and [r["method"] for r in report["rows"]][2] == "SLT"
+    assert "reads retrieval hints (not the paper's model)" in out.err
+    assert main([*common, "--checkpoint", str(plain), "--no-baselines"]) == 0
+    assert json.loads(capsys.readouterr().out)["hint_data"] is None
+
+    grid = tmp_path / "ball.npz"
+    save_sdf_npz(grid, ball)
+    run = ["complete", str(grid), "--task", "half", "--vae", str(pvae), "--no-metrics", "--json"]
+    assert main([*run, "--checkpoint", str(slt), "--hint-data", str(root), "-o", str(tmp_path / "a.obj")]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["hint_shapes"] == len(shapes) and not report["warnings"]
+    assert main([*run, "--checkpoint", str(plain), "--hint-data", str(root), "-o", str(tmp_path / "b.obj")]) == 2
+    assert "this SLT takes none; drop --hint-data" in capsys.readouterr().err
