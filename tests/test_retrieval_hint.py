@@ -173,8 +173,12 @@ def test_cli_evaluate_and_complete_give_a_hinted_slt_its_hints(tmp_path, capsys)
     report = json.loads(out.out)
     assert report["hint_data"] == str(root) and [r["method"] for r in report["rows"]][2] == "SLT"
     assert "reads retrieval hints (not the paper's model)" in out.err
+    assert main([*common, "--checkpoint", str(slt), "--no-baselines", "--no-hint"]) == 0
+    assert json.loads(capsys.readouterr().out)["hint_data"] is None
     assert main([*common, "--checkpoint", str(plain), "--no-baselines"]) == 0
     assert json.loads(capsys.readouterr().out)["hint_data"] is None
+    assert main([*common, "--checkpoint", str(plain), "--no-hint"]) == 2
+    assert "this SLT takes none; drop --no-hint" in capsys.readouterr().err
 
     grid = tmp_path / "ball.npz"
     save_sdf_npz(grid, ball)

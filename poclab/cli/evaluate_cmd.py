@@ -83,6 +83,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--vae-only", action="store_true", help="only the P-VAE reconstruction row")
     parser.add_argument("--no-baselines", action="store_true", help="leave out the input-only and retrieval rows")
+    parser.add_argument("--no-hint", action="store_true",
+                        help="run an SLT trained with --retrieval-hint without its hints (as a plain SLT)")
     parser.add_argument("--rescue", action=argparse.BooleanOptionalAction, default=False,
                         help="add the row of the SLT with surface rescue (default: --no-rescue, left out)")
     parser.add_argument("--rescue-ratio", type=float,
@@ -161,7 +163,13 @@ def run(args: argparse.Namespace) -> int:
     elif not args.vae_only:
         completer = Completer.from_checkpoints(args.vae, args.checkpoint, keep_given=args.keep_given,
                                                runtime=args.runtime)
-    hinted = not args.vae_only and completer.takes_hint
+    if args.no_hint and (args.vae_only or not completer.takes_hint):
+        raise PoclabError("--no-hint runs an SLT trained with --retrieval-hint without its hints, and this SLT takes "
+                          "none; drop --no-hint")
+    hinted = not args.vae_only and completer.takes_hint and not args.no_hint
+    if hinted and variants is not None:
+        raise PoclabError("the SLT-AD rows chain the plain SLT, and this SLT reads retrieval hints; drop --slt-ad, "
+                          "or add --no-hint")
     if args.retrieval_data is not None and args.no_baselines and not (with_rescue or hinted):
         raise PoclabError("--retrieval-data names the training shapes of the retrieval baseline and the surface "
                           "rescue, and neither is scored here; drop it, or score one of them (no --no-baselines, "

@@ -25,6 +25,9 @@ Given an SLT-AD model, ``evaluate`` adds the three rows of the paper's refined-l
 appendix Table 10 rows beside them (Half and Oct only: the paper ran no other task). Given a surface rescue
 (:mod:`poclab.pipelines.surface_rescue`), it adds the row ``SLT + rescue``: the same SLT, its empty-decoding unknown
 tiles committed to training tiles with surface; each of its per-shape scores also says how many tiles were rescued.
+An SLT with the retrieval hint input (:mod:`poclab.pipelines.retrieval_hint`) is scored in the row ``SLT`` with the
+hints of the completer's index (``Completer.with_hints``, the retrieval baseline's index in ``poclab evaluate``),
+each shape's hint never the shape itself.
 
 Surface metrics use ``points`` samples per mesh (default 100k rather than the paper's 1M, so a split evaluates in
 minutes on a CPU). Fewer points bias F1 down by the sample spacing alone: on one test shape per category, a ground
