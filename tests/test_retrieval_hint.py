@@ -15,7 +15,7 @@ from poclab.models.checkpoint import load_checkpoint
 from poclab.models.masks import task_mask
 from poclab.models.slt import SLT
 from poclab.pipelines.baselines import RetrievalIndex, retrieval
-from poclab.pipelines.complete import NO_HINT_WARNING, Completer
+from poclab.pipelines.complete import Completer
 from poclab.pipelines.engine import LossLog
 from poclab.pipelines.retrieval_hint import TrainingHints
 from poclab.pipelines.train_slt import SLTTrainConfig, initial_slt, train_slt
@@ -60,14 +60,19 @@ def test_hint_input_starts_as_the_plain_slt_and_all_zero_hints_are_no_hint():
     plain = SLT(config.slt).eval()
     hinted = SLT(replace(config.slt, retrieval_hint=True)).eval()
     missing, unexpected = hinted.load_state_dict(plain.state_dict(), strict=False)
-    assert sorted(missing) == ["hint.bias", "hint.weight"] and not unexpected
+    assert sorted(missing) == ["hint.given.bias", "hint.given.weight", "hint.unknown.bias", "hint.unknown.weight"]
+    assert not unexpected
     tokens, mask = torch.randn(3, 64, config.slt.token_dim), torch.rand(3, 64) < 0.5
     hint = torch.randn(3, 64, config.slt.token_dim)
     with torch.no_grad():
         torch.testing.assert_close(hinted(tokens, mask, hint), plain(tokens, mask), atol=0, rtol=0)
-        torch.nn.init.normal_(hinted.hint.weight)
-        torch.nn.init.normal_(hinted.hint.bias)
+        for parameter in hinted.hint.parameters():
+            torch.nn.init.normal_(parameter)
         assert not torch.allclose(hinted(tokens, mask, hint), plain(tokens, mask), atol=1e-3)
+        # the given tiles' hint goes through one map, the unknown tiles' through the other
+        embedded = hinted.embed_hint(hint, mask)
+        torch.testing.assert_close(embedded[mask], hinted.hint.unknown(hint[mask]))
+        torch.testing.assert_close(embedded[~mask], hinted.hint.given(hint[~mask]))
         none = hint.clone()
         none[1] = 0  # example 1 has no hint: it gets the plain output, not the bias
         out = hinted(tokens, mask, none)
@@ -90,13 +95,13 @@ def test_training_with_hints_starts_from_a_plain_slt_learns_and_resumes_exactly(
     train_slt(config, records, vae, tmp_path / "plain", plain, cache_dir=cache, progress=False)
     start = tmp_path / "plain" / "slt.pt"
     grown = initial_slt(start, hinted_config)
-    assert grown.hint is not None and not grown.hint.weight.any()
+    assert grown.hint is not None and not any(p.any() for p in grown.hint.parameters())
 
     settings = SLTTrainConfig(steps=6, batch=2, lr=3e-3, warmup=1, log_every=1, init=str(start), hint_drop=0.5)
     train_slt(hinted_config, records, vae, tmp_path / "a", settings, cache_dir=cache, progress=False)
     saved = load_checkpoint(tmp_path / "a" / "slt.pt", "slt")
     assert saved.config.slt.retrieval_hint and saved.extra["train"]["hint_drop"] == 0.5
-    assert saved.model.hint.weight.abs().sum() > 0  # the hint's map learned something
+    assert saved.model.hint.unknown.weight.abs().sum() > 0  # the hint's maps learned something
     assert np.isfinite([row["loss"] for row in LossLog.read(tmp_path / "a" / "log.csv")]).all()
     train_slt(hinted_config, records, vae, tmp_path / "b", replace(settings, stop_at=3), cache_dir=cache,
               progress=False)
@@ -105,13 +110,26 @@ def test_training_with_hints_starts_from_a_plain_slt_learns_and_resumes_exactly(
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert "hint_drop" not in load_checkpoint(start, "slt").extra["train"]  # plain runs record what they did
 
+    # --hint-only: the hint's maps learn, every other weight stays the init's (no-hint outputs exactly the plain's)
+    only = replace(settings, hint_only=True, hint_drop=0.0)
+    train_slt(hinted_config, records, vae, tmp_path / "only", only, cache_dir=cache, progress=False)
+    trained, init = weights(tmp_path / "only" / "slt.pt", "slt"), weights(start, "slt")
+    assert all(torch.equal(trained[k], init[k]) for k in init)
+    assert any(trained[k].any() for k in trained if k.startswith("hint."))
+    assert load_checkpoint(tmp_path / "only" / "slt.pt", "slt").extra["train"]["hint_only"] is True
+    with pytest.raises(ConfigError, match="needs retrieval_hint"):
+        train_slt(config, records, vae, tmp_path / "x", only, cache_dir=cache, progress=False)
+    with pytest.raises(ConfigError, match="give --init"):
+        SLTTrainConfig(hint_only=True)
+
 
 def hinted_completer() -> Completer:
     plain = small_completer()
     slt = SLT(replace(plain.config.slt, retrieval_hint=True))
     slt.load_state_dict(plain.slt.state_dict(), strict=False)
     with torch.no_grad():
-        torch.nn.init.normal_(slt.hint.weight, std=0.5)
+        torch.nn.init.normal_(slt.hint.unknown.weight, std=0.5)
+        torch.nn.init.normal_(slt.hint.given.weight, std=0.5)
     return Completer(plain.pvae, slt, replace(plain.config, slt=slt.config))
 
 
@@ -132,8 +150,6 @@ def test_completion_reads_the_retrieval_baselines_pick_as_its_hint():
     # leave-one-out as the baseline does: excluding the pick gives another hint
     excluded = with_hints.predict_tokens(tokens, mask, exclude_id=picked)
     assert not torch.allclose(excluded, reference)
-    assert NO_HINT_WARNING in completer.complete(query, mask).warnings
-    assert NO_HINT_WARNING not in with_hints.complete(query, mask).warnings
     r1, r2 = with_hints.complete(query, mask), with_hints.complete(query, mask)
     assert np.array_equal(r1.sdf, r2.sdf)  # same input, same output
 

@@ -437,6 +437,7 @@ def test_train_slt_refuses_flags_of_parts_it_does_not_run(no_data_set, capsys):
         (["--sdf-tiles", "8"], "--sdf-tiles sets up the decoded-SDF loss", "add --sdf-loss-weight W"),
         (["--sdf-inside-weight", "10", "--sdf-loss-weight", "0"], "--sdf-inside-weight sets up", "drop it"),
         (["--hint-drop", "0.5"], "--hint-drop sets up the retrieval hint", "add --retrieval-hint"),
+        (["--hint-only", "--retrieval-hint"], "--hint-only trains the retrieval hint's maps", "--init CKPT"),
     ]
     for flags, says, fix in refused:
         assert cli_main(["train", "slt", *flags, "--threads", "1", "--quiet"]) == 2

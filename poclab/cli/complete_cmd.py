@@ -67,7 +67,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help=f"the rescue's distance ratio (default {DEFAULT_RESCUE_RATIO}; only with --rescue)")
     parser.add_argument("--hint-data", type=Path,
                         help="for an SLT trained with --retrieval-hint: data set whose train split its retrieval "
-                             "hints come from (default: the embedded set)")
+                             "hints come from (default: no hint, the SLT completes as a plain one)")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of a summary")
     parser.set_defaults(func=run)
 
@@ -93,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
     if args.hint_data is not None and not completer.takes_hint:
         raise PoclabError("--hint-data gives retrieval hints to an SLT trained with --retrieval-hint, and this SLT "
                           "takes none; drop --hint-data, or pass such an SLT with --checkpoint")
-    if completer.takes_hint:
+    if args.hint_data is not None:
         completer = completer.with_hints(_hints(completer, args.hint_data))
     if args.rescue:
         completer = completer.with_rescue(_rescue(completer, args.rescue_data, rescue_ratio))
@@ -173,15 +173,15 @@ def _rescue(completer, data: Path | None, ratio: float):
 
 
 def _hints(completer, data: Path | None):
-    """The retrieval index of the train split of ``data`` (None: the embedded set) for an SLT's retrieval hints."""
-    from poclab.cli.common import data_root, embedded_dataset
+    """The retrieval index of the train split of ``data`` for an SLT's retrieval hints."""
+    from poclab.cli.common import data_root
     from poclab.data.dataset import open_split
     from poclab.pipelines.baselines import RetrievalIndex
 
     resolution = completer.config.resolution
-    root = data_root(data, resolution) if data is not None else embedded_dataset(resolution)
+    root = data_root(data, resolution)
     print(f"retrieval hints: reading the latents of the training shapes of {root} ...", file=sys.stderr, flush=True)
     records = list(open_split(root, "train", resolution))
     if not records:
-        raise DatasetError(f"the train split of {root} holds no shapes for the retrieval hints; pass --hint-data")
+        raise DatasetError(f"the train split of {root} holds no shapes for the retrieval hints; pass a --hint-data with training shapes")
     return RetrievalIndex.from_latent_cache(completer, records, Path(root) / "cache")

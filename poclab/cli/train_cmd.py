@@ -88,6 +88,9 @@ def register(subparsers) -> None:
             p.add_argument("--hint-drop", type=float,
                            help="with --retrieval-hint: share of examples trained without a hint, so that the "
                                 "model also completes without one (default 0.25)")
+            p.add_argument("--hint-only", action="store_true",
+                           help="with --retrieval-hint and --init: train only the hint's maps, so that without a "
+                                "hint the model completes exactly as the --init SLT")
         p.set_defaults(func=run_vae if name == "vae" else run_slt)
 
 
@@ -169,6 +172,9 @@ def run_slt(args) -> int:
     _refuse_unused(args, ("sdf_inside_weight", "sdf_tiles"), args.sdf_loss_weight > 0, "the decoded-SDF loss",
                    "add --sdf-loss-weight W (e.g. 1)")
     _refuse_unused(args, ("hint_drop",), args.retrieval_hint, "the retrieval hint", "add --retrieval-hint")
+    if args.hint_only and not (args.retrieval_hint and args.init is not None):
+        raise PoclabError("--hint-only trains the retrieval hint's maps of an --init SLT; add --retrieval-hint and "
+                          "--init CKPT, or drop --hint-only")
     refine = RefineSettings(_given(args.refine_steps, RefineSettings.steps), _given(args.refine_lr, RefineSettings.lr),
                             _given(args.refine_noise, RefineSettings.noise), args.seed,
                             flag_prefix="--refine-") if refined else None
@@ -190,6 +196,7 @@ def run_slt(args) -> int:
         sdf_inside_weight=_given(args.sdf_inside_weight, SLTTrainConfig.sdf_inside_weight),
         sdf_tiles=_given(args.sdf_tiles, SLTTrainConfig.sdf_tiles),
         hint_drop=_given(args.hint_drop, SLTTrainConfig.hint_drop),
+        hint_only=args.hint_only,
     )
     check_run(config, vae, out, settings, args.resume)  # likewise (and a bad --init), before the data set
     root, train, _ = _records(args, config)

@@ -11,9 +11,10 @@ Pipeline of :meth:`SLT.forward` (paper section 3.2, Figure 3; SPEC section 6):
 
 Not the paper's: with ``config.retrieval_hint`` the SLT also takes a *hint*, the tokens of the training shape
 whose given tiles are nearest to the query's (the retrieval baseline's pick, :mod:`poclab.pipelines.retrieval_hint`),
-at every tile position. A linear map of the hint (D -> width, zero-initialised, so that a plain SLT's weights start
-the same function) is added to the embedded tokens before the encoder. The hint at the given tiles tells the model
-how well the retrieved shape fits the query; at the unknown ones, what it would paste in. The model learns when to
+at every tile position. Two linear maps of the hint (D -> width, one for the given tiles and one for the unknown
+ones; :class:`HintEmbedding`), zero-initialised so that a plain SLT's weights start the same function, are added to
+the embedded tokens before the encoder. The hint at the given tiles tells the model how well the retrieved shape
+fits the query; at the unknown ones, what it would paste in. The model learns when to
 follow it: the L1 regression alone averages over every shape the given tiles allow, which leaves out parts where
 they say little (an octant of a lamp), while a retrieved shape is one whole shape.
 
@@ -105,6 +106,27 @@ def transformer_stack(config: SLTConfig) -> nn.TransformerEncoder:
     return nn.TransformerEncoder(layer, config.layers, enable_nested_tensor=False)
 
 
+class HintEmbedding(nn.Module):
+    """The retrieval hint's input: hint [B, T, D] and mask [B, T] (True = unknown) -> [B, T, width].
+
+    One linear map for the given tiles and one for the unknown tiles, both zero-initialised (the SLT's function is
+    then the plain one's). An example whose hint is all zeros has no hint and gets zeros, not the maps' biases.
+    """
+
+    def __init__(self, config: SLTConfig) -> None:
+        super().__init__()
+        self.given = nn.Linear(config.token_dim, config.width)
+        self.unknown = nn.Linear(config.token_dim, config.width)
+        for linear in (self.given, self.unknown):
+            nn.init.zeros_(linear.weight)
+            nn.init.zeros_(linear.bias)
+
+    def forward(self, hint: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        present = hint.flatten(1).ne(0).any(dim=1).to(hint.dtype)[:, None, None]  # [B, 1, 1]
+        embedded = torch.where(mask[..., None], self.unknown(hint), self.given(hint))  # [B, T, width]
+        return embedded * present
+
+
 class SLT(nn.Module):
     """SDF-Latent-Transformer: (tokens [B, T, D], mask [B, T] bool, True = unknown) -> predicted tokens [B, T, D]."""
 
@@ -117,11 +139,8 @@ class SLT(nn.Module):
         self.blocks = transformer_stack(config)
         self.norm = nn.LayerNorm(config.width)
         self.up = nn.Linear(config.width, config.token_dim)
-        self.hint = None
-        if config.retrieval_hint:
-            self.hint = nn.Linear(config.token_dim, config.width)
-            nn.init.zeros_(self.hint.weight)  # starts as "no hint": an --init SLT keeps its function
-            nn.init.zeros_(self.hint.bias)
+        # zero-initialised: an --init SLT keeps its function
+        self.hint = HintEmbedding(config) if config.retrieval_hint else None
 
     def forward(self, tokens: torch.Tensor, mask: torch.Tensor, hint: torch.Tensor | None = None) -> torch.Tensor:
         """``hint`` [B, T, D] (only for an SLT with ``config.retrieval_hint``; None: no hint, which such an SLT is
@@ -130,18 +149,18 @@ class SLT(nn.Module):
         x = torch.where(mask[..., None], self.mask_token, tokens)  # [B, T, D]; masked content is gone from here on
         x = self.embed(x)  # [B, T, width]
         if hint is not None:
-            x = x + self.embed_hint(hint, tokens.shape)  # [B, T, width]
+            x = x + self.embed_hint(hint, mask)  # [B, T, width]
         x = self.norm(self.blocks(x))  # [B, T, width]
         return self.up(x)  # [B, T, D]
 
-    def embed_hint(self, hint: torch.Tensor, shape: torch.Size) -> torch.Tensor:
-        """[B, T, D] hint -> [B, T, width]; an example whose hint is all zeros gets zeros (no hint, not the bias)."""
+    def embed_hint(self, hint: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """[B, T, D] hint under mask [B, T] -> [B, T, width] (:class:`HintEmbedding`)."""
         if self.hint is None:
             raise MaskError("this SLT takes no retrieval hint (its config has retrieval_hint=False); pass hint=None")
-        if tuple(hint.shape) != tuple(shape):
-            raise MaskError(f"the hint must have the tokens' shape {tuple(shape)}, got {tuple(hint.shape)}")
-        present = hint.flatten(1).ne(0).any(dim=1).to(hint.dtype)[:, None, None]  # [B, 1, 1]
-        return self.hint(hint) * present
+        expected = (*mask.shape, self.config.token_dim)
+        if tuple(hint.shape) != expected:
+            raise MaskError(f"the hint must have the tokens' shape {expected}, got {tuple(hint.shape)}")
+        return self.hint(hint, mask)
 
 
 def grow_depth(model: SLT, layers: int) -> SLT:

@@ -35,8 +35,8 @@ given octant is empty has the largest CD of all 64 shapes).
 
 An SLT with the retrieval hint input (not the paper's, :mod:`poclab.pipelines.retrieval_hint`) reads the hint from
 the completer's ``hints``, a :class:`~poclab.pipelines.baselines.RetrievalIndex` of training shapes: the tokens of
-the shape the retrieval baseline picks for the same given tiles. Without an index it completes without a hint (it
-was trained to) and says so in its ``warnings``.
+the shape the retrieval baseline picks for the same given tiles. Without an index it completes without a hint, as a
+plain SLT (a share of its training examples had none).
 
 Everything runs on the CPU in eval mode under ``torch.no_grad``, so the same input gives the same output, bit for bit.
 """
@@ -74,8 +74,6 @@ UNCONDITIONAL_WARNING = "no tile is given: this is unconditional generation, not
 NOTHING_GIVEN_WARNING = ("the given tiles hold no part of the shape (every given sample is outside): the completion "
                          "is a guess, close to unconditional generation")
 KEEP_GIVEN = ("sdf", "latents", "predicted")  # what a completion keeps of the given tiles (module docstring)
-NO_HINT_WARNING = ("this SLT takes a retrieval hint and none was given (no retrieval index): it completes without "
-                   "one; pass --retrieval-data (Python: Completer.with_hints) for the hint")
 
 
 @dataclass(frozen=True)
@@ -251,8 +249,6 @@ class Completer:
         else:  # the given tiles' samples, all of them, outside the shape?
             given_min = grid_to_tiles(sdf, self.config.tile_size)[~mask].min()
             notes = [NOTHING_GIVEN_WARNING] if given_min > 0 else []
-        if self.takes_hint and self.hints is None:
-            notes.append(NO_HINT_WARNING)
         timings: dict[str, float] = {}
         completed, rescued = self._complete(sdf, mask, timings, self.keep_given, exclude_id)
         t3 = time.perf_counter()

@@ -18,7 +18,9 @@ Its ground-truth tiles are cached once beside the latents (:mod:`poclab.pipeline
 
 An SLT whose config has ``retrieval_hint`` (also not the paper's) gets with every example the tokens of the other
 training shape nearest at its given tiles (:class:`~poclab.pipelines.retrieval_hint.TrainingHints`, leave-one-out),
-none for a ``hint_drop`` share of the examples.
+none for a ``hint_drop`` share of the examples. With ``hint_only`` only the hint's maps learn: every other weight
+stays the ``init`` SLT's, so that without a hint the result completes exactly as that SLT does (one file is then
+both the plain SLT and the hinted one).
 
 The run directory has ``checkpoint.pt``, ``log.csv`` (step, lr, loss, l1_masked, l1_known) and, when done,
 ``slt.pt``; its ``extra`` records the SHA-256 of the P-VAE the latents came from and the ``targets``.
@@ -77,6 +79,7 @@ class SLTTrainConfig:
     sdf_inside_weight: float = 2.0
     sdf_tiles: int = 4
     hint_drop: float = 0.25
+    hint_only: bool = False
 
     def __post_init__(self) -> None:
         if self.targets not in TARGETS:
@@ -86,6 +89,8 @@ class SLTTrainConfig:
                               f"sdf_weight={self.sdf_weight}, sdf_inside_weight={self.sdf_inside_weight}")
         if not 0 <= self.hint_drop <= 1:
             raise ConfigError(f"hint_drop (--hint-drop) must lie in [0, 1], got {self.hint_drop}")
+        if self.hint_only and self.init is None:
+            raise ConfigError("hint_only (--hint-only) trains the hint's maps of an --init SLT; give --init")
         if self.sdf_tiles <= 0:
             raise ConfigError(f"sdf_tiles (--sdf-tiles) must be positive, got {self.sdf_tiles}")
 
@@ -171,6 +176,9 @@ def train_slt(
     if len(train_records) == 0:  # before the run directory is made: a failed start leaves nothing behind
         raise DatasetError(NO_TRAINING_SHAPES)
     slt_config = model_config.slt
+    if train.hint_only and not slt_config.retrieval_hint:
+        raise ConfigError("hint_only (--hint-only) trains the retrieval hint's maps; the SLT needs retrieval_hint "
+                          "(--retrieval-hint)")
     train = _resolved(train, model_config)
     dist = Distributed.from_env()
     settings = _recorded_settings(train, slt_config.retrieval_hint)
@@ -212,8 +220,12 @@ def train_slt(
     if train.init is not None:
         model.load_state_dict(initial_slt(train.init, model_config).state_dict())
     model = model.to(dist.device)
+    if train.hint_only:  # the rest is frozen: no gradient, no weight decay, not in the optimizer
+        for name, parameter in model.named_parameters():
+            parameter.requires_grad_(name.startswith("hint."))
     optimizer = torch.optim.AdamW(
-        model.parameters(), lr=train.lr, betas=slt_config.betas, weight_decay=slt_config.weight_decay
+        [p for p in model.parameters() if p.requires_grad], lr=train.lr, betas=slt_config.betas,
+        weight_decay=slt_config.weight_decay,
     )
     start = run.restore(model, optimizer)
     batches = step_batches(len(latents), train.batch, train.seed, start, dist)
@@ -310,6 +322,8 @@ def _recorded_settings(train: SLTTrainConfig, hint: bool) -> dict:
             del settings[key]  # likewise for runs with the paper's loss alone
     if not hint:
         del settings["hint_drop"]  # likewise for SLTs without the hint input
+    if not train.hint_only:
+        del settings["hint_only"]  # likewise for runs that train every weight
     return settings
 
 
