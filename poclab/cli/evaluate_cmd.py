@@ -167,9 +167,14 @@ def run(args: argparse.Namespace) -> int:
         raise PoclabError("--no-hint runs an SLT trained with --retrieval-hint without its hints, and this SLT takes "
                           "none; drop --no-hint")
     hinted = not args.vae_only and completer.takes_hint and not args.no_hint
-    if hinted and variants is not None:
-        raise PoclabError("the SLT-AD rows chain the plain SLT, and this SLT reads retrieval hints; drop --slt-ad, "
-                          "or add --no-hint")
+    # the hints need the torch runtime, and SLT-AD's chained rows the plain SLT: there it runs without them
+    without = [why for why, on in (("the SLT-AD rows chain the plain SLT", variants is not None),
+                                   (f"hints run on the torch runtime, not {args.runtime}", args.runtime != "torch"))
+               if on]
+    if hinted and without:
+        print(f"note: this SLT can read retrieval hints, but {' and '.join(without)}: it runs without them here",
+              file=sys.stderr)
+        hinted = False
     if args.retrieval_data is not None and args.no_baselines and not (with_rescue or hinted):
         raise PoclabError("--retrieval-data names the training shapes of the retrieval baseline and the surface "
                           "rescue, and neither is scored here; drop it, or score one of them (no --no-baselines, "
