@@ -189,6 +189,9 @@ def test_cli_evaluate_and_complete_give_a_hinted_slt_its_hints(tmp_path, capsys)
     report = json.loads(out.out)
     assert report["hint_data"] == str(root) and [r["method"] for r in report["rows"]][2] == "SLT"
     assert "reads retrieval hints (not the paper's model)" in out.err
+    assert main([*common, "--checkpoint", str(slt), "--no-baselines", "--runtime", "onnx"]) == 0
+    out = capsys.readouterr()
+    assert json.loads(out.out)["hint_data"] is None and "runs without them here" in out.err
     assert main([*common, "--checkpoint", str(slt), "--no-baselines", "--no-hint"]) == 0
     assert json.loads(capsys.readouterr().out)["hint_data"] is None
     assert main([*common, "--checkpoint", str(plain), "--no-baselines"]) == 0
