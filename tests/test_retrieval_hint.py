@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from completion_helpers import small_completer, sphere_grid, with_surface
-from poclab.errors import ConfigError, MaskError
+from poclab.errors import CheckpointError, ConfigError, MaskError
 from poclab.models.checkpoint import load_checkpoint
 from poclab.models.masks import task_mask
 from poclab.models.slt import SLT
@@ -109,6 +109,10 @@ def test_training_with_hints_starts_from_a_plain_slt_learns_and_resumes_exactly(
     a, b = weights(tmp_path / "a" / "slt.pt", "slt"), weights(tmp_path / "b" / "slt.pt", "slt")
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert "hint_drop" not in load_checkpoint(start, "slt").extra["train"]  # plain runs record what they did
+    again = initial_slt(tmp_path / "a" / "slt.pt", hinted_config)  # a hinted SLT starts a hinted one as it is
+    assert all(torch.equal(v, a[k]) for k, v in again.state_dict().items())
+    with pytest.raises(CheckpointError, match=r"retrieval_hint True \(preset: False\)"):
+        initial_slt(tmp_path / "a" / "slt.pt", config)
 
     # --hint-only: the hint's maps learn, every other weight stays the init's (no-hint outputs exactly the plain's)
     only = replace(settings, hint_only=True, hint_drop=0.0)

@@ -23,7 +23,7 @@ class TrainingHints:
     """Leave-one-out retrieval over the training latents ``bank`` [S, T, D] float32, for batches of its own rows.
 
     The distance of query b to shape s is ``sum_t g[b, t] * |Z[s, t] - z[b, t]|^2`` over the given tiles
-    (``g = ~mask``), computed as ``g @ |Z|^2 - 2 (g z) . Z + const_b``: one [B, T*D] x [T*D, S] product per batch
+    (``g = ~mask``), computed as ``g @ |Z|^2 - 2 (g z) . Z + const_b``: one [S, T*D] x [T*D, B] product per batch
     instead of a [B, S, T, D] difference. Float32 rounding of that expansion can reorder shapes whose distances
     tie to about 1e-6 relative; the hint is then an equally near shape, which does not matter for training.
     """

@@ -119,12 +119,14 @@ def initial_slt(path: str | os.PathLike, model_config: ModelConfig, grow: bool =
     start_from = load_checkpoint(path, "slt", expect_preset=model_config.name,
                                  expect_resolution=model_config.resolution)
     ours, theirs = slt_config.architecture(), start_from.config.slt.architecture()
-    # a plain SLT may start an SLT with the hint input, whose zero-initialised map keeps the plain one's function
-    adds_hint = ours.pop("retrieval_hint", False) and not theirs.get("retrieval_hint", False)
-    theirs.pop("retrieval_hint", None) if adds_hint else None
+    # a plain SLT may start an SLT with the hint input, whose zero-initialised maps keep the plain one's function
+    adds_hint = ours.get("retrieval_hint", False) and not theirs.get("retrieval_hint", False)
+    if adds_hint:
+        del ours["retrieval_hint"]
     shallower = theirs["layers"] < ours["layers"] and {**theirs, "layers": ours["layers"]} == ours
     if theirs != ours and not shallower:
-        diff = ", ".join(f"{k} {theirs[k]} (preset: {ours[k]})" for k in ours if theirs[k] != ours[k])
+        diff = ", ".join(f"{k} {theirs.get(k, False)} (preset: {ours.get(k, False)})" for k in {**theirs, **ours}
+                         if theirs.get(k, False) != ours.get(k, False))
         raise CheckpointError(f"{path} is an SLT of another architecture than preset {model_config.name!r}'s "
                               f"({diff}); --init needs one of the same architecture, or one with fewer layers")
     model = start_from.model
@@ -292,7 +294,8 @@ def check_run(
         with torch.random.fork_rng():  # building the model draws weights; the run's own draws stay as they were
             initial_slt(train.init, model_config, grow=False)
         inputs["init_sha256"] = file_sha256(train.init)
-    RunDir(run_dir, "slt", model_config, _recorded_settings(train, model_config.slt.retrieval_hint), resume, extra=inputs, create=False)
+    settings = _recorded_settings(train, model_config.slt.retrieval_hint)
+    RunDir(run_dir, "slt", model_config, settings, resume, extra=inputs, create=False)
 
 
 def _resolved(train: SLTTrainConfig, model_config: ModelConfig) -> SLTTrainConfig:
