@@ -172,7 +172,7 @@ def _rescue(completer, data: Path | None, ratio: float):
     return SurfaceRescue.from_latent_cache(completer, records, Path(root) / "cache", ratio)
 
 
-def _hints(completer, data: Path | None):
+def _hints(completer, data: Path):
     """The retrieval index of the train split of ``data`` for an SLT's retrieval hints."""
     from poclab.cli.common import data_root
     from poclab.data.dataset import open_split
@@ -183,5 +183,6 @@ def _hints(completer, data: Path | None):
     print(f"retrieval hints: reading the latents of the training shapes of {root} ...", file=sys.stderr, flush=True)
     records = list(open_split(root, "train", resolution))
     if not records:
-        raise DatasetError(f"the train split of {root} holds no shapes for the retrieval hints; pass a --hint-data with training shapes")
+        raise DatasetError(f"the train split of {root} holds no shapes for the retrieval hints; pass a --hint-data "
+                           "with training shapes")
     return RetrievalIndex.from_latent_cache(completer, records, Path(root) / "cache")

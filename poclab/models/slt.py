@@ -14,9 +14,10 @@ whose given tiles are nearest to the query's (the retrieval baseline's pick, :mo
 at every tile position. Two linear maps of the hint (D -> width, one for the given tiles and one for the unknown
 ones; :class:`HintEmbedding`), zero-initialised so that a plain SLT's weights start the same function, are added to
 the embedded tokens before the encoder. The hint at the given tiles tells the model how well the retrieved shape
-fits the query; at the unknown ones, what it would paste in. The model learns when to
-follow it: the L1 regression alone averages over every shape the given tiles allow, which leaves out parts where
-they say little (an octant of a lamp), while a retrieved shape is one whole shape.
+fits the query; at the unknown ones, what it would paste in. Training decides how far to follow it: the L1
+regression alone averages over every shape the given tiles allow, which leaves out parts where they say little (an
+octant of a lamp), while a retrieved shape is one whole shape. (Measured in the model card: the hint rescues the
+worst Oct completions but costs F1; no shipped SLT has it.)
 
 Tokens are the flattened P-VAE posterior means, [C, 2, 2, 2] -> C * 8 numbers, in the row-major [x, y, z] tile
 order of :func:`poclab.geometry.tiles.tile_coords`.
