@@ -211,3 +211,21 @@ def test_cli_evaluate_and_complete_give_a_hinted_slt_its_hints(tmp_path, capsys)
     assert report["hint_shapes"] == len(shapes) and not report["warnings"]
     assert main([*run, "--checkpoint", str(plain), "--hint-data", str(root), "-o", str(tmp_path / "b.obj")]) == 2
     assert "this SLT takes none; drop --hint-data" in capsys.readouterr().err
+
+
+def test_runs_saved_before_the_hint_existed_still_resume_and_a_hinted_run_needs_its_config(records, tmp_path):  # noqa: F811,E501
+    config = small_config()
+    hinted_config = replace(config, slt=replace(config.slt, retrieval_hint=True))
+    train_vae(config, records, tmp_path / "vae", vae_settings(steps=1), progress=False)
+    vae, cache = tmp_path / "vae" / "pvae.pt", tmp_path / "cache"
+    settings = SLTTrainConfig(steps=3, batch=2, lr=3e-3, warmup=1, log_every=1)
+    train_slt(config, records, vae, tmp_path / "old", replace(settings, stop_at=1), cache_dir=cache, progress=False)
+    path = tmp_path / "old" / "checkpoint.pt"
+    payload = torch.load(path, map_location="cpu", weights_only=True)
+    del payload["config"]["slt"]["retrieval_hint"]  # as a checkpoint written before the field was
+    torch.save(payload, path)
+    train_slt(config, records, vae, tmp_path / "old", settings, cache_dir=cache, resume=True, progress=False)
+    assert load_checkpoint(tmp_path / "old" / "slt.pt", "slt").step == 3
+    with pytest.raises(CheckpointError, match=r"slt\.retrieval_hint: False -> True"):
+        train_slt(hinted_config, records, vae, tmp_path / "old", replace(settings, steps=4), cache_dir=cache,
+                  resume=True, progress=False)

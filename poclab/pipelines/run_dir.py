@@ -88,7 +88,7 @@ class RunDir:
                 f"{where} holds weights only (e.g. written by poclab export); it cannot be resumed exactly: "
                 "put the run's own checkpoint back, or start a new run (another --out, or --init for an SLT)"
             )
-        differences = config_differences(payload["config"], self.model_config.to_dict(), self.kind)
+        differences = config_differences(with_defaults(payload["config"]), self.model_config.to_dict(), self.kind)
         if differences:
             raise CheckpointError(
                 f"{where} was trained with another configuration of preset {payload.get('preset')!r} "
@@ -129,6 +129,16 @@ class RunDir:
     @property
     def final_path(self) -> Path:
         return self.path / f"{self.kind}.pt"
+
+
+def with_defaults(config: dict[str, Any]) -> dict[str, Any]:
+    """A saved ``ModelConfig.to_dict()`` form with the fields added since it was saved at their defaults (which is
+    what they were then), so that a run started before a field existed still resumes; as saved if it does not
+    parse."""
+    try:
+        return ModelConfig.from_dict(config).to_dict()
+    except Exception:  # a foreign or damaged record: compared as it is, and its differences named
+        return config
 
 
 def config_differences(saved: dict[str, Any], current: dict[str, Any], kind: str) -> list[str]:
