@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from completion_helpers import small_completer, sphere_grid, with_surface
-from poclab.errors import CheckpointError, ConfigError, MaskError
+from poclab.errors import CheckpointError, ConfigError, DatasetError, MaskError
 from poclab.models.checkpoint import load_checkpoint
 from poclab.models.masks import task_mask
 from poclab.models.slt import SLT
@@ -38,6 +38,19 @@ def test_training_hints_are_the_baselines_leave_one_out_picks():
         assert picks[b] == index.nearest(bank[row], masks[b].numpy(), exclude_id=f"s{row}")
     got = hints.hints(rows, masks, np.random.default_rng(1))
     assert torch.equal(got, torch.from_numpy(bank)[picks])
+
+
+def test_training_hints_match_the_exact_search_when_latents_share_a_large_offset():
+    # Latents far from zero but near each other, as the far-field tiles that most shapes share: an expansion of the
+    # squared distance on the raw latents loses the differences to float32 rounding and picks farther shapes.
+    rng = np.random.default_rng(1)
+    bank = (10 + 0.01 * rng.normal(size=(400, 64, 8))).astype(np.float32)
+    index = RetrievalIndex(bank, tuple(f"s{i}" for i in range(400)))
+    rows = torch.arange(0, 400, 7)
+    masks = torch.from_numpy(np.stack([task_mask("Half", 4, 0)] * len(rows)))
+    picks = TrainingHints(torch.from_numpy(bank), drop=0.0).nearest(rows, masks)
+    exact = [index.nearest(bank[row], masks[0].numpy(), exclude_id=f"s{row}") for row in rows.tolist()]
+    assert picks.tolist() == exact
 
 
 def test_dropped_hints_are_zero_and_seeded():
@@ -82,6 +95,10 @@ def test_hint_input_starts_as_the_plain_slt_and_all_zero_hints_are_no_hint():
         plain(tokens, mask, hint)
     with pytest.raises(MaskError, match="the tokens' shape"):
         hinted(tokens, mask, hint[:, :8])
+    with pytest.raises(MaskError, match="must be a torch.Tensor"):
+        hinted(tokens, mask, hint.numpy())
+    with pytest.raises(MaskError, match="torch.float64 on cpu and this SLT torch.float32"):
+        hinted(tokens, mask, hint.double())
     assert hinted.config.architecture()["retrieval_hint"] is True
     assert "retrieval_hint" not in plain.config.architecture()  # plain SLTs keep their recorded architecture
 
@@ -111,8 +128,11 @@ def test_training_with_hints_starts_from_a_plain_slt_learns_and_resumes_exactly(
     assert "hint_drop" not in load_checkpoint(start, "slt").extra["train"]  # plain runs record what they did
     again = initial_slt(tmp_path / "a" / "slt.pt", hinted_config)  # a hinted SLT starts a hinted one as it is
     assert all(torch.equal(v, a[k]) for k, v in again.state_dict().items())
-    with pytest.raises(CheckpointError, match=r"retrieval_hint True \(preset: False\)"):
+    with pytest.raises(CheckpointError, match=r"retrieval_hint True \(preset: False\).*add --retrieval-hint"):
         initial_slt(tmp_path / "a" / "slt.pt", config)
+    with pytest.raises(DatasetError, match="at least 2 training shapes"):  # refused before the run directory
+        train_slt(hinted_config, records[:1], vae, tmp_path / "one", settings, cache_dir=cache, progress=False)
+    assert not (tmp_path / "one").exists()
 
     # --hint-only: the hint's maps learn, every other weight stays the init's (no-hint outputs exactly the plain's)
     only = replace(settings, hint_only=True, hint_drop=0.0)
@@ -158,6 +178,31 @@ def test_completion_reads_the_retrieval_baselines_pick_as_its_hint():
     assert np.array_equal(r1.sdf, r2.sdf)  # same input, same output
 
 
+def test_evaluation_never_hints_a_shape_with_itself(monkeypatch):
+    # Scored on the very shapes the index holds, every hint must come from another one (exclude_id=shape.id).
+    from types import SimpleNamespace
+
+    from poclab.pipelines.evaluate import EvaluationConfig, evaluate
+
+    completer = hinted_completer()
+    grids = [(f"s{i}", sphere_grid(32, r)) for i, r in enumerate((0.3, 0.45, 0.6))]
+    index = RetrievalIndex.from_grids(completer, grids, progress=False)
+    picks = []
+    nearest = RetrievalIndex.nearest
+
+    def spy(self, tokens, mask, exclude_id=None):
+        j = nearest(self, tokens, mask, exclude_id)
+        picks.append((exclude_id, self.shape_ids[j]))
+        return j
+
+    monkeypatch.setattr(RetrievalIndex, "nearest", spy)
+    shapes = [SimpleNamespace(id=i, category="vase", sdf=sdf) for i, sdf in grids]
+    evaluate(completer.with_hints(index), shapes, EvaluationConfig(tasks=("half", "oct"), points=200,
+                                                                   baselines=False), progress=False)
+    assert [query for query, _ in picks] == ["s0", "s0", "s1", "s1", "s2", "s2"]
+    assert all(query != pick for query, pick in picks)
+
+
 def test_hints_need_an_slt_that_takes_them_and_the_torch_runtime():
     plain = small_completer()
     index = RetrievalIndex(np.ones((2, 64, plain.config.slt.token_dim), np.float32), ("a", "b"))
@@ -197,7 +242,12 @@ def test_cli_evaluate_and_complete_give_a_hinted_slt_its_hints(tmp_path, capsys)
     out = capsys.readouterr()
     assert json.loads(out.out)["hint_data"] is None and "runs without them here" in out.err
     assert main([*common, "--checkpoint", str(slt), "--no-baselines", "--no-hint"]) == 0
-    assert json.loads(capsys.readouterr().out)["hint_data"] is None
+    without = json.loads(capsys.readouterr().out)
+    assert without["hint_data"] is None
+    slt_row = [r for r in report["rows"] if r["method"] == "SLT"][0]
+    assert [r for r in without["rows"] if r["method"] == "SLT"][0]["metrics"] != slt_row["metrics"]  # hints used
+    assert main(["evaluate", "--data", str(root), "--vae", str(pvae), "--vae-only", "--no-hint"]) == 2
+    assert "runs no SLT; drop --no-hint" in capsys.readouterr().err
     assert main([*common, "--checkpoint", str(plain), "--no-baselines"]) == 0
     assert json.loads(capsys.readouterr().out)["hint_data"] is None
     assert main([*common, "--checkpoint", str(plain), "--no-hint"]) == 2
@@ -209,6 +259,13 @@ def test_cli_evaluate_and_complete_give_a_hinted_slt_its_hints(tmp_path, capsys)
     assert main([*run, "--checkpoint", str(slt), "--hint-data", str(root), "-o", str(tmp_path / "a.obj")]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["hint_shapes"] == len(shapes) and not report["warnings"]
+    assert main([*run, "--checkpoint", str(slt), "-o", str(tmp_path / "c.obj")]) == 0  # no hints, and it says so
+    out = capsys.readouterr()
+    assert json.loads(out.out)["hint_shapes"] is None and "completes without them here" in out.err
+    onnx = [*run, "--checkpoint", str(slt), "--hint-data", str(root), "--runtime", "onnx"]
+    assert main([*onnx, "-o", str(tmp_path / "d.obj")]) == 2
+    err = capsys.readouterr().err
+    assert "torch runtime only" in err and "reading the latents" not in err  # refused before the index is read
     assert main([*run, "--checkpoint", str(plain), "--hint-data", str(root), "-o", str(tmp_path / "b.obj")]) == 2
     assert "this SLT takes none; drop --hint-data" in capsys.readouterr().err
 

@@ -132,6 +132,8 @@ def run(args: argparse.Namespace) -> int:
     if args.vae_only and (args.slt_ad is not None or args.tasks is not None):
         raise PoclabError("--vae-only scores the P-VAE's reconstructions alone; drop --slt-ad and --tasks, "
                           "or drop --vae-only")
+    if args.vae_only and args.no_hint:
+        raise PoclabError("--vae-only scores the P-VAE's reconstructions alone and runs no SLT; drop --no-hint")
     task_list = args.tasks if args.tasks is not None else ("half,oct" if args.slt_ad else DEFAULT_TASKS)
     tasks = () if args.vae_only else tuple(t.strip().lower() for t in task_list.split(",") if t.strip())
     if not args.vae_only and not tasks:
@@ -163,7 +165,7 @@ def run(args: argparse.Namespace) -> int:
     elif not args.vae_only:
         completer = Completer.from_checkpoints(args.vae, args.checkpoint, keep_given=args.keep_given,
                                                runtime=args.runtime)
-    if args.no_hint and (args.vae_only or not completer.takes_hint):
+    if args.no_hint and not completer.takes_hint:
         raise PoclabError("--no-hint runs an SLT trained with --retrieval-hint without its hints, and this SLT takes "
                           "none; drop --no-hint")
     hinted = not args.vae_only and completer.takes_hint and not args.no_hint

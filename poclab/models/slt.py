@@ -158,6 +158,12 @@ class SLT(nn.Module):
         """[B, T, D] hint under mask [B, T] -> [B, T, width] (:class:`HintEmbedding`)."""
         if self.hint is None:
             raise MaskError("this SLT takes no retrieval hint (its config has retrieval_hint=False); pass hint=None")
+        if not isinstance(hint, torch.Tensor):
+            raise MaskError(f"the hint must be a torch.Tensor like the tokens, got {type(hint).__name__}")
+        weight = self.hint.given.weight
+        if (hint.dtype, hint.device) != (weight.dtype, weight.device):
+            raise MaskError(f"the hint is {hint.dtype} on {hint.device} and this SLT {weight.dtype} on "
+                            f"{weight.device}; pass the hint as the tokens are, e.g. hint.to(tokens)")
         expected = (*mask.shape, self.config.token_dim)
         if tuple(hint.shape) != expected:
             raise MaskError(f"the hint must have the tokens' shape {expected}, got {tuple(hint.shape)}")

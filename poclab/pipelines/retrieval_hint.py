@@ -24,8 +24,11 @@ class TrainingHints:
 
     The distance of query b to shape s is ``sum_t g[b, t] * |Z[s, t] - z[b, t]|^2`` over the given tiles
     (``g = ~mask``), computed as ``g @ |Z|^2 - 2 (g z) . Z + const_b``: one [S, T*D] x [T*D, B] product per batch
-    instead of a [B, S, T, D] difference. Float32 rounding of that expansion can reorder shapes whose distances
-    tie to about 1e-6 relative; the hint is then an equally near shape, which does not matter for training.
+    instead of a [B, S, T, D] difference. The expansion runs on latents minus the bank's mean per tile and channel,
+    which leaves every distance as it is: its float32 rounding grows with the latents' size, not with their
+    distances, and latents that share a large offset (the far-field tiles that most shapes have in common) would
+    otherwise reorder shapes that are not near ties. What is left can reorder only near ties, whose hint is then an
+    equally near shape.
     """
 
     def __init__(self, bank: torch.Tensor, drop: float = 0.25) -> None:
@@ -33,15 +36,16 @@ class TrainingHints:
             raise DatasetError(f"retrieval hints need at least 2 training shapes [S, T, D], got {tuple(bank.shape)}")
         if not 0 <= drop <= 1:
             raise DatasetError(f"the hint drop probability must lie in [0, 1], got {drop}")
-        self.bank = bank.float().contiguous()  # [S, T, D]
-        self.flat = self.bank.flatten(1)  # [S, T*D], a view
-        self.square_norms = self.bank.square().sum(dim=-1)  # [S, T]
+        self.bank = bank.float().contiguous()  # [S, T, D], what the hints are copied from
+        self.centered = self.bank - self.bank.mean(dim=0, keepdim=True)  # [S, T, D], what the search runs on
+        self.flat = self.centered.flatten(1)  # [S, T*D], a view
+        self.square_norms = self.centered.square().sum(dim=-1)  # [S, T]
         self.drop = drop
 
     def nearest(self, rows: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """[B] indices into the bank: for each query row ``rows[b]`` under ``mask[b]`` [T] (True = unknown), the
         other shape whose given tiles are nearest."""
-        queries = self.bank[rows]  # [B, T, D]
+        queries = self.centered[rows]  # [B, T, D]
         given = (~mask).to(queries.dtype)  # [B, T]
         distances = given @ self.square_norms.T  # [B, S]
         # [S, T*D] x [T*D, B], then transposed: several times faster on a CPU than [B, T*D] x [T*D, S]

@@ -127,8 +127,10 @@ def initial_slt(path: str | os.PathLike, model_config: ModelConfig, grow: bool =
     if theirs != ours and not shallower:
         diff = ", ".join(f"{k} {theirs.get(k, False)} (preset: {ours.get(k, False)})" for k in {**theirs, **ours}
                          if theirs.get(k, False) != ours.get(k, False))
+        fix = ("; add --retrieval-hint to go on training it with its hint input"
+               if theirs.get("retrieval_hint", False) and not ours.get("retrieval_hint", False) else "")
         raise CheckpointError(f"{path} is an SLT of another architecture than preset {model_config.name!r}'s "
-                              f"({diff}); --init needs one of the same architecture, or one with fewer layers")
+                              f"({diff}); --init needs one of the same architecture, or one with fewer layers{fix}")
     model = start_from.model
     if shallower and grow:
         model = grow_depth(model, slt_config.layers)  # same function, more layers to learn with
@@ -178,6 +180,9 @@ def train_slt(
     if len(train_records) == 0:  # before the run directory is made: a failed start leaves nothing behind
         raise DatasetError(NO_TRAINING_SHAPES)
     slt_config = model_config.slt
+    if slt_config.retrieval_hint and len(train_records) < 2:  # leave-one-out needs another shape to retrieve
+        raise DatasetError(f"retrieval hints need at least 2 training shapes (one retrieves another), got "
+                           f"{len(train_records)}; add shapes, or drop retrieval_hint (--retrieval-hint)")
     if train.hint_only and not slt_config.retrieval_hint:
         raise ConfigError("hint_only (--hint-only) trains the retrieval hint's maps; the SLT needs retrieval_hint "
                           "(--retrieval-hint)")
