@@ -124,3 +124,12 @@ def test_default_checkpoint_paths():
     assert default_checkpoint("slt").parent.name == "weights"
     with pytest.raises(CheckpointError):
         default_checkpoint("other")
+
+
+def test_shipped_weights_fit_in_20_megabytes_and_load_as_tiny():
+    folder = default_checkpoint("pvae").parent
+    files = sorted(folder.glob("*.pt"))
+    assert {default_checkpoint("pvae"), default_checkpoint("slt")} <= set(files)
+    assert sum(f.stat().st_size for f in files) <= 20_000_000  # the package's budget for weights
+    for path, kind in ((default_checkpoint("pvae"), "pvae"), (default_checkpoint("slt"), "slt")):
+        assert load_checkpoint(path, kind).config.name == "tiny"

@@ -279,3 +279,27 @@ def test_cli_builds_it_and_training_reads_it(source, tmp_path, capsys):
     assert main(["train", "vae", "--data", str(out), "--steps", "2", "--batch", "4", "--out", str(run),
                  "--threads", "1", "--quiet"]) == 0
     assert (run / "pvae.pt").is_file()
+
+
+def test_torchrun_runs_the_train_slt_command_on_two_gloo_processes(source, tmp_path, capsys):
+    # The README's scale-out command, on two CPU processes: rank 0 builds the latent cache while rank 1 waits, the
+    # global batch is split over the two, and only rank 0 writes the run and speaks.
+    import subprocess
+    import sys
+
+    from poclab.models.checkpoint import load_checkpoint
+
+    out, run = tmp_path / "data", tmp_path / "run"
+    (source / "boxes" / "grid.npz").unlink()  # a 16^3 grid; the tiny preset works at 64^3
+    assert main(["dataset", "meshes", str(source), "--out", str(out), "-r", "64", "--splits", "1,0,0",
+                 "--no-progress"]) == 0
+    capsys.readouterr()
+    command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+               "-m", "poclab", "train", "slt", "--data", str(out), "--steps", "2", "--batch", "4", "--out", str(run),
+               "--threads", "1", "--quiet"]
+    done = subprocess.run(command, capture_output=True, text=True, timeout=600,
+                          env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.count("trained slt: 2 steps") == 1  # one line, from rank 0
+    assert load_checkpoint(run / "slt.pt", "slt").step == 2
+    assert (run / "log.csv").read_text().splitlines()[1].startswith("1,")  # the first step's row

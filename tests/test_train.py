@@ -204,6 +204,15 @@ def test_slt_trains_on_cached_latents_and_resumes_exactly(records, tmp_path):
     losses = [row["loss"] for row in LossLog.read(tmp_path / "slt" / "log.csv")]
     assert np.isfinite(losses).all() and np.mean(losses[-5:]) < 0.7 * np.mean(losses[:5])
     assert len(list((tmp_path / "cache").glob("latents-*.npy"))) == 1
+    # the targets are the frozen P-VAE's posterior means of every tile of the complete shapes, in token order
+    cached = np.load(next((tmp_path / "cache").glob("latents-*.npy")))
+    pvae = load_checkpoint(vae, "pvae").model.eval()
+    for record, latents in zip(records, cached):
+        tiles = torch.from_numpy(normalize_grid_tiles(grid_to_tiles(record.sdf, config.tile_size),
+                                                      RESOLUTION)).float()
+        with torch.no_grad():
+            means = torch.stack([pvae.encode(tile[None, None]).mode().flatten() for tile in tiles])  # [T, C*8]
+        np.testing.assert_allclose(latents, means.numpy(), atol=1e-5, rtol=0)
 
     short = SLTTrainConfig(steps=4, batch=2, lr=3e-3, warmup=2, log_every=1)
     train_slt(config, records, vae, tmp_path / "a", short, cache_dir=tmp_path / "cache", progress=False)
@@ -277,11 +286,17 @@ def test_slt_init_starts_from_another_run_grows_shallower_ones_and_refuses_other
                   progress=False)
 
 
-def _ddp_worker(rank: int, port: int, run_dir: str, records: list[Record]) -> None:
+def _ddp_worker(rank: int, port: int, run_dir: str, records: list[Record], vae: str | None = None) -> None:
+    """One rank of a two-process run: the P-VAE's, or with ``vae`` the SLT's over that P-VAE's cached latents."""
     os.environ.update(WORLD_SIZE="2", RANK=str(rank), LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1",
                       MASTER_PORT=str(port))
     torch.set_num_threads(1)
-    result = train_vae(small_config(), records, run_dir, vae_settings(steps=3), progress=False)
+    if vae is None:
+        result = train_vae(small_config(), records, run_dir, vae_settings(steps=3), progress=False)
+    else:
+        settings = SLTTrainConfig(steps=3, batch=2, lr=3e-3, warmup=1, log_every=1)
+        result = train_slt(small_config(), records, vae, run_dir, settings, cache_dir=Path(run_dir).parent / "cache",
+                           progress=False)
     torch.save(result.model.state_dict(), Path(run_dir) / f"rank{rank}.weights")
     torch.distributed.destroy_process_group()
 
@@ -292,10 +307,16 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def test_two_gloo_processes_end_with_identical_weights(records, tmp_path):
-    run_dir = tmp_path / "ddp"
-    context = mp.start_processes(_ddp_worker, args=(_free_port(), str(run_dir), records), nprocs=2, join=False,
-                                 start_method="spawn")
+@pytest.mark.parametrize("kind", ["pvae", "slt"])
+def test_two_gloo_processes_end_with_identical_weights(kind, records, tmp_path):
+    # Each rank trains on its own shard of every batch (the SLT also on its own masks), so the two ranks end equal
+    # only if their gradients were averaged.
+    run_dir, vae = tmp_path / "ddp", None
+    if kind == "slt":
+        train_vae(small_config(), records, tmp_path / "vae", vae_settings(steps=1), progress=False)
+        vae = str(tmp_path / "vae" / "pvae.pt")
+    context = mp.start_processes(_ddp_worker, args=(_free_port(), str(run_dir), records, vae), nprocs=2,
+                                 join=False, start_method="spawn")
     for _ in range(120):  # at most 2 minutes, then fail instead of hanging
         if context.join(timeout=1):
             break
@@ -306,7 +327,7 @@ def test_two_gloo_processes_end_with_identical_weights(records, tmp_path):
     a = torch.load(run_dir / "rank0.weights", weights_only=True)
     b = torch.load(run_dir / "rank1.weights", weights_only=True)
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
-    shipped = weights(run_dir / "pvae.pt", "pvae")
+    shipped = weights(run_dir / f"{kind}.pt", kind)
     assert all(torch.equal(shipped[k], a[k]) for k in a)
     assert len(LossLog.read(run_dir / "log.csv")) == 3
 
