@@ -75,3 +75,15 @@ def test_run_benchmark_prints_json(monkeypatch, capsys, tmp_path):
     report = json.loads(capsys.readouterr().out)
     assert report["tiny"]["weights"].startswith("random") and report["paper"] == {"slt_forward_ms": 1.0}
     assert report["versions"]["torch"] == torch.__version__ and report["versions"]["onnxruntime"]
+
+
+def test_the_paper_size_slt_runs_a_forward_pass_on_the_cpu():
+    # The real thing, not patched out: 0.5 B random parameters (2 GB), one pass over 64 tokens of 4096 numbers.
+    from poclab.models.config import ModelConfig
+    from poclab.models.slt import SLT
+
+    with torch.device("meta"):
+        expected = sum(p.numel() for p in SLT(ModelConfig.preset("paper").slt).parameters())
+    report = benchmark_models.bench_paper_slt(repeats=1)
+    assert report["preset"] == "paper" and report["parameters"] == expected > 500_000_000
+    assert 0 < report["slt_forward_ms"] < 600_000
