@@ -200,6 +200,15 @@ def test_cli_complete_writes_mesh_and_json(tmp_path, capsys, sphere):
     assert set(report["metrics"]) >= {"iou", "f1", "cd", "hd", "uhd"} and report["timings_ms"]["total"] > 0
     assert report["faces"] == len(trimesh.load(out).faces) > 0
     assert report["runtime"] == "torch"
+    # the same command again (an R50 mask drawn from --seed): the same file to the byte, the same report but timings
+    runs = []
+    for name in ("a", "b"):
+        assert main(["complete", str(tmp_path / "s.npz"), "--task", "r50", "--seed", "3", "-o",
+                     str(tmp_path / f"{name}.obj"), "--vae", str(pvae), "--checkpoint", str(slt), "--points", "500",
+                     "--json"]) == 0
+        runs.append({k: v for k, v in json.loads(capsys.readouterr().out).items() if k not in ("timings_ms", "output")})
+    assert (tmp_path / "a.obj").read_bytes() == (tmp_path / "b.obj").read_bytes()
+    assert runs[0] == runs[1] and runs[0]["given_tiles"] != report["given_tiles"]
 
 
 def test_cli_complete_on_onnx_runtime_same_mesh_and_clean_json(tmp_path, capsys, sphere, monkeypatch):
