@@ -93,10 +93,8 @@ def run(args: argparse.Namespace) -> int:
     if args.hint_data is not None and not completer.takes_hint:
         raise PoclabError("--hint-data gives retrieval hints to an SLT trained with --retrieval-hint, and this SLT "
                           "takes none; drop --hint-data, or pass such an SLT with --checkpoint")
-    if args.hint_data is not None and args.runtime != "torch":  # before the index, which may take minutes to read
-        raise PoclabError(f"retrieval hints run on the torch runtime only, not {args.runtime!r}; use --runtime torch, "
-                          "or drop --hint-data")
     if args.hint_data is not None:
+        completer.check_hints_usable()  # before the index, which may take minutes to read
         completer = completer.with_hints(_hints(completer, args.hint_data))
     elif completer.takes_hint:
         print("note: this SLT was trained to read retrieval hints and completes without them here; --hint-data DIR "

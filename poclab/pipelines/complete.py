@@ -102,6 +102,15 @@ class CompletionResult:
     rescued: tuple[int, ...] = ()
 
 
+def _check_hints_usable(slt: SLT, runtime: str) -> None:
+    """ConfigError unless ``slt`` has the retrieval hint input and ``runtime`` can feed it (torch only)."""
+    if slt.hint is None:
+        raise ConfigError("this SLT takes no retrieval hint (it was trained without --retrieval-hint); "
+                          "drop the hint index")
+    if runtime != "torch":
+        raise ConfigError(f"retrieval hints run on the torch runtime only, not {runtime!r}; use --runtime torch")
+
+
 class Completer:
     """A loaded P-VAE and SLT of one :class:`ModelConfig`, ready to complete N^3 grids.
 
@@ -134,11 +143,8 @@ class Completer:
         rescue: SurfaceRescue | None = None,
         hints: "RetrievalIndex | None" = None,
     ) -> None:
-        if hints is not None and slt.hint is None:
-            raise ConfigError("this SLT takes no retrieval hint (it was trained without --retrieval-hint); "
-                              "drop the hint index")
-        if hints is not None and runtime != "torch":
-            raise ConfigError(f"retrieval hints run on the torch runtime only, not {runtime!r}; use --runtime torch")
+        if hints is not None:
+            _check_hints_usable(slt, runtime)
         if keep_given not in KEEP_GIVEN:
             raise MaskError(f"unknown keep_given {keep_given!r}; choose one of {', '.join(KEEP_GIVEN)}")
         if runtime not in RUNTIMES:
@@ -193,6 +199,11 @@ class Completer:
         """The same models and settings with the SLT's retrieval hints read from ``hints`` (None: no hint)."""
         return Completer(self.pvae, self.slt, self.config, self.pvae_path, self.keep_given, self.runtime,
                          self.rescue, hints)
+
+    def check_hints_usable(self) -> None:
+        """Raise ConfigError unless :meth:`with_hints` can give this SLT hints on this runtime: a check to make
+        before reading a retrieval index, which can take minutes."""
+        _check_hints_usable(self.slt, self.runtime)
 
     @property
     def takes_hint(self) -> bool:

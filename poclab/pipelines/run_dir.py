@@ -14,7 +14,7 @@ from typing import Any
 
 import torch
 
-from poclab.errors import CheckpointError
+from poclab.errors import CheckpointError, ConfigError
 from poclab.models.checkpoint import read_checkpoint, save_checkpoint
 from poclab.models.config import ModelConfig
 
@@ -137,7 +137,7 @@ def with_defaults(config: dict[str, Any]) -> dict[str, Any]:
     parse."""
     try:
         return ModelConfig.from_dict(config).to_dict()
-    except Exception:  # a foreign or damaged record: compared as it is, and its differences named
+    except ConfigError:  # a foreign or damaged record: compared as it is, and its differences named
         return config
 
 
