@@ -64,6 +64,30 @@ def test_tiny_preset_shapes_and_inference_helpers():
         model.encode(torch.zeros(2, 1, 32, 32, 32))
 
 
+def test_for_inference_changes_the_layout_not_the_function():
+    torch.manual_seed(0)
+    model = PVAE(SMALL)
+    reference = PVAE(SMALL)
+    reference.load_state_dict(model.state_dict())
+    reference.eval()
+    assert model.memory_format == torch.contiguous_format  # training keeps the default layout
+    assert model.for_inference() is model and not model.training
+    assert model.memory_format == torch.channels_last_3d
+    conv = model.encoder.layers[0].blocks[1][0]  # the first stage's second 3x3 conv, [16, 16, 3, 3, 3]
+    assert not conv.weight.is_contiguous() and conv.weight.is_contiguous(memory_format=torch.channels_last_3d)
+    rng = np.random.default_rng(1)
+    tiles = np.stack([sphere_tile(8, rng.uniform(-0.1, 0.1, 3), r) for r in (0.1, 0.15, 0.2, 0.3, 0.35)])
+    tokens = model.encode_tiles(tiles, batch_size=2)
+    expected = reference.encode_tiles(tiles, batch_size=2)
+    torch.testing.assert_close(tokens, expected, rtol=1e-5, atol=1e-5)
+    decoded = model.decode_tokens(tokens, batch_size=3)
+    assert decoded.is_contiguous()  # callers take .numpy() views of it
+    torch.testing.assert_close(decoded, reference.decode_tokens(tokens, batch_size=3), rtol=1e-5, atol=1e-5)
+    # the state dict holds the same values: a checkpoint written from either layout loads into the other
+    for name, value in model.state_dict().items():
+        torch.testing.assert_close(value, reference.state_dict()[name], rtol=0, atol=0)
+
+
 def test_clip_uses_the_clamp():
     config = ModelConfig.preset("tiny").vae
     assert config.clamp == pytest.approx(4 / 16)

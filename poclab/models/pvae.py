@@ -141,6 +141,23 @@ class PVAE(nn.Module):
         """z [B, C, 2, 2, 2] -> reconstructed tiles [B, 1, p, p, p]."""
         return self.decoder(z)
 
+    def for_inference(self) -> "PVAE":
+        """Put this P-VAE in eval mode with its weights in the channels-last layout, in place, and return it.
+
+        Same function, other memory order: on the CPU, oneDNN's 3D convolutions run about 1.6x faster on
+        channels-last tensors (encode and decode of a shape's 32 tiles: 88 -> 56 and 73 -> 41 ms on 2 cores). Outputs
+        differ from the default layout's by float32 rounding (about 1e-6). :meth:`encode_tiles` and
+        :meth:`decode_tokens` lay their batches out to match. Training keeps the default layout, so that runs
+        replay bit for bit; the completer, which only infers, calls this.
+        """
+        return self.eval().to(memory_format=torch.channels_last_3d)
+
+    @property
+    def memory_format(self) -> torch.memory_format:
+        """The layout of the weights: ``torch.channels_last_3d`` after :meth:`for_inference`, else contiguous."""
+        weight = self.decoder.layers[0].conv.weight  # [c_out, c_in, 3, 3, 3], both channel counts > 1
+        return torch.contiguous_format if weight.is_contiguous() else torch.channels_last_3d
+
     def forward(
         self, x: torch.Tensor, sample: bool = True, generator: torch.Generator | None = None
     ) -> tuple[torch.Tensor, DiagonalGaussian]:
@@ -155,7 +172,8 @@ class PVAE(nn.Module):
     ) -> torch.Tensor:
         """Inference: tiles [T, p, p, p] (numpy or torch) -> posterior means as tokens [T, C * 8], float32.
 
-        Runs in eval mode (BatchNorm uses its running statistics) and restores the previous mode afterwards.
+        Runs in eval mode (BatchNorm uses its running statistics) and restores the previous mode afterwards; the
+        batches follow the weights' :attr:`memory_format`.
         """
         tiles = torch.as_tensor(np.asarray(tiles) if not torch.is_tensor(tiles) else tiles, dtype=torch.float32)
         device = next(self.parameters()).device
@@ -163,6 +181,7 @@ class PVAE(nn.Module):
         with _eval_mode(self):
             for start in tqdm(range(0, len(tiles), batch_size), desc="encode tiles", disable=not progress):
                 batch = tiles[start : start + batch_size].to(device)[:, None]  # [b, 1, p, p, p]
+                batch = batch.contiguous(memory_format=self.memory_format)
                 means.append(tokens_from_latents(self.encode(batch).mode()))  # [b, C * 8]
         return torch.cat(means).cpu()
 
@@ -174,8 +193,9 @@ class PVAE(nn.Module):
         with _eval_mode(self):
             for start in tqdm(range(0, len(tokens), batch_size), desc="decode tokens", disable=not progress):
                 z = latents_from_tokens(tokens[start : start + batch_size].to(device), self.config.latent_channels)
+                z = z.contiguous(memory_format=self.memory_format)  # [b, C, 2, 2, 2]
                 tiles.append(self.decode(z)[:, 0])  # [b, p, p, p]
-        return torch.cat(tiles).cpu()
+        return torch.cat(tiles).cpu().contiguous()
 
 
 class _eval_mode:

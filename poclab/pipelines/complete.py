@@ -115,7 +115,8 @@ class Completer:
     """A loaded P-VAE and SLT of one :class:`ModelConfig`, ready to complete N^3 grids.
 
     Args:
-        pvae: the P-VAE of ``config.vae``.
+        pvae: the P-VAE of ``config.vae``; put in eval mode with channels-last weights, in place
+            (:meth:`~poclab.models.pvae.PVAE.for_inference`).
         slt: the SLT of ``config.slt``.
         config: the shared model configuration (resolution N, tile size p, token size, the SLT's settings).
         pvae_path: the P-VAE's checkpoint file, which names caches of its latents (None for unsaved models).
@@ -149,7 +150,7 @@ class Completer:
             raise MaskError(f"unknown keep_given {keep_given!r}; choose one of {', '.join(KEEP_GIVEN)}")
         if runtime not in RUNTIMES:
             raise ConfigError(f"unknown runtime {runtime!r}; choose one of {', '.join(RUNTIMES)}")
-        self.pvae = pvae.eval()
+        self.pvae = pvae.for_inference()  # eval mode, channels-last weights (faster 3D convolutions)
         self.slt = slt.eval()
         self.config = config
         self.pvae_path = pvae_path
