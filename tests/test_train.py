@@ -97,6 +97,36 @@ def test_resume_replays_the_uninterrupted_run_bit_for_bit(records, tmp_path):
     assert LossLog.read(tmp_path / "seed1" / "log.csv")[0]["loss"] != first["loss"]
 
 
+def test_channels_last_trains_the_same_function_resumes_exactly_and_is_recorded(records, tmp_path):
+    config, cache = small_config(), tmp_path / "cache"
+    default = train_vae(config, records, tmp_path / "default", vae_settings(), cache_dir=cache, progress=False)
+    fast = vae_settings(channels_last=True)
+    train_vae(config, records, tmp_path / "full", fast, cache_dir=cache, progress=False)
+    train_vae(config, records, tmp_path / "part", replace(fast, stop_at=2), cache_dir=cache, progress=False)
+    train_vae(config, records, tmp_path / "part", fast, cache_dir=cache, resume=True, progress=False)
+    assert default.finished
+    assert LossLog.read(tmp_path / "part" / "log.csv") == LossLog.read(tmp_path / "full" / "log.csv")
+    a, b = weights(tmp_path / "full" / "pvae.pt", "pvae"), weights(tmp_path / "part" / "pvae.pt", "pvae")
+    assert all(torch.equal(a[k], b[k]) for k in a)  # a resumed channels-last run replays itself to the bit
+    saved = read_checkpoint(tmp_path / "full" / "pvae.pt")["model"]
+    convs = [w for w in saved.values() if w.ndim == 5 and w.shape[1] > 1 and w.shape[2] == 3]  # [o, i, 3, 3, 3]
+    assert convs and all(not w.is_contiguous() and w.is_contiguous(memory_format=torch.channels_last_3d)
+                         for w in convs)  # trained in that layout
+    # against the default layout: the same steps to float32 rounding. Adam moves a weight by up to lr per step
+    # whatever its gradient's size, so weights of near-zero gradient may differ by a fraction of lr (3e-3).
+    base = weights(tmp_path / "default" / "pvae.pt", "pvae")
+    for key in base:
+        torch.testing.assert_close(a[key], base[key], rtol=0, atol=1e-3)
+    rows = zip(LossLog.read(tmp_path / "full" / "log.csv"), LossLog.read(tmp_path / "default" / "log.csv"))
+    assert all(abs(x["loss"] - y["loss"]) < 1e-4 * abs(y["loss"]) + 1e-7 for x, y in rows)
+    # the layout is a recorded setting: only the default is left out, so older runs still resume
+    assert read_checkpoint(tmp_path / "full" / "pvae.pt")["extra"]["train"]["channels_last"] is True
+    assert "channels_last" not in read_checkpoint(tmp_path / "default" / "pvae.pt")["extra"]["train"]
+    with pytest.raises(CheckpointError, match=r"channels_last: True -> None"):
+        train_vae(config, records, tmp_path / "part", vae_settings(steps=6), cache_dir=cache, resume=True,
+                  progress=False)
+
+
 @pytest.fixture
 def python_sigint():
     """SIGINT raises KeyboardInterrupt during the test, whatever the test runner set (a worker may ignore it)."""
@@ -459,6 +489,7 @@ def test_train_slt_refuses_flags_of_parts_it_does_not_run(no_data_set, capsys):
         (["--sdf-inside-weight", "10", "--sdf-loss-weight", "0"], "--sdf-inside-weight sets up", "drop it"),
         (["--hint-drop", "0.5"], "--hint-drop sets up the retrieval hint", "add --retrieval-hint"),
         (["--hint-only", "--retrieval-hint"], "--hint-only trains the retrieval hint's maps", "--init CKPT"),
+        (["--channels-last"], "--channels-last lays out the P-VAE of the decoded-SDF loss", "add --sdf-loss-weight"),
     ]
     for flags, says, fix in refused:
         assert cli_main(["train", "slt", *flags, "--threads", "1", "--quiet"]) == 2

@@ -56,6 +56,10 @@ def register(subparsers) -> None:
         p.add_argument("--checkpoint-every", type=int, default=500, help="steps between checkpoints (default 500)")
         p.add_argument("--threads", type=int, help="torch CPU threads per process (default: torch's choice)")
         p.add_argument("--quiet", action="store_true", help="no progress bars")
+        p.add_argument("--channels-last", action="store_true",
+                       help="run the P-VAE's convolutions in the channels-last layout: faster on a CPU (P-VAE "
+                            "steps about 1.4x), the same to float32 rounding but not to the bit"
+                            + ("" if name == "vae" else "; for the P-VAE of --sdf-loss-weight"))
         if name == "vae":
             p.add_argument("--surface-tiles", type=int, default=64, help="random surface tiles per shape (default 64)")
             p.add_argument("--kl-weight", type=float,
@@ -148,6 +152,7 @@ def run_vae(args) -> int:
         checkpoint_every=args.checkpoint_every,
         max_minutes=args.max_minutes,
         stop_at=args.stop_at,
+        channels_last=args.channels_last,
     )
     check_run(config, out, settings, args.resume)  # a wrong --out, --resume or preset fails before the data set
     root, train, val = _records(args, config)
@@ -172,6 +177,9 @@ def run_slt(args) -> int:
     _refuse_unused(args, ("sdf_inside_weight", "sdf_tiles"), args.sdf_loss_weight > 0, "the decoded-SDF loss",
                    "add --sdf-loss-weight W (e.g. 1)")
     _refuse_unused(args, ("hint_drop",), args.retrieval_hint, "the retrieval hint", "add --retrieval-hint")
+    if args.channels_last and not args.sdf_loss_weight > 0:
+        raise PoclabError("--channels-last lays out the P-VAE of the decoded-SDF loss; add --sdf-loss-weight W "
+                          "(e.g. 1) or drop --channels-last")
     if args.hint_only and not (args.retrieval_hint and args.init is not None):
         raise PoclabError("--hint-only trains the retrieval hint's maps of an --init SLT; add --retrieval-hint and "
                           "--init CKPT, or drop --hint-only")
@@ -197,6 +205,7 @@ def run_slt(args) -> int:
         sdf_tiles=_given(args.sdf_tiles, SLTTrainConfig.sdf_tiles),
         hint_drop=_given(args.hint_drop, SLTTrainConfig.hint_drop),
         hint_only=args.hint_only,
+        channels_last=args.channels_last,
     )
     check_run(config, vae, out, settings, args.resume)  # likewise (and a bad --init), before the data set
     root, train, _ = _records(args, config)

@@ -47,7 +47,8 @@ def decoded_sdf_loss(pvae: PVAE, pred: torch.Tensor, target_tiles: torch.Tensor,
     if len(picks) == 0:
         return pred.sum() * 0.0  # keeps the graph (and DDP's view of it) the same whatever the masks
     tokens = pred[picks[:, 0], picks[:, 1]]  # [K, D]
-    decoded = pvae.decode(latents_from_tokens(tokens, pvae.config.latent_channels))[:, 0]  # [K, p, p, p]
+    latents = latents_from_tokens(tokens, pvae.config.latent_channels)  # [K, C, 2, 2, 2]
+    decoded = pvae.decode(latents.contiguous(memory_format=pvae.memory_format))[:, 0]  # [K, p, p, p]
     target = pvae.clip(target_tiles[picks[:, 0], picks[:, 1]])  # [K, p, p, p]
     weight = 1.0 + inside_weight * (target < 0).to(decoded.dtype)
     return (weight * (decoded - target).abs()).mean()

@@ -80,6 +80,9 @@ class SLTTrainConfig:
     sdf_tiles: int = 4
     hint_drop: float = 0.25
     hint_only: bool = False
+    # With sdf_weight > 0: the frozen P-VAE that decodes the SDF term's tiles in the channels-last layout
+    # (PVAE.for_inference): its decode and backward about 1.8x faster on a CPU, the same to float32 rounding.
+    channels_last: bool = False
 
     def __post_init__(self) -> None:
         if self.targets not in TARGETS:
@@ -87,6 +90,9 @@ class SLTTrainConfig:
         if not (self.sdf_weight >= 0 and self.sdf_inside_weight >= 0):
             raise ConfigError("the SDF loss weights (--sdf-loss-weight, --sdf-inside-weight) must be >= 0, got "
                               f"sdf_weight={self.sdf_weight}, sdf_inside_weight={self.sdf_inside_weight}")
+        if self.channels_last and self.sdf_weight == 0:
+            raise ConfigError("channels_last (--channels-last) lays out the P-VAE of the decoded-SDF loss; "
+                              "give sdf_weight (--sdf-loss-weight) too")
         if not 0 <= self.hint_drop <= 1:
             raise ConfigError(f"hint_drop (--hint-drop) must lie in [0, 1], got {self.hint_drop}")
         if self.hint_only and self.init is None:
@@ -242,6 +248,8 @@ def train_slt(
     decoder = None
     if train.sdf_weight > 0:
         decoder = load_frozen_pvae(vae_checkpoint, model_config).to(dist.device).eval()
+        if train.channels_last:
+            decoder.for_inference()
 
     def loss_fn(module: torch.nn.Module, step: int, indices: np.ndarray):
         rows = torch.from_numpy(indices)
@@ -332,6 +340,8 @@ def _recorded_settings(train: SLTTrainConfig, hint: bool) -> dict:
         del settings["hint_drop"]  # likewise for SLTs without the hint input
     if not train.hint_only:
         del settings["hint_only"]  # likewise for runs that train every weight
+    if not train.channels_last:
+        del settings["channels_last"]  # likewise for runs in the default layout
     return settings
 
 

@@ -55,6 +55,9 @@ class VAETrainConfig:
     max_minutes: float | None = None
     stop_at: int | None = None
     val_shapes: int = 4
+    # The P-VAE's weights and batches in the channels-last layout (PVAE.for_inference): about 1.4x faster steps on
+    # a CPU, the same function to float32 rounding, but not the same bits as the default layout's run.
+    channels_last: bool = False
 
 
 def surface_weights(target: torch.Tensor, tile_size: int, strength: float, band_voxels: float) -> torch.Tensor:
@@ -102,7 +105,7 @@ def train_vae(
     dist = Distributed.from_env()
     fingerprint = dataset_fingerprint(train_records)  # hashes every shape: once, for the checkpoint and the bank
     extra = {"train_shapes": len(train_records), "train_data_sha256": fingerprint}
-    run = RunDir(run_dir, "pvae", model_config, asdict(train), resume, extra=extra)
+    run = RunDir(run_dir, "pvae", model_config, _recorded_settings(train), resume, extra=extra)
     bank_config = TileBankConfig(
         model_config.tile_size, model_config.resolution, train.surface_tiles, seed=train.seed
     )
@@ -113,7 +116,8 @@ def train_vae(
     bank: TileBank = build_tile_bank(train_records, bank_config, cache, progress=False, fingerprint=fingerprint)
 
     torch.manual_seed(train.seed)  # the initial weights
-    model = PVAE(model_config.vae).to(dist.device)
+    layout = torch.channels_last_3d if train.channels_last else torch.contiguous_format
+    model = PVAE(model_config.vae).to(dist.device, memory_format=layout)
     optimizer = torch.optim.AdamW(model.parameters(), lr=train.lr, weight_decay=0.0)
     start = run.restore(model, optimizer)
 
@@ -122,7 +126,7 @@ def train_vae(
     batches = step_batches(len(bank), train.batch, train.seed, start, dist, weights)
 
     def loss_fn(module: torch.nn.Module, step: int, indices: np.ndarray):
-        x = torch.from_numpy(bank.batch(indices)).to(dist.device)
+        x = torch.from_numpy(bank.batch(indices)).to(dist.device, memory_format=layout)  # [b, 1, p, p, p]
         target = model.clip(x)
         recon, posterior = module(x)
         w = surface_weights(target, vae_config.tile_size, train.surface_weight, train.surface_band)
@@ -155,7 +159,16 @@ def check_run(
     Raises:
         CheckpointError: as :class:`~poclab.pipelines.run_dir.RunDir` (the training shapes are compared later).
     """
-    RunDir(run_dir, "pvae", model_config, asdict(_resolved(train, model_config)), resume, create=False)
+    RunDir(run_dir, "pvae", model_config, _recorded_settings(_resolved(train, model_config)), resume, create=False)
+
+
+def _recorded_settings(train: VAETrainConfig) -> dict:
+    """The settings a run's checkpoint records (and a resume compares); the default layout is left out, so that
+    runs saved before ``channels_last`` existed still resume."""
+    settings = asdict(train)
+    if not train.channels_last:
+        del settings["channels_last"]
+    return settings
 
 
 def _resolved(train: VAETrainConfig, model_config: ModelConfig) -> VAETrainConfig:
