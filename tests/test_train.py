@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import signal
 import socket
+import warnings
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -316,18 +317,24 @@ def test_slt_init_starts_from_another_run_grows_shallower_ones_and_refuses_other
                   progress=False)
 
 
-def _ddp_worker(rank: int, port: int, run_dir: str, records: list[Record], vae: str | None = None) -> None:
-    """One rank of a two-process run: the P-VAE's, or with ``vae`` the SLT's over that P-VAE's cached latents."""
+def _ddp_worker(rank: int, port: int, run_dir: str, records: list[Record], vae: str | None = None,
+                channels_last: bool = False) -> None:
+    """One rank of a two-process run: the P-VAE's, or with ``vae`` the SLT's over that P-VAE's cached latents. The
+    warnings it raised go to ``rank<r>.warnings``, one per line."""
     os.environ.update(WORLD_SIZE="2", RANK=str(rank), LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1",
                       MASTER_PORT=str(port))
     torch.set_num_threads(1)
-    if vae is None:
-        result = train_vae(small_config(), records, run_dir, vae_settings(steps=3), progress=False)
-    else:
-        settings = SLTTrainConfig(steps=3, batch=2, lr=3e-3, warmup=1, log_every=1)
-        result = train_slt(small_config(), records, vae, run_dir, settings, cache_dir=Path(run_dir).parent / "cache",
-                           progress=False)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        if vae is None:
+            settings = vae_settings(steps=3, channels_last=channels_last)
+            result = train_vae(small_config(), records, run_dir, settings, progress=False)
+        else:
+            settings = SLTTrainConfig(steps=3, batch=2, lr=3e-3, warmup=1, log_every=1)
+            result = train_slt(small_config(), records, vae, run_dir, settings,
+                               cache_dir=Path(run_dir).parent / "cache", progress=False)
     torch.save(result.model.state_dict(), Path(run_dir) / f"rank{rank}.weights")
+    (Path(run_dir) / f"rank{rank}.warnings").write_text("".join(f"{w.message}\n" for w in caught))
     torch.distributed.destroy_process_group()
 
 
@@ -337,16 +344,16 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.mark.parametrize("kind", ["pvae", "slt"])
-def test_two_gloo_processes_end_with_identical_weights(kind, records, tmp_path):
+@pytest.mark.parametrize("kind, channels_last", [("pvae", False), ("pvae", True), ("slt", False)])
+def test_two_gloo_processes_end_with_identical_weights(kind, channels_last, records, tmp_path):
     # Each rank trains on its own shard of every batch (the SLT also on its own masks), so the two ranks end equal
     # only if their gradients were averaged.
     run_dir, vae = tmp_path / "ddp", None
     if kind == "slt":
         train_vae(small_config(), records, tmp_path / "vae", vae_settings(steps=1), progress=False)
         vae = str(tmp_path / "vae" / "pvae.pt")
-    context = mp.start_processes(_ddp_worker, args=(_free_port(), str(run_dir), records, vae), nprocs=2,
-                                 join=False, start_method="spawn")
+    context = mp.start_processes(_ddp_worker, args=(_free_port(), str(run_dir), records, vae, channels_last),
+                                 nprocs=2, join=False, start_method="spawn")
     for _ in range(120):  # at most 2 minutes, then fail instead of hanging
         if context.join(timeout=1):
             break
@@ -360,6 +367,8 @@ def test_two_gloo_processes_end_with_identical_weights(kind, records, tmp_path):
     shipped = weights(run_dir / f"{kind}.pt", kind)
     assert all(torch.equal(shipped[k], a[k]) for k in a)
     assert len(LossLog.read(run_dir / "log.csv")) == 3
+    # channels-last weights keep DDP's gradient buckets quiet (torch warns when it must copy a gradient over)
+    assert "Grad strides" not in (run_dir / "rank0.warnings").read_text() + (run_dir / "rank1.warnings").read_text()
 
 
 def test_cli_reports_bad_input_in_one_line(tmp_path, capsys):

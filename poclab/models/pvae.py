@@ -151,7 +151,12 @@ class PVAE(nn.Module):
         (``--channels-last``), so that runs replay the bits of earlier ones; the completer, which only infers,
         calls this.
         """
-        return self.eval().to(memory_format=torch.channels_last_3d)
+        return self.channels_last_().eval()
+
+    def channels_last_(self) -> "PVAE":
+        """Lay the weights out channels-last, in place (the same values), and return this P-VAE (see
+        :meth:`for_inference`; a ``--channels-last`` training run calls this)."""
+        return self.to(memory_format=torch.channels_last_3d)
 
     @property
     def memory_format(self) -> torch.memory_format:

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import csv
 import os
+import warnings
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Callable, Sequence
@@ -117,7 +118,9 @@ def train_vae(
 
     torch.manual_seed(train.seed)  # the initial weights
     layout = torch.channels_last_3d if train.channels_last else torch.contiguous_format
-    model = PVAE(model_config.vae).to(dist.device, memory_format=layout)
+    model = PVAE(model_config.vae).to(dist.device)
+    if train.channels_last:
+        model.channels_last_()
     optimizer = torch.optim.AdamW(model.parameters(), lr=train.lr, weight_decay=0.0)
     start = run.restore(model, optimizer)
 
@@ -143,10 +146,15 @@ def train_vae(
 
     loop = LoopConfig.from_settings(train)
     log = LossLog(run.path / "log.csv", resume_step=start) if dist.is_main else None
-    return run_loop(
-        model, optimizer, loop, batches, loss_fn, save, log, dist, start, desc="train pvae", progress=progress,
-        on_log=on_log,
-    )
+    with warnings.catch_warnings():
+        if train.channels_last:
+            # The last conv's weight, [1, C, 1, 1, 1], is in both layouts at once; under DDP its gradient comes back
+            # with other strides than the weight's, and torch warns once that it copies those C numbers.
+            warnings.filterwarnings("ignore", message="Grad strides do not match bucket view strides")
+        return run_loop(
+            model, optimizer, loop, batches, loss_fn, save, log, dist, start, desc="train pvae", progress=progress,
+            on_log=on_log,
+        )
 
 
 def check_run(
