@@ -151,12 +151,7 @@ class PVAE(nn.Module):
         (``--channels-last``), so that runs replay the bits of earlier ones; the completer, which only infers,
         calls this.
         """
-        return self.channels_last_().eval()
-
-    def channels_last_(self) -> "PVAE":
-        """Lay the weights out channels-last, in place (the same values), and return this P-VAE (see
-        :meth:`for_inference`; a ``--channels-last`` training run calls this)."""
-        return self.to(memory_format=torch.channels_last_3d)
+        return self.eval().to(memory_format=torch.channels_last_3d)
 
     @property
     def memory_format(self) -> torch.memory_format:
@@ -185,10 +180,11 @@ class PVAE(nn.Module):
         tiles = torch.as_tensor(np.asarray(tiles) if not torch.is_tensor(tiles) else tiles, dtype=torch.float32)
         device = next(self.parameters()).device
         means = []
+        layout = self.memory_format
         with _eval_mode(self):
             for start in tqdm(range(0, len(tiles), batch_size), desc="encode tiles", disable=not progress):
                 batch = tiles[start : start + batch_size].to(device)[:, None]  # [b, 1, p, p, p]
-                batch = batch.contiguous(memory_format=self.memory_format)
+                batch = batch.contiguous(memory_format=layout)
                 means.append(tokens_from_latents(self.encode(batch).mode()))  # [b, C * 8]
         return torch.cat(means).cpu()
 
@@ -197,10 +193,11 @@ class PVAE(nn.Module):
         """Inference: tokens [T, C * 8] -> tiles [T, p, p, p], float32 on the CPU, in eval mode."""
         device = next(self.parameters()).device
         tiles = []
+        layout = self.memory_format
         with _eval_mode(self):
             for start in tqdm(range(0, len(tokens), batch_size), desc="decode tokens", disable=not progress):
                 z = latents_from_tokens(tokens[start : start + batch_size].to(device), self.config.latent_channels)
-                z = z.contiguous(memory_format=self.memory_format)  # [b, C, 2, 2, 2]
+                z = z.contiguous(memory_format=layout)  # [b, C, 2, 2, 2]
                 tiles.append(self.decode(z)[:, 0])  # [b, p, p, p]
         return torch.cat(tiles).cpu().contiguous()
 

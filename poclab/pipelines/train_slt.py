@@ -247,9 +247,8 @@ def train_slt(
 
     decoder = None
     if train.sdf_weight > 0:
-        decoder = load_frozen_pvae(vae_checkpoint, model_config).to(dist.device).eval()
-        if train.channels_last:
-            decoder.for_inference()
+        decoder = load_frozen_pvae(vae_checkpoint, model_config).to(dist.device)
+        decoder = decoder.for_inference() if train.channels_last else decoder.eval()
 
     def loss_fn(module: torch.nn.Module, step: int, indices: np.ndarray):
         rows = torch.from_numpy(indices)

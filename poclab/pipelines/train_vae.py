@@ -56,7 +56,7 @@ class VAETrainConfig:
     max_minutes: float | None = None
     stop_at: int | None = None
     val_shapes: int = 4
-    # The P-VAE's weights and batches in the channels-last layout (PVAE.for_inference): about 1.4x faster steps on
+    # The P-VAE's weights and batches in the channels-last layout (as PVAE.for_inference): about 1.4x faster on
     # a CPU, the same function to float32 rounding, but not the same bits as the default layout's run.
     channels_last: bool = False
 
@@ -118,9 +118,7 @@ def train_vae(
 
     torch.manual_seed(train.seed)  # the initial weights
     layout = torch.channels_last_3d if train.channels_last else torch.contiguous_format
-    model = PVAE(model_config.vae).to(dist.device)
-    if train.channels_last:
-        model.channels_last_()
+    model = PVAE(model_config.vae).to(dist.device, memory_format=layout)  # the batches below follow the same
     optimizer = torch.optim.AdamW(model.parameters(), lr=train.lr, weight_decay=0.0)
     start = run.restore(model, optimizer)
 
