@@ -18,7 +18,7 @@ from poclab.models.checkpoint import save_checkpoint
 from poclab.models.config import ModelConfig, PVAEConfig, SLTConfig
 from poclab.models.pvae import PVAE
 from poclab.models.slt import SLT
-from poclab.pipelines.complete import Completer
+from poclab.complete.completer import Completer
 
 
 def small_config(name: str = "small") -> ModelConfig:

@@ -10,10 +10,10 @@ from completion_helpers import keep_given_tiles, save_small_models, small_comple
 from poclab.data.dataset import ShapeRecord
 from poclab.errors import DatasetError
 from poclab.models.masks import task_mask
-from poclab.pipelines.baselines import RetrievalIndex, input_only, retrieval
-from poclab.pipelines.complete import Completer
+from poclab.evaluate.baselines import RetrievalIndex, input_only, retrieval
+from poclab.complete.completer import Completer
 from poclab.models.grid_codes import encode_grid
-from poclab.pipelines.shape_input import partial_sdf
+from poclab.complete.shape_input import partial_sdf
 
 
 def test_input_only_is_the_partial_sdf():

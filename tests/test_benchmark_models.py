@@ -11,8 +11,8 @@ import torch
 
 from completion_helpers import small_completer
 from poclab.geometry.grid import cell_centers
-from poclab.pipelines import benchmark_models
-from poclab.pipelines.benchmark_models import bench_tiny, benchmark_shape, format_report, median_ms
+from poclab.bench import models as benchmark_models
+from poclab.bench.models import bench_tiny, benchmark_shape, format_report, median_ms
 
 
 def test_benchmark_shape_is_a_sphere_with_a_box():
@@ -33,7 +33,7 @@ def test_bench_tiny_report_and_summary(tmp_path, monkeypatch):
     monkeypatch.setenv("POCLAB_CACHE", str(tmp_path))  # the exported ONNX graph goes there
     report = bench_tiny(small_completer(), repeats=1)
     assert set(report["median_ms"]) == {"encode", "slt", "decode", "decode_all_tiles", "marching_cubes",
-                                        "encode_slt_decode", "end_to_end", "rescue", "encode_slt_rescue_decode",
+                                        "encode_slt_decode", "end_to_end",
                                         "slt_onnx", "encode_slt_decode_onnx",
                                         "slt_onnx_int8", "encode_slt_decode_onnx_int8"}
     assert set(report["median_cpu_ms"]) == set(report["median_ms"])

@@ -13,7 +13,7 @@ import trimesh
 from poclab.cli import main
 from poclab.geometry.mesh_io import load_mesh
 from poclab.geometry.sdf import load_sdf_npz
-from poclab.pipelines.benchmark_sdf import format_report, run_sdf_benchmark
+from poclab.bench.sdf import format_report, run_sdf_benchmark
 
 
 def test_sdf_then_mesh_round_trip(write_mesh, tmp_path, capsys):

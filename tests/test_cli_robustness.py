@@ -94,14 +94,10 @@ def test_evaluate_without_training_shapes_says_which_rows_need_them(small_run, c
     root, pvae, slt = small_run  # its two shapes are both in the test split
     common = ["evaluate", "--data", str(root), "--vae", str(pvae), "--checkpoint", str(slt), "--tasks", "half",
               "--points", "300"]
-    assert main([*common, "--no-baselines", "--rescue"]) == 2
-    err = capsys.readouterr().err
-    assert "holds no shapes for the surface rescue;" in err and "(drop --rescue)" in err and len(err.splitlines()) == 1
     assert main(common) == 2
-    assert "for the retrieval baseline;" in capsys.readouterr().err
-    assert main([*common, "--rescue"]) == 2
     err = capsys.readouterr().err
-    assert "for the retrieval baseline and the surface rescue;" in err and "(--no-baselines, drop --rescue)" in err
+    assert "holds no shapes for the retrieval baseline;" in err and "--no-baselines" in err
+    assert len(err.splitlines()) == 1
     assert main([*common, "--no-baselines"]) == 0
 
 
@@ -122,7 +118,7 @@ def test_evaluate_prints_its_report_before_writing_it(small_run, tmp_path, capsy
 
 
 def test_points_are_checked_before_the_work(small_run, tmp_path, capsys, monkeypatch):
-    from poclab.pipelines import refine
+    from poclab.complete import refine
 
     root, pvae, slt = small_run
     shape = next((root / "shapes").glob("*.npz"))

@@ -15,8 +15,8 @@ from poclab.errors import CheckpointError, MaskError, ResolutionError
 from poclab.geometry.sdf import save_sdf_npz
 from poclab.models.checkpoint import save_checkpoint
 from poclab.models.masks import TASKS, task_mask
-from poclab.pipelines.complete import KEEP_GIVEN, NOTHING_GIVEN_WARNING, UNCONDITIONAL_WARNING, Completer
-from poclab.pipelines.shape_input import FAR_OUTSIDE, load_shape_grid, partial_mesh, partial_sdf, surface_mesh
+from poclab.complete.completer import KEEP_GIVEN, NOTHING_GIVEN_WARNING, UNCONDITIONAL_WARNING, Completer
+from poclab.complete.shape_input import FAR_OUTSIDE, load_shape_grid, partial_mesh, partial_sdf, surface_mesh
 from poclab.cli.complete_cmd import KEEP_GIVEN as CLI_KEEP_GIVEN, TASK_NAMES
 
 

@@ -12,12 +12,11 @@ from completion_helpers import small_completer, sphere_grid, with_surface
 from poclab.errors import MaskError
 from poclab.geometry.metrics import iou
 from poclab.models.masks import task_mask
-from poclab.pipelines.baselines import RetrievalIndex
-from poclab.pipelines.evaluate import (
+from poclab.evaluate.baselines import RetrievalIndex
+from poclab.evaluate.evaluation import (
     PAPER_COMPLETION, TABLE_METRICS, EvaluationConfig, aggregate, evaluate, mask_seed,
 )
-from poclab.pipelines.shape_input import partial_sdf
-from poclab.pipelines.surface_rescue import DEFAULT_RATIO
+from poclab.complete.shape_input import partial_sdf
 
 
 def _score(category, value):
@@ -110,14 +109,14 @@ def test_cli_evaluate_on_a_small_data_set(tmp_path, capsys):
     pvae, slt = save_small_models(tmp_path)
     out = tmp_path / "table.json"
     code = main(["evaluate", "--data", str(root), "--vae", str(pvae), "--checkpoint", str(slt), "--split", "test",
-                 "--tasks", "Half", "--points", "300", "--limit", "1", "--rescue", "-o", str(out)])
+                 "--tasks", "Half", "--points", "300", "--limit", "1", "-o", str(out)])
     assert code == 0
     table = capsys.readouterr().out
     assert "input only" in table and "retrieval" in table and "0.7466" in table
     report = json.loads(out.read_text())
-    assert [r["method"] for r in report["rows"]] == ["P-VAE recon", "paper", "SLT", "SLT + rescue", "input only",
-                                                      "retrieval", "paper"]
-    assert report["rescue_ratio"] == DEFAULT_RATIO and report["rescue_data"] == str(root)
+    assert [r["method"] for r in report["rows"]] == ["P-VAE recon", "paper", "SLT", "input only", "retrieval",
+                                                      "paper"]
+    assert report["retrieval_data"] == str(root)
     assert (root / "cache").is_dir()  # the retrieval index went through the latent cache
 
     code = main(["evaluate", "--data", str(root), "--vae", str(pvae), "--checkpoint", str(slt), "--split", "test",
@@ -125,7 +124,7 @@ def test_cli_evaluate_on_a_small_data_set(tmp_path, capsys):
     assert code == 0
     report = json.loads(capsys.readouterr().out)
     assert [r["method"] for r in report["rows"]] == ["P-VAE recon", "paper", "SLT", "paper"]
-    assert report["rescue_ratio"] is None
+    assert report["retrieval_data"] is None
 
     assert main(["evaluate", "--data", str(root), "--vae", str(pvae), "--checkpoint", str(slt),
                  "--tasks", "quarter"]) == 2
@@ -137,7 +136,7 @@ def test_cli_retrieval_searches_the_data_set_it_is_given_and_notes_another(tmp_p
     from poclab.cli import main
     from poclab.data.dataset import ShapeDataset, build_dataset
     from poclab.models.checkpoint import save_checkpoint
-    from poclab.pipelines.cache_keys import dataset_fingerprint
+    from poclab.train.cache_keys import dataset_fingerprint
 
     settings = dict(resolution=32, categories=("vase", "mug"), splits=(0.5, 0.0, 0.5), progress=False)
     small, large = build_dataset(tmp_path / "small", count=4, **settings), build_dataset(tmp_path / "large", count=8,
@@ -172,7 +171,7 @@ def test_cli_retrieval_searches_the_data_set_it_is_given_and_notes_another(tmp_p
     assert main([*common, "--retrieval-data", str(tmp_path / "absent")]) == 2
     assert "does not exist" in capsys.readouterr().err
     assert main([*common, "--retrieval-data", str(large), "--no-baselines"]) == 2  # nothing would search it
-    assert "neither is scored here; drop it" in capsys.readouterr().err
+    assert "which --no-baselines leaves out; drop one of them" in capsys.readouterr().err
 
 
 def test_cli_vae_only_needs_no_slt_checkpoint(tmp_path, capsys):
@@ -184,8 +183,8 @@ def test_cli_vae_only_needs_no_slt_checkpoint(tmp_path, capsys):
                          progress=False)
     pvae, _ = save_small_models(tmp_path)
     out = tmp_path / "recon.json"
-    for unused in (["--checkpoint", str(tmp_path / "absent.pt")], ["--runtime", "onnx"], ["--rescue-ratio", "1.5"],
-                   ["--retrieval-data", str(root)]):  # the SLT's, the rescue's and retrieval's: refused
+    for unused in (["--checkpoint", str(tmp_path / "absent.pt")], ["--runtime", "onnx"],
+                   ["--retrieval-data", str(root)]):  # the SLT's and retrieval's: refused
         assert main(["evaluate", "--data", str(root), "--vae", str(pvae), "--vae-only", *unused]) == 2
         err = capsys.readouterr().err
         assert f"without the SLT; drop {unused[0]}, or drop --vae-only" in err and len(err.splitlines()) == 1

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from poclab.errors import PoclabError
-from poclab.pipelines.evaluate import PAPER_COMPLETION, EvaluationConfig, EvaluationReport, aggregate
-from poclab.widgets.evaluation_plots import (
+from poclab.evaluate.evaluation import PAPER_COMPLETION, EvaluationConfig, EvaluationReport, aggregate
+from poclab.widgets.plots.evaluation_plots import (
     methods_of, plot_evaluation, plot_metric_by_category, plot_metric_by_task, tasks_of,
 )
 

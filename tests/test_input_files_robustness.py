@@ -20,8 +20,8 @@ from poclab.errors import CheckpointError, DatasetError, SDFError
 from poclab.geometry.grid import Normalization
 from poclab.geometry.sdf import check_sdf_grid, load_sdf_npz, save_sdf_npz
 from poclab.models.checkpoint import default_checkpoint, load_checkpoint
-from poclab.pipelines import latent_cache
-from poclab.pipelines.latent_cache import build_latent_cache
+from poclab.train import latent_cache
+from poclab.train.latent_cache import build_latent_cache
 
 
 def _one_error_line(capsys) -> str:
@@ -101,7 +101,7 @@ def test_a_damaged_index_is_refused_by_every_reader(damage, small_dataset, tmp_p
     assert message.startswith(f"{root / 'index.json'} is damaged (") and detail in message
     assert message.endswith(f"; delete {root} and rebuild it")
     with pytest.raises(DatasetError, match="is damaged"):
-        ShapeDataset(root, "all")  # what evaluate --data, train --data and complete --rescue-data open
+        ShapeDataset(root, "all")  # what evaluate --data and train --data open
     assert main(["dataset", "info", str(root)]) == 2
     assert "is damaged" in _one_error_line(capsys)
 

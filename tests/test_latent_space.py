@@ -10,7 +10,7 @@ import torch
 
 from completion_helpers import small_completer, sphere_grid
 from poclab.errors import PoclabError, ResolutionError, SDFError
-from poclab.pipelines.latent_space import (
+from poclab.evaluate.latent_space import (
     blend_grids,
     clip_limit,
     crossing_tiles,
@@ -193,7 +193,7 @@ def test_scores_of_a_path_whose_inner_points_have_no_surface_are_nan_without_a_w
 
 
 def test_shape_path_scores_are_the_steps_done_by_hand(pvae):
-    from poclab.pipelines.refine import shape_tiles
+    from poclab.complete.refine import shape_tiles
 
     start, end = sphere_grid(RESOLUTION, 0.4), sphere_grid(RESOLUTION, 0.6, (0.1, 0.0, 0.0))
     row = shape_path_scores(pvae, start, end, count=5)

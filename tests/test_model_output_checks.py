@@ -9,7 +9,7 @@ import torch
 from completion_helpers import small_completer, sphere_grid
 from poclab.errors import CheckpointError, ConfigError, SDFError
 from poclab.models.masks import task_mask
-from poclab.pipelines.refine import refine_codes
+from poclab.complete.refine import refine_codes
 
 
 def _poison(module: torch.nn.Module) -> None:
@@ -59,7 +59,7 @@ def test_refinement_says_which_setting_or_file_is_at_fault():
 
 
 def test_checkpoint_paths_are_paths():
-    from poclab.pipelines.complete import Completer
+    from poclab.complete.completer import Completer
 
     for bad in ("", 123):
         with pytest.raises(CheckpointError, match="must be a file path"):

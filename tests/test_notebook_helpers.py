@@ -15,11 +15,11 @@ from poclab.geometry.metrics import MetricConfig, compute_metrics
 from poclab.geometry.mesh_io import load_mesh
 from poclab.models.cut_plane import cut_plane_mask, plane_normal, tilted_normal
 from poclab.models.masks import task_mask
-from poclab.pipelines.compare import INPUT_ONLY_ROW, SLT_ROW, compare, named_shape_grid, shape_names
-from poclab.pipelines.shape_input import partial_sdf, surface_mesh
-from poclab.widgets.comparison import ComparisonViewer, latency_line, plot_comparison
-from poclab.widgets.tile_picker import TilePicker
-from poclab.widgets.upload import save_upload
+from poclab.evaluate.compare import INPUT_ONLY_ROW, SLT_ROW, compare, named_shape_grid, shape_names
+from poclab.complete.shape_input import partial_sdf, surface_mesh
+from poclab.widgets.viewers.comparison import ComparisonViewer, latency_line, plot_comparison
+from poclab.widgets.viewers.tile_picker import TilePicker
+from poclab.widgets.viewers.upload import save_upload
 
 
 # --- cut-plane masks ---------------------------------------------------------------------------------------------

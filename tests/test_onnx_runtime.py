@@ -15,10 +15,11 @@ from poclab.cli.complete_cmd import RUNTIMES as CLI_RUNTIMES
 from poclab.errors import ConfigError, MaskError
 from poclab.models.config import SLTConfig
 from poclab.models.masks import task_mask
-from poclab.models.slt import SLT, folded_for_inference
-from poclab.pipelines import onnx_runtime as onnx_module
-from poclab.pipelines.complete import Completer
-from poclab.pipelines.onnx_runtime import RUNTIMES, OnnxSLT, RuntimeUnavailableError, graph_key
+from poclab.complete.onnx_runtime import folded_for_inference
+from poclab.models.slt import SLT
+from poclab.complete import onnx_runtime as onnx_module
+from poclab.complete.completer import Completer
+from poclab.complete.onnx_runtime import RUNTIMES, OnnxSLT, RuntimeUnavailableError, graph_key
 
 # Two layers with several heads: the attention, feed-forward and norm paths are all in the exported graph.
 CONFIG = SLTConfig(token_dim=32, tiles_per_axis=4, width=48, heads=4, ff_dim=64, layers=2)

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from poclab.errors import PoclabError
-from poclab.pipelines.evaluate import aggregate
-from poclab.pipelines.paired_comparison import paired_difference, shape_values
+from poclab.evaluate.evaluation import aggregate
+from poclab.evaluate.paired_comparison import paired_difference, shape_values
 
 TOOL = Path(__file__).resolve().parents[1] / "tools" / "compare_reports.py"
 

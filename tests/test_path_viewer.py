@@ -6,9 +6,9 @@ import pytest
 
 from completion_helpers import sphere_grid
 from poclab.errors import PoclabError
-from poclab.pipelines.shape_input import surface_mesh
-from poclab.widgets.path_viewer import PathViewer, plot_path, plot_path_scores
-from poclab.widgets.tables import text_table
+from poclab.complete.shape_input import surface_mesh
+from poclab.widgets.viewers.path_viewer import PathViewer, plot_path, plot_path_scores
+from poclab.widgets.plots.tables import text_table
 
 RADII = {0.0: 0.3, 0.5: 0.45, 1.0: 0.6}
 

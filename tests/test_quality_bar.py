@@ -3,8 +3,8 @@
 import json
 import math
 
-from poclab.pipelines.evaluate import INPUT_ONLY, PVAE_RECON, RETRIEVAL, SLT, TASK_NAMES, TableRow
-from poclab.pipelines.quality_bar import check_quality_bar
+from poclab.evaluate.evaluation import INPUT_ONLY, PVAE_RECON, RETRIEVAL, SLT, TASK_NAMES, TableRow
+from poclab.evaluate.quality_bar import check_quality_bar
 
 
 def row(method, task, **metrics):

@@ -13,7 +13,7 @@ from poclab.geometry.sdf import load_sdf_npz, save_sdf_npz
 from poclab.errors import ConfigError
 from poclab.models.pvae import latents_from_tokens
 from poclab.models.grid_codes import decode_grid
-from poclab.pipelines.refine import reconstruction_metrics, refine_codes, shape_tiles
+from poclab.complete.refine import reconstruction_metrics, refine_codes, shape_tiles
 
 RESOLUTION = 32
 
@@ -124,7 +124,7 @@ def test_bad_settings_are_one_line_errors(completer, kwargs, error, message):
 def test_bad_settings_name_the_callers_flags():
     from dataclasses import asdict
 
-    from poclab.pipelines.refine import RefineSettings
+    from poclab.complete.refine import RefineSettings
 
     with pytest.raises(ConfigError, match=r"got 0; e\.g\. --steps 200$"):  # poclab refine's flags by default
         RefineSettings(steps=0)

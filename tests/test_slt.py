@@ -10,7 +10,9 @@ from poclab.geometry.tiles import tile_coords
 from poclab.models.autoregressive import AutoregressiveTransformer
 from poclab.models.config import ModelConfig, SLTConfig
 from poclab.models.positional import sinusoidal_encoding_3d
-from poclab.models.slt import SLT, FoldedTokenEmbedding, folded_for_inference, grow_depth, slt_loss
+from poclab.complete.onnx_runtime import FoldedTokenEmbedding, folded_for_inference
+from poclab.models.slt import SLT, slt_loss
+from poclab.train.depth_growth import grow_depth
 
 SMALL = SLTConfig(token_dim=24, width=32, heads=4, ff_dim=64, layers=2, dropout=0.0)
 
@@ -115,13 +117,20 @@ def test_determinism_under_seed():
 def test_model_config_presets():
     tiny, paper = ModelConfig.preset("tiny"), ModelConfig.preset("paper")
     assert (paper.resolution, paper.tile_size, paper.vae.token_dim, paper.slt.width) == (128, 32, 4096, 2048)
-    assert (paper.slt.heads, paper.slt.ff_dim, paper.slt.layers, paper.slt.lr) == (16, 2048, 20, 1e-5)
-    assert (paper.slt.weight_decay, paper.slt.warmup_steps, paper.slt.steps, paper.slt.batch_size) == (
-        0.05, 1400, 120_000, 64)
-    assert (paper.vae.lr, paper.vae.batch_size, paper.vae.kl_weight) == (1e-4, 128, 1e-6)
+    assert (paper.slt.heads, paper.slt.ff_dim, paper.slt.layers) == (16, 2048, 20)
     assert (tiny.resolution, tiny.tile_size, tiny.n_tokens, tiny.tile_side, paper.tile_side) == (64, 16, 64, 0.5, 0.5)
     for config in (tiny, paper):
         assert ModelConfig.from_dict(config.to_dict()) == config
+    # the training settings of the paper (section 4), kept by the trainers, not in the architecture
+    from poclab.train.train_slt import SLTTrainConfig, _resolved as slt_resolved
+    from poclab.train.train_vae import VAETrainConfig, _resolved as vae_resolved
+
+    slt = slt_resolved(SLTTrainConfig(), paper)
+    assert (slt.lr, slt.weight_decay, slt.warmup, slt.steps, slt.batch, slt.betas) == (
+        1e-5, 0.05, 1400, 120_000, 64, (0.9, 0.99))
+    vae = vae_resolved(VAETrainConfig(), paper)
+    assert (vae.lr, vae.batch, vae.kl_weight) == (1e-4, 128, 1e-6)
+    assert slt_resolved(SLTTrainConfig(), tiny).lr == 3e-4 and vae_resolved(VAETrainConfig(), tiny).batch == 64
     with pytest.raises(ConfigError, match="tiny, paper") as info:
         ModelConfig.preset("huge")
     assert isinstance(info.value, PoclabError)
@@ -129,6 +138,18 @@ def test_model_config_presets():
         ModelConfig(name="x", resolution=64, tile_size=16, vae=tiny.vae, slt=SMALL)
     with pytest.raises(ConfigError, match="unknown fields"):
         ModelConfig.from_dict({**tiny.to_dict(), "slt": {"width": 3}})
+
+
+def test_configs_saved_with_training_settings_still_load():
+    # earlier versions saved learning rates, batches and steps beside the architecture
+    saved = ModelConfig.preset("tiny").to_dict()
+    saved["vae"] |= dict(kl_weight=0.0, lr=1e-4, batch_size=64)
+    saved["slt"] |= dict(random_mask_ratio=0.4, lr=3e-4, betas=[0.9, 0.99], weight_decay=0.05, warmup_steps=200,
+                         steps=8000, batch_size=64, retrieval_hint=False)
+    assert ModelConfig.from_dict(saved) == ModelConfig.preset("tiny")
+    saved["slt"]["width_typo"] = 3
+    with pytest.raises(ConfigError, match="unknown fields"):
+        ModelConfig.from_dict(saved)
 
 
 def test_autoregressive_is_causal_and_generates():

@@ -20,12 +20,12 @@ from poclab.models.config import ModelConfig
 from poclab.models.pvae import PVAE
 from poclab.models.masks import task_mask
 from poclab.models.slt import SLT
-from poclab.pipelines.engine import LossLog
-from poclab.pipelines.evaluate import PAPER_COMPLETION, EvaluationConfig, evaluate
-from poclab.pipelines.latent_cache import build_latent_cache, load_frozen_pvae, refined_shape_latents
-from poclab.pipelines.refine import RefineSettings
-from poclab.pipelines.slt_ad import PAPER_SLT_AD, SHIPPED_SLT_AD, SLT_AD, VARIANTS, VariantCompleter
-from poclab.pipelines.train_slt import SLTTrainConfig, train_slt
+from poclab.train.engine import LossLog
+from poclab.evaluate.evaluation import PAPER_COMPLETION, EvaluationConfig, evaluate
+from poclab.train.latent_cache import build_latent_cache, load_frozen_pvae, refined_shape_latents
+from poclab.complete.refine import RefineSettings
+from poclab.complete.slt_ad import PAPER_SLT_AD, SHIPPED_SLT_AD, SLT_AD, VARIANTS, VariantCompleter
+from poclab.train.train_slt import SLTTrainConfig, train_slt
 
 RESOLUTION = 32
 

@@ -13,9 +13,9 @@ from poclab.errors import ConfigError
 from poclab.models.checkpoint import build_model, load_checkpoint
 from poclab.models.pvae import PVAE, latents_from_tokens
 from poclab.models.surface_loss import decoded_sdf_loss, pick_surface_tiles
-from poclab.pipelines.engine import LossLog
-from poclab.pipelines.train_slt import SLTTrainConfig, train_slt
-from poclab.pipelines.train_vae import train_vae
+from poclab.train.engine import LossLog
+from poclab.train.train_slt import SLTTrainConfig, train_slt
+from poclab.train.train_vae import train_vae
 from test_checkpoint import small_config
 from test_train import records, vae_settings  # noqa: F401 (records is a fixture)
 

@@ -1,4 +1,4 @@
-"""Surface rescue: the rule against a naive loop, the exemplars of analytic grids, and the completer and table paths."""
+"""Surface rescue (an experiment): the rule against a naive loop, the exemplars of analytic grids, its completer."""
 
 from __future__ import annotations
 
@@ -16,8 +16,8 @@ from poclab.geometry.grid import cell_centers
 from poclab.geometry.tile_sampling import denormalize_grid_tiles
 from poclab.geometry.tiles import grid_to_tiles
 from poclab.models.masks import surface_tiles, task_mask
-from poclab.pipelines.evaluate import SLT_RESCUE, EvaluationConfig, evaluate, mask_seed
-from poclab.pipelines.surface_rescue import DEFAULT_RATIO, SurfaceRescue
+from poclab.evaluate.evaluation import mask_seed
+from poclab.experiments.surface_rescue import RescueCompleter, SurfaceRescue
 
 
 def _naive_rule(latents, has_surface, surface, empty, ratio):
@@ -123,17 +123,15 @@ def test_completer_rescues_only_unknown_tiles_that_decode_empty():
     sdf, mask = sphere_grid(32, 0.5), task_mask("Half", 4)
     completer = _some_tiles_empty(small_completer(), sdf, mask)
     plain = completer.complete(sdf, mask)
-    assert plain.rescued == ()
     bank = _bank_from(completer, sdf)
 
-    nothing = completer.with_rescue(bank.with_ratio(1e-9)).complete(sdf, mask)
+    nothing = RescueCompleter(completer, bank.with_ratio(1e-9)).complete(sdf, mask)
     assert nothing.rescued == () and np.array_equal(nothing.sdf, plain.sdf)
 
-    every = completer.with_rescue(bank.with_ratio(1e9)).complete(sdf, mask)
+    every = RescueCompleter(completer, bank.with_ratio(1e9)).complete(sdf, mask)
     decoded_empty = ~surface_tiles(grid_to_tiles(plain.sdf, 8))
     assert 0 < len(every.rescued) < mask.sum()
     assert set(every.rescued) == set(np.flatnonzero(mask & decoded_empty))  # given tiles are never candidates
-    assert "rescue" in every.timings
     tiles, before = grid_to_tiles(every.sdf, 8), grid_to_tiles(plain.sdf, 8)
     exemplars = denormalize_grid_tiles(completer.pvae.decode_tokens(bank.surface).numpy(), 32)  # [Ms, p, p, p]
     for t in range(64):  # untouched tiles are bit for bit the plain completion's; rescued ones a surface exemplar's
@@ -141,85 +139,22 @@ def test_completer_rescues_only_unknown_tiles_that_decode_empty():
             assert min(np.abs(tiles[t] - e).max() for e in exemplars) < 1e-5
         else:
             assert np.array_equal(tiles[t], before[t])
-    again = completer.with_rescue(bank.with_ratio(1e9)).complete(sdf, mask)
+    again = RescueCompleter(completer, bank.with_ratio(1e9)).complete(sdf, mask)
     assert np.array_equal(again.sdf, every.sdf) and again.rescued == every.rescued
 
 
-def test_evaluate_adds_the_rescue_row():
-    shapes = [types.SimpleNamespace(id=f"s{i}", category="ball", sdf=sphere_grid(32, 0.45 + 0.1 * i))
-              for i in range(2)]
-    completer = _some_tiles_empty(small_completer(), shapes[0].sdf, task_mask("Half", 4))
-    bank = _bank_from(completer, shapes[1].sdf).with_ratio(1e9)
-    report = evaluate(completer, shapes, EvaluationConfig(tasks=("half",), points=300, vae_recon=False,
-                                                          baselines=False), progress=False, rescue=bank)
-    assert [(r.method, r.task) for r in report.rows] == [("SLT", "half"), (SLT_RESCUE, "half"), ("paper", "half")]
-    rows = [s for s in report.shapes if s["method"] == SLT_RESCUE]
-    assert any(s["rescued_tiles"] > 0 for s in rows)
-    assert len(rows) == 2 and all(s["rescued_tiles"] == len(completer.with_rescue(bank).complete(
-        next(x.sdf for x in shapes if x.id == s["shape_id"]), task_mask("Half", 4)).rescued) for s in rows)
-
-
-def test_cli_defaults_match_the_library():
-    from poclab.cli.complete_cmd import DEFAULT_RESCUE_RATIO
-
-    assert DEFAULT_RESCUE_RATIO == DEFAULT_RATIO
-
-
-def test_cli_rescue_options_are_checked_first(tmp_path, capsys):
+def test_the_core_commands_have_no_rescue_flags(capsys):
     from poclab.cli import main
 
-    out = tmp_path / "out.obj"
-    for ratio in ("2", "1.2"):  # 1.2 is the default: given without --rescue, it is refused all the same
-        assert main(["complete", str(tmp_path / "absent.npz"), "--task", "half", "-o", str(out),
-                     "--rescue-ratio", ratio]) == 2
-        assert "add --rescue" in capsys.readouterr().err
-    assert main(["complete", str(tmp_path / "absent.npz"), "--task", "half", "-o", str(out), "--rescue",
-                 "--rescue-ratio", "-1"]) == 2
-    assert "--rescue-ratio must be positive" in capsys.readouterr().err
-    assert main(["evaluate", "--rescue", "--rescue-ratio", "0"]) == 2
-    assert "--rescue-ratio must be positive" in capsys.readouterr().err
-    for flags in ([], ["--no-rescue"]):  # the row is off by default
-        assert main(["evaluate", *flags, "--rescue-ratio", "1.2"]) == 2
-        err = capsys.readouterr().err
-        assert "add --rescue, or drop --rescue-ratio" in err and len(err.strip().splitlines()) == 1
-    assert main(["evaluate", "--vae-only", "--rescue"]) == 2
-    assert "drop --rescue, or drop --vae-only" in capsys.readouterr().err
-
-
-def test_cli_complete_with_rescue_reports_the_rescued_tiles(tmp_path, capsys):
-    from poclab.cli import main
-    from poclab.data.dataset import ShapeDataset, build_dataset
-    from poclab.geometry.sdf import save_sdf_npz
-    from poclab.models.checkpoint import save_checkpoint
-    from poclab.pipelines.complete import Completer
-
-    root = build_dataset(tmp_path / "ds", count=4, resolution=32, categories=("vase", "mug"),
-                         splits=(0.5, 0.0, 0.5), progress=False)
-    sdf, mask = sphere_grid(32, 0.5), task_mask("Half", 4)
-    model = _some_tiles_empty(small_completer(), sdf, mask)
-    pvae = save_checkpoint(tmp_path / "pvae.pt", model.pvae, model.config, kind="pvae")
-    slt = save_checkpoint(tmp_path / "slt.pt", model.slt, model.config, kind="slt")
-    save_sdf_npz(tmp_path / "s.npz", sdf)
-    common = ["complete", str(tmp_path / "s.npz"), "--task", "half", "-o", str(tmp_path / "o.obj"), "--vae", str(pvae),
-              "--checkpoint", str(slt), "--no-metrics", "--json"]
-    assert main(common) == 0
-    plain = json.loads(capsys.readouterr().out)
-    assert plain["rescue_ratio"] is None and plain["rescued_tiles"] == []
-
-    assert main([*common, "--rescue", "--rescue-data", str(root), "--rescue-ratio", "1e9"]) == 0
-    report = json.loads(capsys.readouterr().out)
-    # the library's answer over the same exemplars (the train split's tiles, through its latent cache)
-    loaded = Completer(model.pvae, model.slt, model.config, pvae_path=pvae)  # the cache is keyed by the file
-    bank = SurfaceRescue.from_latent_cache(loaded, list(ShapeDataset(root, "train")), root / "cache", 1e9,
-                                           progress=False)
-    reference = loaded.with_rescue(bank).complete(sdf, mask)
-    assert report["rescue_ratio"] == 1e9 and report["rescued_tiles"] == list(reference.rescued)
-    assert len(report["rescued_tiles"]) > 0 and "rescue" in report["timings_ms"]
+    for command in ("complete", "evaluate"):
+        with pytest.raises(SystemExit):
+            main([command, "--help"])
+        assert "--rescue" not in capsys.readouterr().out
 
 
 def test_diagnosis_sees_what_the_completer_does():
-    from poclab.pipelines.rescue_diagnosis import diagnose_rescue
-    from poclab.widgets import plot_rescue
+    from poclab.experiments.rescue_diagnosis import diagnose_rescue
+    from poclab.experiments.rescue_plot import plot_rescue
 
     sdf, mask = sphere_grid(32, 0.5), task_mask("Half", 4)
     completer = _some_tiles_empty(small_completer(), sdf, mask)
@@ -228,7 +163,7 @@ def test_diagnosis_sees_what_the_completer_does():
     flat = np.asarray(mask).reshape(-1)
     assert diagnosis.tiles.tolist() == np.flatnonzero(flat).tolist()
     # the rule's verdict is the completer's
-    assert tuple(diagnosis.tiles[diagnosis.rescued]) == completer.with_rescue(bank).complete(sdf, mask).rescued
+    assert tuple(diagnosis.tiles[diagnosis.rescued]) == RescueCompleter(completer, bank).complete(sdf, mask).rescued
     assert 0 < diagnosis.rescued.sum() and not (diagnosis.rescued & diagnosis.predicted_surface).any()
     # depths against the plain completion's decoded tiles and the analytic sphere, in voxels of 2/32
     voxel = 2.0 / 32
@@ -256,7 +191,7 @@ def test_completion_gaps_says_what_the_rescued_tiles_hold():
 
     sdf = sphere_grid(32, 0.5)
     completer = _some_tiles_empty(small_completer(), sdf, task_mask("Half", 4))
-    rescuer = completer.with_rescue(_bank_from(completer, sdf).with_ratio(1e9))  # every empty-decoding tile
+    rescuer = RescueCompleter(completer, _bank_from(completer, sdf).with_ratio(1e9))  # every empty-decoding tile
     records = [types.SimpleNamespace(id="s0", category="ball", sdf=sdf)]
     row, _ = gaps.task_gaps(rescuer, records, "half", points=500, seed=0)
     mask = np.asarray(task_mask("half", 4, mask_seed(0, 0))).reshape(-1)
@@ -273,7 +208,7 @@ def test_completion_gaps_says_what_the_rescued_tiles_hold():
 
 
 def test_diagnosis_of_a_mask_with_nothing_unknown_is_empty():
-    from poclab.pipelines.rescue_diagnosis import diagnose_rescue
+    from poclab.experiments.rescue_diagnosis import diagnose_rescue
 
     sdf = sphere_grid(32, 0.5)
     completer = small_completer()

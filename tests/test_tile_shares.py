@@ -7,7 +7,7 @@ import pytest
 
 from poclab.errors import PoclabError
 from poclab.geometry.tiles import tile_coords
-from poclab.widgets.tile_shares import plot_cd_by_tile, tile_layers
+from poclab.widgets.plots.tile_shares import plot_cd_by_tile, tile_layers
 
 
 def test_layers_put_tile_i_j_k_at_panel_j_row_k_column_i():

@@ -21,11 +21,11 @@ from poclab.geometry.sdf import mesh_to_sdf
 from poclab.geometry.tile_sampling import normalize_grid_tiles
 from poclab.geometry.tiles import grid_to_tiles
 from poclab.models.checkpoint import file_sha256, load_checkpoint, read_checkpoint
-from poclab.pipelines.cache_keys import dataset_fingerprint
-from poclab.pipelines.engine import LossLog, cosine_lr
-from poclab.pipelines.tile_bank import SOURCE_GRID, TileBankConfig, bank_manifest, build_tile_bank
-from poclab.pipelines.train_slt import SLTTrainConfig, train_slt
-from poclab.pipelines.train_vae import VAETrainConfig, train_vae
+from poclab.train.cache_keys import dataset_fingerprint
+from poclab.train.engine import LossLog, cosine_lr
+from poclab.train.tile_bank import SOURCE_GRID, TileBankConfig, bank_manifest, build_tile_bank
+from poclab.train.train_slt import SLTTrainConfig, train_slt
+from poclab.train.train_vae import VAETrainConfig, train_vae
 from test_checkpoint import small_config
 
 RESOLUTION = 32
@@ -98,34 +98,23 @@ def test_resume_replays_the_uninterrupted_run_bit_for_bit(records, tmp_path):
     assert LossLog.read(tmp_path / "seed1" / "log.csv")[0]["loss"] != first["loss"]
 
 
-def test_channels_last_trains_the_same_function_resumes_exactly_and_is_recorded(records, tmp_path):
+def test_a_setting_missing_from_a_saved_run_reads_as_its_default(records, tmp_path):
+    # A run saved before a setting existed records no value for it; it resumes as if it had recorded the default.
     config, cache = small_config(), tmp_path / "cache"
-    default = train_vae(config, records, tmp_path / "default", vae_settings(), cache_dir=cache, progress=False)
-    fast = vae_settings(channels_last=True)
-    train_vae(config, records, tmp_path / "full", fast, cache_dir=cache, progress=False)
-    train_vae(config, records, tmp_path / "part", replace(fast, stop_at=2), cache_dir=cache, progress=False)
-    train_vae(config, records, tmp_path / "part", fast, cache_dir=cache, resume=True, progress=False)
-    assert default.finished
-    assert LossLog.read(tmp_path / "part" / "log.csv") == LossLog.read(tmp_path / "full" / "log.csv")
+    train_vae(config, records, tmp_path / "full", vae_settings(), cache_dir=cache, progress=False)
+    train_vae(config, records, tmp_path / "part", vae_settings(stop_at=2), cache_dir=cache, progress=False)
+    path = tmp_path / "part" / "checkpoint.pt"
+    payload = read_checkpoint(path)
+    assert payload["extra"]["train"]["far_weight"] == VAETrainConfig.far_weight
+    del payload["extra"]["train"]["far_weight"], payload["extra"]["train"]["kl_weight"]
+    torch.save(payload, path)
+    train_vae(config, records, tmp_path / "part", vae_settings(), cache_dir=cache, resume=True, progress=False)
     a, b = weights(tmp_path / "full" / "pvae.pt", "pvae"), weights(tmp_path / "part" / "pvae.pt", "pvae")
-    assert all(torch.equal(a[k], b[k]) for k in a)  # a resumed channels-last run replays itself to the bit
-    saved = read_checkpoint(tmp_path / "full" / "pvae.pt")["model"]
-    convs = [w for w in saved.values() if w.ndim == 5 and w.shape[1] > 1 and w.shape[2] == 3]  # [o, i, 3, 3, 3]
-    assert convs and all(not w.is_contiguous() and w.is_contiguous(memory_format=torch.channels_last_3d)
-                         for w in convs)  # trained in that layout
-    # against the default layout: the same steps to float32 rounding. Adam moves a weight by up to lr per step
-    # whatever its gradient's size, so weights of near-zero gradient may differ by a fraction of lr (3e-3).
-    base = weights(tmp_path / "default" / "pvae.pt", "pvae")
-    for key in base:
-        torch.testing.assert_close(a[key], base[key], rtol=0, atol=1e-3)
-    rows = zip(LossLog.read(tmp_path / "full" / "log.csv"), LossLog.read(tmp_path / "default" / "log.csv"))
-    assert all(abs(x["loss"] - y["loss"]) < 1e-4 * abs(y["loss"]) + 1e-7 for x, y in rows)
-    # the layout is a recorded setting: only the default is left out, so older runs still resume
-    assert read_checkpoint(tmp_path / "full" / "pvae.pt")["extra"]["train"]["channels_last"] is True
-    assert "channels_last" not in read_checkpoint(tmp_path / "default" / "pvae.pt")["extra"]["train"]
-    with pytest.raises(CheckpointError, match=r"channels_last: True -> None"):
-        train_vae(config, records, tmp_path / "part", vae_settings(steps=6), cache_dir=cache, resume=True,
-                  progress=False)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    # a setting that differs from the recorded one (or from the default where none is recorded) is refused
+    with pytest.raises(CheckpointError, match=r"far_weight: 0\.1 -> 0\.5"):
+        train_vae(config, records, tmp_path / "part", vae_settings(steps=6, far_weight=0.5), cache_dir=cache,
+                  resume=True, progress=False)
 
 
 @pytest.fixture
@@ -290,7 +279,7 @@ def test_slt_init_starts_from_another_run_grows_shallower_ones_and_refuses_other
     assert extra["lineage"] == [dict(sha256=file_sha256(start), step=4, train_shapes=len(records),
                                      train_data_sha256=dataset_fingerprint(records), targets="means",
                                      pvae_sha256=file_sha256(vae), train=extra["lineage"][0]["train"])]
-    assert extra["lineage"][0]["train"]["steps"] == 4 and "init" not in extra["lineage"][0]["train"]
+    assert extra["lineage"][0]["train"]["steps"] == 4 and extra["lineage"][0]["train"]["init"] is None
     train_slt(config, records, vae, tmp_path / "g", replace(still, init=str(tmp_path / "c.pt")), cache_dir=cache,
               progress=False)
     lineage = load_checkpoint(tmp_path / "g" / "slt.pt", "slt").extra["lineage"]
@@ -317,8 +306,7 @@ def test_slt_init_starts_from_another_run_grows_shallower_ones_and_refuses_other
                   progress=False)
 
 
-def _ddp_worker(rank: int, port: int, run_dir: str, records: list[Record], vae: str | None = None,
-                channels_last: bool = False) -> None:
+def _ddp_worker(rank: int, port: int, run_dir: str, records: list[Record], vae: str | None = None) -> None:
     """One rank of a two-process run: the P-VAE's, or with ``vae`` the SLT's over that P-VAE's cached latents. The
     warnings it raised go to ``rank<r>.warnings``, one per line."""
     os.environ.update(WORLD_SIZE="2", RANK=str(rank), LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1",
@@ -327,7 +315,7 @@ def _ddp_worker(rank: int, port: int, run_dir: str, records: list[Record], vae: 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         if vae is None:
-            settings = vae_settings(steps=3, channels_last=channels_last)
+            settings = vae_settings(steps=3)
             result = train_vae(small_config(), records, run_dir, settings, progress=False)
         else:
             settings = SLTTrainConfig(steps=3, batch=2, lr=3e-3, warmup=1, log_every=1)
@@ -344,15 +332,16 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.mark.parametrize("kind, channels_last", [("pvae", False), ("pvae", True), ("slt", False)])
-def test_two_gloo_processes_end_with_identical_weights(kind, channels_last, records, tmp_path):
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", ["pvae", "slt"])
+def test_two_gloo_processes_end_with_identical_weights(kind, records, tmp_path):
     # Each rank trains on its own shard of every batch (the SLT also on its own masks), so the two ranks end equal
     # only if their gradients were averaged.
     run_dir, vae = tmp_path / "ddp", None
     if kind == "slt":
         train_vae(small_config(), records, tmp_path / "vae", vae_settings(steps=1), progress=False)
         vae = str(tmp_path / "vae" / "pvae.pt")
-    context = mp.start_processes(_ddp_worker, args=(_free_port(), str(run_dir), records, vae, channels_last),
+    context = mp.start_processes(_ddp_worker, args=(_free_port(), str(run_dir), records, vae),
                                  nprocs=2, join=False, start_method="spawn")
     for _ in range(120):  # at most 2 minutes, then fail instead of hanging
         if context.join(timeout=1):
@@ -367,8 +356,6 @@ def test_two_gloo_processes_end_with_identical_weights(kind, channels_last, reco
     shipped = weights(run_dir / f"{kind}.pt", kind)
     assert all(torch.equal(shipped[k], a[k]) for k in a)
     assert len(LossLog.read(run_dir / "log.csv")) == 3
-    # channels-last weights keep DDP's gradient buckets quiet (torch warns when it must copy a gradient over)
-    assert "Grad strides" not in (run_dir / "rank0.warnings").read_text() + (run_dir / "rank1.warnings").read_text()
 
 
 def test_cli_reports_bad_input_in_one_line(tmp_path, capsys):
@@ -482,23 +469,40 @@ def test_cli_quiet_hides_the_data_set_build_and_its_estimate_fits_the_resolution
     assert builds == [dict(resolution=128, progress=False), dict(resolution=128, progress=True)]
 
 
-def test_refinement_errors_of_train_slt_name_its_flags(no_data_set, capsys):
-    for flag, value in (("--refine-steps", "0"), ("--refine-lr", "0"), ("--refine-noise", "-1")):
-        assert cli_main(["train", "slt", "--targets", "refined", flag, value, "--threads", "1"]) == 2
+def test_refinement_errors_of_train_slt_name_its_settings(no_data_set, capsys):
+    for name, value in (("refine_steps", "0"), ("refine_lr", "0"), ("refine_noise", "-1")):
+        assert cli_main(["train", "slt", "--targets", "refined", "--set", f"{name}={value}", "--threads", "1"]) == 2
         lines = capsys.readouterr().err.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("poclab: error: "), lines
-        assert f"e.g. {flag} " in lines[0] and " --steps" not in lines[0], lines
+        assert f"e.g. --set {name}=" in lines[0] and " --steps" not in lines[0], lines
+
+
+def test_set_parses_each_setting_as_its_type_and_refuses_what_it_cannot_use(no_data_set, capsys):
+    from poclab.cli.train_cmd import parse_settings
+
+    values = parse_settings(["warmup=7", "betas=0.8,0.9", "sdf_tiles=3", "random_mask_ratio=0.25"], SLTTrainConfig)
+    assert values == dict(warmup=7, betas=(0.8, 0.9), sdf_tiles=3, random_mask_ratio=0.25)
+    assert type(values["warmup"]) is int and type(values["random_mask_ratio"]) is float
+    refused = [
+        (["--set", "lr=1"], "--set lr has a flag of its own; use --lr"),
+        (["--set", "warmup=soon"], "--set warmup=soon: the value must be int"),
+        (["--set", "nonsense=1"], "give NAME=VALUE with NAME one of: "),
+        (["--set", "checkpoint_every=0"], "--set checkpoint_every must be positive"),
+        (["--set", "random_mask_ratio=2"], "random_mask_ratio must lie in [0, 1]"),
+        (["--set", "help"], "--set takes NAME=VALUE with NAME one of: betas, checkpoint_every"),
+    ]
+    for flags, says in refused:
+        assert cli_main(["train", "slt", *flags, "--threads", "1", "--quiet"]) == 2
+        lines = capsys.readouterr().err.strip().splitlines()
+        assert len(lines) == 1 and says in lines[0], (flags, lines)
 
 
 def test_train_slt_refuses_flags_of_parts_it_does_not_run(no_data_set, capsys):
     refused = [
-        (["--refine-steps", "0"], "--refine-steps sets up SLT-AD's refined targets", "add --targets refined"),
-        (["--refine-lr", "1e-3", "--refine-noise", "0"], "--refine-lr and --refine-noise set up", "drop them"),
-        (["--sdf-tiles", "8"], "--sdf-tiles sets up the decoded-SDF loss", "add --sdf-loss-weight W"),
-        (["--sdf-inside-weight", "10", "--sdf-loss-weight", "0"], "--sdf-inside-weight sets up", "drop it"),
-        (["--hint-drop", "0.5"], "--hint-drop sets up the retrieval hint", "add --retrieval-hint"),
-        (["--hint-only", "--retrieval-hint"], "--hint-only trains the retrieval hint's maps", "--init CKPT"),
-        (["--channels-last"], "--channels-last lays out the P-VAE of the decoded-SDF loss", "add --sdf-loss-weight"),
+        (["--set", "refine_steps=3"], "--set refine_steps sets up SLT-AD's refined targets", "add --targets refined"),
+        (["--set", "refine_lr=1e-3", "--set", "refine_noise=0"], "--set refine_lr, refine_noise sets up", "drop it"),
+        (["--set", "sdf_tiles=8"], "--set sdf_tiles sets up the decoded-SDF loss", "add --sdf-loss-weight W"),
+        (["--set", "sdf_inside_weight=10", "--sdf-loss-weight", "0"], "--set sdf_inside_weight sets up", "drop it"),
     ]
     for flags, says, fix in refused:
         assert cli_main(["train", "slt", *flags, "--threads", "1", "--quiet"]) == 2

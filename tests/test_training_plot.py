@@ -8,10 +8,10 @@ import trimesh
 
 from poclab.errors import PoclabError
 from poclab.geometry.sdf import mesh_to_sdf
-from poclab.pipelines.engine import LossLog
-from poclab.pipelines.train_slt import SLTTrainConfig, train_slt
-from poclab.pipelines.train_vae import VAETrainConfig, train_vae
-from poclab.widgets.training_plot import LossPlot, plot_losses
+from poclab.train.engine import LossLog
+from poclab.train.train_slt import SLTTrainConfig, train_slt
+from poclab.train.train_vae import VAETrainConfig, train_vae
+from poclab.widgets.plots.training_plot import LossPlot, plot_losses
 from test_checkpoint import small_config
 from test_train import Record
 

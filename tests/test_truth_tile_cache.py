@@ -11,8 +11,8 @@ import pytest
 from poclab.errors import DatasetError
 from poclab.geometry.tile_sampling import normalize_grid_tiles
 from poclab.geometry.tiles import grid_to_tiles
-from poclab.pipelines.cache_keys import cache_key, dataset_fingerprint
-from poclab.pipelines.truth_tile_cache import build_truth_tile_cache, truth_tile_cache_path
+from poclab.train.cache_keys import cache_key, dataset_fingerprint
+from poclab.train.truth_tile_cache import build_truth_tile_cache, truth_tile_cache_path
 from test_train import RESOLUTION, records  # noqa: F401 (records is a fixture)
 
 TILE = 8

@@ -22,9 +22,9 @@ from poclab.widgets import (
     plot_tile_mask,
     show_errors,
 )
-from poclab.widgets.buffers import capacity_for
-from poclab.widgets.static import sdf_slice
-from poclab.widgets.tile_grid import tile_cubes
+from poclab.widgets.viewers.buffers import capacity_for
+from poclab.widgets.plots.static import sdf_slice
+from poclab.widgets.viewers.tile_grid import tile_cubes
 
 N = 32
 

@@ -2,7 +2,7 @@
 
 For every task both reports hold (or ``--tasks``) and every metric of ``--metrics``: both aggregates as the table
 computes them, the difference B - A with a paired, stratified bootstrap interval, and how many shapes each scores
-better (:mod:`poclab.pipelines.paired_comparison`). The model card quotes its output:
+better (:mod:`poclab.evaluate.paired_comparison`). The model card quotes its output:
 
     poclab evaluate --checkpoint runs/a_half.pt --split val --no-baselines --json > a.json
     poclab evaluate --checkpoint runs/b_half.pt --split val --no-baselines --json > b.json
@@ -17,8 +17,8 @@ import json
 import sys
 
 from poclab.errors import PoclabError
-from poclab.pipelines.evaluate import TASK_NAMES
-from poclab.pipelines.paired_comparison import paired_difference
+from poclab.evaluate.evaluation import TASK_NAMES
+from poclab.evaluate.paired_comparison import paired_difference
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -16,7 +16,7 @@ raise) and the tiles that hold most of it, each labelled ``given``, ``vanished``
 a given tile's face, marching cubes closes it up to half a voxel into the given tile. A mean CD over 64 shapes is
 often set by a few of them.
 
-``--rescue [DIR]`` completes with the surface rescue (:mod:`poclab.pipelines.surface_rescue`, exemplars from the
+``--rescue [DIR]`` completes with the surface rescue (:mod:`poclab.experiments.surface_rescue`, exemplars from the
 train split of DIR, default the embedded set) and also says what the rescued tiles hold: how many hold surface in
 the ground truth, and of those, how many samples inside (SDF < 0) the completion has against the ground truth. The
 model card quotes this script's output:
@@ -41,10 +41,10 @@ from poclab.geometry.chamfer_by_tile import chamfer_by_tile
 from poclab.geometry.metrics import MetricConfig, compute_metrics
 from poclab.geometry.tiles import grid_to_tiles, replace_tiles
 from poclab.models.masks import surface_tiles, task_mask
-from poclab.pipelines.complete import Completer
-from poclab.pipelines.evaluate import mask_seed
-from poclab.pipelines.shape_input import surface_mesh
-from poclab.pipelines.surface_rescue import SurfaceRescue
+from poclab.complete.completer import Completer
+from poclab.evaluate.evaluation import mask_seed
+from poclab.complete.shape_input import surface_mesh
+from poclab.experiments.surface_rescue import RescueCompleter, SurfaceRescue
 
 THIN = 0.02  # cube units: 2/3 of a voxel at 64^3
 
@@ -92,7 +92,7 @@ def task_gaps(completer: Completer, records, task: str, points: int, seed: int,
         counts.update(surface=int((mask & truth).sum()), vanished=int(vanished.sum()),
                       thin=int((mask & truth & thin).sum()), thin_vanished=int((vanished & thin).sum()),
                       empty=int((mask & ~truth).sum()), spurious=int((mask & ~truth & ours).sum()))
-        for k in result.rescued:
+        for k in getattr(result, "rescued", ()):
             counts.update(rescued=1, rescued_empty=int(not truth[k]))
             if truth[k]:
                 rescued_inside.append((int((ours_tiles[k] < 0).sum()), int((truth_tiles[k] < 0).sum())))
@@ -115,7 +115,7 @@ def task_gaps(completer: Completer, records, task: str, points: int, seed: int,
     for name, per_category in scores.items():
         row[f"F1 {name}"] = float(np.mean([np.mean([f1 for f1, _ in v]) for v in per_category.values()]))
         row[f"CD {name}"] = float(np.mean([np.mean([cd for _, cd in v]) for v in per_category.values()]))
-    if completer.rescue is not None:
+    if isinstance(completer, RescueCompleter):
         row["rescued"] = rescue_line(counts, rescued_inside)
     return row, found
 
@@ -156,7 +156,7 @@ def main() -> None:
     if args.rescue is not None:
         root = ensure_dataset(resolution=resolution) if args.rescue == "embedded" else Path(args.rescue).expanduser()
         pool = list(open_split(root, "train", resolution))
-        completer = completer.with_rescue(SurfaceRescue.from_latent_cache(completer, pool, root / "cache"))
+        completer = RescueCompleter(completer, SurfaceRescue.from_latent_cache(completer, pool, root / "cache"))
     results = {task: task_gaps(completer, records, task, args.points, args.seed, by_tile=args.worst > 0)
                for task in args.tasks.split(",")}
     rows = {task: row for task, (row, _) in results.items()}

@@ -1,7 +1,7 @@
 """``poclab bench [sdf|model]``: speed benchmarks that print their numbers.
 
 ``sdf`` times :func:`poclab.geometry.sdf.mesh_to_sdf` on a ~50k-face mesh at 64^3 and 128^3;
-``model`` (the default) times the P-VAE and SLT inference stages (poclab.pipelines.benchmark_models).
+``model`` (the default) times the P-VAE and SLT inference stages (poclab.bench.models).
 """
 
 from __future__ import annotations
@@ -35,15 +35,15 @@ def run(args: argparse.Namespace) -> int:
     if args.target == "sdf":
         if args.checkpoint is not None or args.vae is not None:
             raise PoclabError("bench sdf times the SDF computation, which uses no model; drop --checkpoint and --vae")
-        from poclab.pipelines.benchmark_sdf import format_report, run_sdf_benchmark
+        from poclab.bench.sdf import format_report, run_sdf_benchmark
 
         report = run_sdf_benchmark(repeats=args.repeats or 3)
         print(json.dumps(report) if args.json else format_report(report))
         return 0
     try:
-        module = importlib.import_module("poclab.pipelines.benchmark_models")
+        module = importlib.import_module("poclab.bench.models")
     except ModuleNotFoundError as exc:
-        if exc.name != "poclab.pipelines.benchmark_models":
+        if exc.name != "poclab.bench.models":
             raise
         raise PoclabError("the model benchmark is not available in this installation; run `poclab bench sdf`") from None
     return int(module.run_benchmark(args) or 0)

@@ -7,7 +7,7 @@ column, the median CD over all shapes (a few hard shapes can set a mean CD). Sur
 use ``--points`` samples per mesh (default 100k, not the paper's 1M, so that a split runs in minutes on a CPU; at
 100k a shape compared with itself scores F1 0.9996 on the test split, while 20k gives only 0.90 and 10k 0.73, so
 fewer points measure the sampling, not the shape). ``--keep-given`` says what completions keep of the given tiles
-(:data:`poclab.pipelines.complete.KEEP_GIVEN`).
+(:data:`poclab.complete.completer.KEEP_GIVEN`).
 
 ``--slt-ad CKPT`` (an SLT trained with ``poclab train slt --targets refined``) adds the paper's refined-latent
 experiment (appendix Table 10): rows SLT-AD, SLT + SLT-AD and SLT-AD + SLT-AD beside the SLT's, with the paper's
@@ -16,15 +16,8 @@ numbers of each; its tasks default to Half and Oct, the two the paper ran::
     poclab evaluate --slt-ad                   # the shipped tiny P-VAE, SLT and SLT-AD
     poclab evaluate --vae runs/tiny_pvae/pvae.pt --checkpoint runs/tiny_slt/slt.pt --slt-ad runs/tiny_slt_ad/slt.pt
 
-``--rescue`` adds the row "SLT + rescue": the same SLT with the surface rescue of
-:mod:`poclab.pipelines.surface_rescue` (unknown tiles that decode to no surface, committed to the nearest training
-tile with surface when that is nearer than ``--rescue-ratio`` times the nearest empty one); its exemplars are the
-tiles of the retrieval baseline's training shapes. It is off by default: half the tiles it commits lie where the
-shape has none and the others hold little of the missing part, which lowers the Chamfer distance of a completion
-that left a part out without restoring the part (F1 does not move; the model card has the measurements).
-
 ``--bar`` checks the project's quality bar for the shipped tiny models on the report
-(:mod:`poclab.pipelines.quality_bar`: the P-VAE's IoU and F1, the SLT's F1 on Half and R50, and on every task a
+(:mod:`poclab.evaluate.quality_bar`: the P-VAE's IoU and F1, the SLT's F1 on Half and R50, and on every task a
 lower mean CD and a higher F1 than both baselines), prints one line per check after the table (``quality_bar`` in
 the JSON) and exits with status 1 when a measured check is missed, like a failing test::
 
@@ -39,7 +32,7 @@ from pathlib import Path
 
 from poclab.atomic import atomic_write, check_writable
 from poclab.cli.common import check_output_file, data_root, embedded_dataset, format_json
-from poclab.cli.complete_cmd import DEFAULT_RESCUE_RATIO, KEEP_GIVEN, RUNTIME_HELP, RUNTIMES
+from poclab.cli.complete_cmd import KEEP_GIVEN, RUNTIME_HELP, RUNTIMES
 from poclab.errors import PoclabError
 from poclab.geometry.surface_sampling import DEFAULT_POINTS
 
@@ -83,12 +76,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--vae-only", action="store_true", help="only the P-VAE reconstruction row")
     parser.add_argument("--no-baselines", action="store_true", help="leave out the input-only and retrieval rows")
-    parser.add_argument("--no-hint", action="store_true",
-                        help="run an SLT trained with --retrieval-hint without its hints (as a plain SLT)")
-    parser.add_argument("--rescue", action=argparse.BooleanOptionalAction, default=False,
-                        help="add the row of the SLT with surface rescue (default: --no-rescue, left out)")
-    parser.add_argument("--rescue-ratio", type=float,
-                        help=f"the surface rescue's distance ratio (default {DEFAULT_RESCUE_RATIO}; with --rescue)")
     parser.add_argument("--bar", action="store_true",
                         help="also check the project's quality bar for the shipped tiny models (model card, "
                              "'Quality'); exit status 1 when a check is missed")
@@ -100,40 +87,28 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from poclab.data.dataset import open_split
     from poclab.errors import DatasetError
-    from poclab.pipelines.baselines import RetrievalIndex
-    from poclab.pipelines.cache_keys import dataset_fingerprint
-    from poclab.pipelines.complete import Completer
-    from poclab.pipelines.evaluate import EvaluationConfig, evaluate
-    from poclab.pipelines.quality_bar import check_quality_bar
-    from poclab.pipelines.slt_ad import SHIPPED_SLT_AD, VariantCompleter
-    from poclab.pipelines.surface_rescue import SurfaceRescue
+    from poclab.evaluate.baselines import RetrievalIndex
+    from poclab.train.cache_keys import dataset_fingerprint
+    from poclab.complete.completer import Completer
+    from poclab.evaluate.evaluation import EvaluationConfig, evaluate
+    from poclab.evaluate.quality_bar import check_quality_bar
+    from poclab.complete.slt_ad import SHIPPED_SLT_AD, VariantCompleter
 
     if args.limit is not None and args.limit <= 0:
         raise PoclabError(f"--limit must be positive, got {args.limit}")
     if args.vae_only:
-        unused = [flag for flag, given in (("--checkpoint", args.checkpoint is not None), ("--rescue", args.rescue),
-                                           ("--rescue-ratio", args.rescue_ratio is not None),
+        unused = [flag for flag, given in (("--checkpoint", args.checkpoint is not None),
                                            ("--retrieval-data", args.retrieval_data is not None),
                                            ("--runtime", args.runtime != "torch")) if given]
         if unused:
             raise PoclabError(f"--vae-only scores the P-VAE's reconstructions alone, without the SLT; drop "
                               f"{' and '.join(unused)}, or drop --vae-only")
-    with_rescue = args.rescue and not args.vae_only
-    # None means "not given": a ratio for a rescue row that will not be scored is refused, the default value too.
-    if args.rescue_ratio is not None and not with_rescue:
-        raise PoclabError("--rescue-ratio sets up the row of the SLT with surface rescue; add --rescue, or drop "
-                          "--rescue-ratio")
-    rescue_ratio = DEFAULT_RESCUE_RATIO if args.rescue_ratio is None else args.rescue_ratio
-    if not rescue_ratio > 0:
-        raise PoclabError(f"--rescue-ratio must be positive, got {rescue_ratio}")
     if args.out is not None:
         check_output_file(args.out, "eval.json")
         check_writable(args.out)  # now, not after the evaluation
     if args.vae_only and (args.slt_ad is not None or args.tasks is not None):
         raise PoclabError("--vae-only scores the P-VAE's reconstructions alone; drop --slt-ad and --tasks, "
                           "or drop --vae-only")
-    if args.vae_only and args.no_hint:
-        raise PoclabError("--vae-only scores the P-VAE's reconstructions alone and runs no SLT; drop --no-hint")
     task_list = args.tasks if args.tasks is not None else ("half,oct" if args.slt_ad else DEFAULT_TASKS)
     tasks = () if args.vae_only else tuple(t.strip().lower() for t in task_list.split(",") if t.strip())
     if not args.vae_only and not tasks:
@@ -165,67 +140,32 @@ def run(args: argparse.Namespace) -> int:
     elif not args.vae_only:
         completer = Completer.from_checkpoints(args.vae, args.checkpoint, keep_given=args.keep_given,
                                                runtime=args.runtime)
-    if args.no_hint and not completer.takes_hint:
-        raise PoclabError("--no-hint runs an SLT trained with --retrieval-hint without its hints, and this SLT takes "
-                          "none; drop --no-hint")
-    hinted = not args.vae_only and completer.takes_hint and not args.no_hint
-    # the hints need the torch runtime, and SLT-AD's chained rows the plain SLT: there it runs without them
-    without = [why for why, on in (("the SLT-AD rows chain the plain SLT", variants is not None),
-                                   (f"hints run on the torch runtime, not {args.runtime}", args.runtime != "torch"))
-               if on]
-    if hinted and without:
-        print(f"note: this SLT can read retrieval hints, but {' and '.join(without)}: it runs without them here",
-              file=sys.stderr)
-        hinted = False
-    if args.retrieval_data is not None and args.no_baselines and not (with_rescue or hinted):
-        raise PoclabError("--retrieval-data names the training shapes of the retrieval baseline and the surface "
-                          "rescue, and neither is scored here; drop it, or score one of them (no --no-baselines, "
-                          "or --rescue)")
+    if args.retrieval_data is not None and args.no_baselines:
+        raise PoclabError("--retrieval-data names the training shapes of the retrieval baseline, which --no-baselines "
+                          "leaves out; drop one of them")
     resolution = completer.config.resolution
     root = data_root(args.data, resolution) if args.data is not None else embedded_dataset(resolution)
     records = list(open_split(root, args.split, completer.config.resolution))[: args.limit]
     if not records:
         raise DatasetError(f"the {args.split} split of {root} holds no shapes; pick another --split or --data")
 
-    index, rescue, pool = None, None, []
+    index, pool = None, []
     pool_root = data_root(args.retrieval_data, resolution) if args.retrieval_data else root
-    if config.baselines or with_rescue or hinted:
+    if config.baselines:
         pool = list(open_split(pool_root, "train", completer.config.resolution))
         if not pool:
-            rows = [(n, fix) for n, fix, on in (("the retrieval baseline", "--no-baselines", config.baselines),
-                                                 ("the surface rescue", "drop --rescue", with_rescue),
-                                                 ("the SLT's retrieval hint", "--checkpoint a plain SLT", hinted))
-                    if on]
-            needs = " and ".join(n for n, _ in rows)
-            raise DatasetError(f"the train split of {pool_root} holds no shapes for {needs}; "
-                               "pass --retrieval-data with a data set that has training shapes, or leave "
-                               f"{'them' if len(rows) > 1 else 'it'} out ({', '.join(fix for _, fix in rows)})")
+            raise DatasetError(f"the train split of {pool_root} holds no shapes for the retrieval baseline; pass "
+                               "--retrieval-data with a data set that has training shapes, or --no-baselines")
         fingerprint = dataset_fingerprint(pool)  # hashes every shape: once, for the note and the cache
         _note_other_training_set(args.checkpoint, fingerprint, len(pool), pool_root)
         # The same cache directory as `poclab train slt`, so the latents the SLT trained on are reused.
-        cache = pool_root / "cache"
-        if config.baselines or hinted:
-            index = RetrievalIndex.from_latent_cache(completer, pool, cache, data_fingerprint=fingerprint)
-        if hinted:  # the SLT's hints are the retrieval baseline's picks, from the same index
-            completer = completer.with_hints(index)
-            print(f"note: this SLT reads retrieval hints (not the paper's model): the tokens of the nearest of the "
-                  f"{len(pool)} training shapes of {pool_root}, the retrieval baseline's pick", file=sys.stderr)
-        if with_rescue and index is not None:  # the same latents: read the cache once (645 MB for 4917 shapes)
-            rescue = SurfaceRescue.from_training_shapes(index.tokens, (r.sdf for r in pool),
-                                                        completer.config.tile_size, rescue_ratio)
-        elif with_rescue:
-            rescue = SurfaceRescue.from_latent_cache(completer, pool, cache, rescue_ratio,
-                                                     data_fingerprint=fingerprint)
-    report = evaluate(completer, records, config, retrieval_index=index if config.baselines else None,
-                      slt_ad=variants, rescue=rescue)
+        index = RetrievalIndex.from_latent_cache(completer, pool, pool_root / "cache", data_fingerprint=fingerprint)
+    report = evaluate(completer, records, config, retrieval_index=index, slt_ad=variants)
 
     payload = report.to_json() | {
         "split": args.split, "data": str(root), "preset": completer.config.name, "keep_given": completer.keep_given,
         "runtime": completer.runtime,
         "retrieval_data": str(pool_root) if config.baselines else None, "retrieval_shapes": len(pool),
-        "rescue_data": str(pool_root) if with_rescue else None,
-        "hint_data": str(pool_root) if hinted else None,
-        "rescue_ratio": rescue_ratio if with_rescue else None,
     }
     searched = len(pool) if config.baselines and index is not None else None
     bar = check_quality_bar(report.rows, searched) if args.bar else None

@@ -45,7 +45,7 @@ def check_output(source: Path, out: Path) -> None:
     """
     from poclab.cli.common import check_output_file
     from poclab.errors import PoclabError
-    from poclab.pipelines.run_dir import CHECKPOINT_NAME
+    from poclab.train.run_dir import CHECKPOINT_NAME
 
     check_output_file(out, "exported.pt")
     if out.suffix.lower() != ".pt":  # every poclab command that reads weights looks for a torch .pt file
@@ -61,7 +61,7 @@ def check_output(source: Path, out: Path) -> None:
 
 def shareable(extra: dict) -> dict:
     """``extra`` with the ``--init`` path of its training settings reduced to the file name."""
-    from poclab.pipelines.run_dir import portable_settings
+    from poclab.train.run_dir import portable_settings
 
     train = extra.get("train")
     if not isinstance(train, dict):

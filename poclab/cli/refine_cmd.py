@@ -50,8 +50,8 @@ def run(args: argparse.Namespace) -> int:
     from poclab.geometry.sdf import check_sdf_path, save_sdf_npz
     from poclab.models.checkpoint import default_checkpoint, load_checkpoint
     from poclab.models.grid_codes import decode_grid
-    from poclab.pipelines.refine import RefineSettings, reconstruction_metrics, refine_codes
-    from poclab.pipelines.shape_input import load_shape_grid, surface_mesh
+    from poclab.complete.refine import RefineSettings, reconstruction_metrics, refine_codes
+    from poclab.complete.shape_input import load_shape_grid, surface_mesh
 
     settings = RefineSettings(steps=args.steps, lr=args.lr, noise=args.noise, seed=args.seed)  # checks them first
     MetricConfig(points=args.points, seed=args.seed)  # and --points, before minutes of refinement

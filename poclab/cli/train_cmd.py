@@ -7,6 +7,7 @@ Examples::
     poclab train slt --preset tiny --vae runs/tiny_pvae/pvae.pt --out runs/tiny_slt
     poclab train slt --preset tiny --vae runs/tiny_pvae/pvae.pt --targets refined --out runs/tiny_slt_ad   # SLT-AD
     poclab train slt --preset tiny --data DIR --init runs/tiny_slt/slt.pt --out runs/tiny_slt_more   # fine-tune
+    poclab train slt --sdf-loss-weight 1 --set sdf_inside_weight=10 --set warmup=100   # any other setting
     torchrun --nproc_per_node=2 -m poclab train vae --preset tiny --out runs/ddp   # data parallel
 
 Without ``--data`` the embedded synthetic data set is used (built on first use). ``--data DIR`` takes a data set
@@ -34,6 +35,13 @@ from poclab.cli.common import data_root, embedded_dataset
 from poclab.errors import PoclabError
 
 
+# Settings with a flag of their own; every other field of the trainer's settings is a --set NAME=VALUE.
+OWN_FLAGS = {"steps": "--steps", "batch": "--batch", "lr": "--lr", "seed": "--seed", "max_minutes": "--max-minutes",
+             "stop_at": "--stop-at", "surface_tiles": "--surface-tiles", "kl_weight": "--kl-weight",
+             "targets": "--targets", "refine": "--targets refined", "init": "--init", "sdf_weight": "--sdf-loss-weight"}
+REFINE_SETTINGS = ("refine_steps", "refine_lr", "refine_noise")  # --set names of RefineSettings' steps, lr, noise
+
+
 def register(subparsers) -> None:
     parser = subparsers.add_parser("train", help="train the P-VAE or the SLT", description=__doc__,
                                    formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -53,13 +61,11 @@ def register(subparsers) -> None:
         p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
         p.add_argument("--max-minutes", type=float, help="stop cleanly with a checkpoint after this long")
         p.add_argument("--stop-at", type=int, help="stop cleanly with a checkpoint after this many steps of the schedule")
-        p.add_argument("--checkpoint-every", type=int, default=500, help="steps between checkpoints (default 500)")
         p.add_argument("--threads", type=int, help="torch CPU threads per process (default: torch's choice)")
         p.add_argument("--quiet", action="store_true", help="no progress bars")
-        p.add_argument("--channels-last", action="store_true",
-                       help="run the P-VAE's convolutions in the channels-last layout: faster on a CPU (P-VAE "
-                            "steps about 1.4x), the same to float32 rounding but not to the bit"
-                            + ("" if name == "vae" else "; for the P-VAE of --sdf-loss-weight"))
+        p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", dest="settings",
+                       help="any other training setting, e.g. --set checkpoint_every=250 (repeatable; "
+                            "--set help lists them)")
         if name == "vae":
             p.add_argument("--surface-tiles", type=int, default=64, help="random surface tiles per shape (default 64)")
             p.add_argument("--kl-weight", type=float,
@@ -71,30 +77,12 @@ def register(subparsers) -> None:
                                 "stages of the shipped tiny SLT and SLT-AD were trained with --layers 4")
             p.add_argument("--targets", choices=("means", "refined"), default="means",
                            help="encoder means (the SLT, default) or refined codes (SLT-AD)")
-            p.add_argument("--refine-steps", type=int, help="SLT-AD: Adam steps per shape (default 200)")
-            p.add_argument("--refine-lr", type=float, help="SLT-AD: refinement learning rate (default 5e-3)")
             p.add_argument("--init", type=Path,
                            help="start from the weights of this SLT checkpoint (fine-tuning; fresh optimizer); "
                                 "a shallower one is grown to the preset's depth")
-            p.add_argument("--refine-noise", type=float, help="SLT-AD: std of the start's noise (default 1e-2)")
             p.add_argument("--sdf-loss-weight", type=float, default=0.0,
                            help="weight of an extra loss on masked surface tiles decoded by the P-VAE, against "
                                 "the shape's SDF (default 0: the paper's latent L1 alone; the shipped SLT: 1)")
-            p.add_argument("--sdf-inside-weight", type=float,
-                           help="with --sdf-loss-weight: extra weight of voxels inside the shape (default 2; the "
-                                "shipped SLT's last two stages: 5, then 10, which leave fewer parts out)")
-            p.add_argument("--sdf-tiles", type=int,
-                           help="with --sdf-loss-weight: decoded tiles per shape and step (default 4)")
-            p.add_argument("--retrieval-hint", action="store_true",
-                           help="give the SLT the tokens of the training shape nearest at the given tiles as an "
-                                "extra input (not the paper's; poclab.pipelines.retrieval_hint); --init may be a "
-                                "plain SLT")
-            p.add_argument("--hint-drop", type=float,
-                           help="with --retrieval-hint: share of examples trained without a hint, so that the "
-                                "model also completes without one (default 0.25)")
-            p.add_argument("--hint-only", action="store_true",
-                           help="with --retrieval-hint and --init: train only the hint's maps, so that without a "
-                                "hint the model completes exactly as the --init SLT")
         p.set_defaults(func=run_vae if name == "vae" else run_slt)
 
 
@@ -103,28 +91,68 @@ def _setup(args):
 
     from poclab.models.config import ModelConfig
 
-    for flag in ("steps", "batch", "checkpoint_every", "threads", "lr", "max_minutes", "stop_at"):
+    for flag in ("steps", "batch", "threads", "lr", "max_minutes", "stop_at"):
         value = getattr(args, flag, None)
         if value is not None and not value > 0:
             raise PoclabError(f"--{flag.replace('_', '-')} must be positive, got {value}")
     if getattr(args, "surface_tiles", 0) < 0:
         raise PoclabError(f"--surface-tiles must be >= 0, got {args.surface_tiles}")
+    kl_weight = getattr(args, "kl_weight", None)
+    if kl_weight is not None and not kl_weight >= 0:
+        raise PoclabError(f"--kl-weight must be >= 0, got {kl_weight}")
     if args.threads:
         torch.set_num_threads(args.threads)
     config = ModelConfig.preset(args.preset)
-    kl_weight = getattr(args, "kl_weight", None)
-    if kl_weight is not None:
-        if not kl_weight >= 0:
-            raise PoclabError(f"--kl-weight must be >= 0, got {kl_weight}")
-        config = replace(config, vae=replace(config.vae, kl_weight=kl_weight))
     layers = getattr(args, "layers", None)
     if layers is not None:
         if layers <= 0:
             raise PoclabError(f"--layers must be positive, got {layers}")
         config = replace(config, slt=replace(config.slt, layers=layers))
-    if getattr(args, "retrieval_hint", False):
-        config = replace(config, slt=replace(config.slt, retrieval_hint=True))
     return config
+
+
+def parse_settings(pairs: list[str], settings_class, extra_names: tuple[str, ...] = ()) -> dict:
+    """``--set NAME=VALUE`` pairs as {name: value}, each value parsed as its field of ``settings_class`` is typed
+    (``extra_names`` are floats or ints parsed likewise); PoclabError for a name that is unknown or has a flag."""
+    import dataclasses
+
+    fields = {f.name: f for f in dataclasses.fields(settings_class) if f.name not in OWN_FLAGS}
+    names = sorted([*fields, *extra_names])
+    values: dict = {}
+    for pair in pairs:
+        name, sep, text = pair.partition("=")
+        name = name.strip().replace("-", "_")
+        if name == "help" and not sep:
+            raise PoclabError(f"--set takes NAME=VALUE with NAME one of: {', '.join(names)}")
+        if name in OWN_FLAGS:
+            raise PoclabError(f"--set {name} has a flag of its own; use {OWN_FLAGS[name]}")
+        if name not in fields and name not in extra_names or not sep:
+            raise PoclabError(f"--set {pair!r}: give NAME=VALUE with NAME one of: {', '.join(names)}")
+        annotation = str(fields[name].type) if name in fields else ("int" if name.endswith("steps") else "float")
+        values[name] = _parse_value(name, text.strip(), annotation)
+        if name.endswith("_every") and not values[name] > 0:
+            raise PoclabError(f"--set {name} must be positive, got {values[name]}")
+    return values
+
+
+def _parse_value(name: str, text: str, annotation: str):
+    """``text`` as the type of ``annotation`` (a dataclass field's type, as a string): int, float, a pair of floats,
+    or None ("none") where the field allows it."""
+    if text.lower() == "none" and "None" in annotation:
+        return None
+    try:
+        if annotation.startswith("tuple"):
+            return tuple(float(v) for v in text.split(","))
+        if annotation.startswith("bool"):
+            if text.lower() not in ("true", "false", "1", "0"):
+                raise ValueError(text)
+            return text.lower() in ("true", "1")
+        if annotation.startswith("int"):
+            return int(text)
+        return float(text)
+    except ValueError:
+        kind = "numbers separated by a comma" if annotation.startswith("tuple") else annotation.split(" ")[0]
+        raise PoclabError(f"--set {name}={text}: the value must be {kind}") from None
 
 
 def _records(args, config):
@@ -139,21 +167,14 @@ def _records(args, config):
 
 
 def run_vae(args) -> int:
-    from poclab.pipelines.train_vae import VAETrainConfig, check_run, train_vae
+    from poclab.train.train_vae import VAETrainConfig, check_run, train_vae
 
     config = _setup(args)
     out = args.out or Path("runs") / f"{config.name}_vae"
-    settings = VAETrainConfig(
-        steps=_steps(args, out) or VAETrainConfig.steps,
-        batch=args.batch,
-        lr=args.lr,
-        seed=args.seed,
-        surface_tiles=args.surface_tiles,
-        checkpoint_every=args.checkpoint_every,
-        max_minutes=args.max_minutes,
-        stop_at=args.stop_at,
-        channels_last=args.channels_last,
-    )
+    settings = _checked(VAETrainConfig, parse_settings(args.settings, VAETrainConfig),
+                        steps=_steps(args, out) or VAETrainConfig.steps, batch=args.batch, lr=args.lr,
+                        kl_weight=args.kl_weight, seed=args.seed, surface_tiles=args.surface_tiles,
+                        max_minutes=args.max_minutes, stop_at=args.stop_at)
     check_run(config, out, settings, args.resume)  # a wrong --out, --resume or preset fails before the data set
     root, train, val = _records(args, config)
     result = train_vae(config, train, out, settings, val_records=val, cache_dir=root / "cache",
@@ -164,49 +185,30 @@ def run_vae(args) -> int:
 
 def run_slt(args) -> int:
     from poclab.models.checkpoint import default_checkpoint
-    from poclab.pipelines.latent_cache import load_frozen_pvae
-    from poclab.pipelines.refine import RefineSettings
-    from poclab.pipelines.train_slt import SLTTrainConfig, check_run, train_slt
+    from poclab.train.latent_cache import load_frozen_pvae
+    from poclab.complete.refine import RefineSettings
+    from poclab.train.train_slt import SLTTrainConfig, check_run, train_slt
 
     config = _setup(args)
     refined = args.targets == "refined"
-    # Flags default to None ("not given"), so that one given for a part of training that is off is refused
-    # rather than silently ignored; then None becomes the default value.
-    _refuse_unused(args, ("refine_steps", "refine_lr", "refine_noise"), refined, "SLT-AD's refined targets",
-                   "add --targets refined")
-    _refuse_unused(args, ("sdf_inside_weight", "sdf_tiles"), args.sdf_loss_weight > 0, "the decoded-SDF loss",
-                   "add --sdf-loss-weight W (e.g. 1)")
-    _refuse_unused(args, ("hint_drop",), args.retrieval_hint, "the retrieval hint", "add --retrieval-hint")
-    if args.channels_last and not args.sdf_loss_weight > 0:
-        raise PoclabError("--channels-last lays out the P-VAE of the decoded-SDF loss; add --sdf-loss-weight W "
-                          "(e.g. 1) or drop --channels-last")
-    if args.hint_only and not (args.retrieval_hint and args.init is not None):
-        raise PoclabError("--hint-only trains the retrieval hint's maps of an --init SLT; add --retrieval-hint and "
-                          "--init CKPT, or drop --hint-only")
-    refine = RefineSettings(_given(args.refine_steps, RefineSettings.steps), _given(args.refine_lr, RefineSettings.lr),
-                            _given(args.refine_noise, RefineSettings.noise), args.seed,
-                            flag_prefix="--refine-") if refined else None
+    given = parse_settings(args.settings, SLTTrainConfig, REFINE_SETTINGS)
+    refine_given = {name[len("refine_"):]: given.pop(name) for name in REFINE_SETTINGS if name in given}
+    # A setting given for a part of training that is off is refused rather than silently ignored.
+    if refine_given and not refined:
+        raise PoclabError(f"--set {', '.join('refine_' + k for k in refine_given)} sets up SLT-AD's refined "
+                          "targets, which this run does not use; add --targets refined, or drop it")
+    sdf_given = [name for name in ("sdf_inside_weight", "sdf_tiles") if name in given]
+    if sdf_given and not args.sdf_loss_weight > 0:
+        raise PoclabError(f"--set {', '.join(sdf_given)} sets up the decoded-SDF loss, which this run does not use; "
+                          "add --sdf-loss-weight W (e.g. 1), or drop it")
+    refine = _checked(RefineSettings, refine_given, seed=args.seed, flag_prefix="--set refine_") if refined else None
     vae = args.vae or default_checkpoint("pvae")
     load_frozen_pvae(vae, config)  # a bad --vae fails here, before any data set is built
     out = args.out or Path("runs") / f"{config.name}_{'slt_ad' if refined else 'slt'}"
-    settings = SLTTrainConfig(
-        steps=_steps(args, out),
-        batch=args.batch,
-        lr=args.lr,
-        seed=args.seed,
-        checkpoint_every=args.checkpoint_every,
-        max_minutes=args.max_minutes,
-        stop_at=args.stop_at,
-        targets=args.targets,
-        refine=refine,
-        init=None if args.init is None else str(args.init),
-        sdf_weight=args.sdf_loss_weight,
-        sdf_inside_weight=_given(args.sdf_inside_weight, SLTTrainConfig.sdf_inside_weight),
-        sdf_tiles=_given(args.sdf_tiles, SLTTrainConfig.sdf_tiles),
-        hint_drop=_given(args.hint_drop, SLTTrainConfig.hint_drop),
-        hint_only=args.hint_only,
-        channels_last=args.channels_last,
-    )
+    settings = _checked(SLTTrainConfig, given, steps=_steps(args, out), batch=args.batch, lr=args.lr,
+                        seed=args.seed, max_minutes=args.max_minutes, stop_at=args.stop_at, targets=args.targets,
+                        refine=refine, init=None if args.init is None else str(args.init),
+                        sdf_weight=args.sdf_loss_weight)
     check_run(config, vae, out, settings, args.resume)  # likewise (and a bad --init), before the data set
     root, train, _ = _records(args, config)
     result = train_slt(config, train, vae, out, settings, cache_dir=root / "cache", resume=args.resume,
@@ -239,7 +241,7 @@ def _steps(args, out: Path) -> int | None:
     shorten the run and recompute its learning-rate schedule). None leaves it to the preset."""
     import sys
 
-    from poclab.pipelines.run_dir import recorded_settings
+    from poclab.train.run_dir import recorded_settings
 
     if not args.resume:
         return args.steps
@@ -252,15 +254,12 @@ def _steps(args, out: Path) -> int | None:
     return args.steps
 
 
-def _given(value, default):
-    """A flag's value, or ``default`` where it was not given (None)."""
-    return default if value is None else value
+def _checked(settings_class, given: dict, **flags):
+    """``settings_class(**flags, **given)``: the flags' values and the ``--set`` ones, whose type errors become a
+    one-line PoclabError."""
+    from poclab.errors import ConfigError
 
-
-def _refuse_unused(args, names: tuple[str, ...], used: bool, what: str, fix: str) -> None:
-    """PoclabError when one of the flags ``names`` was given although ``what`` is off (``used`` False)."""
-    given = [f"--{name.replace('_', '-')}" for name in names if getattr(args, name) is not None]
-    if given and not used:
-        one = len(given) == 1
-        raise PoclabError(f"{' and '.join(given)} set{'s' if one else ''} up {what}, which this run does not use; "
-                          f"{fix}, or drop {'it' if one else 'them'}")
+    try:
+        return settings_class(**flags, **given)
+    except (ConfigError, TypeError) as exc:
+        raise PoclabError(str(exc)) from None

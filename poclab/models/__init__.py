@@ -21,7 +21,7 @@ from poclab.models.masks import (
 )
 from poclab.models.positional import sinusoidal_encoding_3d
 from poclab.models.pvae import PVAE, latents_from_tokens, pvae_loss, tokens_from_latents
-from poclab.models.slt import SLT, grow_depth, slt_loss
+from poclab.models.slt import SLT, slt_loss
 
 __all__ = [
     "AutoregressiveTransformer",
@@ -40,7 +40,6 @@ __all__ = [
     "decode_grid",
     "draw_strategy",
     "encode_grid",
-    "grow_depth",
     "latents_from_tokens",
     "pvae_loss",
     "reconstruct_grid",

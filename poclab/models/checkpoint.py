@@ -1,6 +1,8 @@
 """Checkpoints of P-VAE and SLT models: one self-describing file that carries the model's config.
 
-A checkpoint is a ``torch.save`` dict (loaded back with ``weights_only=True``, so opening one never runs code)::
+A checkpoint is a ``torch.save`` dict (loaded back with ``weights_only=True``, so opening one never runs code: a
+file that pickles a function, a class instance or any other global outside torch's allow-list is refused with a
+CheckpointError that names it)::
 
     format          "poclab-checkpoint"        tells our files from any other .pt file
     format_version  FORMAT_VERSION             files from a newer poclab are refused, not misread
@@ -21,8 +23,14 @@ with a message that says what to do.
 from __future__ import annotations
 
 import hashlib
+import io
 import os
+import pickle
+import pickletools
+import re
 import warnings
+import zipfile
+from _compat_pickle import IMPORT_MAPPING, NAME_MAPPING
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -122,6 +130,14 @@ def read_checkpoint(path: str | os.PathLike, mmap: bool = False) -> dict[str, An
             warnings.simplefilter("ignore")
             payload = torch.load(path, map_location="cpu", weights_only=True, mmap=mmap)
     except Exception as exc:  # torch raises RuntimeError, EOFError, UnpicklingError... for damaged files
+        refused = _refused_content(path, exc)
+        if refused is not None:
+            raise CheckpointError(
+                f"checkpoint {path} was refused: it holds a pickled object or global outside the types a safe "
+                f"(weights-only) load allows ({refused}); it was not loaded and nothing in it was executed. Only "
+                "load checkpoints from sources you trust, and have a trusted one re-exported with `poclab export`, "
+                "which writes tensors and plain values only"
+            ) from None
         raise CheckpointError(
             f"checkpoint {path} is truncated or not a torch file ({type(exc).__name__}); "
             "copy or export it again (`poclab export`), or train it again"
@@ -147,6 +163,106 @@ def read_checkpoint(path: str | os.PathLike, mmap: bool = False) -> dict[str, An
     if problem:
         raise CheckpointError(f"checkpoint {path} is damaged ({problem}); save it again or pass another file")
     return payload
+
+
+# What torch's weights-only unpickler says when it meets a global it will not import; the name is the first group.
+_REFUSED_GLOBAL = (re.compile(r"GLOBAL (\S+) was not an allowed global"),
+                   re.compile(r"unsupported GLOBAL (\S+) whose module"))
+_STRING_OPS = {"SHORT_BINUNICODE", "BINUNICODE", "BINUNICODE8", "UNICODE", "SHORT_BINSTRING", "BINSTRING", "STRING"}
+_MAX_NAMED = 3
+
+
+def _refused_content(path: Path, exc: Exception) -> str | None:
+    """What in a torch file made the weights-only load refuse it (the globals it names, or torch's reason), or
+    None when the failure is not such a refusal: a truncated or damaged file, or no torch file at all.
+
+    torch's message alone cannot tell the two apart (a pickle cut off inside a GLOBAL reads as a global with a
+    half name), so the file's pickle is disassembled with :mod:`pickletools`, which reads opcodes and imports or
+    calls nothing: only a pickle that reads to its end is a refusal, and the globals it names are listed.
+    """
+    if not isinstance(exc, pickle.UnpicklingError) or "Weights only load failed" not in str(exc):
+        return None
+    try:
+        found = _pickled_globals(path)
+    except Exception:  # cut short or damaged: pickletools could not read it to its STOP
+        return None
+    if found is None:
+        return None
+    allowed = _allowed_globals()
+    names = sorted(found - allowed) if allowed else []
+    if not names:
+        names = [m.group(1) for pattern in _REFUSED_GLOBAL for m in [pattern.search(str(exc))] if m]
+    if names:
+        shown = ", ".join(names[:_MAX_NAMED]) + (f" and {len(names) - _MAX_NAMED} more" if len(names) > _MAX_NAMED
+                                                 else "")
+        return f"global{'s' if len(names) > 1 else ''} {shown}"
+    return f"torch: {_torch_reason(str(exc))}"
+
+
+def _pickled_globals(path: Path) -> set[str] | None:
+    """The ``module.name`` of every global the torch file's pickle refers to, read without unpickling; None when the
+    file is no torch file (neither torch's zip format nor its legacy one, e.g. a bare pickle). Raises when a pickle
+    ends early."""
+    if zipfile.is_zipfile(path):
+        with zipfile.ZipFile(path) as archive:
+            records = [n for n in archive.namelist() if n == "data.pkl" or n.endswith("/data.pkl")]
+            if not records:
+                return None
+            return _globals_in(io.BytesIO(archive.read(records[0])), pickles=1)
+    with open(path, "rb") as handle:  # legacy format: magic number, protocol, system info, object, storage keys
+        magic = [arg for op, arg, _ in pickletools.genops(handle) if op.name in ("LONG1", "LONG4", "INT")]
+        if magic != [torch.serialization.MAGIC_NUMBER]:
+            return None
+        return _globals_in(handle, pickles=4)
+
+
+def _globals_in(stream, pickles: int) -> set[str]:
+    """Globals named by the next ``pickles`` pickles of ``stream`` (GLOBAL and STACK_GLOBAL, whose two strings are
+    followed through the memo); pickletools raises ValueError on a pickle that stops before its STOP opcode."""
+    found: set[str] = set()
+    for _ in range(pickles):
+        pushed: list[Any] = []  # the strings pushed so far (None for anything else): STACK_GLOBAL takes two
+        memo: dict[int, Any] = {}
+        for op, arg, _ in pickletools.genops(stream):
+            if op.name == "GLOBAL":
+                module, _, name = str(arg).partition(" ")
+                # protocol 2 (torch.save's) spells Python 2 names, as torch's unpickler does: __builtin__.set
+                module, name = NAME_MAPPING.get((module, name), (IMPORT_MAPPING.get(module, module), name))
+                found.add(f"{module}.{name}")
+            elif op.name == "STACK_GLOBAL":
+                module, name = pushed[-2:] if len(pushed) >= 2 else (None, None)
+                if isinstance(module, str) and isinstance(name, str):  # else torch's message names it
+                    found.add(f"{module}.{name}")
+            elif op.name in _STRING_OPS:
+                pushed.append(arg.decode("latin-1") if isinstance(arg, bytes) else arg)
+                continue
+            elif op.name in ("BINPUT", "LONG_BINPUT", "PUT", "MEMOIZE"):
+                memo[len(memo) if op.name == "MEMOIZE" else arg] = pushed[-1] if pushed else None
+                continue
+            elif op.name in ("BINGET", "LONG_BINGET", "GET"):
+                pushed.append(memo.get(arg))
+                continue
+            pushed.append(None)
+    return found
+
+
+def _allowed_globals() -> set[str]:
+    """Names of the globals torch's weights-only unpickler imports (its defaults and any added with
+    ``torch.serialization.add_safe_globals``); empty if this torch keeps them elsewhere."""
+    try:
+        from torch import _weights_only_unpickler as unpickler
+
+        return set(unpickler._get_allowed_globals()) | set(unpickler._get_user_allowed_globals())
+    except Exception:  # a private table: without it the names come from torch's message
+        return set()
+
+
+def _torch_reason(message: str) -> str:
+    """The last line of torch's weights-only message that says what it met (not its advice or its docs link)."""
+    lines = [re.sub(r"\x1b\[[0-9;]*m", "", line).strip() for line in message.splitlines()]
+    lines = [line for line in lines if line and not line.startswith("Check the documentation")]
+    reason = lines[-1].removeprefix("WeightsUnpickler error:").strip() if lines else "unsupported pickle content"
+    return reason[:160]
 
 
 def _payload_problem(payload: dict[str, Any]) -> str | None:

@@ -1,11 +1,14 @@
 """Frozen configurations of the P-VAE and the SDF-Latent-Transformer, with the named presets ``tiny`` and ``paper``.
 
 ``paper`` is the architecture of the paper (N = 128, p = 32, tokens of 512 x 2^3 = 4096 numbers, a 20-layer SLT of
-width 2048) with the training hyperparameters of the paper and the authors' code. ``tiny`` keeps every code path
-(same stages, same token layout, same 4 x 4 x 4 = 64 tokens) at N = 64, p = 16 with channel counts chosen so that
-both models train on two CPU cores.
+width 2048; paper section 4). ``tiny`` keeps every code path (same stages, same token layout, same 4 x 4 x 4 = 64
+tokens) at N = 64, p = 16 with channel counts small enough that both models train on two CPU cores.
 
-Units. The P-VAE sees tile SDFs divided by the tile's side length (SPEC section 4): a grid tile of a shape has side
+These configurations hold architecture only: what shapes the weights and the function they compute. Training
+settings (learning rates, batches, steps, the KL weight, the masking ratio) are the trainers' own frozen dataclasses,
+:class:`poclab.train.train_vae.VAETrainConfig` and :class:`poclab.train.train_slt.SLTTrainConfig`.
+
+Units. The P-VAE sees tile SDFs divided by the tile's side length (``docs/conventions.md``): a grid tile has side
 ``2p / N`` cube units, so one voxel is ``1/p`` in these normalized units. ``PVAEConfig.clamp`` clips values to
 ``[-clamp, clamp]`` (inputs and targets alike) so that the capacity goes to the few voxels around the surface; the
 rest of a tile only has to carry the right sign. ``clamp=None`` leaves values as they are (the paper's behaviour).
@@ -23,11 +26,17 @@ from poclab.geometry.grid import check_resolution
 
 
 LATENT_SIZE = 2  # every tile's latent is [C, 2, 2, 2], whatever the tile size
+# Fields that configs saved by earlier versions carried beside the architecture; from_dict skips them.
+LEGACY_TRAINING_FIELDS = {
+    "vae": frozenset({"kl_weight", "lr", "batch_size"}),
+    "slt": frozenset({"random_mask_ratio", "lr", "betas", "weight_decay", "warmup_steps", "steps", "batch_size",
+                      "retrieval_hint"}),
+}
 
 
 @dataclass(frozen=True)
 class PVAEConfig:
-    """The tile autoencoder (SPEC section 5).
+    """The tile autoencoder, P-VAE (paper section 3.1, Figure 2).
 
     The encoder has one residual stage per resolution p, p/2, ..., 2 (so ``log2(p)`` stages, with
     ``encoder_channels[s]`` channels at stage s); the decoder has one DecoderLayer per doubling 2 -> 4 -> ... -> p
@@ -41,9 +50,6 @@ class PVAEConfig:
     blocks_per_stage: int = 4
     logvar_range: tuple[float, float] = (-30.0, 20.0)
     clamp: float | None = None  # in tile-normalized units; one voxel is 1 / tile_size
-    kl_weight: float = 1e-6
-    lr: float = 1e-4
-    batch_size: int = 128
 
     def __post_init__(self) -> None:
         p = self.tile_size
@@ -67,11 +73,11 @@ class PVAEConfig:
 
 @dataclass(frozen=True)
 class SLTConfig:
-    """The SDF-Latent-Transformer (SPEC section 6) and its training hyperparameters.
+    """The SDF-Latent-Transformer (paper section 3.2, Figure 3).
 
     ``norm_first=True`` (pre-LayerNorm blocks): the residual stream is normalized only by the final LayerNorm,
-    which is the pairing of GPT-2 / ViT / MAE; pre-norm stacks keep well-scaled gradients through deep stacks (the
-    paper's 20 layers) and tolerate the warm-up-light schedules of a small CPU run.
+    the pairing of GPT-2, ViT and MAE; pre-norm stacks keep gradients well scaled through deep stacks (the
+    paper's 20 layers) and tolerate short warm-ups.
     """
 
     token_dim: int
@@ -82,15 +88,6 @@ class SLTConfig:
     layers: int = 20
     dropout: float = 0.1
     norm_first: bool = True
-    # an extra input of the retrieved training shape's tokens (poclab.pipelines.retrieval_hint); not the paper's
-    retrieval_hint: bool = False
-    random_mask_ratio: float = 0.4  # probability that a tile is masked by the Random strategy
-    lr: float = 1e-5
-    betas: tuple[float, float] = (0.9, 0.99)
-    weight_decay: float = 0.05
-    warmup_steps: int = 1400
-    steps: int = 120_000
-    batch_size: int = 64
 
     def __post_init__(self) -> None:
         if self.width % self.heads:
@@ -100,18 +97,9 @@ class SLTConfig:
     def n_tokens(self) -> int:
         return self.tiles_per_axis**3
 
-    ARCHITECTURE_FIELDS = ("token_dim", "tiles_per_axis", "width", "heads", "ff_dim", "layers", "norm_first")
-
     def architecture(self) -> dict[str, Any]:
-        """The fields that shape the network's weights and function (not dropout or the training schedule).
-
-        ``retrieval_hint`` is one of them only when set, so that every SLT without the hint input, including those
-        saved before it existed, keeps the architecture it was saved with.
-        """
-        fields = {name: getattr(self, name) for name in self.ARCHITECTURE_FIELDS}
-        if self.retrieval_hint:
-            fields["retrieval_hint"] = True
-        return fields
+        """The fields that shape the network's weights and function (every field but dropout)."""
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "dropout"}
 
 
 @dataclass(frozen=True)
@@ -160,10 +148,18 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "ModelConfig":
-        """Inverse of :meth:`to_dict`; raises ConfigError on missing or unknown fields."""
+        """Inverse of :meth:`to_dict`; raises ConfigError on missing or unknown fields.
+
+        Training settings that older versions saved in these sections (:data:`LEGACY_TRAINING_FIELDS`) are
+        skipped: a run's training settings are recorded beside its config, in the checkpoint's ``extra``.
+        """
+
+        def section(name: str) -> dict[str, Any]:
+            return {k: tuple(v) if isinstance(v, list) else v for k, v in data[name].items()
+                    if k not in LEGACY_TRAINING_FIELDS[name]}
+
         try:
-            vae = PVAEConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in data["vae"].items()})
-            slt = SLTConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in data["slt"].items()})
+            vae, slt = PVAEConfig(**section("vae")), SLTConfig(**section("slt"))
             return cls(name=data["name"], resolution=data["resolution"], tile_size=data["tile_size"], vae=vae, slt=slt)
         except (KeyError, TypeError) as exc:
             raise ConfigError(f"model configuration is incomplete or has unknown fields ({exc}); "
@@ -182,35 +178,19 @@ def _paper() -> ModelConfig:
 
 
 def _tiny() -> ModelConfig:
-    # Sizes measured on 2 CPU cores (torch 2.13): a batch-64 P-VAE training step of about 0.3 s (the SLT's forward
-    # time is below). The latent keeps the paper's 8x compression (4096 samples -> 64 x 2^3 = 512 numbers);
-    # 8 channels at 16^3 fall onto a slow convolution path, so the first stage keeps 16.
+    # The latent keeps the paper's 8x compression (4096 samples -> 64 x 2^3 = 512 numbers). The first stage keeps
+    # 16 channels because 8 channels at 16^3 fall onto a slow convolution path of oneDNN.
     vae = PVAEConfig(
         tile_size=16,
         encoder_channels=(16, 32, 64, 128),
         latent_channels=64,
         decoder_channels=(64, 32, 16),
-        blocks_per_stage=2,  # the paper's 4 doubles the encoder's cost; 2 keeps encode + decode of a shape < 150 ms
+        blocks_per_stage=2,  # the paper's 4 double the encoder's cost on a CPU
         clamp=4.0 / 16,  # four voxels either side of the surface
-        batch_size=64,
     )
-    # A CPU schedule: 8000 steps of batch 64 take about three hours on 2 cores (1.5 steps/s were measured at
-    # batch 32); the shipped SLT trained longer, in stages (model card). The paper's 1e-5 over 120k steps is for
-    # GPUs.
-    slt = SLTConfig(
-        token_dim=vae.token_dim,
-        width=256,
-        heads=8,
-        ff_dim=512,
-        # 6 layers (3.8M parameters, 7.7 MB at float16): a 4-layer SLT's masked L1 was the same on training and
-        # validation shapes (0.146 vs 0.151), so it lacked capacity rather than data; 6 keep the forward < 5 ms
-        layers=6,
-        dropout=0.1,
-        lr=3e-4,
-        warmup_steps=200,
-        steps=8000,
-        batch_size=64,
-    )
+    # 6 layers: a 4-layer SLT's masked L1 was the same on training and validation shapes, so it lacked capacity
+    # rather than data (the model card).
+    slt = SLTConfig(token_dim=vae.token_dim, width=256, heads=8, ff_dim=512, layers=6, dropout=0.1)
     return ModelConfig(name="tiny", resolution=64, tile_size=16, vae=vae, slt=slt)
 
 

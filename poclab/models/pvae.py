@@ -144,19 +144,16 @@ class PVAE(nn.Module):
     def for_inference(self) -> "PVAE":
         """Put this P-VAE in eval mode with its weights in the channels-last layout, in place, and return it.
 
-        Same function, other memory order: on the CPU, oneDNN's 3D convolutions run about 1.6x faster on
-        channels-last tensors (encode and decode of a shape's 32 tiles: 88 -> 56 and 73 -> 41 ms on 2 cores). Outputs
-        differ from the default layout's by float32 rounding (about 1e-6). :meth:`encode_tiles` and
-        :meth:`decode_tokens` lay their batches out to match. Training keeps the default layout unless asked
-        (``--channels-last``), so that runs replay the bits of earlier ones; the completer, which only infers,
-        calls this.
+        Same function, other memory order: oneDNN's 3D convolutions run faster on channels-last tensors on a CPU
+        (``docs/performance.md``). Outputs differ from the default layout's by float32 rounding. :meth:`encode_tiles`
+        and :meth:`decode_tokens` lay their batches out to match. Training keeps the default layout, so that runs
+        replay the bits of earlier ones; the completer, which only infers, calls this.
         """
         return self.eval().to(memory_format=torch.channels_last_3d)
 
     @property
     def memory_format(self) -> torch.memory_format:
-        """The layout of the weights: ``torch.channels_last_3d`` after :meth:`for_inference` (or in a
-        ``--channels-last`` training run), else contiguous."""
+        """The layout of the weights: ``torch.channels_last_3d`` after :meth:`for_inference`, else contiguous."""
         weight = self.decoder.layers[0].conv.weight  # [c_out, c_in, 3, 3, 3], both channel counts > 1
         return torch.contiguous_format if weight.is_contiguous() else torch.channels_last_3d
 

@@ -1,37 +1,28 @@
-"""The SDF-Latent-Transformer: completes a grid of tile tokens in one forward pass (a masked autoencoder).
+"""The SDF-Latent-Transformer: completes a grid of tile tokens in one forward pass (paper section 3.2, Figure 3).
 
-Pipeline of :meth:`SLT.forward` (paper section 3.2, Figure 3; SPEC section 6):
+:meth:`SLT.forward` reads as the paper's pipeline:
 
-1. tokens at masked positions (mask = True = unknown) are replaced by one trainable mask token, before anything
-   else touches them, so the content under the mask cannot leak into the output;
+1. tokens at masked positions (mask = True = unknown, as in MAE) are replaced by one trainable mask token before
+   anything else touches them, so the content under the mask cannot leak into the output;
 2. a linear map of each token (D -> D) is concatenated with the fixed 3D sinusoidal encoding of its tile
    coordinates (D channels) and mapped down to the model width (2D -> width);
-3. a standard TransformerEncoder (pre-LayerNorm, see :class:`SLTConfig`) and a final LayerNorm;
+3. a standard TransformerEncoder (pre-LayerNorm, see :class:`~poclab.models.config.SLTConfig`) and a final LayerNorm;
 4. a linear map back to token size (width -> D) predicts every token, masked or not.
 
-Not the paper's: with ``config.retrieval_hint`` the SLT also takes a *hint*, the tokens of the training shape
-whose given tiles are nearest to the query's (the retrieval baseline's pick, :mod:`poclab.pipelines.retrieval_hint`),
-at every tile position. Two linear maps of the hint (D -> width, one for the given tiles and one for the unknown
-ones; :class:`HintEmbedding`), zero-initialised so that a plain SLT's weights start the same function, are added to
-the embedded tokens before the encoder. The hint at the given tiles tells the model how well the retrieved shape
-fits the query; at the unknown ones, what it would paste in. Training decides how far to follow it: the L1
-regression alone averages over every shape the given tiles allow, which leaves out parts where they say little (an
-octant of a lamp), while a retrieved shape is one whole shape. (Measured in the model card: the hint rescues the
-worst Oct completions but costs F1; no shipped SLT has it.)
+Unlike MAE, whose encoder sees only the visible patches, the mask tokens go through the whole encoder here, as in
+BERT and SimMIM. The loss, :func:`slt_loss`, weighs the masked and the given tokens by their shares (paper
+equation for the SLT's objective, section 3.2).
 
 Tokens are the flattened P-VAE posterior means, [C, 2, 2, 2] -> C * 8 numbers, in the row-major [x, y, z] tile
-order of :func:`poclab.geometry.tiles.tile_coords`.
+order of :func:`poclab.geometry.tiles.tile_coords` (``docs/conventions.md``).
 """
 
 from __future__ import annotations
 
-import copy
-from dataclasses import replace
-
 import torch
 from torch import nn
 
-from poclab.errors import ConfigError, MaskError
+from poclab.errors import MaskError
 from poclab.geometry.tiles import tile_coords
 from poclab.models.config import SLTConfig
 from poclab.models.positional import sinusoidal_encoding_3d
@@ -59,40 +50,6 @@ class TokenEmbedding(nn.Module):
         return self.down(torch.cat([self.token(tokens), position], dim=-1))  # [B, T, width]
 
 
-class FoldedTokenEmbedding(nn.Module):
-    """A :class:`TokenEmbedding` with its two linear maps folded into one, for inference: [B, T, D] -> [B, T, width].
-
-    With ``down``'s weight split as [W1 | W2] over the token and position halves of its input,
-    ``down([token(x); p_t]) = W1 (Wt x + bt) + W2 p_t + bd = (W1 Wt) x + c_t``: one D -> width product and a
-    constant per tile position ``c_t = W1 bt + W2 p_t + bd``, instead of a D -> D and a 2D -> width product. At the
-    tiny preset that is a tenth of the SLT's multiply-adds. The same function up to float32 rounding (the fold is
-    computed in float64); not for training, whose gradients need the two maps.
-    """
-
-    def __init__(self, embed: TokenEmbedding) -> None:
-        super().__init__()
-        d = embed.token.in_features
-        w_token, b_token = embed.token.weight.double(), embed.token.bias.double()  # [D, D], [D]
-        w_down, b_down = embed.down.weight.double(), embed.down.bias.double()  # [width, 2D], [width]
-        w1, w2 = w_down[:, :d], w_down[:, d:]  # [width, D] each
-        dtype = embed.down.weight.dtype
-        self.register_buffer("weight", (w1 @ w_token).to(dtype).detach())  # [width, D]
-        bias = b_token @ w1.T + embed.position.double() @ w2.T + b_down  # [T, width]
-        self.register_buffer("bias", bias.to(dtype).detach())
-
-    def forward(self, tokens: torch.Tensor) -> torch.Tensor:
-        t = tokens.shape[1]
-        return tokens @ self.weight.T + self.bias[:t]  # [B, T, width]
-
-
-def folded_for_inference(model: "SLT") -> "SLT":
-    """An eval-mode copy of ``model`` whose token embedding is folded (:class:`FoldedTokenEmbedding`): the same
-    outputs up to float32 rounding, a tenth fewer multiply-adds. For exported graphs; not trainable."""
-    folded = copy.deepcopy(model).eval()
-    folded.embed = FoldedTokenEmbedding(model.embed)
-    return folded
-
-
 def transformer_stack(config: SLTConfig) -> nn.TransformerEncoder:
     """``config.layers`` standard encoder layers (batch first) of the configured width, heads and feed-forward size."""
     layer = nn.TransformerEncoderLayer(
@@ -107,27 +64,6 @@ def transformer_stack(config: SLTConfig) -> nn.TransformerEncoder:
     return nn.TransformerEncoder(layer, config.layers, enable_nested_tensor=False)
 
 
-class HintEmbedding(nn.Module):
-    """The retrieval hint's input: hint [B, T, D] and mask [B, T] (True = unknown) -> [B, T, width].
-
-    One linear map for the given tiles and one for the unknown tiles, both zero-initialised (the SLT's function is
-    then the plain one's). An example whose hint is all zeros has no hint and gets zeros, not the maps' biases.
-    """
-
-    def __init__(self, config: SLTConfig) -> None:
-        super().__init__()
-        self.given = nn.Linear(config.token_dim, config.width)
-        self.unknown = nn.Linear(config.token_dim, config.width)
-        for linear in (self.given, self.unknown):
-            nn.init.zeros_(linear.weight)
-            nn.init.zeros_(linear.bias)
-
-    def forward(self, hint: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        present = hint.flatten(1).ne(0).any(dim=1).to(hint.dtype)[:, None, None]  # [B, 1, 1]
-        embedded = torch.where(mask[..., None], self.unknown(hint), self.given(hint))  # [B, T, width]
-        return embedded * present
-
-
 class SLT(nn.Module):
     """SDF-Latent-Transformer: (tokens [B, T, D], mask [B, T] bool, True = unknown) -> predicted tokens [B, T, D]."""
 
@@ -140,82 +76,13 @@ class SLT(nn.Module):
         self.blocks = transformer_stack(config)
         self.norm = nn.LayerNorm(config.width)
         self.up = nn.Linear(config.width, config.token_dim)
-        # zero-initialised: an --init SLT keeps its function
-        self.hint = HintEmbedding(config) if config.retrieval_hint else None
 
-    def forward(self, tokens: torch.Tensor, mask: torch.Tensor, hint: torch.Tensor | None = None) -> torch.Tensor:
-        """``hint`` [B, T, D] (only for an SLT with ``config.retrieval_hint``; None: no hint, which such an SLT is
-        trained to take too) is the retrieved shape's tokens; rows of all zeros also mean "no hint"."""
+    def forward(self, tokens: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         check_tokens_and_mask(tokens, mask, self.config)
         x = torch.where(mask[..., None], self.mask_token, tokens)  # [B, T, D]; masked content is gone from here on
         x = self.embed(x)  # [B, T, width]
-        if hint is not None:
-            x = x + self.embed_hint(hint, mask)  # [B, T, width]
         x = self.norm(self.blocks(x))  # [B, T, width]
         return self.up(x)  # [B, T, D]
-
-    def embed_hint(self, hint: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """[B, T, D] hint under mask [B, T] -> [B, T, width] (:class:`HintEmbedding`)."""
-        if self.hint is None:
-            raise MaskError("this SLT takes no retrieval hint (its config has retrieval_hint=False); pass hint=None")
-        if not isinstance(hint, torch.Tensor):
-            raise MaskError(f"the hint must be a torch.Tensor like the tokens, got {type(hint).__name__}")
-        weight = self.hint.given.weight
-        if (hint.dtype, hint.device) != (weight.dtype, weight.device):
-            raise MaskError(f"the hint is {hint.dtype} on {hint.device} and this SLT {weight.dtype} on "
-                            f"{weight.device}; pass the hint as the tokens are, e.g. hint.to(tokens)")
-        expected = (*mask.shape, self.config.token_dim)
-        if tuple(hint.shape) != expected:
-            raise MaskError(f"the hint must have the tokens' shape {expected}, got {tuple(hint.shape)}")
-        return self.hint(hint, mask)
-
-
-def grow_depth(model: SLT, layers: int) -> SLT:
-    """A copy of ``model`` with ``layers`` encoder layers that computes the same function (function-preserving growth).
-
-    The old layers keep their weights and order. New layers go in after every ``old / new``-th old layer, so a new
-    one always comes last (4 -> 6: old, old, new, old, old, new), and start as the identity: in a pre-LayerNorm
-    layer, ``x + attn(norm(x))`` and ``x + ff(norm(x))`` are ``x`` when the attention's output projection and the
-    feed-forward's second linear map are zero (the zero-initialised residual branch of Net2Net's "deeper" step).
-    Training then grows the new capacity from the function already learned instead of from random weights.
-
-    Same outputs in eval mode; in train mode the same in distribution (the new layers draw their own dropout). The
-    copy is on ``model``'s device and dtype and in its training mode. Uses the global torch RNG for the new layers'
-    weights: seed it for a reproducible result.
-    """
-    config = model.config
-    old = len(model.blocks.layers)
-    if old < 1 or layers < old:
-        raise ConfigError(f"cannot grow an SLT of {old} layers to {layers}; give at least {max(old, 1)}")
-    if not config.norm_first:
-        raise ConfigError("only pre-LayerNorm SLTs (norm_first=True) can grow: a post-norm layer is never the identity")
-    reference = next(model.parameters())
-    grown = SLT(replace(config, layers=layers)).to(device=reference.device, dtype=reference.dtype)
-    outside = {k: v for k, v in model.state_dict().items() if not k.startswith("blocks.")}
-    missing, unexpected = grown.load_state_dict(outside, strict=False)
-    assert not unexpected and all(k.startswith("blocks.") for k in missing), (missing, unexpected)
-    stack: list[nn.Module] = []
-    extra = layers - old
-    for i, layer in enumerate(model.blocks.layers):
-        stack.append(copy.deepcopy(layer))
-        while len(stack) - (i + 1) < (i + 1) * extra // old:  # new layers placed so far < their share by now
-            stack.append(_identity_layer(grown.blocks.layers[len(stack)]))
-    grown.blocks.layers = nn.ModuleList(stack)
-    return grown.train(model.training)
-
-
-def _identity_layer(layer: nn.TransformerEncoderLayer) -> nn.TransformerEncoderLayer:
-    """``layer`` with fresh weights and zeroed residual branches (attention output projection, second feed-forward map).
-
-    Fresh, because ``nn.TransformerEncoder`` builds its layers as copies of one: each new layer gets its own draw so
-    that the new layers do not start correlated.
-    """
-    layer.self_attn._reset_parameters()
-    layer.linear1.reset_parameters()
-    for linear in (layer.self_attn.out_proj, layer.linear2):
-        nn.init.zeros_(linear.weight)
-        nn.init.zeros_(linear.bias)
-    return layer
 
 
 def check_tokens_and_mask(tokens: torch.Tensor, mask: torch.Tensor, config: SLTConfig) -> None:

@@ -2,7 +2,7 @@
 
 Every viewer takes numpy arrays or meshes in cube units ([-1, 1]^3, +y up, arrays indexed [x, y, z]) and updates
 in place: a slider callback changes buffer contents or an image value, never makes a new widget. Every view that
-matters has a static twin in :mod:`poclab.widgets.static` for places where widgets do not render.
+matters has a static twin in :mod:`poclab.widgets.plots.static` for places where widgets do not render.
 
 Importing this package is cheap: the viewers (and pythreejs, ipywidgets, matplotlib) load on first use.
 """
@@ -14,39 +14,38 @@ import importlib
 from poclab.widgets.errors import ErrorLine, show_errors
 
 _LAZY = {
-    "Viewer": "base",
-    "Row": "base",
-    "row": "base",
-    "column": "base",
-    "MeshViewer": "mesh_viewer",
-    "linked_viewers": "mesh_viewer",
-    "SliceViewer": "slice_viewer",
-    "TileGridViewer": "tile_grid",
-    "TileOverlay": "tile_grid",
-    "tile_cubes": "tile_grid",
-    "PointsViewer": "points_viewer",
-    "MaskViewer": "mask_viewer",
-    "known_surface": "mask_viewer",
-    "plot_sdf_slice": "static",
-    "plot_sdf_slices": "static",
-    "plot_mesh": "static",
-    "plot_tile_mask": "static",
-    "plot_tile_samples": "static",
-    "ComparisonViewer": "comparison",
-    "plot_comparison": "comparison",
-    "TilePicker": "tile_picker",
-    "PathViewer": "path_viewer",
-    "plot_path": "path_viewer",
-    "plot_path_scores": "path_viewer",
-    "LossPlot": "training_plot",
-    "plot_losses": "training_plot",
-    "plot_evaluation": "evaluation_plots",
-    "plot_metric_by_task": "evaluation_plots",
-    "plot_metric_by_category": "evaluation_plots",
-    "plot_cd_by_tile": "tile_shares",
-    "plot_rescue": "rescue_plot",
-    "text_table": "tables",
-    "save_upload": "upload",
+    "Viewer": "viewers.base",
+    "Row": "viewers.base",
+    "row": "viewers.base",
+    "column": "viewers.base",
+    "MeshViewer": "viewers.mesh_viewer",
+    "linked_viewers": "viewers.mesh_viewer",
+    "SliceViewer": "viewers.slice_viewer",
+    "TileGridViewer": "viewers.tile_grid",
+    "TileOverlay": "viewers.tile_grid",
+    "tile_cubes": "viewers.tile_grid",
+    "PointsViewer": "viewers.points_viewer",
+    "MaskViewer": "viewers.mask_viewer",
+    "known_surface": "viewers.mask_viewer",
+    "plot_sdf_slice": "plots.static",
+    "plot_sdf_slices": "plots.static",
+    "plot_mesh": "plots.static",
+    "plot_tile_mask": "plots.static",
+    "plot_tile_samples": "plots.static",
+    "ComparisonViewer": "viewers.comparison",
+    "plot_comparison": "viewers.comparison",
+    "TilePicker": "viewers.tile_picker",
+    "PathViewer": "viewers.path_viewer",
+    "plot_path": "viewers.path_viewer",
+    "plot_path_scores": "viewers.path_viewer",
+    "LossPlot": "plots.training_plot",
+    "plot_losses": "plots.training_plot",
+    "plot_evaluation": "plots.evaluation_plots",
+    "plot_metric_by_task": "plots.evaluation_plots",
+    "plot_metric_by_category": "plots.evaluation_plots",
+    "plot_cd_by_tile": "plots.tile_shares",
+    "text_table": "plots.tables",
+    "save_upload": "viewers.upload",
 }
 
 __all__ = ["ErrorLine", "show_errors", *_LAZY]

@@ -1,0 +1,1 @@
+"""Benchmarks that print numbers (``poclab bench``): SDF timings and model latencies. Not tests."""

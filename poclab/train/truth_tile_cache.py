@@ -1,0 +1,76 @@
+"""The ground-truth tiles of every training shape, cached on disk once for the decoded-SDF term of SLT training.
+
+The term (:mod:`poclab.models.surface_loss`) compares decoded predictions with each batch's ground-truth tiles.
+Loading and tiling a batch's 32 shape files takes a fifth of a training step on 2 CPU cores, and the same files
+come back every epoch. ``<cache>/truth-<key>.npy`` holds all of them as one (S, T, p, p, p) float32 array:
+S shapes in the order given, T tiles in row-major tile order, tile-normalized
+(:func:`poclab.geometry.tile_sampling.normalized_grid_tiles`, the very values the direct path computes, so a run
+with the cache and one without it train the same, bit for bit). It is opened memory-mapped: a step reads its
+batch's rows, and the operating system keeps what fits in its page cache.
+
+Size: S * N^3 * 4 bytes, 1 MiB per shape at 64^3 (4917 shapes: 5.2 GB of disk). ``key`` hashes the data set's
+contents and the tiling, so new data gives a new cache instead of a stale one. The file is written whole and then
+renamed into place; an interrupted build starts over (13 s for 4917 shapes at 64^3 here, read just before by the
+data set's fingerprint). A batch of 32 then takes about 0.05 s to read, against 0.4 s to load and tile its files.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from poclab.errors import DatasetError
+from poclab.geometry.tile_sampling import normalized_grid_tiles
+from poclab.train.cache_keys import cache_key, dataset_fingerprint
+
+
+def truth_tile_cache_path(cache_dir: str | os.PathLike, data_fingerprint: str, tile_size: int,
+                          resolution: int) -> Path:
+    """Where the cache of these shapes and this tiling lives (it may not exist yet)."""
+    identity = {"data": data_fingerprint, "tile_size": tile_size, "resolution": resolution}
+    return Path(cache_dir) / f"truth-{cache_key(identity)}.npy"
+
+
+def build_truth_tile_cache(
+    records: Sequence,
+    tile_size: int,
+    resolution: int,
+    cache_dir: str | os.PathLike,
+    progress: bool = True,
+    data_fingerprint: str | None = None,
+) -> np.ndarray:
+    """(S, T, p, p, p) float32 tile-normalized ground truth of ``records``, read-only and memory-mapped.
+
+    Built on the first call (one pass over the shape files), opened on later ones. ``data_fingerprint`` is
+    ``dataset_fingerprint(records)`` when the caller has it already (it hashes every shape's arrays).
+
+    Raises:
+        DatasetError: ``records`` is empty, or a shape's grid is not ``resolution`` cubed.
+    """
+    if len(records) == 0:
+        raise DatasetError("no shapes to tile: the split is empty; pass a data set whose split holds shapes (--data)")
+    final = truth_tile_cache_path(cache_dir, data_fingerprint or dataset_fingerprint(records), tile_size, resolution)
+    if not final.is_file():
+        final.parent.mkdir(parents=True, exist_ok=True)
+        tiles_per_axis = resolution // tile_size
+        shape = (len(records), tiles_per_axis**3, tile_size, tile_size, tile_size)
+        tmp = final.with_name(f".{final.name}.tmp.npy")
+        try:
+            out = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float32, shape=shape)
+            for i in tqdm(range(len(records)), desc="tile shapes", unit="shape", disable=not progress):
+                sdf = records[i].sdf
+                if sdf.shape != (resolution,) * 3:
+                    raise DatasetError(f"shape {i} has a {sdf.shape} grid, not {resolution}^3; use a data set "
+                                       f"built at the model's resolution (-r {resolution})")
+                out[i] = normalized_grid_tiles(sdf, tile_size, resolution)
+            out.flush()
+            del out
+            os.replace(tmp, final)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
+    return np.load(final, mmap_mode="r")

@@ -1,0 +1,1 @@
+"""Interactive views (pythreejs, ipywidgets): meshes, slices, tile grids, points, paths, pickers."""
