@@ -19,8 +19,8 @@ reconstruct its training tiles as well but leaves gaps between them. These funct
 
 Conventions: tokens are [..., D] (D = C * 8, :func:`~poclab.models.pvae.tokens_from_latents`); a path is [K, T, D]
 for K points on the way and T tiles (T = 1 for a single tile). Decoded tiles are tile-normalized (cube units divided
-by the tile side 2p/N, SPEC section 4, where one voxel is 1/p); decoded grids are (N, N, N) in cube units (one voxel
-is 2/N). Both are distance fields in their own units, so the eikonal error is meaningful in either.
+by the tile side 2p/N, where one voxel is 1/p; ``docs/conventions.md``); decoded grids are (N, N, N) in cube units
+(one voxel is 2/N). Both are distance fields in their own units, so the eikonal error is meaningful in either.
 
 The P-VAE was trained on targets clipped to ``+-clamp`` (tile-normalized units): away from the surface its decoded
 values are flat on purpose. Gradients are therefore only judged inside :func:`surface_band`, half the clamp.
