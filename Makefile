@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 # Extra pip arguments, e.g. PIP_EXTRA="torch==2.13.0" to pin the CPU build of torch.
 PIP_EXTRA ?=
 
-.PHONY: install lab test test-fast bench notebooks clean
+.PHONY: install lab test test-fast bench notebooks docs clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -34,6 +34,10 @@ test-fast: install
 # Re-execute every notebook in place (after a library or weights change), without the saved widget state.
 notebooks: install
 	$(BIN)/python tools/run_notebooks.py
+
+# Regenerate docs/cli.md from the command line's parsers (tests/test_docs.py checks that it is current).
+docs: install
+	$(BIN)/python tools/cli_docs.py
 
 bench: install
 	$(BIN)/poclab bench sdf

@@ -1,7 +1,8 @@
 """poclab: partial object completion with SDF latent transformers, CPU-first.
 
 Layers import downwards only: ``poclab.geometry`` (grids, meshes, SDFs, tiles, metrics) under ``poclab.models``
-(P-VAE, SLT, masks) under ``poclab.pipelines`` (training, completion, evaluation) under ``poclab.widgets``.
+(P-VAE, SLT, masks) under the pipelines ``poclab.train``, ``poclab.complete`` and ``poclab.evaluate`` under
+``poclab.widgets``.
 ``poclab.data`` (the embedded data set) sits beside geometry. Importing poclab does not import torch.
 """
 
@@ -16,4 +17,4 @@ from poclab.errors import (  # noqa: F401
     ResolutionError,
     SDFError,
 )
-from poclab.geometry import sdf  # noqa: F401  (so that `poclab.sdf.mesh_to_sdf` reads as the issue names it)
+from poclab.geometry import sdf  # noqa: F401  (so that `poclab.sdf.mesh_to_sdf` works as a short name)

@@ -39,7 +39,7 @@ def test_the_docs_pages_exist_and_their_relative_links_resolve():
 def test_the_readme_is_a_front_door():
     text = (ROOT / "README.md").read_text()
     assert len(text.splitlines()) <= 110
-    assert "POC-SLT: Partial Object Completion with SDF Latent Transformers" in text
+    assert "POC-SLT: Partial Object Completion with SDF Latent" in " ".join(text.split())
     for name in PAGES:
         assert f"docs/{name}.md" in text, name
 

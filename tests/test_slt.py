@@ -121,7 +121,7 @@ def test_model_config_presets():
     assert (tiny.resolution, tiny.tile_size, tiny.n_tokens, tiny.tile_side, paper.tile_side) == (64, 16, 64, 0.5, 0.5)
     for config in (tiny, paper):
         assert ModelConfig.from_dict(config.to_dict()) == config
-    # the training settings of the paper (section 4), kept by the trainers, not in the architecture
+    # the training settings of the paper (appendix E), kept by the trainers, not in the architecture
     from poclab.train.train_slt import SLTTrainConfig, _resolved as slt_resolved
     from poclab.train.train_vae import VAETrainConfig, _resolved as vae_resolved
 

@@ -1,4 +1,4 @@
-"""SLT-AD: training on cached refined codes, the chained variants of Table 10, and their evaluation rows."""
+"""SLT-AD: training on cached refined codes, the chained variants of Table 5, and their evaluation rows."""
 
 from __future__ import annotations
 

@@ -154,7 +154,7 @@ def bench_paper_slt(repeats: int) -> dict[str, Any]:
         "weights": "random (latency does not depend on weight values)",
         "parameters": sum(p.numel() for p in slt.parameters()),
         "slt_forward_ms": forward_ms,
-        "paper_gpu_ms": 8.6,
+        "paper_gpu_ms": 8.6,  # the paper's inference time at 128^3 on a GPU (its Table 1)
     }
 
 
@@ -168,7 +168,7 @@ def run_benchmark(args) -> int:
     else:
         completer = Completer.from_checkpoints(getattr(args, "vae", None), slt_path)
         weights = "trained"
-    # stderr, so that --json stays one object on stdout; the two parts take about half a minute each on 2 cores
+    # stderr, so that --json stays one object on stdout; each part takes a while, so the user is told what runs
     print(f"bench: the tiny models, median of {repeats} runs per stage (the autoregressive baseline is the slow "
           "one) ...", file=sys.stderr, flush=True)
     report = {

@@ -13,7 +13,7 @@ import numpy as np
 from poclab.errors import PoclabError, SDFError
 
 
-# Minutes the embedded set takes to build at 64^3 on 2 CPU cores; the work grows with the voxels (128^3: about 8x).
+# Build time of the embedded set at 64^3 on 2 CPU cores, in minutes: the base of build_estimate's printed estimate.
 BUILD_MINUTES_64 = 15.0
 
 

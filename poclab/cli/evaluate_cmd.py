@@ -3,15 +3,16 @@
 Rows per task: the SLT, "input only" (the given tiles, nothing completed) and "retrieval" (the training shape with
 the nearest latents at the given tiles, pasted into the unknown tiles), each followed by the paper's numbers; plus
 the P-VAE reconstruction row. Every number is the mean over categories of the per-category means except in the last
-column, the median CD over all shapes (a few hard shapes can set a mean CD). Surface metrics
-use ``--points`` samples per mesh (default 100k, not the paper's 1M, so that a split runs in minutes on a CPU; at
-100k a shape compared with itself scores F1 0.9996 on the test split, while 20k gives only 0.90 and 10k 0.73, so
-fewer points measure the sampling, not the shape). ``--keep-given`` says what completions keep of the given tiles
+column, the median CD over all shapes (a few hard shapes can set a mean CD). The paper's rows are its Table 2
+(completion) and Table 4 (P-VAE). Surface metrics use ``--points`` samples per mesh (default 100k, not the paper's
+1M of appendix B, so that a split runs in minutes on a CPU). Far fewer points measure the sampling rather than the
+shape: the gaps between samples approach the F1 threshold, and even a shape compared with itself loses F1
+(``docs/metrics.md``). ``--keep-given`` says what completions keep of the given tiles
 (:data:`poclab.complete.completer.KEEP_GIVEN`).
 
 ``--slt-ad CKPT`` (an SLT trained with ``poclab train slt --targets refined``) adds the paper's refined-latent
-experiment (appendix Table 10): rows SLT-AD, SLT + SLT-AD and SLT-AD + SLT-AD beside the SLT's, with the paper's
-numbers of each; its tasks default to Half and Oct, the two the paper ran::
+experiment (paper appendix A.1, Table 5): rows SLT-AD, SLT + SLT-AD and SLT-AD + SLT-AD beside the SLT's, with the
+paper's numbers of each; its tasks default to Half and Oct, the two the paper ran::
 
     poclab evaluate --slt-ad                   # the shipped tiny P-VAE, SLT and SLT-AD
     poclab evaluate --vae runs/tiny_pvae/pvae.pt --checkpoint runs/tiny_slt/slt.pt --slt-ad runs/tiny_slt_ad/slt.pt
@@ -68,8 +69,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of the random masks and surface samples")
     parser.add_argument("--limit", type=int,
                         help="evaluate only the first LIMIT shapes of the split (the embedded data set is still "
-                             "built whole on first use, about 6-15 min, and the retrieval baseline encodes and "
-                             "searches the whole train split once; --no-baselines skips that)")
+                             "built whole on first use, and the retrieval baseline encodes and searches the whole "
+                             "train split once; --no-baselines skips that)")
     parser.add_argument(
         "--slt-ad", type=Path, nargs="?", const=Path("shipped"),
         help="SLT-AD checkpoint (alone: the shipped tiny one): add the rows of its chained variants",

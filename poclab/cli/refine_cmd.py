@@ -2,9 +2,10 @@
 
 Every tile of the shape is encoded (the P-VAE's single pass), then its code is optimized with Adam through the
 frozen decoder on the L1 error of the decoded tile, starting from the encoder mean plus N(0, noise^2) noise (paper
-section 4.2: 200 steps). Prints the mean L1 error and the reconstruction metrics (IoU, F1, CD, HD) of the encoder's
-and of the refined codes, and the time of each. OUT is the refined reconstruction: an SDF ``.npz`` (with the input's
-normalization, when it has one) or a mesh (.obj, .ply, .stl, .off, .glb) in cube coordinates.
+section 4.2; 200 steps per patch in appendix E.2). Prints the mean L1 error and the reconstruction metrics (IoU, F1,
+CD, HD) of the encoder's and of the refined codes, and the time of each. OUT is the refined reconstruction: an SDF
+``.npz`` (with the input's normalization, when it has one) or a mesh (.obj, .ply, .stl, .off, .glb) in cube
+coordinates.
 """
 
 from __future__ import annotations

@@ -14,15 +14,16 @@ Without ``--data`` the embedded synthetic data set is used (built on first use).
 directory written by ``poclab dataset synthetic`` (procedural shapes) or ``poclab dataset meshes`` (a folder of
 your meshes or SDF .npz files), or such a folder itself: its data set is then built, and kept up to date, in the
 cache (``poclab.data.mesh_dataset.dataset_for``).
-``--targets refined`` trains SLT-AD (paper appendix C.1): encoder means in, AutoDecoder-refined codes
+``--targets refined`` trains SLT-AD (paper appendix A.1): encoder means in, AutoDecoder-refined codes
 (``poclab refine``, ``--refine-steps`` Adam steps per shape) as targets, cached in the data set's cache directory
-like the means. The refinement dominates the cost: with the tiny preset one step over a shape's 64 tiles takes
-about 0.2-0.5 s on two CPU cores, so the paper's 200 steps for the 512 training shapes of the embedded set take
-hours (resumable, one cached part per shape); ``--refine-steps 50`` cuts that by four. ``--init CKPT`` starts an
-SLT from another one's weights (same preset) with a fresh optimizer and schedule, e.g. to go on learning on a
-larger data set; the run records the checkpoint's SHA-256. A checkpoint with fewer layers than the preset but
-otherwise the same architecture is grown to the preset's depth first, its new layers starting as the identity
-(``poclab.models.slt.grow_depth``): that is how the shipped 6-layer tiny SLT started from the 4-layer one.
+like the means. The refinement dominates the cost: every step runs the P-VAE decoder forward and backward over all
+of a shape's tiles, so the paper's 200 steps (appendix E.2) for every training shape take hours on a CPU
+(resumable, one cached part per shape; timings in ``docs/performance.md``); the cost grows linearly with
+``--refine-steps``. ``--init CKPT`` starts an SLT from another one's weights (same preset) with a fresh optimizer
+and schedule, e.g. to go on learning on a larger data set; the run records the checkpoint's SHA-256. A checkpoint
+with fewer layers than the preset but otherwise the same architecture is grown to the preset's depth first, its new
+layers starting as the identity (``poclab.train.depth_growth.grow_depth``), so that training goes on from the
+function the shallower SLT learned.
 """
 
 from __future__ import annotations
@@ -73,8 +74,7 @@ def register(subparsers) -> None:
         else:
             p.add_argument("--vae", type=Path, help="trained P-VAE checkpoint (default: the shipped tiny one)")
             p.add_argument("--layers", type=int,
-                           help="SLT encoder layers (default: the preset's; tiny 6, paper 20); the 4-layer "
-                                "stages of the shipped tiny SLT and SLT-AD were trained with --layers 4")
+                           help="SLT encoder layers (default: the preset's; tiny 6, paper 20)")
             p.add_argument("--targets", choices=("means", "refined"), default="means",
                            help="encoder means (the SLT, default) or refined codes (SLT-AD)")
             p.add_argument("--init", type=Path,

@@ -3,18 +3,16 @@
 A completion runs the SLT once, on one shape: 64 tokens of width 256 for the tiny preset, about 500 MFLOP in some
 60 small operations. At that size PyTorch's per-operation overhead and its products of 64-row matrices set the
 time. ONNX Runtime runs the exported graph with fused operators (MatMul + Add, LayerNorm, ...) on its own MLAS
-kernels; on the 2-core machines of the model card it takes about 0.65 of PyTorch's time (``poclab bench`` prints
-both). :class:`OnnxSLT` is called like :class:`~poclab.models.slt.SLT`: (tokens [B, T, D], mask [B, T]) ->
-[B, T, D]. Its graph is for one shape, [1, T, D]: with a fixed batch size the reshapes are constants, a tenth
-faster than a graph whose batch size is free; a batch runs shape by shape.
+kernels and takes a good deal less time (``poclab bench`` prints both; measured in ``docs/performance.md``).
+:class:`OnnxSLT` is called like :class:`~poclab.models.slt.SLT`: (tokens [B, T, D], mask [B, T]) -> [B, T, D]. Its
+graph is for one shape, [1, T, D]: with a fixed batch size the reshapes are constants, which runs faster than a
+graph whose batch size is free; a batch runs shape by shape.
 
-The P-VAE stays in PyTorch: its encoder and decoder on ONNX Runtime (the same export, batch size free) were no
-faster there, 72-108 ms against 55-84 ms to encode the 32 given tiles of a Half task and 53-69 ms against
-58-84 ms to decode the other 32.
+The P-VAE stays in PyTorch: its encoder and decoder on ONNX Runtime (the same export, batch size free) are no
+faster than in PyTorch (``docs/performance.md``).
 
-The graph is the SLT's with its token embedding folded (:class:`FoldedTokenEmbedding`: the
-token map and the linear down as one product), the same function with a tenth fewer multiply-adds: 3.66 against
-4.04 ms unfolded (medians of 10 interleaved rounds).
+The graph is the SLT's with its token embedding folded (:class:`FoldedTokenEmbedding`: the token map and the linear
+down as one product), the same function with a tenth fewer multiply-adds and so a shorter forward pass.
 
 The SLT is exported once with ``torch.onnx.export`` (its ``dynamo`` exporter, torch 2.5 or newer) and cached
 under ``$POCLAB_CACHE/onnx`` (default ``~/.cache/poclab/onnx``), named by a hash of the model's configuration,
@@ -22,13 +20,13 @@ its weights and the graph's input shapes, so later calls only load it (onnx and 
 to import, are imported only to export); a cached file that cannot be read is exported again. Outputs agree with
 PyTorch's to float32 rounding (tests hold them to 1e-4) and are the same bit for bit from call to call at a fixed
 thread count. A session's threads spin while a call runs and stop when it ends (``session.force_spinning_stop``):
-spinning takes a tenth off the SLT's time (6.5 against 7.3 ms, medians of 8 rounds), but threads left spinning
-after the call would slow what runs next on the same cores (the P-VAE decode, by a quarter).
+spinning spares the worker threads a wake-up at every one of the graph's small operators, but threads left spinning
+after the call would compete for the cores with what runs next (the P-VAE decode) and slow it.
 
 ``"onnx-int8"`` runs the same graph with the weight products of the transformer's layers in 8-bit integers
 (:func:`quantize_graph`: dynamic quantization, the weights per output channel ahead of time, the activations per
-call): 2.61 against 3.66 ms for the float32 graph in the same rounds. Its outputs are close to PyTorch's but not
-the same to rounding; the model card measures what that does to the evaluation table.
+call), faster again than the float32 graph. Its outputs are close to PyTorch's but not the same to rounding; the
+model card measures what that does to the evaluation table.
 
 Needs the optional extra ``onnx`` (``pip install -e ".[onnx]"``: onnxruntime to run the graphs, onnx and onnxscript
 to export them); without them, :class:`OnnxSLT` raises :class:`RuntimeUnavailableError` saying what to install.
@@ -249,14 +247,14 @@ def quantize_graph(source: Path, target: Path) -> Path:
 
     - the products of two activations (the attention's Q K^T and its weighted sum of V), which have no weights;
     - the first and the last weight product, those before the layers and after them (in the SLT's graph the
-      folded token embedding and the linear up): their inputs or outputs are the P-VAE's latents themselves.
-      Measured on 48 Half, Oct and R50 completions of validation shapes, the mean change of the unknown tokens is
-      0.008 with them in float32 and 0.017 with them quantized too, against the model's own error there of 0.16.
+      folded token embedding and the linear up): their inputs or outputs are the P-VAE's latents themselves, so
+      rounding there moves the predicted tokens directly; quantizing them too would change the unknown tokens
+      markedly more for a small saving.
 
     ``reduce_range`` keeps the weights to 7 bits: without AVX-VNNI, ONNX Runtime multiplies uint8 by int8 with
-    ``vpmaddubsw``, whose 16-bit sums of two products can saturate with full-range weights (measured as above on
-    the graph before the fold, with the token map and the linear up in float32: 0.012 with 7-bit weights, 0.069
-    with 8-bit ones; uint8 weights, which cannot saturate, 0.009 but slower).
+    ``vpmaddubsw``, whose 16-bit sums of two products can saturate with full-range weights, and a saturated sum
+    changes the outputs far more than the lost bit does. uint8 weights cannot saturate but run slower. The model
+    card measures what the int8 graph does to the evaluation table.
 
     Raises:
         RuntimeUnavailableError: onnx or onnxruntime's quantization tools are missing, or quantization failed.

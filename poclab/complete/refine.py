@@ -2,18 +2,19 @@
 
 The P-VAE encoder gives each tile a code in one pass. The AutoDecoder technique (DeepSDF) asks for the code that the
 *decoder* turns into the best tile: starting from the encoder mean z plus Gaussian noise, Adam minimizes the L1
-error between the decoded tile and the given one, with every weight of the P-VAE frozen (paper: 200 steps; about
-0.04 s for the encoder vs 25 s for the refinement per object on a GPU; HD 0.026 -> 0.024 over ShapeNet).
+error between the decoded tile and the given one, with every weight of the P-VAE frozen. The paper (section 4.2)
+reports about 0.04 s for the encoder vs 25 s for the refinement per object on a GPU, and HD 0.026 -> 0.024 over
+ShapeNet; its settings (200 Adam steps per patch, the start's noise) are in appendix E.2.
 
 Conventions:
 
-- Tiles are tile-normalized SDFs (cube units divided by the tile side 2p/N, SPEC section 4), [T, p, p, p] in token
-  order; the error of a tile is the mean over its p^3 samples of ``|decode(code) - clip(tile)|`` in these units,
-  with :meth:`~poclab.models.pvae.PVAE.clip` applied to the target exactly as in P-VAE training.
+- Tiles are tile-normalized SDFs (cube units divided by the tile side 2p/N, ``docs/conventions.md``), [T, p, p, p]
+  in token order; the error of a tile is the mean over its p^3 samples of ``|decode(code) - clip(tile)|`` in these
+  units, with :meth:`~poclab.models.pvae.PVAE.clip` applied to the target exactly as in P-VAE training.
 - ``noise`` is the standard deviation of the start's perturbation, drawn from a ``torch.Generator``. The paper
-  writes N(0, 1e-2) and is read here as a standard deviation of 1e-2; in its own N(mu, sigma^2) notation that
-  would be a variance, a standard deviation of 0.1 (``--noise 0.1``). The generator is seeded with ``seed``: the
-  same seed gives the same codes, bit for bit.
+  (appendix E.2) writes N(0, 1e-2) and is read here as a standard deviation of 1e-2; in its own N(mu, sigma^2)
+  notation that would be a variance, a standard deviation of 0.1 (``--noise 0.1``). The generator is seeded with
+  ``seed``: the same seed gives the same codes, bit for bit.
 - All tiles of a shape are optimized in one batch. The decoder runs in eval mode (BatchNorm uses its running
   statistics), so tiles do not interact; the loss is the *sum* of the per-tile errors, so the gradient each code
   gets is the gradient of its own tile's error, and Adam (element-wise) moves it exactly as if that tile were
@@ -66,7 +67,8 @@ class RefineSettings:
             raise ConfigError(f"refinement needs a positive number of steps, got {self.steps!r}; "
                               f"e.g. {_flag(flag_prefix, 'steps', '200')}")
         # The bounds also refuse NaN and inf. Far larger rates overflow Adam's float32 step; rates that work are
-        # 5e-3 (the paper's) to 5e-2, so 10 leaves room to experiment. Codes are O(1), and so is any useful noise.
+        # 5e-3 (the default; the paper gives none) to 5e-2, so 10 leaves room to experiment. Codes are O(1), and so
+        # is any useful noise.
         if not 0 < self.lr <= MAX_LR:
             raise ConfigError(f"the refinement learning rate must be in (0, {MAX_LR:g}], got {self.lr!r}; "
                               f"e.g. {_flag(flag_prefix, 'lr', '5e-3')}")
@@ -233,7 +235,7 @@ def shape_tiles(pvae: PVAE, sdf_or_tiles: np.ndarray | torch.Tensor, resolution:
 def reconstruction_metrics(
     pvae: PVAE, sdf: np.ndarray, result: RefinementResult, resolution: int, points: int = DEFAULT_POINTS, seed: int = 0
 ) -> dict[str, dict[str, float | None]]:
-    """The paper's P-VAE metrics (IoU, F1, CD, HD) and the mean L1 of the encoder's and the refined codes.
+    """The paper's P-VAE metrics (IoU, F1, CD, HD; its Table 4) and the mean L1 of the encoder's and the refined codes.
 
     -> ``{"encoder": {...}, "refined": {...}}``; each holds ``iou``, ``f1``, ``cd``, ``hd`` (units of
     :func:`~poclab.geometry.metrics.compute_metrics`) and ``l1`` (tile-normalized units) against ``sdf``.

@@ -1,7 +1,7 @@
 """Shapes as the models see them: a mesh or SDF file turned into an N^3 grid, and the partial input of a tile mask.
 
 Grids are (N, N, N) float32 SDFs sampled at cell centres of [-1, 1]^3, indexed [x, y, z], negative inside, in cube
-units (SPEC section 2). Masks are (T^3,) bool in token order, True = unknown.
+units (``docs/conventions.md``). Masks are (T^3,) bool in token order, True = unknown.
 
 The *partial input* of a mask is what a user would observe:
 

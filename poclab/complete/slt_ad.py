@@ -1,11 +1,11 @@
-"""SLT-AD and the chained completions of the paper's refined-latent experiment (appendix C.1, Table 10).
+"""SLT-AD and the chained completions of the paper's refined-latent experiment (paper appendix A.1, Table 5).
 
 SLT-AD is an SLT trained with ``poclab train slt --targets refined``: its inputs are the P-VAE encoder means of the
 *given* tiles of a partial shape (unknown tiles get its mask token), exactly what the SLT sees; its targets are the
 AutoDecoder-refined codes (:mod:`poclab.complete.refine`) of the *complete* shape, for every tile. The paper's
 question is whether such a model also learns to do the expensive refinement for free.
 
-The four variants of Table 10, for one shape and a task mask (True = unknown):
+The four variants of the paper's Table 5, for one shape and a task mask (True = unknown):
 
 - ``SLT``: the plain completion (:meth:`Completer.complete`).
 - ``SLT-AD``: the same with SLT-AD in place of the SLT.
@@ -48,7 +48,7 @@ VARIANTS = (SLT, SLT_AD, SLT_PLUS_AD, AD_PLUS_AD)
 # (model of the completion pass, whether SLT-AD refines the result unmasked)
 _STAGES = {SLT: ("slt", False), SLT_AD: ("slt_ad", False), SLT_PLUS_AD: ("slt", True), AD_PLUS_AD: ("slt_ad", True)}
 
-# Paper, appendix Table 10 (ShapeNet, 128^3); IN as a fraction, like the completion table. The SLT rows are the
+# Paper, appendix A.1, Table 5 (ShapeNet, 128^3); IN as a fraction, like the completion table. The SLT rows are the
 # completion table's Half and Oct rows.
 PAPER_SLT_AD: dict[str, dict[str, dict[str, float]]] = {
     SLT: {

@@ -299,8 +299,7 @@ def _write_shape(path: Path, mesh: trimesh.Trimesh, resolution: int, meta: dict)
 
 
 def save_shape(path: Path, sdf: np.ndarray, mesh: trimesh.Trimesh, variant: str, meta: dict) -> int:
-    """Write one shape file (the arrays of FORMAT.md; ``meta["category"]`` is its category), atomically; returns
-    its face count."""
+    """Write one shape file (the arrays of FORMAT.md), atomically; returns its face count."""
     arrays = {"sdf": np.asarray(sdf, np.float32), "vertices": np.asarray(mesh.vertices, np.float32),
               "faces": np.asarray(mesh.faces, np.int32), "category": np.array(meta["category"]),
               "variant": np.array(variant), "meta": np.array(json.dumps(meta, sort_keys=True))}
@@ -320,10 +319,7 @@ def default_dataset_dir(resolution: int = 64, seed: int = 0) -> Path:
 
 def ensure_dataset(root: str | os.PathLike | None = None, count: int = DEFAULT_COUNT, resolution: int = 64,
                    seed: int = 0, progress: bool = True) -> Path:
-    """Path of a complete data set of ``count`` shapes, building (or finishing) it first if needed.
-
-    ``root`` defaults to :func:`default_dataset_dir`; a complete build is found in a fraction of a second.
-    """
+    """A complete data set of ``count`` shapes in ``root`` (default :func:`default_dataset_dir`), built first."""
     path = Path(root) if root is not None else default_dataset_dir(resolution, seed)
     if dataset_ready(path, count, resolution, seed):
         return path
@@ -359,10 +355,8 @@ def open_split(root: str | os.PathLike, split: str, resolution: int) -> "ShapeDa
 
 
 class ShapeDataset(Sequence[ShapeRecord]):
-    """The shapes of one split (``"train"``, ``"val"``, ``"test"`` or ``"all"``) of a built data set.
-
-    ``categories`` (names, or None for all) filters further. Indexing loads one shape file: a ShapeRecord.
-    """
+    """The shapes of one split (``"train"``, ``"val"``, ``"test"`` or ``"all"``) of a built data set, ``categories``
+    (None: all) filtering further. Indexing loads one shape file: a ShapeRecord."""
 
     def __init__(self, root: str | os.PathLike, split: str = "train", categories: Sequence[str] | None = None):
         if split not in (*SPLITS, "all"):
@@ -370,14 +364,13 @@ class ShapeDataset(Sequence[ShapeRecord]):
         self.root = Path(root)
         self.index = read_index(self.root)
         from_files = bool(self.index.get("source"))  # built by `poclab dataset meshes`
-        rebuild = f"`poclab dataset {'meshes SOURCE' if from_files else 'synthetic'} --out {root} ...`"
+        self._rebuild = rebuild = f"`poclab dataset {'meshes SOURCE' if from_files else 'synthetic'} --out {root} ...`"
         if not self.index.get("complete"):
             raise DatasetError(f"{root} is an interrupted build; finish it with {rebuild} using the same settings")
         if categories is None:
             wanted = tuple(self.index["categories"])
         else:  # a procedural set's names are checked against the generator's, a folder's are its own
             wanted = tuple(categories) if from_files else check_categories(categories)
-        self._rebuild = rebuild
         missing = [c for c in wanted if c not in self.index["categories"]]
         if missing:
             raise DatasetError(f"{root} has no shapes of {missing}; it holds {', '.join(self.index['categories'])}")

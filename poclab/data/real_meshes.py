@@ -91,6 +91,6 @@ def real_mesh_path(name: str) -> Path:
 
 
 def load_real_mesh(name: str, pad: float = 0.05) -> trimesh.Trimesh:
-    """The real mesh ``name``, normalized into the cube [-1, 1]^3 with margin ``pad`` (SPEC section 2)."""
+    """The real mesh ``name``, normalized into the cube [-1, 1]^3 with margin ``pad`` (``docs/conventions.md``)."""
     mesh, _ = normalize_mesh(load_mesh(real_mesh_path(name)), pad=pad)
     return mesh

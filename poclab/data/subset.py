@@ -62,7 +62,7 @@ def split_subset(
 
     Returns records in data set order, each with ``sdf`` (N, N, N) float32 (negative inside, cube units) and its mesh
     in cube coordinates, equal to what ``build_dataset(dir, count, resolution, seed)`` writes for the same shape.
-    Cost: one SDF per shape (about 0.15 s at 32^3, 0.7 s at 64^3 on one core).
+    Cost: one SDF per shape, nothing else (timings in ``docs/performance.md``).
     """
     resolution = check_resolution(resolution)
     records = []

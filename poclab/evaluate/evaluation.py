@@ -1,4 +1,4 @@
-"""The paper's completion table (Table "Shape Completion") and P-VAE reconstruction table, with our baselines.
+"""The paper's completion table (Table 2) and P-VAE reconstruction table (Table 4), with our baselines.
 
 For every shape of a split and every task, the SLT completion and the two baselines of
 :mod:`poclab.evaluate.baselines` ("input only", "retrieval", which never retrieves the query's own id, so even
@@ -17,15 +17,15 @@ an evaluation of the training split is fair) are scored with
   median CD over all its shapes (``TableRow.median_cd``), since a few hard shapes can set a mean CD.
 
 IN is returned in percent by ``compute_metrics``; the table shows it as a fraction (0-1), the unit of the paper's
-numbers (0.4196 for Half), so that ours and the paper's sit side by side. An empty completion (no zero crossing)
-scores CD = HD = UHD = inf, which then shows in its row's mean: a failure is not averaged away.
+numbers (0.4196 for Half in Table 2), so that ours and the paper's sit side by side. An empty completion (no zero
+crossing) scores CD = HD = UHD = inf, which then shows in its row's mean: a failure is not averaged away.
 
 Given an SLT-AD model, ``evaluate`` adds the three rows of the paper's refined-latent experiment per task
 (``SLT-AD``, ``SLT + SLT-AD``, ``SLT-AD + SLT-AD``, :mod:`poclab.complete.slt_ad`) next to the SLT's, and the paper's
-appendix Table 10 rows beside them (Half and Oct only: the paper ran no other task).
+Table 5 rows (appendix A.1) beside them (Half and Oct only: the paper ran no other task).
 
-Surface metrics use ``points`` samples per mesh (default 100k rather than the paper's 1M, so that a split evaluates
-in minutes on a CPU). Fewer points bias F1 down by the sample spacing alone (``docs/metrics.md``).
+Surface metrics use ``points`` samples per mesh (default 100k rather than the paper's 1M of appendix B, so that a
+split evaluates in minutes on a CPU). Fewer points bias F1 down by the sample spacing alone (``docs/metrics.md``).
 """
 
 from __future__ import annotations
@@ -51,9 +51,9 @@ from poclab.complete.slt_ad import AD_PLUS_AD, PAPER_SLT_AD, SLT_AD, SLT_PLUS_AD
 TASK_NAMES = tuple(t.lower() for t in TASKS)  # half, oct, r25, r50, r75
 TABLE_METRICS = ("iou", "f1", "cd", "hd", "nc", "in", "cmp", "uhd")
 SLT, INPUT_ONLY, RETRIEVAL, PVAE_RECON, PAPER = "SLT", "input only", "retrieval", "P-VAE recon", "paper"
-AD_VARIANTS = (SLT_AD, SLT_PLUS_AD, AD_PLUS_AD)  # the SLT-AD rows of appendix Table 10 (the SLT row is SLT's)
+AD_VARIANTS = (SLT_AD, SLT_PLUS_AD, AD_PLUS_AD)  # the SLT-AD rows of the paper's Table 5 (the SLT row is SLT's)
 
-# Paper, Table "Shape Completion" (ShapeNet, 55 categories, 128^3) and Table "P-VAE encode-decode performance".
+# Paper, Table 2 "Shape Completion" (ShapeNet, 55 categories, 128^3) and Table 4 "P-VAE encode-decode performance".
 PAPER_COMPLETION: dict[str, dict[str, float]] = {
     "half": dict(iou=0.7466, f1=0.8468, cd=1.0221, hd=0.0765, nc=0.9200, **{"in": 0.4196}, cmp=0.9067),
     "oct": dict(iou=0.5884, f1=0.7336, cd=1.2467, hd=0.0966, nc=0.8589, **{"in": 0.6034}, cmp=0.8404),
@@ -62,8 +62,8 @@ PAPER_COMPLETION: dict[str, dict[str, float]] = {
     "r25": dict(iou=0.7645, f1=0.8677, cd=0.8567, hd=0.0789, nc=0.9183, **{"in": 0.4512}, cmp=0.9329),
 }
 PAPER_PVAE: dict[str, float] = dict(iou=0.9482, f1=0.9931, cd=0.0001, hd=0.0264)
-# The paper reports UHD only on another benchmark (the 13-category ShapeNet subset of MPC, SLT on all 13 categories),
-# so it is kept apart from the rows above and printed as a note.
+# The paper reports UHD only on another benchmark (Table 3: the 13-category ShapeNet subset of MPC, SLT on all 13
+# categories), so it is kept apart from the rows above and printed as a note.
 PAPER_UHD_13_CATEGORIES: dict[str, float] = {"half": 0.0379, "oct": 0.0399}
 
 

@@ -3,9 +3,10 @@
 Why. The SLT regresses the latents of the unknown tiles (paper section 3.2), one answer per tile. Where the given tiles
 make a part certain but not its place (the top of a table seen from a lower octant: there is a top, but at which
 height?), the regression lands between the latents of the possibilities, and the P-VAE decodes such an in-between
-latent to an SDF that stays just above zero: the tile comes out empty, and the part is missing from the mesh
-(on the Oct task, the largest Chamfer distances of the test split are such shapes). Retrieval, which pastes in one
-whole training shape, never leaves a part out, and beats the SLT's mean CD on Oct because of those few shapes.
+latent to an SDF that stays just above zero: the tile comes out empty, and the part is missing from the mesh.
+Such missing parts set the largest Chamfer distances of a task like Oct, and a few of them are enough for retrieval,
+which pastes in one whole training shape and never leaves a part out, to beat the SLT's mean CD there (the model
+card).
 
 What. A bank of *exemplars*: the P-VAE latents of every tile of the training shapes (the latent cache the SLT trained
 on), each marked *surface* when its ground-truth tile holds surface (:func:`poclab.models.masks.surface_tiles`) and
@@ -17,12 +18,10 @@ spurious patch next to the shape does. Tiles that decode to a surface are never 
 adds surface where the SLT's own decoding has none.
 
 What it does not do. The surface exemplar nearest to an in-between latent is often a tile with little surface in
-it, so a rescued tile often holds a sliver, not the missing part (table 000449 of the test split on Oct, with the
-exemplars of the 512 embedded training shapes: each of the four rescued tiles of its top holds 2 samples inside,
-where the ground truth's plate holds 512). A mean Chamfer distance still falls a lot, because the ground truth's
-points on a missing part are far nearer a sliver in its middle than anything else; F1 and CMP, which count matched
-surface, barely move. Over the 64 test shapes on Oct, half the rescued tiles lie where the ground truth is empty.
-The model card has the figures.
+it, so a rescued tile often holds a sliver, not the missing part (a table's top comes back as a few inside samples
+where the ground truth holds a plate), and a rescued tile may lie where the ground truth is empty. A mean Chamfer
+distance still falls a lot, because the ground truth's points on a missing part are far nearer a sliver in its
+middle than anything else; F1 and CMP, which count matched surface, barely move. The model card has the figures.
 
 This is a step after the paper's single pass, not part of it, and no core command runs it:
 :class:`RescueCompleter` is a :class:`~poclab.complete.completer.Completer` that applies it between the SLT and the

@@ -1,6 +1,6 @@
 """The cell-centred sample grid on the cube [-1, 1]^3 and the normalization of meshes into it.
 
-Conventions (SPEC section 2):
+Conventions (``docs/conventions.md``; the paper does not fix them):
 - Samples sit at cell centres of an N^3 partition of [-1, 1]^3: x_i = -1 + (2i + 1) / N, i = 0..N-1, so tile k along
   an axis covers exactly [-1 + k*2p/N, -1 + (k+1)*2p/N] and the tiles partition the cube.
 - Arrays are indexed [x, y, z] (numpy 'ij' order). Up is +y; "bottom" means low y.

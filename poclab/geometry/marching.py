@@ -1,6 +1,6 @@
 """Marching cubes: from an SDF grid on the cell-centred cube grid back to a triangle mesh.
 
-Vertex coordinates follow the sample convention of SPEC section 2: grid index i along an axis sits at
+Vertex coordinates follow the sample convention of ``docs/conventions.md``: grid index i along an axis sits at
 x = -1 + (2i + 1) / N in cube units. Faces are wound counter-clockwise seen from outside (outward normals, positive
 volume) for the poclab sign convention, negative inside.
 

@@ -5,8 +5,8 @@ with each node's transform applied) and rejects everything poclab cannot compute
 unknown extension, a file that holds no mesh, no faces (a point cloud), NaN or infinite vertices, zero extent.
 Every such problem raises :class:`poclab.errors.MeshError` with a one-line message naming the problem and the fix.
 
-:func:`normalize_mesh` maps a mesh into the cube [-1, 1]^3 by SPEC section 2 (bounding-box centre to the origin,
-longest side to [-1 + pad, 1 - pad]); :func:`save_mesh` writes any of the formats atomically.
+:func:`normalize_mesh` maps a mesh into the cube [-1, 1]^3 as ``docs/conventions.md`` says (bounding-box centre to
+the origin, longest side to [-1 + pad, 1 - pad]); :func:`save_mesh` writes any of the formats atomically.
 """
 
 from __future__ import annotations
@@ -109,7 +109,7 @@ def normalize_mesh(mesh: trimesh.Trimesh, pad: float = 0.05) -> tuple[trimesh.Tr
     """Map ``mesh`` into the cube: returns (a new mesh in cube coordinates, the Normalization that did it).
 
     x_cube = (x_mesh - center) * scale, with the bounding-box centre at the origin and the longest side spanning
-    [-1 + pad, 1 - pad] (SPEC section 2). ``pad`` in cube units, in [0, 1).
+    [-1 + pad, 1 - pad] (``docs/conventions.md``). ``pad`` in cube units, in [0, 1).
     """
     if not 0.0 <= pad < 1.0:
         raise MeshError(f"pad {pad!r} is outside [0, 1); use a small margin such as 0.05")

@@ -1,4 +1,4 @@
-"""Completion metrics of the paper (appendix B, SPEC section 8): IoU, F1, CD, HD, UHD, NC, IN and CMP.
+"""Completion metrics of the paper (appendix B, ``docs/metrics.md``): IoU, F1, CD, HD, UHD, NC, IN and CMP.
 
 Every surface metric is estimated on points sampled uniformly on the meshes (:mod:`poclab.geometry.surface_sampling`)
 with nearest neighbours from :class:`scipy.spatial.cKDTree`. Two scales are in play, as in the paper:
@@ -88,27 +88,28 @@ def nearest_neighbors(queries: np.ndarray, reference: np.ndarray) -> tuple[np.nd
 
 
 def _tree(points: np.ndarray) -> cKDTree:
-    # Queries far from the sampled surface (a poor completion) visit many nodes; with the split rectangles kept
-    # (compact_nodes=False) such queries ran about 5x faster here than with shrunk ones, at no cost near the surface.
+    # Queries far from the sampled surface (a poor completion) visit many nodes; keeping the split rectangles
+    # (compact_nodes=False) instead of shrinking them to the points makes such queries several times faster, at no
+    # cost near the surface (docs/performance.md).
     return cKDTree(points, compact_nodes=False)
 
 
 def chamfer_l2(pred_points: np.ndarray, gt_points: np.ndarray) -> float:
-    """L2 Chamfer distance x 1000: mean squared nearest distance pred->gt plus gt->pred, in (input units)^2."""
+    """L2 Chamfer x 1000 (paper Eq. 5): mean squared nearest distance pred->gt plus gt->pred, in (input units)^2."""
     d_pred_to_gt, _ = nearest_neighbors(pred_points, gt_points)
     d_gt_to_pred, _ = nearest_neighbors(gt_points, pred_points)
     return _chamfer(d_pred_to_gt, d_gt_to_pred)
 
 
 def hausdorff(pred_points: np.ndarray, gt_points: np.ndarray) -> float:
-    """Symmetric Hausdorff distance of two point sets: the largest nearest distance either way, in input units."""
+    """Symmetric Hausdorff distance (paper Eq. 3): the largest nearest distance either way, in input units."""
     d_pred_to_gt, _ = nearest_neighbors(pred_points, gt_points)
     d_gt_to_pred, _ = nearest_neighbors(gt_points, pred_points)
     return max(float(d_pred_to_gt.max()), float(d_gt_to_pred.max()))
 
 
 def unidirectional_hausdorff(partial_points: np.ndarray, pred_points: np.ndarray) -> float:
-    """UHD (fidelity): the largest distance from a partial-input point to the completion, in input units."""
+    """UHD (fidelity, paper Eq. 4): the largest distance from a partial-input point to the completion, input units."""
     if len(partial_points) == 0:
         return 0.0
     return float(nearest_neighbors(partial_points, pred_points)[0].max())
@@ -133,7 +134,7 @@ def completeness(pred_points: np.ndarray, gt_points: np.ndarray, threshold: floa
 def normal_consistency(
     pred_points: np.ndarray, pred_normals: np.ndarray, gt_points: np.ndarray, gt_normals: np.ndarray
 ) -> float:
-    """NC: mean ``|n_x . n_y|`` over predicted points x with y the nearest ground-truth point (1 = all agree)."""
+    """NC (paper Eq. 6): mean ``|n_x . n_y|`` over predicted points x, y the nearest ground-truth point (1 = agree)."""
     _, nearest = nearest_neighbors(pred_points, gt_points)
     return float(np.mean(_abs_cosines(pred_normals, gt_normals[nearest])))
 

@@ -1,4 +1,4 @@
-"""Signed distance fields of triangle meshes on the cell-centred grid (SPEC section 3), and their .npz files.
+"""Signed distance fields of triangle meshes on the cell-centred grid (``docs/conventions.md``), and their .npz files.
 
 Conventions: values in cube units, negative inside, positive outside; grids are (N, N, N) float32 indexed [x, y, z]
 at the cell centres of :func:`poclab.geometry.grid.grid_points`. Meshes are expected in cube coordinates already
@@ -11,15 +11,15 @@ Two sign methods:
     wheel; see :class:`MeshDistance`); the sign is negative where the generalized
     winding number w (libigl's fast winding number) has |w| > 1/2: w is about 1 inside an outward-facing closed
     mesh and about -1 inside an inward-facing one (inverted faces), so both give the same SDF; where w lies in
-    [0, 1], as for any outward-facing mesh, |w| > 1/2 is w > 1/2. Magnitude and sign are computed separately: libigl's
-    one-call winding-number signed distance returns magnitudes off by up to 0.1. On a watertight mesh the winding
+    [0, 1], as for any outward-facing mesh, |w| > 1/2 is w > 1/2. Magnitude and sign are computed separately, because
+    libigl's one-call winding-number signed distance does not return exact magnitudes. On a watertight mesh the winding
     number is constant on every connected region of grid points farther than one voxel from the surface (two
     neighbouring such points are joined by a segment that cannot cross the surface), so it is evaluated at every
     point of that one-voxel band but only at every fourth point (per axis) of the regions beyond it; a region whose
     samples do not agree clearly (or that holds no sample) is evaluated point by point. Open meshes are evaluated at
     every point.
 
-``shell`` (the paper's behaviour, robust to open and self-intersecting meshes)
+``shell`` (robust to open and self-intersecting meshes; akin to the paper's remeshing by voxelization, appendix C)
     With d the unsigned distance and h the shell half-width (default one voxel, 2/N), the shell is {d <= h}.
     Grid points with d > h that connect (6-neighbourhood) to the grid border form the outside; every other point is
     inside, so thin parts and open surfaces become solids dilated by h. Outside, sdf = d - h, the exact distance to
@@ -67,14 +67,14 @@ DISTANCE_BACKENDS = ("fcpw", "libigl")
 class MeshDistance:
     """Exact unsigned distance and fast winding number of one mesh, with the search trees built once.
 
-    Build it once and query it many times (e.g. for thousands of random training tiles); building costs about as
-    much as 50k point queries. Coordinates are whatever the mesh uses (cube units after normalization).
+    Build it once and query it many times (e.g. for thousands of random training tiles): building the trees costs
+    as much as a great many point queries. Coordinates are whatever the mesh uses (cube units after normalization).
 
-    Distances come from ``backend``: ``"fcpw"`` (the default where installed; a vectorized BVH, 0.63 s instead of
-    0.96 s for the 262k points of a 64^3 grid around a 56k-face mesh on 2 cores) or ``"libigl"`` (its AABB tree, in
-    float64). fcpw works in float32, so points and vertices are shifted to the mesh's bounding-box centre first: the
-    rounding error then stays near 1e-7 of the mesh size wherever the mesh lies. Both are exact closest-point
-    searches (tests compare them with a brute-force point-triangle reference).
+    Distances come from ``backend``: ``"fcpw"`` (the default where installed; a vectorized BVH, faster than libigl
+    on the batches of a grid, ``docs/performance.md``) or ``"libigl"`` (its AABB tree, in float64). fcpw works in
+    float32, so points and vertices are shifted to the mesh's bounding-box centre first: the rounding error then
+    stays near 1e-7 of the mesh size wherever the mesh lies. Both are exact closest-point searches (tests compare
+    them with a brute-force point-triangle reference).
     """
 
     def __init__(self, mesh: trimesh.Trimesh, backend: str | None = None):
@@ -154,12 +154,13 @@ def _check_points(points: np.ndarray) -> np.ndarray:
 
 
 def _coherent_order(points: np.ndarray) -> np.ndarray:
-    """A permutation of ``points`` (M, 3) that makes the tree queries about 10% cheaper, with identical results.
+    """A permutation of ``points`` (M, 3) that makes the tree queries cheaper, with identical results.
 
     Neighbouring queries descend the tree along nearly the same path, so visiting the points along a Morton
     (Z-order) curve keeps that path in cache. A parallel backend hands each thread one contiguous slice of a call's
-    points (libigl does), so the curve is cut into runs of :data:`_RUN` points that are dealt round-robin to as many groups as there are
-    threads: every slice then covers the whole domain and holds a like share of the hard (far-field) queries.
+    points (libigl does), so the curve is cut into runs of :data:`_RUN` points that are dealt round-robin to as many
+    groups as there are threads: every slice then covers the whole domain and holds a like share of the hard
+    (far-field) queries. The saving is measured in ``docs/performance.md``.
     """
     if len(points) <= _RUN:
         return np.arange(len(points))

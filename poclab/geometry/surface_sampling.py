@@ -1,9 +1,10 @@
 """Uniform (area-weighted) point samples on triangle-mesh surfaces, each with the normal of its face.
 
-The surface metrics of SPEC section 8 (Chamfer, Hausdorff, F-score, normal consistency) are estimated on such
-samples. The paper samples 1M points per surface; :data:`DEFAULT_POINTS` (100k) keeps an evaluation of one shape
-at about a second on two cores (nearest-neighbour queries grow costly, superlinearly in the number of points, when
-the two surfaces lie far apart), and the sample spacing it leaves on a unit-area surface is about 0.003.
+The surface metrics of the paper's appendix B (Chamfer, Hausdorff, F-score, normal consistency; ``docs/metrics.md``)
+are estimated on such samples. The paper samples 1M points per surface; :data:`DEFAULT_POINTS` (100k) keeps the
+evaluation of a whole split affordable on a CPU (nearest-neighbour queries grow costly, superlinearly in the number
+of points, when the two surfaces lie far apart; timings in ``docs/performance.md``), while the sample spacing it
+leaves, sqrt(area / points), about 0.003 on a unit-area surface, stays well under the F1 threshold of 0.02.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Random tiles near a surface, for P-VAE training (paper section 3.1, SPEC section 4).
+"""Random tiles near a surface, for P-VAE training (paper section 3.1; units: ``docs/conventions.md``).
 
 A training tile is a cube of side ``d`` sampled at ``p^3`` cell centres. Its centre is a uniform surface point moved
 by an offset ~ N(0, d/3) per axis, and ``d ~ U[d_min, d_max]`` (paper: [0.1, 1] in cube units). Values are divided

@@ -1,6 +1,6 @@
 """Cut an N^3 grid into (N/p)^3 tiles of p^3 samples and put them back, exactly.
 
-Token order (SPEC section 2): tiles in row-major [x, y, z] order, so token t has integer tile coordinates
+Token order (``docs/conventions.md``): tiles in row-major [x, y, z] order, so token t has integer tile coordinates
 (i, j, k) with t = (i * T + j) * T + k, T = N / p tiles per axis. Both functions work on numpy arrays and torch
 tensors alike and accept any number of leading batch dimensions.
 """

@@ -1,8 +1,9 @@
 """Frozen configurations of the P-VAE and the SDF-Latent-Transformer, with the named presets ``tiny`` and ``paper``.
 
-``paper`` is the architecture of the paper (N = 128, p = 32, tokens of 512 x 2^3 = 4096 numbers, a 20-layer SLT of
-width 2048; paper section 4). ``tiny`` keeps every code path (same stages, same token layout, same 4 x 4 x 4 = 64
-tokens) at N = 64, p = 16 with channel counts small enough that both models train on two CPU cores.
+``paper`` is the architecture of the paper (N = 128, p = 32 and tokens of 512 x 2^3 = 4096 numbers: paper section 3
+and appendix D, Table 13) with an SLT of 20 layers of width 2048, a size the paper does not state and the authors'
+code uses (``docs/differences.md``). ``tiny`` keeps every code path (same stages, same token layout, same
+4 x 4 x 4 = 64 tokens) at N = 64, p = 16 with channel counts small enough that both models train on two CPU cores.
 
 These configurations hold architecture only: what shapes the weights and the function they compute. Training
 settings (learning rates, batches, steps, the KL weight, the masking ratio) are the trainers' own frozen dataclasses,
@@ -36,7 +37,7 @@ LEGACY_TRAINING_FIELDS = {
 
 @dataclass(frozen=True)
 class PVAEConfig:
-    """The tile autoencoder, P-VAE (paper section 3.1, Figure 2).
+    """The tile autoencoder, P-VAE (paper section 3.1, Figure 2 left; architecture in appendix D).
 
     The encoder has one residual stage per resolution p, p/2, ..., 2 (so ``log2(p)`` stages, with
     ``encoder_channels[s]`` channels at stage s); the decoder has one DecoderLayer per doubling 2 -> 4 -> ... -> p
@@ -73,11 +74,11 @@ class PVAEConfig:
 
 @dataclass(frozen=True)
 class SLTConfig:
-    """The SDF-Latent-Transformer (paper section 3.2, Figure 3).
+    """The SDF-Latent-Transformer (paper section 3.2, Figure 2 right).
 
     ``norm_first=True`` (pre-LayerNorm blocks): the residual stream is normalized only by the final LayerNorm,
     the pairing of GPT-2, ViT and MAE; pre-norm stacks keep gradients well scaled through deep stacks (the
-    paper's 20 layers) and tolerate short warm-ups.
+    paper preset's 20 layers) and tolerate short warm-ups.
     """
 
     token_dim: int
@@ -188,8 +189,8 @@ def _tiny() -> ModelConfig:
         blocks_per_stage=2,  # the paper's 4 double the encoder's cost on a CPU
         clamp=4.0 / 16,  # four voxels either side of the surface
     )
-    # 6 layers: a 4-layer SLT's masked L1 was the same on training and validation shapes, so it lacked capacity
-    # rather than data (the model card).
+    # 6 layers rather than 4: a 4-layer SLT fits its training shapes no better than unseen ones, so it lacks
+    # capacity rather than data (the model card).
     slt = SLTConfig(token_dim=vae.token_dim, width=256, heads=8, ff_dim=512, layers=6, dropout=0.1)
     return ModelConfig(name="tiny", resolution=64, tile_size=16, vae=vae, slt=slt)
 

@@ -1,9 +1,9 @@
 """Tile masks from a cut plane: "I have the part of the object below this plane, complete the rest".
 
 A plane is given by a unit ``normal`` n and an ``offset`` c in cube units: the points x with n . x = c. The *given*
-side is n . x < c (below the plane when n = +y, since +y is up; SPEC section 2). The model sees whole tiles, so a tile
-is given exactly when its centre lies on the given side; moving the plane therefore changes the mask only when it
-passes a tile centre (every 2/T cube units along an axis, 0.5 for 4 x 4 x 4 tiles).
+side is n . x < c (below the plane when n = +y, since +y is up; ``docs/conventions.md``). The model sees whole
+tiles, so a tile is given exactly when its centre lies on the given side; moving the plane therefore changes the mask
+only when it passes a tile centre (every 2/T cube units along an axis, 0.5 for 4 x 4 x 4 tiles).
 
 Masks follow :mod:`poclab.models.masks`: (T^3,) bool in token order, True = unknown. The plane ``y = 0`` gives the
 bottom half, the paper's ``Half`` task.

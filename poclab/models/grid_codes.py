@@ -1,7 +1,8 @@
-"""A whole SDF grid through the P-VAE: tiles in, tokens out, and back (SPEC sections 2 and 5).
+"""A whole SDF grid through the P-VAE: tiles in, tokens out, and back (``docs/conventions.md``).
 
-The P-VAE sees one tile at a time, in tile-normalized units (the tile's side is 2); a completion, the latent cache,
-refinement and the reconstruction scores all need the same round trip for a full N^3 grid in cube units:
+The P-VAE sees one tile at a time, in tile-normalized units (distances divided by the tile's side 2p/N, so a voxel
+is 1/p); a completion, the latent cache, refinement and the reconstruction scores all need the same round trip for a
+full N^3 grid in cube units:
 
     sdf (N, N, N) --grid_to_tiles--> (T, p, p, p) --normalize--> P-VAE encoder means --> tokens [T, D]
     tokens [T, D] --P-VAE decoder--> (T, p, p, p) --denormalize--> tiles_to_grid --> sdf (N, N, N)

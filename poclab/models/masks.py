@@ -1,7 +1,7 @@
 """Tile masks for training and evaluating the SLT. Convention (as in MAE): mask = True means unknown (masked).
 
 A mask is a bool array [T^3] over the tokens in row-major [x, y, z] tile order (``tile_coords``), T tiles per axis.
-Up is +y, so "bottom" means low y (SPEC section 2).
+Up is +y, so "bottom" means low y (``docs/conventions.md``).
 
 Training strategies (paper section 3.2, drawn per example with the paper's mixture): ``random`` (35%, every tile
 masked with probability ``ratio``, 0.4 in the paper), ``octant`` (21.7%, all but one octant of the tile grid masked),

@@ -1,15 +1,17 @@
 """The Patch-VAE: a residual 3D-conv autoencoder from an SDF tile [B, 1, p, p, p] to a latent [B, C, 2, 2, 2].
 
-Architecture (paper appendix A, read as the regular pattern of SPEC section 5):
+Architecture (paper appendix D, Tables 10-13, read as the regular pattern of those tables, whose typos it leaves
+out; what poclab changes is in ``docs/differences.md``):
 
-- Encoder: one stage per resolution p, p/2, ..., 2. A stage is four ConvBlocks (Conv3d k3 s1 p1, BatchNorm3d, ReLU)
-  whose output is added to the stage input (broadcast for the one-channel SDF, a 1x1 conv where channel counts
-  change). Between stages a Downsample adds MaxPool(2) and a stride-2 Conv3d of the same tensor. A final 1x1 conv
-  gives 2C channels at 2^3: the mean and the log-variance of the posterior.
+- Encoder: one stage per resolution p, p/2, ..., 2. A stage is ``config.blocks_per_stage`` ConvBlocks (four in the
+  paper's Table 12; Conv3d k3 s1 p1, BatchNorm3d, ReLU) whose output is added to the stage input (broadcast for the
+  one-channel SDF, a 1x1 conv where channel counts change). Between stages a Downsample adds MaxPool(2) and a
+  stride-2 Conv3d of the same tensor. A final 1x1 conv gives 2C channels at 2^3: the mean and the log-variance of the
+  posterior.
 - Decoder: one DecoderLayer per doubling, each the sum of a stride-2 ConvTranspose3d branch and a
   Conv3d + BatchNorm3d + trilinear-upsample branch, then ReLU; a final 1x1 conv to one channel.
 
-Input values are tile SDFs divided by the tile side (SPEC section 4), clipped to +-``config.clamp`` by
+Input values are tile SDFs divided by the tile side (``docs/conventions.md``), clipped to +-``config.clamp`` by
 :meth:`PVAE.clip` (the training loop clips its targets with the same method).
 """
 
@@ -69,7 +71,8 @@ class DecoderLayer(nn.Module):
 
     def __init__(self, in_channels: int, out_channels: int) -> None:
         super().__init__()
-        # kernel 3, stride 2, padding 1: output (d-1)*2 - 2 + 3 + output_padding = 2d needs output_padding 1
+        # kernel 3, stride 2, padding 1: output (d-1)*2 - 2 + 3 + output_padding = 2d needs output_padding 1 (the
+        # paper's Table 11 says "output padding 2", which would give 2d + 1, not the table's own output size 2d)
         self.transposed = nn.ConvTranspose3d(in_channels, out_channels, 3, stride=2, padding=1, output_padding=1)
         self.conv = nn.Conv3d(in_channels, out_channels, 3, padding=1, bias=False)
         self.norm = nn.BatchNorm3d(out_channels)
@@ -239,9 +242,10 @@ def pvae_loss(
     sum(w |recon - target|) / sum(w), e.g. to favour voxels near the surface without changing the loss scale.
     ``target`` should already be clipped with :meth:`PVAE.clip`.
 
-    This is the paper's loss (mean absolute error plus KL). The authors' code, following Stable Diffusion's
-    autoencoder, also learns a log-variance s on the reconstruction term (L1 / exp(s) + s); we leave it out, so the
-    KL weight acts on the plain L1 (with s = 0 the two agree; a learned s > 0 would shrink L1 against the KL).
+    This is the paper's loss (section 3.1: mean absolute error plus KL). The authors' code, following Stable
+    Diffusion's autoencoder, also learns a log-variance s on the reconstruction term (L1 / exp(s) + s); we leave it
+    out, so the KL weight acts on the plain L1 (with s = 0 the two agree; a learned s > 0 would shrink L1 against the
+    KL).
     """
     error = (recon - target).abs()
     if weights is None:

@@ -1,4 +1,4 @@
-"""The SDF-Latent-Transformer: completes a grid of tile tokens in one forward pass (paper section 3.2, Figure 3).
+"""The SDF-Latent-Transformer: completes a grid of tile tokens in one forward pass (paper section 3.2, Figure 2 right).
 
 :meth:`SLT.forward` reads as the paper's pipeline:
 
@@ -11,7 +11,7 @@
 
 Unlike MAE, whose encoder sees only the visible patches, the mask tokens go through the whole encoder here, as in
 BERT and SimMIM. The loss, :func:`slt_loss`, weighs the masked and the given tokens by their shares (paper
-equation for the SLT's objective, section 3.2).
+section 3.2, Eqs. 1 and 2).
 
 Tokens are the flattened P-VAE posterior means, [C, 2, 2, 2] -> C * 8 numbers, in the row-major [x, y, z] tile
 order of :func:`poclab.geometry.tiles.tile_coords` (``docs/conventions.md``).
@@ -98,7 +98,7 @@ def check_tokens_and_mask(tokens: torch.Tensor, mask: torch.Tensor, config: SLTC
 
 
 def slt_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
-    """alpha * L1_masked + beta * L1_nonmasked per example, averaged over the batch; -> (loss, logs).
+    """alpha * L1_masked + beta * L1_nonmasked per example (paper Eqs. 1 and 2), batch-averaged; -> (loss, logs).
 
     pred, target [B, T, D]; mask [B, T] bool (True = masked). With M masked tokens of N per example,
     alpha = M / N and beta = (N - M) / N, so every tile weighs the same whatever the mask; a term whose token set

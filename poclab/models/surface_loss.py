@@ -1,5 +1,6 @@
 """An optional extra term for SLT training: the predicted tokens of masked surface tiles, decoded by the frozen
-P-VAE decoder and compared with the ground-truth SDF (not part of the paper, whose loss is the latent L1 alone).
+P-VAE decoder and compared with the ground-truth SDF (not part of the paper, whose loss is the latent L1 alone,
+Eqs. 1 and 2).
 
 Why: an L1 regression of latents predicts, where a thin wall may or may not be, a compromise between the two codes,
 and that decodes to an SDF just above zero: no surface. The latent loss cannot see this (the compromise is close

@@ -1,4 +1,4 @@
-"""Training: the P-VAE on tiles, then the SLT on the frozen P-VAE's latents (paper section 4).
+"""Training: the P-VAE on tiles, then the SLT on the frozen P-VAE's latents (paper sections 3.1 and 3.2, appendix E).
 
 - :mod:`~poclab.train.engine`: the loop shared by both trainers (schedule, DDP, logging, checkpoints, stops);
 - :mod:`~poclab.train.run_dir`: a run's directory and the checks that make ``--resume`` safe;

@@ -30,6 +30,6 @@ def cache_key(identity: dict, sort_keys: bool = True) -> str:
     """16 hex digits of the SHA-256 of ``identity`` as JSON: the name of a cache built from exactly these inputs.
 
     ``sort_keys=False`` hashes the keys in insertion order, which is how the latent cache has always named its
-    files; changing that would rebuild every existing latent cache (minutes per thousand shapes).
+    files; changing that would rebuild every existing latent cache (one P-VAE encoding of every shape).
     """
     return hashlib.sha256(json.dumps(identity, sort_keys=sort_keys).encode()).hexdigest()[:16]

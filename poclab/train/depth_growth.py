@@ -1,7 +1,8 @@
 """Function-preserving depth growth of an SLT: more layers, the same function (the "deeper" step of Net2Net).
 
-``poclab train slt --init CKPT`` uses it when CKPT has fewer layers than the preset: the shipped 6-layer tiny SLT
-started from a 4-layer one this way (the model card). Not part of the paper.
+``poclab train slt --init CKPT`` uses it when CKPT has fewer layers than the preset, so that a deeper SLT goes on
+from what a shallower one has learned instead of starting over (the model card says how the shipped SLT used it).
+Not part of the paper.
 """
 
 from __future__ import annotations

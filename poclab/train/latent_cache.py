@@ -1,16 +1,18 @@
 """Frozen P-VAE means of every shape's grid tiles, computed once and cached on disk for SLT training.
 
-The SLT learns to predict the encoder means of complete shapes (SPEC section 6); the P-VAE is frozen, so encoding
+The SLT learns to predict the encoder means of complete shapes (paper section 3.2); the P-VAE is frozen, so encoding
 every shape again at every step would only burn time. ``<cache>/latents-<key>.npy`` holds an (S, T, D) float32 array:
 S shapes in the order given, T = (N/p)^3 tokens in row-major tile order, D = token size. ``key`` hashes the P-VAE
 checkpoint's bytes and the data set's contents, so retraining either gives a new cache instead of a stale one. A
 cache file that cannot be read or holds another array (truncated by a full disk, overwritten) is said on stderr and
 computed again.
 
-SLT-AD trains towards *refined* codes instead (paper appendix C.1): with ``refine`` settings, the cache holds the
+SLT-AD trains towards *refined* codes instead (paper appendix A.1): with ``refine`` settings, the cache holds the
 codes of :func:`poclab.complete.refine.refine_codes` in ``<cache>/refined-<key>.npy``, the key also hashing the
 settings. Shape s is refined with the seed ``SeedSequence([settings.seed, s])``, so each shape gets its own noise and
-the cache is reproducible. Refinement takes seconds per shape, so every shape is its own resumable part.
+the cache is reproducible. Refinement runs the decoder forward and backward once per Adam step (200 steps per shape
+at the paper's settings, appendix E.2; timings in ``docs/performance.md``), far more work per shape than one
+encoding, so every refined shape is its own resumable part.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The P-VAE's training tiles, built once per data set and cached on disk (SPEC section 4).
+"""The P-VAE's training tiles, built once per data set and cached on disk (paper section 3.1).
 
 A bank holds, for every training shape, the ``(N/p)^3`` tiles of its own SDF grid (what the model sees when it
 completes a shape) and ``surface_tiles`` random tiles near its surface from

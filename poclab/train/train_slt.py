@@ -1,4 +1,4 @@
-"""Training the SDF-Latent-Transformer on cached P-VAE means of complete shapes (paper sections 3.2 and 4).
+"""Training the SDF-Latent-Transformer on cached P-VAE means of complete shapes (paper section 3.2, appendix E.3).
 
 Every example is one shape's T tokens with a mask drawn by :func:`~poclab.models.masks.sample_training_mask`
 (Random / Octant / Half / Slice, seeded by step, rank and position in the batch); the target is the same tokens, and
@@ -6,7 +6,7 @@ the loss is :func:`~poclab.models.slt.slt_loss` (masked and known tokens weighte
 schedule with warm-up (:class:`SLTTrainConfig`). The P-VAE is frozen and never run during training: its means come
 from :mod:`poclab.train.latent_cache`.
 
-With ``targets="refined"`` the run trains **SLT-AD** (paper appendix C.1): the inputs stay the encoder means of the
+With ``targets="refined"`` the run trains **SLT-AD** (paper appendix A.1): the inputs stay the encoder means of the
 given tiles (what the SLT sees of a partial shape at completion time), but the targets of every tile, given or not,
 are the AutoDecoder-refined codes of the complete shape (:mod:`poclab.complete.refine`), cached beside the means.
 
@@ -45,8 +45,8 @@ from poclab.train.truth_tile_cache import build_truth_tile_cache
 from poclab.train.run_dir import NO_TRAINING_SHAPES, RunDir, portable_settings
 
 
-# Per preset, the settings an SLTTrainConfig leaves to the preset (None): the paper's (section 4 and the authors'
-# code) and a schedule for two CPU cores (the shipped tiny SLT trained longer, in stages: the model card).
+# Per preset, the settings an SLTTrainConfig leaves to the preset (None): the paper's (appendix E.3) and a schedule
+# for two CPU cores (the shipped tiny SLT's own schedule is in the model card).
 PRESET_DEFAULTS = {
     "paper": dict(steps=120_000, batch=64, lr=1e-5, warmup=1400),
     "tiny": dict(steps=8000, batch=64, lr=3e-4, warmup=200),

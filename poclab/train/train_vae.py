@@ -1,4 +1,4 @@
-"""Training the P-VAE on a tile bank (paper sections 3.1 and 4), one process or many (torchrun).
+"""Training the P-VAE on a tile bank (paper section 3.1, appendix E.1), one process or many (torchrun).
 
 The loss is the L1 error of clamped tile SDFs weighted toward the surface, plus ``kl_weight`` times the KL term::
 
@@ -37,8 +37,9 @@ from poclab.train.cache_keys import dataset_fingerprint
 from poclab.train.tile_bank import TileBank, TileBankConfig, build_tile_bank, shape_mesh
 
 
-# Per preset, the settings a VAETrainConfig leaves to the preset (None): the paper's (section 4) and, for tiny, a
-# smaller batch for two CPU cores.
+# Per preset, the settings a VAETrainConfig leaves to the preset (None): the paper's batch and learning rate
+# (appendix E.1), the KL weight of the authors' code (the paper states none) and, for tiny, a smaller batch for two
+# CPU cores.
 PRESET_DEFAULTS = {
     "paper": dict(batch=128, lr=1e-4, kl_weight=1e-6),
     "tiny": dict(batch=64, lr=1e-4, kl_weight=1e-6),
@@ -79,8 +80,9 @@ def surface_weights(target: torch.Tensor, tile_size: int, strength: float, band_
 def reconstruction_scores(model: PVAE, records: Sequence, config: ModelConfig, points: int = 20_000) -> dict:
     """Mean reconstruction IoU and F1 over ``records`` (P-VAE in eval mode; F1 on ``points`` surface samples).
 
-    A progress signal during training: 20k points keep it cheap but bias F1 low by the sample spacing (a shape
-    against itself scores about 0.90), so compare it across steps, not with the evaluation's F1 at 100k points.
+    A progress signal during training: 20k points keep it cheap but bias F1 low by the sample spacing, even for a
+    shape scored against itself (``docs/metrics.md``), so compare it across steps, not with the evaluation's F1 at
+    100k points.
     """
     ious, f1s = [], []
     for record in records:

@@ -1,17 +1,17 @@
 """The ground-truth tiles of every training shape, cached on disk once for the decoded-SDF term of SLT training.
 
 The term (:mod:`poclab.models.surface_loss`) compares decoded predictions with each batch's ground-truth tiles.
-Loading and tiling a batch's 32 shape files takes a fifth of a training step on 2 CPU cores, and the same files
-come back every epoch. ``<cache>/truth-<key>.npy`` holds all of them as one (S, T, p, p, p) float32 array:
+Loading and tiling a batch's shape files anew at every step is a sizeable share of a training step on a CPU, and the
+same files come back every epoch; reading the batch's rows of one array is far cheaper (both are measured in
+``docs/performance.md``). ``<cache>/truth-<key>.npy`` holds all of them as one (S, T, p, p, p) float32 array:
 S shapes in the order given, T tiles in row-major tile order, tile-normalized
 (:func:`poclab.geometry.tile_sampling.normalized_grid_tiles`, the very values the direct path computes, so a run
 with the cache and one without it train the same, bit for bit). It is opened memory-mapped: a step reads its
 batch's rows, and the operating system keeps what fits in its page cache.
 
-Size: S * N^3 * 4 bytes, 1 MiB per shape at 64^3 (4917 shapes: 5.2 GB of disk). ``key`` hashes the data set's
-contents and the tiling, so new data gives a new cache instead of a stale one. The file is written whole and then
-renamed into place; an interrupted build starts over (13 s for 4917 shapes at 64^3 here, read just before by the
-data set's fingerprint). A batch of 32 then takes about 0.05 s to read, against 0.4 s to load and tile its files.
+Size: S * N^3 * 4 bytes, 1 MiB per shape at 64^3. ``key`` hashes the data set's contents and the tiling, so new
+data gives a new cache instead of a stale one. The file is written whole and then renamed into place; an interrupted
+build starts over, which costs little: one pass over shape files that the data set's fingerprint has just read.
 """
 
 from __future__ import annotations

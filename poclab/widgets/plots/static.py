@@ -4,8 +4,8 @@ Each function returns a :class:`matplotlib.figure.Figure` built without pyplot (
 open), or draws into a given ``ax``. The interactive :class:`~poclab.widgets.viewers.slice_viewer.SliceViewer` renders
 through :func:`draw_sdf_slice` too, so the widget and its fallback always agree.
 
-Conventions (SPEC section 2): grids are indexed [x, y, z] over the cube [-1, 1]^3, +y is up, negative is inside.
-Slices are drawn with +y (or +z for a y-slice) pointing up the page.
+Conventions (``docs/conventions.md``): grids are indexed [x, y, z] over the cube [-1, 1]^3, +y is up, negative is
+inside. Slices are drawn with +y (or +z for a y-slice) pointing up the page.
 """
 
 from __future__ import annotations

@@ -2,8 +2,8 @@
 
 It draws the two arrays of :func:`poclab.geometry.chamfer_by_tile.chamfer_by_tile` (completion -> ground truth,
 which spurious parts raise, and ground truth -> completion, which missing parts raise) as one row each, with one
-panel per layer of tiles along y (up, SPEC section 2): panel j shows the tiles (i, j, k) with x across and z down.
-Given tiles (``mask`` False) are marked with a dot, so a share in a given tile reads as a seam.
+panel per layer of tiles along y (up, ``docs/conventions.md``): panel j shows the tiles (i, j, k) with x across and
+z down. Given tiles (``mask`` False) are marked with a dot, so a share in a given tile reads as a seam.
 
 Built without pyplot (nothing global is left open), like :mod:`poclab.widgets.plots.static`.
 """

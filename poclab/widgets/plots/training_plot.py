@@ -72,7 +72,8 @@ class LossPlot(Viewer):
     Args:
         keys: the loss terms to draw (see :func:`plot_losses`).
         title: the plot's title.
-        redraw_every: redraw after every this many rows (a redraw costs a few tens of milliseconds).
+        redraw_every: redraw after every this many rows (each redraw renders a whole matplotlib figure to PNG, so
+            redrawing less often keeps the plot from slowing the training it shows).
         log_scale: a logarithmic loss axis.
 
     ``rows`` holds every row received; ``image`` is the ipywidgets.Image whose value is replaced.

@@ -7,8 +7,8 @@ indices 0) and draw nothing. A new surface that fits reuses the same BufferAttri
 only when it outgrows the capacity is a new, larger geometry built and set on the meshes that show it (the
 attributes of a geometry cannot be swapped once the browser has it).
 
-All arrays handed to pythreejs are plain float32 / uint32 numpy arrays (SPEC section 10: other dtypes make traittypes
-print a warning into the notebook).
+All arrays handed to pythreejs are plain float32 / uint32 numpy arrays: other dtypes make traittypes print a warning
+into the notebook.
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@
 :class:`ComparisonViewer` shows a :class:`poclab.evaluate.compare.Comparison` (anything with ``partial``,
 ``result.mesh``, ``ground_truth``, ``result.timings`` and ``metrics_table()``); :meth:`ComparisonViewer.show`
 swaps all three surfaces and both texts in place, so a slider callback never makes a new widget.
-:func:`plot_comparison` is the static matplotlib twin. Meshes are in cube coordinates, +y up (SPEC section 2).
+:func:`plot_comparison` is the static matplotlib twin. Meshes are in cube coordinates, +y up (``docs/conventions.md``).
 """
 
 from __future__ import annotations

@@ -1,14 +1,14 @@
 """An interactive 3D mesh viewer (pythreejs) with orbit controls, in-place updates and optional linked cameras.
 
-The scene is set up for poclab's cube [-1, 1]^3 with +y up (SPEC section 2): the camera looks at the origin from
-the front-right-above, so "bottom" (low y) is at the bottom of the picture. A key light from the default viewpoint's
-side and a weaker fill light from the opposite side keep every side of a shape readable.
+The scene is set up for poclab's cube [-1, 1]^3 with +y up (``docs/conventions.md``): the camera looks at the origin
+from the front-right-above, so "bottom" (low y) is at the bottom of the picture. A key light from the default
+viewpoint's side and a weaker fill light from the opposite side keep every side of a shape readable.
 
-Facts about the widget stack that shape this module (SPEC section 10): vertex normals are computed here and passed
-in (no ``computeVertexNormals`` round trip). Linked viewers look through one shared camera rather than linking the
-cameras' ``position`` and ``quaternion`` with ``jslink``: a linked camera that receives its new position pushes its
-old quaternion back through the other link, so three or more linked views drifted apart (measured in headless
-Chromium). With one camera every renderer redraws from the same object whenever a drag ends.
+Facts about the widget stack (pythreejs in JupyterLab) that shape this module: vertex normals are computed here and
+passed in (no ``computeVertexNormals`` round trip). Linked viewers look through one shared camera rather than linking
+the cameras' ``position`` and ``quaternion`` with ``jslink``: a linked camera that receives its new position pushes
+its old quaternion back through the other link, so three or more linked views drift apart. With one camera every
+renderer redraws from the same object whenever a drag ends.
 """
 
 from __future__ import annotations

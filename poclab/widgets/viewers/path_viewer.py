@@ -6,7 +6,7 @@ live, and each position is decoded once (the viewer keeps what it has shown).
 
 :func:`plot_path` (surfaces at a few positions, side by side) and :func:`plot_path_scores` (scores along the path,
 one line per method) are the static matplotlib figures for places where widgets do not render. Grids are (N, N, N)
-SDFs over [-1, 1]^3 indexed [x, y, z], negative inside, +y up (SPEC section 2); a single tile fills the cube.
+SDFs over [-1, 1]^3 indexed [x, y, z], negative inside, +y up (``docs/conventions.md``); a single tile fills the cube.
 """
 
 from __future__ import annotations

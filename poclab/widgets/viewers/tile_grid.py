@@ -1,8 +1,8 @@
 """The tile grid in 3D: a T^3 grid of cubes coloured by a tile mask, and a wireframe overlay for a mesh viewer.
 
-Tiles follow poclab's token order (SPEC section 2): token t has tile coordinates (i, j, k) with
+Tiles follow poclab's token order (``docs/conventions.md``): token t has tile coordinates (i, j, k) with
 t = (i * T + j) * T + k and covers [-1 + i*s, -1 + (i+1)*s] x ... with side s = 2 / T. A mask has one entry per
-token, 1 = masked (unknown), 0 = known, as in MAE (SPEC section 7).
+token, 1 = masked (unknown), 0 = known, as in MAE (``docs/conventions.md``, "Masks").
 """
 
 from __future__ import annotations
@@ -97,7 +97,8 @@ class TileOverlay:
     """Tile borders as thin grey lines plus one highlighted tile as a green box, to add to a :class:`MeshViewer`.
 
     ``group`` is the pythreejs object to add (``viewer.add(overlay.group)``). :meth:`select` moves the highlight by
-    changing the box's ``position`` (which redraws, unlike ``rotation``; SPEC section 10), never its geometry.
+    changing the box's ``position``, never its geometry: pythreejs redraws when an object's ``position`` is set from
+    Python, but not when its ``rotation`` is.
     """
 
     def __init__(self, tiles_per_axis: int, tile: tuple[int, int, int] | None = None):

@@ -1,9 +1,9 @@
 """Click tiles to hide them: a T^3 tile mask as T layers of T x T toggle buttons.
 
-Token order and coordinates as everywhere in poclab (SPEC section 2): token t = (i * T + j) * T + k for tile (i, j, k)
-along x, y, z; +y is up. The picker shows one T x T grid per y-layer, the top layer (j = T - 1) first, so the stack
-reads like the object from top to bottom; inside a layer, x grows to the right and z grows down the page (toward a
-viewer looking from +z). A pressed button is a hidden (unknown) tile: mask True, as in MAE.
+Token order and coordinates as everywhere in poclab (``docs/conventions.md``): token t = (i * T + j) * T + k for
+tile (i, j, k) along x, y, z; +y is up. The picker shows one T x T grid per y-layer, the top layer (j = T - 1) first,
+so the stack reads like the object from top to bottom; inside a layer, x grows to the right and z grows down the page
+(toward a viewer looking from +z). A pressed button is a hidden (unknown) tile: mask True, as in MAE.
 """
 
 from __future__ import annotations
