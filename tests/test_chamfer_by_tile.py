@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import trimesh
 
+from conftest import sphere_at
 from poclab.errors import MeshError
 from poclab.geometry.chamfer_by_tile import chamfer_by_tile
 from poclab.geometry.metrics import MetricConfig, compute_metrics
@@ -14,14 +15,8 @@ from poclab.geometry.tiles import point_tiles
 CONFIG = MetricConfig(points=20_000, seed=3)
 
 
-def sphere(radius: float, centre=(0.0, 0.0, 0.0)) -> trimesh.Trimesh:
-    mesh = trimesh.creation.icosphere(subdivisions=5, radius=radius)
-    mesh.apply_translation(centre)
-    return mesh
-
-
 def test_shares_sum_to_the_cd_of_compute_metrics():
-    pred, truth = sphere(0.5, (0.05, -0.1, 0.0)), sphere(0.45)
+    pred, truth = sphere_at(0.5, (0.05, -0.1, 0.0)), sphere_at(0.45)
     to_truth, to_pred = chamfer_by_tile(pred, truth, 4, CONFIG)
     assert to_truth.shape == to_pred.shape == (64,) and (to_truth >= 0).all() and (to_pred >= 0).all()
     assert to_truth.sum() + to_pred.sum() == pytest.approx(compute_metrics(pred, truth, config=CONFIG)["cd"], rel=1e-9)
@@ -29,7 +24,7 @@ def test_shares_sum_to_the_cd_of_compute_metrics():
 
 def test_concentric_spheres_share_equally_among_octants_and_match_the_analytic_cd():
     r_pred, r_truth = 0.5, 0.4
-    to_truth, to_pred = chamfer_by_tile(sphere(r_pred), sphere(r_truth), 2, CONFIG)
+    to_truth, to_pred = chamfer_by_tile(sphere_at(r_pred), sphere_at(r_truth), 2, CONFIG)
     # every nearest distance is the gap between the radii (up to the facets), at the scale of the truth's diagonal
     diagonal = 2 * r_truth * np.sqrt(3)
     expected = 1000 * ((r_pred - r_truth) / diagonal) ** 2
@@ -39,7 +34,7 @@ def test_concentric_spheres_share_equally_among_octants_and_match_the_analytic_c
 
 
 def test_a_spurious_part_shows_in_its_own_tile_and_one_direction():
-    truth = sphere(0.4)
+    truth = sphere_at(0.4)
     blob = trimesh.creation.box(extents=(0.1, 0.1, 0.1))
     blob.apply_translation((0.75, 0.75, 0.75))
     to_truth, to_pred = chamfer_by_tile(trimesh.util.concatenate([truth, blob]), truth, 4, CONFIG)
@@ -50,7 +45,7 @@ def test_a_spurious_part_shows_in_its_own_tile_and_one_direction():
 
 def test_empty_completion_and_empty_truth():
     empty = trimesh.Trimesh(vertices=np.zeros((0, 3)), faces=np.zeros((0, 3), dtype=np.int64))
-    to_truth, to_pred = chamfer_by_tile(empty, sphere(0.4), 4, CONFIG)
+    to_truth, to_pred = chamfer_by_tile(empty, sphere_at(0.4), 4, CONFIG)
     assert (to_truth == 0).all() and np.isinf(to_pred).all()
     with pytest.raises(MeshError, match="ground-truth mesh has no surface"):
-        chamfer_by_tile(sphere(0.4), empty, 4, CONFIG)
+        chamfer_by_tile(sphere_at(0.4), empty, 4, CONFIG)

@@ -16,16 +16,7 @@ from poclab.models.checkpoint import (
     read_checkpoint,
     save_checkpoint,
 )
-from poclab.models.config import ModelConfig, PVAEConfig, SLTConfig
-
-
-def small_config(name: str = "small", resolution: int = 32) -> ModelConfig:
-    """A P-VAE on 8^3 tiles and a 1-layer SLT: every code path of the presets at a fraction of the cost."""
-    vae = PVAEConfig(tile_size=8, encoder_channels=(4, 8, 8), latent_channels=4, decoder_channels=(8, 4),
-                     blocks_per_stage=1, clamp=0.5)
-    slt = SLTConfig(token_dim=vae.token_dim, tiles_per_axis=resolution // 8, width=32, heads=2, ff_dim=32, layers=1,
-                    dropout=0.0)
-    return ModelConfig(name=name, resolution=resolution, tile_size=8, vae=vae, slt=slt)
+from conftest import small_config  # defined once in conftest; other test files still import it from here
 
 
 @pytest.fixture()

@@ -16,7 +16,7 @@ import torch
 
 from poclab.errors import CheckpointError
 from poclab.models.checkpoint import build_model, load_checkpoint, read_checkpoint, save_checkpoint
-from test_checkpoint import small_config
+from conftest import small_config
 
 
 def leave_marker(path: str) -> None:
@@ -96,6 +96,17 @@ def test_a_pickled_callable_or_foreign_global_is_refused_and_never_run(checkpoin
         assert "sources you trust" in message and "`poclab export`" in message
         assert "truncated" not in message
     assert not marker.exists()
+
+
+def test_plain_values_in_a_pickle_the_safe_loader_cannot_read_are_refused_too(checkpoint_payload, tmp_path):
+    """Pickle protocol 4 (torch.save writes 2) uses opcodes the weights-only unpickler does not take."""
+    bad = tmp_path / "protocol4.pt"
+    torch.save(checkpoint_payload, bad, pickle_protocol=4)
+    with pytest.raises(CheckpointError) as info:
+        read_checkpoint(bad)
+    message = str(info.value)
+    assert "\n" not in message and "refused" in message and "does not read" in message
+    assert "nothing in it was executed" in message and "`poclab export`" in message
 
 
 def test_the_traps_do_run_code_when_unpickled_unsafely(checkpoint_payload, tmp_path):

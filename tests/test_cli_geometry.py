@@ -108,6 +108,7 @@ def test_bad_mesh_via_subprocess_has_no_traceback(tmp_path):
     assert result.stderr.startswith("poclab: error: ") and "Traceback" not in result.stderr
 
 
+@pytest.mark.slow  # a timing benchmark on the 40k-face bunny: its run time follows the machine's load
 def test_sdf_benchmark_report_shape():
     report = run_sdf_benchmark(resolutions=(16,), repeats=1)
     assert report["faces"] > 40000

@@ -7,23 +7,20 @@ import math
 
 import numpy as np
 import pytest
-import trimesh
 
+from conftest import sphere_at, sphere_sdf_grid
 from poclab.cli import main
-from poclab.geometry.grid import grid_points
 from poclab.geometry.metrics import METRIC_NAMES
 
 
 def write_sphere(path, radius, center=(0.0, 0.0, 0.0)):
-    mesh = trimesh.creation.icosphere(subdivisions=4, radius=radius)
-    mesh.apply_translation(center)
-    mesh.export(path)
+    sphere_at(radius, center, subdivisions=4).export(path)
     return path
 
 
 def write_sphere_npz(path, resolution, radius, center=None, scale=None):
     """An SDF file of a sphere of ``radius`` (cube units) at the cube's centre, optionally with a normalization."""
-    sdf = (np.linalg.norm(grid_points(resolution), axis=1) - radius).reshape((resolution,) * 3).astype(np.float32)
+    sdf = sphere_sdf_grid(resolution, radius).astype(np.float32)
     extra = {} if center is None else {"center": np.asarray(center, dtype=np.float64), "scale": np.float64(scale)}
     np.savez(path, sdf=sdf, resolution=np.int64(resolution), **extra)
     return path

@@ -19,12 +19,9 @@ from poclab.models.checkpoint import build_model, load_checkpoint, read_checkpoi
 
 
 @pytest.fixture
-def small_run(tmp_path):
+def small_run(tmp_path, synthetic_dataset):
     """A 2-shape data set at 32^3 and small untrained models: (data root, P-VAE path, SLT path)."""
-    from poclab.data.dataset import build_dataset
-
-    root = build_dataset(tmp_path / "ds", count=2, resolution=32, categories=("vase",), splits=(0.5, 0.0, 0.5),
-                         progress=False)
+    root = synthetic_dataset(2, 32, categories=("vase",), splits=(0.5, 0.0, 0.5))
     pvae, slt = save_small_models(tmp_path)
     return root, pvae, slt
 

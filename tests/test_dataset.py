@@ -231,6 +231,7 @@ def _children(pid: int) -> set[int]:
     return found
 
 
+@pytest.mark.slow  # a 200-shape build in a subprocess with its worker pool, stopped part way
 @pytest.mark.skipif(not Path("/proc/self/stat").is_file(), reason="reads the process table from Linux /proc")
 def test_sigterm_stops_the_worker_pool_and_keeps_the_shapes_built(tmp_path):
     out = tmp_path / "ds"

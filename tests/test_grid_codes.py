@@ -8,7 +8,7 @@ import torch
 from poclab.geometry.tile_sampling import denormalize_grid_tiles, normalize_grid_tiles
 from poclab.geometry.tiles import grid_to_tiles, tiles_to_grid
 from poclab.models import PVAE, decode_grid, encode_grid, reconstruct_grid
-from test_checkpoint import small_config
+from conftest import small_config
 
 RESOLUTION = 32
 

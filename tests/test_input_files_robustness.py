@@ -61,9 +61,9 @@ def test_the_splits_error_states_that_train_must_be_positive(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def small_dataset(tmp_path_factory) -> Path:
-    return build_dataset(tmp_path_factory.mktemp("ds") / "ds", 2, resolution=16, categories=("vase",),
-                         splits=(0.5, 0.0, 0.5), progress=False)
+def small_dataset(built_dataset) -> Path:
+    """Shared, read only: each test copies it before damaging its index."""
+    return built_dataset(2, 16, categories=("vase",), splits=(0.5, 0.0, 0.5))
 
 
 def _without(key):

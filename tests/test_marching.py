@@ -6,14 +6,11 @@ import numpy as np
 import pytest
 import trimesh
 
+from conftest import sphere_sdf_grid
 from poclab.errors import SDFError
 from poclab.geometry.grid import Normalization, grid_points
 from poclab.geometry.marching import sdf_to_mesh
 from poclab.geometry.sdf import mesh_to_sdf
-
-
-def analytic_sphere_grid(n: int, r: float) -> np.ndarray:
-    return (np.linalg.norm(grid_points(n), axis=1) - r).reshape(n, n, n)
 
 
 def test_vertices_follow_the_cell_centre_convention():
@@ -52,13 +49,13 @@ def test_torus_round_trip_keeps_its_hole(torus_mesh):
 
 
 def test_level_offsets_the_surface():
-    grid = analytic_sphere_grid(32, 0.5)
+    grid = sphere_sdf_grid(32, 0.5)
     mesh = sdf_to_mesh(grid, level=0.1)
     np.testing.assert_allclose(np.linalg.norm(mesh.vertices, axis=1), 0.6, atol=0.01)
 
 
 def test_normalization_maps_back_to_mesh_coordinates():
-    grid = analytic_sphere_grid(32, 0.5)
+    grid = sphere_sdf_grid(32, 0.5)
     normalization = Normalization(center=(10.0, 0.0, -5.0), scale=0.25)
     cube = sdf_to_mesh(grid)
     world = sdf_to_mesh(grid, normalization=normalization)
@@ -67,7 +64,7 @@ def test_normalization_maps_back_to_mesh_coordinates():
 
 
 def test_a_shape_cut_by_the_border_is_closed_with_caps_on_the_cube_faces():
-    grid = analytic_sphere_grid(32, 0.5)
+    grid = sphere_sdf_grid(32, 0.5)
     grid[:16] = -0.2  # the low-x half is "inside" up to the border
     mesh = sdf_to_mesh(grid)
     assert mesh.is_watertight
@@ -86,7 +83,7 @@ def test_no_zero_crossing_is_an_error(value):
 def test_malformed_grids_are_errors():
     with pytest.raises(SDFError, match="cubic"):
         sdf_to_mesh(np.zeros((4, 4)))
-    grid = analytic_sphere_grid(8, 0.5)
+    grid = sphere_sdf_grid(8, 0.5)
     grid[0, 0, 0] = np.nan
     with pytest.raises(SDFError, match="NaN"):
         sdf_to_mesh(grid)

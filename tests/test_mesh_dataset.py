@@ -251,6 +251,7 @@ def test_reading_a_mesh_folder_as_a_data_set_says_how_to_make_one(source):
         open_split(source, "train", RES)
 
 
+@pytest.mark.slow  # a 64^3 build of the folder, then training and evaluation through the CLI
 def test_train_and_evaluate_take_a_mesh_folder_as_data(source, tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("POCLAB_CACHE", str(tmp_path / "cache"))
     assert main(["train", "vae", "--data", str(source), "--steps", "1", "--quiet"]) == 2  # the 16^3 SDF file
@@ -266,6 +267,7 @@ def test_train_and_evaluate_take_a_mesh_folder_as_data(source, tmp_path, capsys,
                  "--limit", "1", "--points", "500"]) == 0
 
 
+@pytest.mark.slow  # a 64^3 build of the folder, then training through the CLI
 def test_cli_builds_it_and_training_reads_it(source, tmp_path, capsys):
     out = tmp_path / "data"
     (source / "boxes" / "grid.npz").unlink()  # a 16^3 grid; the tiny preset works at 64^3
@@ -281,6 +283,7 @@ def test_cli_builds_it_and_training_reads_it(source, tmp_path, capsys):
     assert (run / "pvae.pt").is_file()
 
 
+@pytest.mark.slow  # a 64^3 build, then torchrun starts two training processes
 def test_torchrun_runs_the_train_slt_command_on_two_gloo_processes(source, tmp_path, capsys):
     # The README's scale-out command, on two CPU processes: rank 0 builds the latent cache while rank 1 waits, the
     # global batch is split over the two, and only rank 0 writes the run and speaks.

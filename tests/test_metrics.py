@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import trimesh
 
+from conftest import sphere_at, sphere_sdf_grid
 from poclab.errors import MeshError, PoclabError, ResolutionError, SDFError
-from poclab.geometry.grid import grid_points
 from poclab.geometry.metrics import (
     METRIC_NAMES,
     MetricConfig,
@@ -108,15 +108,9 @@ def test_chamfer_is_squared_not_unsquared():
 # ---------------------------------------------------------------- analytic shapes
 
 
-def sphere(radius: float, center=(0.0, 0.0, 0.0)) -> trimesh.Trimesh:
-    mesh = trimesh.creation.icosphere(subdivisions=5, radius=radius)
-    mesh.apply_translation(center)
-    return mesh
-
-
 @pytest.mark.parametrize("r_pred, r_gt", [(0.5, 0.6), (0.7, 0.6)])
 def test_concentric_spheres_closed_form(r_pred, r_gt):
-    m = compute_metrics(sphere(r_pred), sphere(r_gt), config=DENSE)
+    m = compute_metrics(sphere_at(r_pred), sphere_at(r_gt), config=DENSE)
     gap, diagonal = abs(r_gt - r_pred), 2 * r_gt * math.sqrt(3)
     # Every nearest distance is the gap (plus a sample spacing sideways, which only HD, a maximum, feels).
     assert 0.995 * gap / diagonal < m["hd"] < 1.04 * gap / diagonal
@@ -127,12 +121,12 @@ def test_concentric_spheres_closed_form(r_pred, r_gt):
 
 
 def test_spheres_closer_than_threshold_score_one():
-    m = compute_metrics(sphere(0.6), sphere(0.605), config=DENSE)
+    m = compute_metrics(sphere_at(0.6), sphere_at(0.605), config=DENSE)
     assert m["f1"] > 0.999 and m["cmp"] > 0.999
 
 
 def test_mesh_against_itself():
-    mesh = sphere(0.5)
+    mesh = sphere_at(0.5)
     m = compute_metrics(mesh, mesh, partial_mesh=mesh, config=DENSE)
     assert m["f1"] == 1.0 and m["cmp"] == 1.0
     assert m["cd"] < 0.05 and m["hd"] < 0.02 and m["uhd"] < 0.02
@@ -142,7 +136,7 @@ def test_mesh_against_itself():
 def test_default_point_count_measures_the_shape_not_the_sampling():
     """A shape against itself, sampled independently, must score F1 ~1 at the default count: at too few points the
     nearest-sample spacing sqrt(area / points) nears the 0.02 threshold and F1 drops for a perfect prediction."""
-    mesh = sphere(0.9)  # area 10.2, about the largest surface of a normalized shape
+    mesh = sphere_at(0.9)  # area 10.2, about the largest surface of a normalized shape
     assert compute_metrics(mesh, mesh)["f1"] > 0.999
     sparse = compute_metrics(mesh, mesh, config=MetricConfig(points=10_000))["f1"]
     assert sparse < 0.9  # the bias the default avoids, so the first check could fail
@@ -150,15 +144,15 @@ def test_default_point_count_measures_the_shape_not_the_sampling():
 
 def test_partial_far_from_completion_gives_its_distance():
     # A partial input 0.3 to the side of a sphere of radius 0.5: its far side is 0.3 from the completion.
-    gt = sphere(0.5)
-    partial = sphere(0.5, center=(0.3, 0, 0))
+    gt = sphere_at(0.5)
+    partial = sphere_at(0.5, center=(0.3, 0, 0))
     m = compute_metrics(gt, gt, partial_mesh=partial, config=FAST)
     assert m["uhd"] == pytest.approx(0.3 / math.sqrt(3), rel=0.03)
 
 
 def test_scales_cd_hd_by_ground_truth_diagonal():
-    small = compute_metrics(sphere(0.25), sphere(0.3), config=FAST)
-    large = compute_metrics(sphere(0.5), sphere(0.6), config=FAST)
+    small = compute_metrics(sphere_at(0.25), sphere_at(0.3), config=FAST)
+    large = compute_metrics(sphere_at(0.5), sphere_at(0.6), config=FAST)
     assert large["cd"] == pytest.approx(small["cd"], rel=1e-6)
     assert large["hd"] == pytest.approx(small["hd"], rel=1e-6)
 
@@ -192,32 +186,27 @@ def test_rotated_cube_normals_match_exact_nearest_surface(degrees):
 # ---------------------------------------------------------------- IoU
 
 
-def sphere_sdf(resolution: int, radius: float, center=(0.0, 0.0, 0.0)) -> np.ndarray:
-    d = np.linalg.norm(grid_points(resolution) - np.asarray(center), axis=1) - radius
-    return d.reshape(resolution, resolution, resolution)
-
-
 def lens_volume(r1: float, r2: float, d: float) -> float:
     """Volume of the intersection of two balls of radii r1, r2 whose centres are d apart (|r1 - r2| < d < r1 + r2)."""
     return math.pi * (r1 + r2 - d) ** 2 * (d**2 + 2 * d * r2 - 3 * r2**2 + 2 * d * r1 + 6 * r2 * r1 - 3 * r1**2) / (12 * d)
 
 
 def test_iou_concentric_spheres_volume_ratio():
-    assert iou(sphere_sdf(64, 0.4), sphere_sdf(64, 0.6)) == pytest.approx((0.4 / 0.6) ** 3, abs=0.01)
+    assert iou(sphere_sdf_grid(64, 0.4), sphere_sdf_grid(64, 0.6)) == pytest.approx((0.4 / 0.6) ** 3, abs=0.01)
 
 
 def test_iou_offset_spheres_lens_formula():
     r1, r2, d = 0.5, 0.4, 0.3
     inter = lens_volume(r1, r2, d)
     union = 4 / 3 * math.pi * (r1**3 + r2**3) - inter
-    got = iou(sphere_sdf(64, r1), sphere_sdf(64, r2, center=(d, 0, 0)))
+    got = iou(sphere_sdf_grid(64, r1), sphere_sdf_grid(64, r2, center=(d, 0, 0)))
     assert got == pytest.approx(inter / union, abs=0.01)
 
 
 def test_iou_edge_cases():
-    a = sphere_sdf(16, 0.5)
+    a = sphere_sdf_grid(16, 0.5)
     assert iou(a, a) == 1.0
-    assert iou(sphere_sdf(16, 0.3, (-0.5, 0, 0)), sphere_sdf(16, 0.3, (0.5, 0, 0))) == 0.0
+    assert iou(sphere_sdf_grid(16, 0.3, (-0.5, 0, 0)), sphere_sdf_grid(16, 0.3, (0.5, 0, 0))) == 0.0
     outside = np.ones((16, 16, 16))
     assert iou(outside, outside) == 1.0
     assert iou(outside, a) == 0.0
@@ -235,17 +224,18 @@ def test_iou_rejects_bad_grids():
 
 
 def test_compute_metrics_reports_iou_from_grids():
-    m = compute_metrics(sphere(0.4), sphere(0.6), pred_sdf=sphere_sdf(32, 0.4), gt_sdf=sphere_sdf(32, 0.6), config=FAST)
+    m = compute_metrics(sphere_at(0.4), sphere_at(0.6), pred_sdf=sphere_sdf_grid(32, 0.4),
+                        gt_sdf=sphere_sdf_grid(32, 0.6), config=FAST)
     assert m["iou"] == pytest.approx((0.4 / 0.6) ** 3, abs=0.03)
     with pytest.raises(SDFError, match="both"):
-        compute_metrics(sphere(0.4), sphere(0.6), pred_sdf=sphere_sdf(32, 0.4), config=FAST)
+        compute_metrics(sphere_at(0.4), sphere_at(0.6), pred_sdf=sphere_sdf_grid(32, 0.4), config=FAST)
 
 
 # ---------------------------------------------------------------- seeds, empty meshes, bad input
 
 
 def test_same_seed_same_metrics_other_seed_differs():
-    pred, gt = sphere(0.5), rotated_cube(20.0)
+    pred, gt = sphere_at(0.5), rotated_cube(20.0)
     first = compute_metrics(pred, gt, partial_mesh=pred, config=MetricConfig(points=5000, seed=4))
     again = compute_metrics(pred, gt, partial_mesh=pred, config=MetricConfig(points=5000, seed=4))
     other = compute_metrics(pred, gt, partial_mesh=pred, config=MetricConfig(points=5000, seed=5))
@@ -256,7 +246,7 @@ def test_same_seed_same_metrics_other_seed_differs():
 
 def test_empty_prediction_gets_worst_values():
     empty = trimesh.Trimesh(vertices=np.zeros((0, 3)), faces=np.zeros((0, 3), dtype=np.int64))
-    m = compute_metrics(empty, sphere(0.5), partial_mesh=sphere(0.5), config=FAST)
+    m = compute_metrics(empty, sphere_at(0.5), partial_mesh=sphere_at(0.5), config=FAST)
     assert (m["f1"], m["precision"], m["recall"], m["cmp"], m["nc"], m["in"]) == (0, 0, 0, 0, 0, 100)
     assert math.isinf(m["cd"]) and math.isinf(m["hd"]) and math.isinf(m["uhd"])
 
@@ -264,14 +254,14 @@ def test_empty_prediction_gets_worst_values():
 def test_empty_ground_truth_is_an_error():
     empty = trimesh.Trimesh(vertices=np.zeros((0, 3)), faces=np.zeros((0, 3), dtype=np.int64))
     with pytest.raises(MeshError, match="ground-truth"):
-        compute_metrics(sphere(0.5), empty, config=FAST)
+        compute_metrics(sphere_at(0.5), empty, config=FAST)
     with pytest.raises(MeshError, match="prediction"):
-        compute_metrics("pred.obj", sphere(0.5), config=FAST)
+        compute_metrics("pred.obj", sphere_at(0.5), config=FAST)
 
 
 def test_empty_partial_constrains_nothing():
     degenerate = trimesh.Trimesh(vertices=np.zeros((3, 3)), faces=[[0, 1, 2]])  # one zero-area face
-    assert compute_metrics(sphere(0.5), sphere(0.5), partial_mesh=degenerate, config=FAST)["uhd"] == 0.0
+    assert compute_metrics(sphere_at(0.5), sphere_at(0.5), partial_mesh=degenerate, config=FAST)["uhd"] == 0.0
 
 
 def test_config_thresholds_and_validation():
@@ -311,4 +301,4 @@ def test_sampling_rejects_bad_input():
     with pytest.raises(MeshError, match="no surface"):
         sample_surface(empty, 10)
     with pytest.raises(MeshError, match="positive integer"):
-        sample_surface(sphere(1.0), 0)
+        sample_surface(sphere_at(1.0), 0)

@@ -47,6 +47,7 @@ def slow_tile_by_tile(pvae, tiles, start_tokens, steps, lr):
     return torch.cat(out)
 
 
+@pytest.mark.slow  # 60 Adam steps through the decoder on 64 tiles
 def test_refinement_lowers_the_error_of_decodable_tiles_by_a_clear_factor(completer, decodable_tiles):
     result = refine_codes(completer.pvae, decodable_tiles, steps=60, lr=0.1, seed=0)
     assert result.encoder_error > 10 * result.refined_error

@@ -143,14 +143,11 @@ def test_slt_ad_trains_on_cached_refined_codes(tmp_path):
         SLTTrainConfig(targets="optimized")
 
 
-def test_cli_trains_slt_ad_on_refined_targets(tmp_path, capsys):
-    from poclab.data.dataset import build_dataset
-
+def test_cli_trains_slt_ad_on_refined_targets(tmp_path, capsys, synthetic_dataset):
     tiny = ModelConfig.preset("tiny")
     torch.manual_seed(0)
     pvae = save_checkpoint(tmp_path / "tiny_pvae.pt", PVAE(tiny.vae), tiny, kind="pvae")
-    root = build_dataset(tmp_path / "ds", count=2, resolution=tiny.resolution, categories=("vase",),
-                         splits=(1.0, 0.0, 0.0), progress=False)
+    root = synthetic_dataset(2, tiny.resolution, categories=("vase",), splits=(1.0, 0.0, 0.0))
     out = tmp_path / "slt_ad"
     assert main(["train", "slt", "--data", str(root), "--vae", str(pvae), "--targets", "refined",
                  "--refine-steps", "1", "--steps", "1", "--batch", "2", "--out", str(out), "--quiet",
@@ -169,11 +166,8 @@ def test_cli_trains_slt_ad_on_refined_targets(tmp_path, capsys):
     assert len(err) == 1 and "--layers must be positive" in err[0]
 
 
-def test_cli_evaluates_the_four_rows(tmp_path, capsys):
-    from poclab.data.dataset import build_dataset
-
-    root = build_dataset(tmp_path / "ds", count=4, resolution=RESOLUTION, categories=("vase", "mug"),
-                         splits=(0.5, 0.0, 0.5), progress=False)
+def test_cli_evaluates_the_four_rows(tmp_path, capsys, synthetic_dataset):
+    root = synthetic_dataset(4, RESOLUTION, categories=("vase", "mug"), splits=(0.5, 0.0, 0.5))
     pvae, slt = save_small_models(tmp_path)
     torch.manual_seed(5)
     slt_ad = save_checkpoint(tmp_path / "slt_ad.pt", SLT(small_config().slt), small_config(), kind="slt",

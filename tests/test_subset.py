@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from poclab.data.dataset import ShapeDataset, build_dataset, shape_split
+from poclab.data.dataset import ShapeDataset, shape_split
 from poclab.data.shapes import CATEGORIES
 from poclab.data.subset import EMBEDDED_SPLITS, split_indices, split_subset
 from poclab.errors import DatasetError
@@ -28,8 +28,8 @@ def test_indices_match_a_walk_over_the_data_set(split):
     assert split_indices(split, 2) == slow_split_indices(split, 2, count=2000)
 
 
-def test_records_equal_those_of_a_full_build(tmp_path):
-    root = build_dataset(tmp_path / "set", count=16, resolution=32, progress=False)
+def test_records_equal_those_of_a_full_build(built_dataset):
+    root = built_dataset(16, 32)
     built = {r.id: r for r in ShapeDataset(root, "test")}
     subset = split_subset("test", 1, resolution=32, categories=("chair", "mechanical"), progress=False)
     assert [r.id for r in subset] == ["000000-chair", "000015-mechanical"]

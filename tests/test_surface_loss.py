@@ -16,7 +16,7 @@ from poclab.models.surface_loss import decoded_sdf_loss, pick_surface_tiles
 from poclab.train.engine import LossLog
 from poclab.train.train_slt import SLTTrainConfig, train_slt
 from poclab.train.train_vae import train_vae
-from test_checkpoint import small_config
+from conftest import small_config
 from test_train import records, vae_settings  # noqa: F401 (records is a fixture)
 
 

@@ -4,23 +4,18 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import trimesh
 
 from poclab.errors import PoclabError
-from poclab.geometry.sdf import mesh_to_sdf
 from poclab.train.engine import LossLog
 from poclab.train.train_slt import SLTTrainConfig, train_slt
 from poclab.train.train_vae import VAETrainConfig, train_vae
 from poclab.widgets.plots.training_plot import LossPlot, plot_losses
-from test_checkpoint import small_config
-from test_train import Record
+from conftest import small_config
 
 
-@pytest.fixture(scope="module")
-def records() -> list[Record]:
-    meshes = [trimesh.creation.icosphere(2, radius=0.6), trimesh.creation.box((1.2, 0.6, 0.9))]
-    return [Record(f"shape{i}", mesh_to_sdf(m, 32), np.asarray(m.vertices), np.asarray(m.faces))
-            for i, m in enumerate(meshes)]
+@pytest.fixture
+def records(sphere_and_box_records):
+    return sphere_and_box_records
 
 
 def test_training_hooks_pass_every_logged_row_to_the_plot(records, tmp_path):

@@ -6,8 +6,9 @@ import pytest
 import trimesh
 from matplotlib.contour import ContourSet
 
+from conftest import sphere_sdf_grid
 from poclab.errors import MaskError, MeshError, PoclabError, SDFError
-from poclab.geometry.grid import cell_centers, grid_points
+from poclab.geometry.grid import cell_centers
 from poclab.widgets import (
     ErrorLine,
     MaskViewer,
@@ -32,7 +33,7 @@ N = 32
 @pytest.fixture(scope="module")
 def sphere_sdf():
     """Analytic SDF of a sphere of radius 0.5 on the cell-centred N^3 grid."""
-    return (np.linalg.norm(grid_points(N), axis=1) - 0.5).reshape(N, N, N)
+    return sphere_sdf_grid(N, 0.5)
 
 
 def test_import_is_light():

@@ -133,8 +133,7 @@ def read_checkpoint(path: str | os.PathLike, mmap: bool = False) -> dict[str, An
         refused = _refused_content(path, exc)
         if refused is not None:
             raise CheckpointError(
-                f"checkpoint {path} was refused: it holds a pickled object or global outside the types a safe "
-                f"(weights-only) load allows ({refused}); it was not loaded and nothing in it was executed. Only "
+                f"checkpoint {path} was refused: {refused}; it was not loaded and nothing in it was executed. Only "
                 "load checkpoints from sources you trust, and have a trusted one re-exported with `poclab export`, "
                 "which writes tensors and plain values only"
             ) from None
@@ -173,7 +172,7 @@ _MAX_NAMED = 3
 
 
 def _refused_content(path: Path, exc: Exception) -> str | None:
-    """What in a torch file made the weights-only load refuse it (the globals it names, or torch's reason), or
+    """What in a torch file made the weights-only load refuse it (the globals it names, or else torch's reason), or
     None when the failure is not such a refusal: a truncated or damaged file, or no torch file at all.
 
     torch's message alone cannot tell the two apart (a pickle cut off inside a GLOBAL reads as a global with a
@@ -195,8 +194,9 @@ def _refused_content(path: Path, exc: Exception) -> str | None:
     if names:
         shown = ", ".join(names[:_MAX_NAMED]) + (f" and {len(names) - _MAX_NAMED} more" if len(names) > _MAX_NAMED
                                                  else "")
-        return f"global{'s' if len(names) > 1 else ''} {shown}"
-    return f"torch: {_torch_reason(str(exc))}"
+        return (f"it holds a pickled object or global outside the types a safe (weights-only) load allows "
+                f"(global{'s' if len(names) > 1 else ''} {shown})")
+    return f"it holds pickled data that a safe (weights-only) load does not read (torch: {_torch_reason(str(exc))})"
 
 
 def _pickled_globals(path: Path) -> set[str] | None:
