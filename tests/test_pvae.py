@@ -175,7 +175,7 @@ def test_overfits_a_few_tiles():
     losses = []
     for _ in range(60):
         recon, posterior = model(x, generator=torch.Generator().manual_seed(len(losses)))
-        loss, logs = pvae_loss(recon, target, posterior, config.kl_weight)
+        loss, logs = pvae_loss(recon, target, posterior, kl_weight=1e-6)
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()

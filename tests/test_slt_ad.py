@@ -138,7 +138,7 @@ def test_slt_ad_trains_on_cached_refined_codes(tmp_path):
     train_slt(config, records, pvae, tmp_path / "plain", SLTTrainConfig(**common), cache_dir=cache, progress=False)
     ad_log, plain_log = LossLog.read(tmp_path / "ad" / "log.csv"), LossLog.read(tmp_path / "plain" / "log.csv")
     assert np.isfinite([row["loss"] for row in ad_log]).all() and ad_log[0]["loss"] != plain_log[0]["loss"]
-    assert "targets" not in load_checkpoint(tmp_path / "plain" / "slt.pt", "slt").extra["train"]
+    assert load_checkpoint(tmp_path / "plain" / "slt.pt", "slt").extra["train"]["targets"] == "means"
     with pytest.raises(ConfigError, match="refined"):
         SLTTrainConfig(targets="optimized")
 
@@ -150,7 +150,7 @@ def test_cli_trains_slt_ad_on_refined_targets(tmp_path, capsys, synthetic_datase
     root = synthetic_dataset(2, tiny.resolution, categories=("vase",), splits=(1.0, 0.0, 0.0))
     out = tmp_path / "slt_ad"
     assert main(["train", "slt", "--data", str(root), "--vae", str(pvae), "--targets", "refined",
-                 "--refine-steps", "1", "--steps", "1", "--batch", "2", "--out", str(out), "--quiet",
+                 "--set", "refine_steps=1", "--steps", "1", "--batch", "2", "--out", str(out), "--quiet",
                  "--layers", "2"]) == 0
     assert "trained slt" in capsys.readouterr().out
     trained = load_checkpoint(out / "slt.pt", "slt")
@@ -158,7 +158,7 @@ def test_cli_trains_slt_ad_on_refined_targets(tmp_path, capsys, synthetic_datase
     assert trained.config.slt == replace(tiny.slt, layers=2)
     assert len(list((root / "cache").glob("refined-*.npy"))) == 1
 
-    assert main(["train", "slt", "--vae", str(pvae), "--targets", "refined", "--refine-steps", "0"]) == 2
+    assert main(["train", "slt", "--vae", str(pvae), "--targets", "refined", "--set", "refine_steps=0"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("poclab: error: ") and "positive number of steps" in err[0]
     assert main(["train", "slt", "--vae", str(pvae), "--layers", "0"]) == 2

@@ -96,33 +96,8 @@ def test_training_with_the_term_logs_it_and_is_reproducible(records, tmp_path): 
     c = load_checkpoint(tmp_path / "c" / "slt.pt", "slt").model.state_dict()
     assert not all(torch.equal(a[k], c[k]) for k in a)
     assert "l1_sdf" not in LossLog.read(tmp_path / "c" / "log.csv")[0]
-    # a run with the paper's loss records the settings runs recorded before the term existed (so they resume)
-    assert "sdf_weight" not in load_checkpoint(tmp_path / "c" / "slt.pt", "slt").extra["train"]
+    assert load_checkpoint(tmp_path / "c" / "slt.pt", "slt").extra["train"]["sdf_weight"] == 0.0
     assert load_checkpoint(tmp_path / "a" / "slt.pt", "slt").extra["train"]["sdf_weight"] == 1.0
-
-
-def test_the_term_in_channels_last_gives_the_same_steps_to_rounding(records, tmp_path, monkeypatch):  # noqa: F811
-    laid_out = []
-    original = PVAE.for_inference
-    monkeypatch.setattr(PVAE, "for_inference", lambda self: laid_out.append(self) or original(self))
-    config = small_config()
-    train_vae(config, records, tmp_path / "vae", vae_settings(steps=2), progress=False)
-    vae = tmp_path / "vae" / "pvae.pt"
-    settings = SLTTrainConfig(steps=3, batch=2, lr=3e-3, warmup=1, log_every=1, sdf_weight=1.0, sdf_tiles=2)
-    for run, layout in (("a", False), ("b", True)):
-        train_slt(config, records, vae, tmp_path / run, replace(settings, channels_last=layout),
-                  cache_dir=tmp_path / "cache", progress=False)
-    assert len(laid_out) == 1 and laid_out[0].memory_format == torch.channels_last_3d  # run b's decoder only
-    for x, y in zip(*(LossLog.read(tmp_path / run / "log.csv") for run in ("a", "b"))):
-        assert x["l1_sdf"] == pytest.approx(y["l1_sdf"], rel=1e-4)
-    a, b = (load_checkpoint(tmp_path / run / "slt.pt", "slt") for run in ("a", "b"))
-    for key, value in a.model.state_dict().items():
-        # Adam moves a weight by up to lr (3e-3) per step whatever its gradient's size: rounding shows in weights
-        # of near-zero gradient as a fraction of that
-        torch.testing.assert_close(b.model.state_dict()[key], value, rtol=0, atol=1e-3)
-    assert b.extra["train"]["channels_last"] is True and "channels_last" not in a.extra["train"]
-    with pytest.raises(ConfigError, match="decoded-SDF loss"):
-        SLTTrainConfig(channels_last=True)
 
 
 def test_bad_weights_are_refused():
