@@ -133,6 +133,13 @@ def _known_empty_strict(mask, tiles, region=None):
     return mask & ~(region & ~((flat.min(1) < 0) & (flat.max(1) > 0)))
 
 
+def _known_empty_inverted(mask, tiles, region=None):
+    region = ~mask if region is None else region
+    flat = tiles.reshape(len(tiles), -1)
+    empty = (flat.min(1) > 0) | (flat.max(1) < 0)
+    return mask | (region & empty)  # the known-empty tiles set to True
+
+
 def _iou_le(a, b):
     return np.sum((a <= 0) & (b <= 0)) / max(np.sum((a <= 0) | (b <= 0)), 1)
 
@@ -237,8 +244,7 @@ WRONG = [
     ("known_empty", (lambda mask, tiles, region=None: mask,), "came back unchanged"),
     ("known_empty", (_known_empty_leak,), "outside the observed region"),
     ("known_empty", (_known_empty_strict,), "exactly 0 holds surface"),
-    ("known_empty", (lambda m, t, r=None: m | ((~m if r is None else r) & ~apply_known_empty(m, t, r) & ~m)
-                     | (m & False) | np.array([False] * 6 + [True, False]),), "True means unknown"),
+    ("known_empty", (_known_empty_inverted,), "True means unknown"),
     ("iou", (lambda a, b: metrics.iou(-a, -b),), "outside sets"),
     ("iou", (_iou_le,), "exactly 0"),
     ("iou", (lambda a, b: np.sum((a < 0) & (b < 0)) / a.size,), "number of samples"),
@@ -280,8 +286,7 @@ WRONG = [
     ("autodecoder_step", (lambda *a: autodecoder_step(*a, train=True),), "training mode"),
     ("sphere_sdf", (lambda n, r, c: -sphere_sdf(n, r, c),), "positive inside"),
     ("sphere_sdf", (_sphere_xy,), "indexing='ij'"),
-    ("sphere_sdf", (lambda n, r, c: sphere_sdf(n, r, c) ** 2 * 0 + (sphere_sdf(n, r, c) + r) ** 2 - r**2,),
-     "not a distance"),
+    ("sphere_sdf", (lambda n, r, c: (sphere_sdf(n, r, c) + r) ** 2 - r**2,), "not a distance"),
     ("marching_cubes", (_marching_index_units,), "grid-index units"),
     ("marching_cubes", (_marching_minus_level,), "level -0.08 set"),
     ("marching_cubes", (_marching_inwards,), "wound inwards"),

@@ -27,6 +27,7 @@ COMMAND_MODULES = (
     "refine_cmd",
     "bench_cmd",
     "export_cmd",
+    "grade_cmd",
 )
 
 
