@@ -24,7 +24,7 @@ import numpy as np
 from PIL import Image
 
 CHROMIUM = Path("/usr/bin/chromium")
-# Flags for Chromium in a container without a GPU or a network (docs/conventions.md); --headless comes from Playwright.
+# Flags for Chromium in a container without a GPU or a network; --headless comes from Playwright.
 CHROMIUM_ARGS = [
     "--no-sandbox",
     "--disable-gpu",

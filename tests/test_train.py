@@ -6,18 +6,16 @@ import os
 import signal
 import socket
 import warnings
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 import torch.multiprocessing as mp
-import trimesh
 
 from poclab.cli import main as cli_main
 from poclab.errors import CheckpointError
-from poclab.geometry.sdf import mesh_to_sdf
 from poclab.geometry.tile_sampling import normalize_grid_tiles
 from poclab.geometry.tiles import grid_to_tiles
 from poclab.models.checkpoint import file_sha256, load_checkpoint, read_checkpoint
@@ -26,24 +24,16 @@ from poclab.train.engine import LossLog, cosine_lr
 from poclab.train.tile_bank import SOURCE_GRID, TileBankConfig, bank_manifest, build_tile_bank
 from poclab.train.train_slt import SLTTrainConfig, train_slt
 from poclab.train.train_vae import VAETrainConfig, train_vae
+from conftest import MeshRecord
 from test_checkpoint import small_config
 
 RESOLUTION = 32
 
 
-@dataclass(frozen=True)
-class Record:
-    id: str
-    sdf: np.ndarray
-    vertices: np.ndarray
-    faces: np.ndarray
-
-
 @pytest.fixture(scope="module")
-def records() -> list[Record]:
-    meshes = [trimesh.creation.icosphere(2, radius=0.6), trimesh.creation.box((1.2, 0.6, 0.9))]
-    return [Record(f"shape{i}", mesh_to_sdf(m, RESOLUTION), np.asarray(m.vertices), np.asarray(m.faces))
-            for i, m in enumerate(meshes)]
+def records(sphere_and_box_records) -> list[MeshRecord]:
+    """The two training shapes of conftest at 32^3 (RESOLUTION)."""
+    return sphere_and_box_records
 
 
 def vae_settings(**changes) -> VAETrainConfig:
@@ -306,7 +296,7 @@ def test_slt_init_starts_from_another_run_grows_shallower_ones_and_refuses_other
                   progress=False)
 
 
-def _ddp_worker(rank: int, port: int, run_dir: str, records: list[Record], vae: str | None = None) -> None:
+def _ddp_worker(rank: int, port: int, run_dir: str, records: list[MeshRecord], vae: str | None = None) -> None:
     """One rank of a two-process run: the P-VAE's, or with ``vae`` the SLT's over that P-VAE's cached latents. The
     warnings it raised go to ``rank<r>.warnings``, one per line."""
     os.environ.update(WORLD_SIZE="2", RANK=str(rank), LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1",

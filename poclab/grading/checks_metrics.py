@@ -12,7 +12,7 @@ import numpy as np
 from poclab.geometry.grid import grid_points
 from poclab.geometry.metrics import (chamfer_l2, f_score, hausdorff, iou, nearest_neighbors, normal_consistency,
                                      unidirectional_hausdorff)
-from poclab.grading.result import diagnose, fail, need_callable, to_float, to_numpy
+from poclab.grading.result import diagnose, fail, need_callable, to_float
 
 
 def _sphere_points(rng: np.random.Generator, count: int, radius: float, noise: float = 0.0):
