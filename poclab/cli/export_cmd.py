@@ -1,4 +1,5 @@
-"""``poclab export``: turn a training checkpoint into a weights-only file to ship or share.
+"""``poclab export``: turn a training checkpoint into a weights-only file to ship or share; ``poclab import-weights``:
+turn a checkpoint of the authors' public code into a poclab one (``docs/import_weights.md``).
 
 The output keeps the model's config, kind, step and training settings (so it loads with ``--checkpoint`` like
 any other) and drops the optimizer state, which is most of a training checkpoint's size. ``--half`` stores the
@@ -19,6 +20,33 @@ def register(sub) -> None:
     p.add_argument("--half", action="store_true",
                    help="store floating-point weights as float16 (half the size; loaded back into float32)")
     p.set_defaults(func=run)
+
+    q = sub.add_parser(
+        "import-weights", help="map a P-VAE or SLT checkpoint of the authors' code into the paper preset",
+        description="Map a P-VAE or SLT checkpoint of the authors' public code (a Lightning .ckpt, read without "
+                    "running code) into a poclab checkpoint of the paper preset, which complete and evaluate take "
+                    "with --checkpoint / --vae. A file whose keys or shapes do not fit gets one line naming the first "
+                    "that does not; see docs/import_weights.md.")
+    q.add_argument("file", help="the authors' checkpoint (.ckpt or .pt)")
+    q.add_argument("--kind", required=True, choices=("pvae", "slt"), help="which of their models the file holds")
+    q.add_argument("-o", "--out", required=True, help="output .pt file")
+    q.add_argument("--vae", default=None,
+                   help="for --kind slt: the poclab P-VAE checkpoint the SLT reads; its SHA-256 is recorded and "
+                        "checked by complete (default: none recorded)")
+    q.set_defaults(func=run_import)
+
+
+def run_import(args) -> int:
+    from poclab.models.checkpoint import read_checkpoint
+    from poclab.models.import_weights import import_weights
+
+    check_output(Path(args.file), Path(args.out))
+    out = import_weights(args.file, args.kind, args.out, vae=args.vae)
+    payload = read_checkpoint(out, mmap=True)
+    size = out.stat().st_size / 1e6
+    print(f"{out}: {args.kind} of preset {payload['preset']!r} imported from {Path(args.file).name}, "
+          f"{len(payload['model'])} tensors, {size:.1f} MB")
+    return 0
 
 
 def run(args) -> int:
