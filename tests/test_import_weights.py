@@ -141,7 +141,7 @@ def test_the_paper_layout_maps_onto_the_paper_slt_shape_for_shape():
 def test_the_paper_positional_columns_fold_to_within_float_rounding():
     """4096 channels are no multiple of 6: one low-frequency channel of theirs has no counterpart and goes into the
     bias; the first linear map still gives their output."""
-    from poclab.models.import_weights import _map_down
+    from poclab.models.import_weights.mapping import _map_down
     from poclab.models.slt import TokenEmbedding
 
     config = authors_config()
@@ -245,7 +245,7 @@ def run_cli(capsys, *argv) -> tuple[int, str]:
 
 
 def test_the_command_writes_an_slt_of_the_paper_preset(tmp_path, capsys, monkeypatch):
-    import poclab.models.import_weights as module
+    import poclab.models.import_weights.mapping as module
 
     config = authors_small_config()
     monkeypatch.setattr(module.ModelConfig, "preset", staticmethod(lambda name: config))
@@ -263,7 +263,7 @@ def test_the_command_writes_an_slt_of_the_paper_preset(tmp_path, capsys, monkeyp
     (lambda s: s.update({"encoder.conv7.weight": torch.zeros(3)}), "pass --kind pvae"),
 ])
 def test_a_file_that_does_not_fit_gets_one_line_naming_the_key(tmp_path, capsys, monkeypatch, damage, message):
-    import poclab.models.import_weights as module
+    import poclab.models.import_weights.mapping as module
 
     config = authors_small_config()
     monkeypatch.setattr(module.ModelConfig, "preset", staticmethod(lambda name: config))
