@@ -212,10 +212,12 @@ def test_an_update_with_bad_files_names_them_all_and_leaves_the_complete_set_usa
     vertices[0, 0] = np.nan
     trimesh.Trimesh(vertices, box.faces, process=False).export(source / "Balls" / "nan.obj")
     trimesh.creation.icosphere().export(source / "Balls" / "new.stl")  # good, and sorted before the bad ones
-    assert main(["dataset", "meshes", str(source), "--out", str(root), "-r", str(RES), "--no-progress"]) == 2
-    error = capsys.readouterr().err
-    assert error.startswith("poclab: error: 2 source files cannot be used (fix or remove them") and \
-        error.count("\n") == 1 and "garbage.ply: not a readable PLY mesh" in error and "nan.obj: 1 vertices" in error
+    # the Python API refuses them all at once (`poclab dataset meshes` skips and lists them: test_dataset_shards)
+    with pytest.raises(DatasetError) as raised:
+        build_mesh_dataset(source, root, resolution=RES, progress=False)
+    error = str(raised.value)
+    assert error.startswith("2 source files cannot be used (fix or remove them") and "\n" not in error and \
+        "garbage.ply: not a readable PLY mesh" in error and "nan.obj: 1 vertices" in error
     # checked before anything was built: the index and the shapes are as they were
     assert (root / "index.json").read_text() == before
     assert sorted(p.name for p in (root / "shapes").iterdir()) == shapes_before

@@ -1,5 +1,5 @@
-"""``poclab dataset``: build the procedural shape data set (``synthetic``), one from your own files (``meshes``),
-or describe one (``info``)."""
+"""``poclab dataset``: build the procedural shape data set (``synthetic``), one from your own files (``meshes``, in
+worker processes or in shards), join shards (``merge``), or describe a data set (``info``)."""
 
 from __future__ import annotations
 
@@ -47,8 +47,26 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     files.add_argument("--splits", default="0.8,0.1,0.1", help="train,val,test fractions (default: 0.8,0.1,0.1)")
     files.add_argument("--sign", default="winding", choices=SIGN_METHODS,
                        help="SDF sign: winding (closed meshes, default) or shell (open scans)")
+    files.add_argument("--workers", type=int, default=1,
+                       help="processes building files at once (default: 1); the files do not depend on it")
+    files.add_argument("--shard", metavar="I/N", default=None,
+                       help="build only shard I of N (counted from 0; a file's shard is a hash of its path) into "
+                            "--out, to join with `poclab dataset merge`")
+    files.add_argument("--strict", action="store_true",
+                       help="exit with status 1 if any file failed (failures are listed in OUT/failures.json and "
+                            "skipped either way)")
     files.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     files.set_defaults(func=_meshes)
+
+    merge = actions.add_parser(
+        "merge", help="join the shards of a `meshes --shard I/N` build into one data set",
+        description="Join the N shard directories of one `poclab dataset meshes SOURCE --shard I/N` build into a "
+                    "data set identical, file for file, to the one-machine build. Rerun it to resume.")
+    merge.add_argument("shards", nargs="+", metavar="SHARD_DIR", help="every shard directory of the build")
+    merge.add_argument("--out", required=True, help="directory of the data set to write (new, or a previous merge)")
+    merge.add_argument("--strict", action="store_true", help="exit with status 1 if any file of the build failed")
+    merge.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    merge.set_defaults(func=_merge)
 
     info = actions.add_parser("info", help="print a data set's settings and shapes per split and category")
     info.add_argument("directory", nargs="?",
@@ -90,14 +108,52 @@ def _synthetic(args: argparse.Namespace) -> int:
 
 def _meshes(args: argparse.Namespace) -> int:
     from poclab.data.mesh_dataset import build_mesh_dataset
+    from poclab.data.shards import parse_shard
 
     resolution = check_resolution(args.resolution, TILE_SIZE)
     splits = _splits(args.splits)
+    shard = parse_shard(args.shard) if args.shard is not None else None
     start = time.perf_counter()
     root = build_mesh_dataset(args.source, args.out, resolution=resolution, seed=args.seed, splits=splits,
-                              sign=args.sign, progress=not args.no_progress)
-    _summary(root, resolution, time.perf_counter() - start)
-    return 0
+                              sign=args.sign, progress=not args.no_progress, workers=args.workers, shard=shard,
+                              skip_failures=True)
+    if shard is None:
+        _summary(root, resolution, time.perf_counter() - start)
+    else:
+        _shard_summary(root, time.perf_counter() - start)
+    return _failed(root, args.strict)
+
+
+def _merge(args: argparse.Namespace) -> int:
+    from poclab.data.dataset import read_index
+    from poclab.data.shards import merge_shards
+
+    start = time.perf_counter()
+    root = merge_shards(args.shards, args.out, progress=not args.no_progress)
+    _summary(root, read_index(root)["resolution"], time.perf_counter() - start)
+    return _failed(root, args.strict)
+
+
+def _shard_summary(root, seconds: float) -> None:
+    from poclab.data.mesh_dataset import read_shard
+
+    index = read_shard(root)
+    i, n = index["shard"]["index"], index["shard"]["count"]
+    print(f"{root}: shard {i}/{n}, {index['count']} shapes at {index['resolution']}^3 of the {index['sources']} "
+          f"source files in {seconds:.1f} s; join all {n} with `poclab dataset merge SHARD_DIR... --out DIR`")
+
+
+def _failed(root, strict: bool) -> int:
+    """Say how many files were skipped; the exit status: 1 if some were and ``strict`` asks, else 0."""
+    from pathlib import Path
+
+    from poclab.data.mesh_dataset import FAILURES_FILE, read_failures
+
+    failures = read_failures(root)
+    if not failures:
+        return 0
+    print(f"{len(failures)} file{'s' if len(failures) > 1 else ''} failed (see {Path(root) / FAILURES_FILE})")
+    return 1 if strict else 0
 
 
 def _info(args: argparse.Namespace) -> int:
