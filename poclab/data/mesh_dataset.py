@@ -62,10 +62,12 @@ from poclab.data.dataset import (FORMAT_NAME, FORMAT_VERSION, INDEX_EVERY, INDEX
 from poclab.errors import DatasetError
 from poclab.geometry.grid import check_resolution
 from poclab.geometry.sdf import SIGN_METHODS
-from poclab.data.mesh_sources import (  # noqa: F401  (FLAT_CATEGORY, SHARD_INDEX, category_name, shard_of: public here too)
+# FLAT_CATEGORY, SHARD_INDEX, category_name, shard_of, FAILURES_FILE, read_failures, save_file_shape and SDF_FORMAT
+# are public here too
+from poclab.data.mesh_sources import (  # noqa: F401
     FLAT_CATEGORY, SHARD_INDEX, _check_sources, _is_ours, category_name, check_shard, find_sources, shard_of,
 )
-from poclab.data.mesh_files import (  # noqa: F401  (FAILURES_FILE, read_failures, save_file_shape, SDF_FORMAT: public here too)
+from poclab.data.mesh_files import (  # noqa: F401
     _FAILURE_KEYS, FAILURES_FILE, SDF_FORMAT, _build_task, _read_failures, _sha256,
     _watch_parent, _worker_context, _write_failures, read_failures, save_file_shape,
 )

@@ -9,6 +9,13 @@ Scale-out uses plain ``torch.distributed``: launched by ``torchrun`` (which sets
 ``LOCAL_RANK``, ``MASTER_ADDR``, ``MASTER_PORT``), :meth:`Distributed.from_env` joins the process group (NCCL on
 GPUs, gloo on CPU), the model is wrapped in ``DistributedDataParallel`` and each rank takes its own share of every
 global batch from a ``DistributedSampler``. Rank 0 alone writes the log and the checkpoints.
+
+Beside the loss log, ``memory.csv`` records at every logged step the peak resident memory of the training processes
+so far (:func:`memory_usage`, the largest over the ranks): ``peak_rss_mb``, which also counts the pages of any
+memory-mapped file that a process has touched (shared with every process of the node; the SLT's steps read their
+cache rows from the files instead, :func:`poclab.train.latent_cache.read_rows`), and ``private_mb``, the memory the
+process holds for itself now (its anonymous pages). It is a file of its own so that the loss log of a run stays
+the same, bit for bit, whatever the memory of the machine did.
 """
 
 from __future__ import annotations
@@ -16,9 +23,10 @@ from __future__ import annotations
 import csv
 import math
 import os
+import resource
 import sys
 import time
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Callable, Iterator
 
@@ -35,6 +43,26 @@ from poclab.train.stop_request import StopRequest
 def step_seed(seed: int, step: int, rank: int = 0) -> int:
     """A 63-bit seed for the random draws of one training step on one rank (independent streams per triple)."""
     return int(np.random.SeedSequence([int(seed), int(step), int(rank)]).generate_state(2, np.uint64)[0] >> 1)
+
+
+def memory_usage() -> dict[str, float]:
+    """This process's memory in MiB: ``peak_rss_mb``, its peak resident set (``VmHWM`` of ``/proc/self/status`` on
+    Linux, else ``getrusage``'s ``ru_maxrss``, which on Linux would also count the process it was forked from), and
+    on Linux ``private_mb``, its resident anonymous memory now (``RssAnon``: what it does not share through the
+    page cache)."""
+    usage = {}
+    try:
+        with open("/proc/self/status") as status:
+            for line in status:
+                name, _, value = line.partition(":")
+                if name in ("VmHWM", "RssAnon"):  # in kB
+                    usage["peak_rss_mb" if name == "VmHWM" else "private_mb"] = int(value.split()[0]) / 2**10
+    except OSError:
+        pass
+    if "peak_rss_mb" not in usage:
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux, bytes on macOS
+        usage = {"peak_rss_mb": peak / (2**20 if sys.platform == "darwin" else 2**10), **usage}
+    return {key: usage[key] for key in ("peak_rss_mb", "private_mb") if key in usage}
 
 
 def cosine_lr(step: int, base_lr: float, warmup: int, total: int, floor: float = 0.0) -> float:
@@ -89,6 +117,15 @@ class Distributed:
         t = torch.tensor([float(values[k]) for k in keys], dtype=torch.float64, device=self.device)
         torch_dist.all_reduce(t)
         return {k: float(v) / self.world_size for k, v in zip(keys, t.tolist())}
+
+    def max(self, values: dict[str, float]) -> dict[str, float]:
+        """The largest value over ranks of a dict of floats (identity on one process); every rank must call it."""
+        if self.world_size == 1 or not values:
+            return values
+        keys = list(values)
+        t = torch.tensor([float(values[k]) for k in keys], dtype=torch.float64, device=self.device)
+        torch_dist.all_reduce(t, op=torch_dist.ReduceOp.MAX)
+        return {k: float(v) for k, v in zip(keys, t.tolist())}
 
     def any(self, flag: bool) -> bool:
         """True on every rank when ``flag`` is true on at least one (so all ranks stop at the same step)."""
@@ -211,12 +248,14 @@ class LoopConfig:
 
 @dataclass(frozen=True)
 class LoopResult:
-    """How a run ended: the step reached, whether it completed all steps, the last logged losses, the model."""
+    """How a run ended: the step reached, whether it completed all steps, the last logged losses, the model, and the
+    training processes' peak memory at the last logged step (:func:`memory_usage`, in MiB; empty before one)."""
 
     step: int
     finished: bool
     last_logs: dict[str, float]
     model: torch.nn.Module
+    memory: dict[str, float] = field(default_factory=dict)
 
 
 def run_loop(
@@ -242,7 +281,7 @@ def run_loop(
     SIGTERM (:class:`~poclab.train.stop_request.StopRequest`: after the step in flight, and then the signal is
     raised again, e.g. as ``KeyboardInterrupt``), and at the end.
     ``on_log(row)`` receives every logged row (``step``, ``lr`` and the losses, as written to ``log``) on rank 0, e.g.
-    to draw a live loss plot.
+    to draw a live loss plot. Beside ``log``, ``memory.csv`` gets the step and :func:`memory_usage` (module docstring).
     """
     if loop.stop_at is not None and loop.stop_at <= start_step < loop.steps:
         return LoopResult(step=start_step, finished=False, last_logs={}, model=model)  # already there: no step more
@@ -250,6 +289,8 @@ def run_loop(
     module.train()
     started = time.monotonic()
     last_logs: dict[str, float] = {}
+    memory: dict[str, float] = {}
+    memory_log = LossLog(log.path.with_name("memory.csv"), resume_step=start_step) if log is not None else None
     step = start_step
     quiet = not (dist.is_main and progress)
     bar = tqdm(total=loop.steps, initial=start_step, desc=desc, disable=quiet, dynamic_ncols=True)
@@ -278,6 +319,9 @@ def run_loop(
                 done = step + 1
                 if done % loop.log_every == 0 or done == loop.steps:
                     last_logs = dist.mean({"loss": float(loss.detach()), **logs})
+                    memory = dist.max(memory_usage())
+                    if memory_log is not None:
+                        memory_log.write({"step": step, **memory})
                     if dist.is_main:
                         bar.set_postfix(loss=f"{last_logs['loss']:.4g}")
                         row = {"step": step, "lr": lr, **last_logs}
@@ -294,7 +338,7 @@ def run_loop(
                         if stop.requested:
                             bar.write(f"checkpoint written at step {done}; --resume continues from there")
                     dist.barrier()
-                    return LoopResult(step=done, finished=False, last_logs=last_logs, model=model)
+                    return LoopResult(step=done, finished=False, last_logs=last_logs, model=model, memory=memory)
                 if done % loop.checkpoint_every == 0 and done < loop.steps:
                     dist.sync_buffers(model)
                     if dist.is_main:
@@ -311,4 +355,4 @@ def run_loop(
                 print("the signal came during the last step: the run finished and its weights are written",
                       file=sys.stderr)
             stop.cancel()
-    return LoopResult(step=loop.steps, finished=True, last_logs=last_logs, model=model)
+    return LoopResult(step=loop.steps, finished=True, last_logs=last_logs, model=model, memory=memory)

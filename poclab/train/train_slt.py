@@ -16,7 +16,11 @@ shape's SDF (:mod:`poclab.models.surface_loss`; logged as ``l1_sdf``). The laten
 predicts a compromise that decodes to no surface); this term charges every voxel that should be inside and is not.
 Its ground-truth tiles are cached once beside the latents (:mod:`poclab.train.truth_tile_cache`).
 
-The run directory has ``checkpoint.pt``, ``log.csv`` (step, lr, loss, l1_masked, l1_known) and, when done,
+Both caches are memory-mapped (the processes of a node share one copy; a step reads its batch's rows), and under
+``torchrun`` every rank encodes its share of the shapes (:func:`~poclab.train.latent_cache.build_latent_cache`).
+
+The run directory has ``checkpoint.pt``, ``log.csv`` (step, lr, loss, l1_masked, l1_known), ``memory.csv``
+(the peak memory of the training processes, :mod:`poclab.train.engine`) and, when done,
 ``slt.pt``; its ``extra`` records the SHA-256 of the P-VAE the latents came from and the ``targets``.
 """
 
@@ -39,7 +43,7 @@ from poclab.train.depth_growth import grow_depth
 from poclab.models.surface_loss import decoded_sdf_loss, pick_surface_tiles
 from poclab.train.cache_keys import dataset_fingerprint
 from poclab.train.engine import Distributed, LoopConfig, LoopResult, LossLog, run_loop, step_batches, step_seed
-from poclab.train.latent_cache import build_latent_cache, load_frozen_pvae
+from poclab.train.latent_cache import build_latent_cache, load_frozen_pvae, read_only, read_rows
 from poclab.complete.refine import RefineSettings
 from poclab.train.truth_tile_cache import build_truth_tile_cache
 from poclab.train.run_dir import NO_TRAINING_SHAPES, RunDir, portable_settings
@@ -188,9 +192,9 @@ def train_slt(
                  defaults=asdict(_resolved(SLTTrainConfig(), model_config)))
     cache = Path(cache_dir) if cache_dir is not None else run.path / "cache"
 
-    def cached(refine: RefineSettings | None, show_progress: bool) -> np.ndarray:
-        return build_latent_cache(train_records, vae_checkpoint, model_config, cache, show_progress, refine,
-                                  fingerprint)
+    def cached(refine: RefineSettings | None) -> np.ndarray:  # every rank encodes its share; memory-mapped
+        return build_latent_cache(train_records, vae_checkpoint, model_config, cache, progress, refine,
+                                  fingerprint, dist)
 
     def truth(show_progress: bool) -> np.ndarray | None:  # the SDF term's ground-truth tiles, memory-mapped
         if train.sdf_weight == 0:
@@ -198,15 +202,12 @@ def train_slt(
         return build_truth_tile_cache(train_records, model_config.tile_size, model_config.resolution, cache,
                                       show_progress, fingerprint)
 
+    latents = read_only(cached(None))  # [S, T, D], memory-mapped: a step reads its batch's rows (batch_rows)
+    targets = latents if train.refine is None else read_only(cached(train.refine))
     if dist.is_main:
-        cached(None, progress)
-        if train.refine is not None:
-            cached(train.refine, progress)
         truth(progress)
     dist.barrier()
     truth_tiles = truth(False)
-    latents = torch.from_numpy(cached(None, False))
-    targets = latents if train.refine is None else torch.from_numpy(cached(train.refine, False))
 
     torch.manual_seed(train.seed)  # the initial weights
     model = SLT(slt_config)
@@ -222,17 +223,16 @@ def train_slt(
         decoder = load_frozen_pvae(vae_checkpoint, model_config).to(dist.device).eval()
 
     def loss_fn(module: torch.nn.Module, step: int, indices: np.ndarray):
-        rows = torch.from_numpy(indices)
-        tokens = latents[rows].to(dist.device)  # [b, T, D]
+        tokens = batch_rows(latents, indices).to(dist.device)  # [b, T, D]
         mask = training_masks(
             len(indices), model_config.tiles_per_axis, train.random_mask_ratio, train.seed, step, dist.rank
         )  # [b, T]; kept on the CPU for the picks below
         on_device = mask.to(dist.device)
         pred = module(tokens, on_device)  # [b, T, D]
-        loss, logs = slt_loss(pred, targets[rows].to(dist.device), on_device)
+        loss, logs = slt_loss(pred, batch_rows(targets, indices).to(dist.device), on_device)
         logs = {"l1_masked": logs["l1_masked"], "l1_known": logs["l1_known"]}
         if decoder is not None:
-            truth = np.asarray(truth_tiles[indices])  # [b, T, p, p, p], read from the memory map
+            truth = read_rows(truth_tiles, indices)  # [b, T, p, p, p], read from the cache file
             has_surface = torch.from_numpy(np.stack([surface_tiles(shape) for shape in truth]))  # [b, T]
             # its own stream, so that the masks (and so runs without this term) stay what they were
             rng = np.random.default_rng([step_seed(train.seed, step, dist.rank), 1])
@@ -250,6 +250,12 @@ def train_slt(
         model, optimizer, loop, batches, loss_fn, save, log, dist, start, desc="train slt", progress=progress,
         on_log=on_log,
     )
+
+
+def batch_rows(cache: np.ndarray, indices: np.ndarray) -> torch.Tensor:
+    """The rows ``indices`` of a (memory-mapped) cache array as a tensor of their own: only those rows are read,
+    into this process's memory (:func:`~poclab.train.latent_cache.read_rows`)."""
+    return torch.from_numpy(read_rows(cache, indices))
 
 
 def check_run(
