@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 # Extra pip arguments, e.g. PIP_EXTRA="torch==2.13.0" to pin the CPU build of torch.
 PIP_EXTRA ?=
 
-.PHONY: install lab test test-fast bench notebooks docs clean
+.PHONY: install lab test test-fast bench notebooks docs site clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -34,6 +34,11 @@ test-fast: install
 # Re-execute every notebook in place (after a library or weights change), without the saved widget state.
 notebooks: install
 	$(BIN)/python tools/run_notebooks.py
+
+# A static HTML site of every executed notebook in build/site/ (docs/site.md): the 3D views orbit offline, with no
+# kernel; npm fetches the pinned scripts of tools/site/package-lock.json on the first build.
+site: install
+	$(NOTEBOOK_ENV) $(BIN)/python tools/build_site.py --exercises
 
 # Regenerate docs/cli.md from the command line's parsers (tests/test_docs.py checks that it is current).
 docs: install

@@ -116,3 +116,32 @@ def changed_fraction(before: bytes, after: bytes) -> float:
     if a.shape != b.shape:
         return 1.0
     return float((np.abs(a - b).max(axis=2) > 24).mean())
+
+
+# Run in the page on an element: is it (or something inside it) what a click at the middle of its box would hit?
+UNDER_POINTER = """el => {
+  const box = el.getBoundingClientRect();
+  const hit = document.elementFromPoint(box.x + box.width / 2, box.y + box.height / 2);
+  return hit !== null && (el === hit || el.contains(hit));
+}"""
+
+
+def drag(page, locator, dx: float, dy: float) -> None:
+    """Press the mouse in the middle of ``locator``'s element and move it by (dx, dy) pixels.
+
+    The element is scrolled to the middle of the view first (at an edge, a toolbar or a banner can cover it), and
+    the press waits until the element is what lies under the pointer, not whatever was scrolled past.
+    """
+    locator.evaluate("el => el.scrollIntoView({block: 'center', inline: 'center'})")
+    for _ in range(20):
+        page.wait_for_timeout(100)
+        if locator.evaluate(UNDER_POINTER):
+            break
+    else:
+        raise AssertionError("another element covers the middle of the one to drag, two seconds after scrolling to it")
+    box = locator.bounding_box()
+    x, y = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+    page.mouse.move(x, y)
+    page.mouse.down()
+    page.mouse.move(x + dx, y + dy, steps=8)
+    page.mouse.up()

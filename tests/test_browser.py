@@ -1,35 +1,84 @@
 """The notebooks in a real browser: JupyterLab on 127.0.0.1, headless Chromium, every cell run, the 3D views checked.
 
-What a user would see is checked on the page itself: a WebGL canvas with a shape in it (not only background
-pixels), sliders, no widget showing an error, and a moved slider changing the picture. Needs Debian's Chromium
-(``apt-get install chromium``) and the ``playwright`` Python package; it fails, never skips, when they are missing.
+Every notebook with 3D views, and what a user would see is checked on the page itself: each WebGL canvas shows a
+shape (not only background pixels), no widget shows an error, moving a slider redraws its own output's views (for
+every output that has sliders), orbiting a view moves the views linked to it, and the browser console shows no
+errors. Needs Debian's Chromium (``apt-get install chromium``) and the ``playwright`` Python package; it fails,
+never skips, when they are missing.
 """
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import pytest
 
-from browser_lab import CHROMIUM, CHROMIUM_ARGS, changed_fraction, content_fraction, copy_without_outputs, jupyter_lab
+from browser_lab import (
+    CHROMIUM, CHROMIUM_ARGS, changed_fraction, content_fraction, copy_without_outputs, drag, jupyter_lab,
+)  # fmt: skip
 
 pytestmark = pytest.mark.browser
 
 NOTEBOOKS_DIR = Path(__file__).resolve().parents[1] / "notebooks"
-REQUIRED = "03_masking.ipynb"
-# Notebooks with 3D widgets and sliders, and the label of the slider to move (None: the first one that is enabled).
-CANDIDATES = {REQUIRED: "kept layer", "04_completion.ipynb": None}
-# The notebook's canvases in page order, cut into groups of linked views of these sizes (tile mask + partial shape,
-# twice in 03: the strategies and the evaluation tasks; input + completion + ground truth in 04): orbiting the first
-# view of a group must redraw every view of that group.
-LINKED_GROUPS = {REQUIRED: (2, 2), "04_completion.ipynb": (3,)}
-NOTEBOOKS = [name for name in CANDIDATES if name == REQUIRED or (NOTEBOOKS_DIR / name).exists()]
+# Every notebook with 3D views (03b, 05, 07 and the exercises have none), with the number of canvases its page shows.
+CANVASES = {
+    "00_quickstart.ipynb": 3,
+    "01_sdf_and_tiling.ipynb": 4,
+    "02_latent_space.ipynb": 7,
+    "03_masking.ipynb": 4,
+    "04_completion.ipynb": 3,
+    "06_your_own_mesh.ipynb": 3,
+    "08_refinement.ipynb": 2,
+    "09_surface_rescue.ipynb": 3,
+}
+# Groups of linked views, as (first canvas, number of canvases) in page order: orbiting the first view of a group
+# must redraw every view of it (input + completion + ground truth; tile mask + partial shape; a path + the truth).
+LINKED_GROUPS = {
+    "00_quickstart.ipynb": ((0, 3),),
+    "02_latent_space.ipynb": ((0, 3),),
+    "03_masking.ipynb": ((0, 2), (2, 2)),
+    "04_completion.ipynb": ((0, 3),),
+    "06_your_own_mesh.ipynb": ((0, 3),),
+    "08_refinement.ipynb": ((0, 2),),
+    "09_surface_rescue.ipynb": ((0, 3),),
+}
+# Every output with an enabled slider gets one moved (its first enabled one unless named here, by the output's place
+# among those outputs): the pictures of that output (its canvases and images) must change. An entry is (slider
+# label, button to click first or None), or None to leave that output's sliders alone.
+SLIDERS = {
+    # 03's second output: the seed only changes the random tasks, so R50 is chosen first.
+    "03_masking.ipynb": {0: ("kept layer", None), 1: ("seed (R tasks)", "R50")},
+}
+NOTEBOOKS = list(CANVASES)
+# Checks that fail because of a known bug in a notebook or a viewer, with the bug: the test runs them anyway and ends
+# as an expected failure (xfail) naming them when everything else passed; once one passes, the test fails and asks
+# for its entry here to be removed (a strict xfail). Keys: (notebook, "canvas N" or "slider output K").
+KNOWN_BROKEN = {
+    ("01_sdf_and_tiling.ipynb", "canvas 3"): (
+        "PointsViewer (poclab/widgets/viewers/points_viewer.py) draws nothing until the view is orbited: its camera"
+        " keeps three.js's default orientation (looking down -z) instead of looking at the OrbitControls target"
+    ),
+    ("03_masking.ipynb", "slider output 1"): (
+        "after Run All, cell 18's `for task in (\"R25\", \"R50\", \"R75\")` rebinds the global `task` that cell 14's"
+        " callbacks read (`task.value`), so the task buttons and the seed slider no longer redraw that view"
+    ),
+}
 
-RUN_TIMEOUT_MS = 60_000
+# The notebook runs in the page with one thread: allow several times the run time it states ("Run time: about N s").
+MIN_RUN_TIMEOUT_MS = 90_000
+SLIDER_TIMEOUT_MS = 120_000
 # A rendered shape covers far more than this share of its canvas; an empty or blank view covers none.
 MIN_CONTENT = 0.01
 MIN_CHANGE = 0.002
 WIDGET_ERRORS = ("Error displaying widget", "Error rendering", "Failed to load model", "Could not create a view")
+
+
+def run_timeout_ms(source: Path) -> int:
+    """A generous limit for running every cell of ``source``: 60 s plus four times its stated run time."""
+    match = re.search(r"Run time: about (\d+) s", source.read_text(encoding="utf-8")[:20_000])
+    return max(MIN_RUN_TIMEOUT_MS, 60_000 + 4_000 * int(match.group(1))) if match else 10 * MIN_RUN_TIMEOUT_MS
+
 
 # Run in the page: every cell done (no "[*]" prompt, every code cell numbered) and the kernel idle.
 ALL_CELLS_DONE = """() => {
@@ -44,68 +93,52 @@ READOUT_VALUE = "el => el.value !== undefined ? el.value : el.textContent"  # an
 WEBGL_AVAILABLE = "() => !!document.createElement('canvas').getContext('webgl')"
 
 
-def find_slider(page, label: str | None):
-    """The slider widget with this description label, or the first enabled slider."""
-    sliders = page.locator(".jp-OutputArea .widget-slider")
+# Outputs (in page order) that hold at least one enabled slider, and the enabled sliders in an output.
+SLIDER_OUTPUTS = ".jp-Cell .jp-OutputArea:has(.widget-slider .noUi-target:not([disabled]))"
+ENABLED_SLIDERS = ".widget-slider:has(.noUi-target:not([disabled]))"
+# The pictures of an output: 3D canvases and image widgets (slices), not the static matplotlib figures of other cells.
+PICTURES = "canvas, img.widget-image"
+
+
+def find_slider(output, label: str | None):
+    """The slider of ``output`` with this description label, or its first enabled slider."""
+    sliders = output.locator(ENABLED_SLIDERS)
     if label is not None:
-        sliders = sliders.filter(has=page.locator(".widget-label", has_text=label))
-    else:
-        sliders = sliders.filter(has_not=page.locator(".noUi-target[disabled]"))
-    assert sliders.count() >= 1, f"no enabled slider labelled {label!r} on the page" if label else "no enabled slider"
+        sliders = sliders.filter(has=output.page.locator(".widget-label", has_text=label))
+    assert sliders.count() >= 1, f"no enabled slider labelled {label!r} in the output" if label else "no slider"
     return sliders.first
 
 
-# Run in the page on an element: is it (or something inside it) what a click at the middle of its box would hit?
-UNDER_POINTER = """el => {
-  const box = el.getBoundingClientRect();
-  const hit = document.elementFromPoint(box.x + box.width / 2, box.y + box.height / 2);
-  return hit !== null && (el === hit || el.contains(hit));
-}"""
-
-
-def drag(page, locator, dx: float, dy: float) -> None:
-    """Press the mouse in the middle of ``locator``'s element and move it by (dx, dy) pixels.
-
-    The element is scrolled to the middle of the view first (at an edge, the notebook's toolbar can cover it), and
-    the press waits until the element is what lies under the pointer, not whatever was scrolled past.
-    """
-    locator.evaluate("el => el.scrollIntoView({block: 'center', inline: 'center'})")
-    for _ in range(20):
-        page.wait_for_timeout(100)
-        if locator.evaluate(UNDER_POINTER):
-            break
-    else:
-        raise AssertionError("another element covers the middle of the one to drag, two seconds after scrolling to it")
-    box = locator.bounding_box()
-    x, y = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
-    page.mouse.move(x, y)
-    page.mouse.down()
-    page.mouse.move(x + dx, y + dy, steps=8)
-    page.mouse.up()
-
-
 def drag_slider(page, slider, dx: float, attempts: int = 3) -> tuple[str, str]:
-    """Drag ``slider``'s handle by ``dx`` pixels, as a user would; returns its readout (before, after).
+    """Drag ``slider``'s handle by ``dx`` pixels, as a user would (the other way when it does not move: the handle
+    may sit at that end); returns its readout (before, after).
 
     A drag on a page that is still laying out (JupyterLab renders cells lazily while it scrolls) can miss the
-    handle, so it is tried up to ``attempts`` times, each time waiting up to a second for the readout to change.
+    handle, so it is tried up to ``attempts`` times each way, each time waiting up to a second for the readout.
     """
     handle, readout = slider.locator(".noUi-handle"), slider.locator(".widget-readout")
-    before = readout.evaluate(READOUT_VALUE)
-    for _ in range(attempts):
-        drag(page, handle, dx, 0)
-        for _ in range(10):
-            after = readout.evaluate(READOUT_VALUE)
-            if after != before:
-                return before, after
-            page.wait_for_timeout(100)
+    before = after = readout.evaluate(READOUT_VALUE)
+    for step in (dx, -dx):
+        for _ in range(attempts):
+            drag(page, handle, step, 0)
+            for _ in range(10):
+                after = readout.evaluate(READOUT_VALUE)
+                if after != before:
+                    return before, after
+                page.wait_for_timeout(100)
     return before, after
 
 
-def canvas_pictures(page, which: slice = slice(None)) -> list[bytes]:
-    """PNG screenshots of the canvases in the notebook's outputs (``which`` of them, in page order; default all)."""
-    canvases = page.locator(".jp-OutputArea canvas")
-    return [canvases.nth(i).screenshot() for i in range(canvases.count())[which]]
+def pictures(locator) -> list[bytes]:
+    """PNG screenshots of the elements ``locator`` matches, in page order."""
+    return [locator.nth(i).screenshot() for i in range(locator.count())]
+
+
+def save(tmp_path: Path, name: str, before: list[bytes], after: list[bytes]) -> None:
+    """Keep the screenshots in pytest's tmp_path, for a look when a check fails."""
+    for i, (a, b) in enumerate(zip(before, after)):
+        (tmp_path / f"{name}{i}_before.png").write_bytes(a)
+        (tmp_path / f"{name}{i}_after.png").write_bytes(b)
 
 
 @pytest.mark.parametrize("notebook", NOTEBOOKS)
@@ -115,6 +148,7 @@ def test_notebook_renders_and_reacts_in_chromium(notebook, tmp_path):
     assert CHROMIUM.exists(), f"{CHROMIUM} not found; install Debian's Chromium: apt-get install -y chromium"
     from playwright.sync_api import sync_playwright
 
+    run_timeout = run_timeout_ms(source)
     root = tmp_path / "lab"
     root.mkdir()
     copy_without_outputs(source, root)
@@ -127,21 +161,23 @@ def test_notebook_renders_and_reacts_in_chromium(notebook, tmp_path):
             page = browser.pages[0] if browser.pages else browser.new_page()
             console_errors = []
             page.on("console", lambda message: message.type == "error" and console_errors.append(message.text))
+            page.on("pageerror", lambda error: console_errors.append(str(error)))
             page.goto(f"{url}/lab/tree/{notebook}?reset", wait_until="domcontentloaded")
             page.wait_for_function(
                 "() => window.jupyterapp && window.jupyterapp.shell.currentWidget"
                 " && window.jupyterapp.shell.currentWidget.sessionContext"
                 " && window.jupyterapp.shell.currentWidget.sessionContext.session"
                 " && window.jupyterapp.shell.currentWidget.sessionContext.session.kernel",
-                timeout=RUN_TIMEOUT_MS,
+                timeout=MIN_RUN_TIMEOUT_MS,
             )
             assert page.evaluate(WEBGL_AVAILABLE), "Chromium offers no WebGL context"
             page.evaluate("() => window.jupyterapp.commands.execute('notebook:run-all-cells')")
-            page.wait_for_function(ALL_CELLS_DONE, timeout=RUN_TIMEOUT_MS, polling=500)
+            page.wait_for_function(ALL_CELLS_DONE, timeout=run_timeout, polling=500)
+            expected = CANVASES[notebook]
             page.wait_for_function(
-                "() => document.querySelectorAll('.jp-OutputArea canvas').length > 0"
+                f"() => document.querySelectorAll('.jp-OutputArea canvas').length >= {expected}"
                 " && !document.body.innerText.includes('Loading widget')",
-                timeout=RUN_TIMEOUT_MS,
+                timeout=MIN_RUN_TIMEOUT_MS,
             )
             page.wait_for_timeout(1500)  # let three.js draw its first frames
 
@@ -150,37 +186,70 @@ def test_notebook_renders_and_reacts_in_chromium(notebook, tmp_path):
                 assert error not in text, f"a widget shows {error!r}"
             assert page.locator(".jp-OutputArea-output[data-mime-type='application/vnd.jupyter.stderr']").count() == 0
             assert page.locator(".jp-OutputArea-output[data-mime-type='application/vnd.jupyter.error']").count() == 0
-            assert page.locator(".jp-OutputArea .widget-slider").count() >= 1, "no sliders on the page"
 
-            slider = find_slider(page, CANDIDATES[notebook])
-            before = canvas_pictures(page)
-            shown = [content_fraction(png) for png in before]
-            assert max(shown) > MIN_CONTENT, f"every canvas shows only background: content fractions {shown}"
+            # Each canvas shows a shape, not only its background.
+            canvases = page.locator(".jp-OutputArea canvas")
+            assert canvases.count() == expected, f"{canvases.count()} canvases on the page; expected {expected}"
+            known = []  # the KNOWN_BROKEN checks of this notebook, with whether each one failed
 
-            value_before, value_after = drag_slider(page, slider, 100)  # scrolls back: the screenshots scrolled away
-            assert value_after != value_before, f"dragging the slider handle left its value at {value_before}"
-            page.wait_for_function(ALL_CELLS_DONE, timeout=RUN_TIMEOUT_MS, polling=300)
-            page.wait_for_timeout(1500)
-            after = canvas_pictures(page)
-            for i, (a, b) in enumerate(zip(before, after)):  # kept in pytest's tmp_path for a look when it fails
-                (tmp_path / f"canvas{i}_before.png").write_bytes(a)
-                (tmp_path / f"canvas{i}_after.png").write_bytes(b)
-            changes = [changed_fraction(a, b) for a, b in zip(before, after)]
-            assert len(after) == len(before) and max(changes) > MIN_CHANGE, f"no canvas changed: {changes}"
+            def check(key: str, ok: bool, message: str) -> None:
+                if (notebook, key) in KNOWN_BROKEN:
+                    known.append((key, not ok))
+                else:
+                    assert ok, message
+
+            drawn = pictures(canvases)
+            save(tmp_path, "canvas", drawn, drawn)
+            shown = [content_fraction(png) for png in drawn]
+            for i, fraction in enumerate(shown):
+                check(f"canvas {i}", fraction > MIN_CONTENT, f"canvas {i} shows only background: content {shown}")
+
+            # Each output with sliders: moving one redraws that output's views.
+            outputs = page.locator(SLIDER_OUTPUTS)
+            choices = SLIDERS.get(notebook, {})
+            for k in range(outputs.count()):
+                choice = choices.get(k, (None, None))
+                if choice is None:
+                    continue
+                label, click = choice
+                output = outputs.nth(k)
+                if click is not None:
+                    button = output.locator(".widget-toggle-button", has_text=click)
+                    drag(page, button, 0, 0)  # a click where nothing covers it
+                    page.wait_for_function("el => el.classList.contains('mod-active')", arg=button.element_handle(),
+                                           timeout=10_000)  # fmt: skip
+                    page.wait_for_function(ALL_CELLS_DONE, timeout=SLIDER_TIMEOUT_MS, polling=300)
+                    page.wait_for_timeout(1000)
+                slider = find_slider(output, label)
+                views = output.locator(PICTURES)
+                assert views.count() >= 1, f"slider output {k} shows no canvas or image"
+                before = pictures(views)
+                value_before, value_after = drag_slider(page, slider, 100)
+                assert value_after != value_before, f"output {k}: dragging the slider left its value at {value_before}"
+                page.wait_for_function(ALL_CELLS_DONE, timeout=SLIDER_TIMEOUT_MS, polling=300)
+                page.wait_for_timeout(1500)
+                after = pictures(views)
+                save(tmp_path, f"slider{k}_view", before, after)
+                changes = [changed_fraction(a, b) for a, b in zip(before, after)]
+                check(
+                    f"slider output {k}", len(after) == len(before) and max(changes) > MIN_CHANGE,
+                    f"output {k}: moving the slider from {value_before} to {value_after} changed no view: {changes}",
+                )  # fmt: skip
 
             # Linked cameras: orbiting the first view of a group redraws every view of it from the new viewpoint.
-            sizes = LINKED_GROUPS[notebook]
-            expected = sum(sizes)
-            assert len(after) == expected, f"{len(after)} canvases on the page; the groups {sizes} expect {expected}"
-            start = 0
-            for size in sizes:
-                group = slice(start, start + size)
-                before = canvas_pictures(page, group)
-                drag(page, page.locator(".jp-OutputArea canvas").nth(start), 80, 20)
+            for start, size in LINKED_GROUPS.get(notebook, ()):
+                group = [canvases.nth(i) for i in range(start, start + size)]
+                before = [canvas.screenshot() for canvas in group]
+                drag(page, group[0], 80, 20)
                 page.wait_for_timeout(1500)
-                orbited = [changed_fraction(a, b) for a, b in zip(before, canvas_pictures(page, group))]
-                assert min(orbited) > MIN_CHANGE, f"linked views {group} did not all follow: {orbited}"
-                start += size
+                after = [canvas.screenshot() for canvas in group]
+                save(tmp_path, f"linked{start}_canvas", before, after)
+                orbited = [changed_fraction(a, b) for a, b in zip(before, after)]
+                assert min(orbited) > MIN_CHANGE, f"linked views {start}..{start + size - 1} did not follow: {orbited}"
             assert not console_errors, f"the browser console shows errors: {console_errors}"
+            fixed = [key for key, failed in known if not failed]
+            assert not fixed, f"{fixed} of {notebook} pass now: remove them from KNOWN_BROKEN"
+            if known:
+                pytest.xfail("; ".join(f"{key}: {KNOWN_BROKEN[notebook, key]}" for key, _ in known))
         finally:
             browser.close()

@@ -224,14 +224,6 @@ def test_reading_every_row_of_a_memory_mapped_cache_grows_a_process_by_less_than
 # --- the paper preset end to end --------------------------------------------------------------------------------
 
 
-def _available_gib() -> float:
-    try:
-        with open("/proc/meminfo") as meminfo:
-            return next(int(line.split()[1]) for line in meminfo if line.startswith("MemAvailable:")) / 2**20
-    except (OSError, StopIteration):
-        return float("inf")  # not Linux: let it run
-
-
 @pytest.mark.slow
 def test_the_paper_preset_builds_trains_completes_and_evaluates_on_a_cpu(tmp_path, capsys):
     """Four meshes at 128^3: the data set, one step of the paper P-VAE (62.6M parameters) and of the paper SLT
