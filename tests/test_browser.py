@@ -54,16 +54,7 @@ NOTEBOOKS = list(CANVASES)
 # Checks that fail because of a known bug in a notebook or a viewer, with the bug: the test runs them anyway and ends
 # as an expected failure (xfail) naming them when everything else passed; once one passes, the test fails and asks
 # for its entry here to be removed (a strict xfail). Keys: (notebook, "canvas N" or "slider output K").
-KNOWN_BROKEN = {
-    ("01_sdf_and_tiling.ipynb", "canvas 3"): (
-        "PointsViewer (poclab/widgets/viewers/points_viewer.py) draws nothing until the view is orbited: its camera"
-        " keeps three.js's default orientation (looking down -z) instead of looking at the OrbitControls target"
-    ),
-    ("03_masking.ipynb", "slider output 1"): (
-        "after Run All, cell 18's `for task in (\"R25\", \"R50\", \"R75\")` rebinds the global `task` that cell 14's"
-        " callbacks read (`task.value`), so the task buttons and the seed slider no longer redraw that view"
-    ),
-}
+KNOWN_BROKEN: dict[tuple[str, str], str] = {}
 
 # The notebook runs in the page with one thread: allow several times the run time it states ("Run time: about N s").
 MIN_RUN_TIMEOUT_MS = 90_000

@@ -277,3 +277,18 @@ def test_show_errors_displays_one_line_and_swallows_only_poclab_errors(capsys):
             raise KeyError("a genuine bug")
     assert "<pre" in ErrorLine("a < b")._repr_mimebundle_()["text/html"]
     assert issubclass(MeshError, PoclabError)
+
+
+def test_a_camera_with_a_target_starts_turned_towards_it():
+    # three.js turns a camera to its orbit target only on the first drag; until then it looks down -z
+    from scipy.spatial.transform import Rotation
+
+    from poclab.widgets.viewers.mesh_viewer import look_at_quaternion, make_camera
+
+    for eye, target in (((2.0, 1.5, 3.0), (0.5, 0.25, 0.5)), ((-1.0, 2.0, -3.0), (0.2, -0.1, 0.4))):
+        rotation = Rotation.from_quat(look_at_quaternion(eye, target))  # (x, y, z, w), as pythreejs stores it
+        view = np.subtract(target, eye) / np.linalg.norm(np.subtract(target, eye))
+        np.testing.assert_allclose(rotation.apply([0.0, 0.0, -1.0]), view, atol=1e-12)
+        assert abs(rotation.apply([1.0, 0.0, 0.0])[1]) < 1e-12  # no roll: the camera's x axis stays level
+    camera = make_camera(1.0, position=(0.0, 0.0, 3.0), target=(0.0, 0.0, 0.0))
+    np.testing.assert_allclose(camera.quaternion, (0.0, 0.0, 0.0, 1.0), atol=1e-12)

@@ -14,6 +14,7 @@ renderer redraws from the same object whenever a drag ends.
 from __future__ import annotations
 
 import ipywidgets
+import numpy as np
 import pythreejs as three
 
 from poclab.widgets.viewers.base import Row, Viewer
@@ -49,10 +50,33 @@ def scene_lights() -> list[three.Light]:
 
 
 def make_camera(
-    aspect: float, position: tuple[float, float, float] = DEFAULT_CAMERA_POSITION
+    aspect: float,
+    position: tuple[float, float, float] = DEFAULT_CAMERA_POSITION,
+    target: tuple[float, float, float] | None = None,
 ) -> three.PerspectiveCamera:
-    """A camera with +y up and a 40-degree field of view; at the default ``position`` it frames the cube [-1, 1]^3."""
-    return three.PerspectiveCamera(position=tuple(position), up=(0.0, 1.0, 0.0), fov=40.0, aspect=aspect)
+    """A camera with +y up and a 40-degree field of view; at the default ``position`` it frames the cube [-1, 1]^3.
+
+    With ``target`` the camera starts turned towards that point: three.js only turns a camera to its orbit target
+    on the first interaction, and until then it looks down -z, past anything that is not in front of it.
+    """
+    camera = three.PerspectiveCamera(position=tuple(position), up=(0.0, 1.0, 0.0), fov=40.0, aspect=aspect)
+    if target is not None:
+        camera.quaternion = look_at_quaternion(position, target)
+    return camera
+
+
+def look_at_quaternion(eye, target, up=(0.0, 1.0, 0.0)) -> tuple[float, float, float, float]:
+    """The (x, y, z, w) rotation that turns a camera at ``eye`` (whose local -z is its view) towards ``target``."""
+    eye, target, up = (np.asarray(v, dtype=np.float64) for v in (eye, target, up))
+    z = eye - target
+    z /= np.linalg.norm(z)
+    x = np.cross(up, z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    m = np.stack([x, y, z], axis=1)  # columns: the camera's axes in world coordinates
+    w = np.sqrt(max(1.0 + m[0, 0] + m[1, 1] + m[2, 2], 1e-12)) / 2.0
+    return (float((m[2, 1] - m[1, 2]) / (4 * w)), float((m[0, 2] - m[2, 0]) / (4 * w)),
+            float((m[1, 0] - m[0, 1]) / (4 * w)), float(w))
 
 
 class MeshViewer(Viewer):

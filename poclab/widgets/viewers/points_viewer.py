@@ -45,7 +45,7 @@ class PointsViewer(Viewer):
         extent = float(np.ptp(points, axis=0).max()) if len(points) else 2.0
         # Same viewing direction as MeshViewer, scaled from the cube's size (2) to this point set's extent.
         eye = centre + np.asarray(DEFAULT_CAMERA_POSITION) * max(extent, 1e-3) / 2.0
-        self.camera = make_camera(width / height, position=tuple(eye.tolist()))
+        self.camera = make_camera(width / height, position=tuple(eye.tolist()), target=tuple(centre.tolist()))
         scene = three.Scene(children=[self.points, self.camera], background="#f4f4f4")
         self.controls = three.OrbitControls(controlling=self.camera, target=tuple(centre.tolist()))
         self.widget = three.Renderer(camera=self.camera, scene=scene, controls=[self.controls],
