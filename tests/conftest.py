@@ -120,7 +120,7 @@ def sphere_and_box_records() -> list[MeshRecord]:
 @pytest.fixture(scope="session")
 def built_dataset(tmp_path_factory):
     """Factory: built_dataset(count, resolution, categories=None, splits=DEFAULT_SPLITS, seed=0) -> the root of that
-    synthetic data set, built the first time a test asks for it in this session. Read it, never write into it:
+    synthetic data set, built the first time a test asks for it in this test run. Read it, never write into it:
     a test that adds caches or files takes a copy with :func:`synthetic_dataset`."""
     built: dict[tuple, Path] = {}
 
