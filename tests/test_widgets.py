@@ -292,3 +292,9 @@ def test_a_camera_with_a_target_starts_turned_towards_it():
         assert abs(rotation.apply([1.0, 0.0, 0.0])[1]) < 1e-12  # no roll: the camera's x axis stays level
     camera = make_camera(1.0, position=(0.0, 0.0, 3.0), target=(0.0, 0.0, 0.0))
     np.testing.assert_allclose(camera.quaternion, (0.0, 0.0, 0.0, 1.0), atol=1e-12)
+    # the Euler form (three.js's intrinsic XYZ order) is the same rotation
+    from scipy.spatial.transform import Rotation as R
+
+    camera = make_camera(1.0, position=(2.0, 1.5, 3.0), target=(0.5, 0.25, 0.5))
+    *angles, order = camera.rotation
+    np.testing.assert_allclose(R.from_euler("XYZ", angles).as_quat(), camera.quaternion, atol=1e-9)

@@ -16,6 +16,7 @@ from __future__ import annotations
 import ipywidgets
 import numpy as np
 import pythreejs as three
+from scipy.spatial.transform import Rotation
 
 from poclab.widgets.viewers.base import Row, Viewer
 from poclab.widgets.viewers.buffers import IndexedBuffers, mesh_arrays
@@ -60,8 +61,10 @@ def make_camera(
     on the first interaction, and until then it looks down -z, past anything that is not in front of it.
     """
     camera = three.PerspectiveCamera(position=tuple(position), up=(0.0, 1.0, 0.0), fov=40.0, aspect=aspect)
-    if target is not None:
-        camera.quaternion = look_at_quaternion(position, target)
+    if target is not None:  # both forms of the orientation, so that whichever the browser applies last agrees
+        quaternion = look_at_quaternion(position, target)
+        camera.quaternion = quaternion
+        camera.rotation = (*Rotation.from_quat(quaternion).as_euler("XYZ"), "XYZ")  # three.js's intrinsic XYZ
     return camera
 
 
