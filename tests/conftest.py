@@ -150,3 +150,12 @@ def synthetic_dataset(built_dataset, tmp_path: Path):
         return Path(shutil.copytree(built_dataset(count, resolution, categories, splits, seed), tmp_path / name))
 
     return copy
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on now, for the rendezvous of a two-process gloo test."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import warnings
 from dataclasses import replace
 from pathlib import Path
@@ -24,7 +23,7 @@ from poclab.train.engine import LossLog, cosine_lr
 from poclab.train.tile_bank import SOURCE_GRID, TileBankConfig, bank_manifest, build_tile_bank
 from poclab.train.train_slt import SLTTrainConfig, train_slt
 from poclab.train.train_vae import VAETrainConfig, train_vae
-from conftest import MeshRecord
+from conftest import MeshRecord, free_port
 from test_checkpoint import small_config
 
 RESOLUTION = 32
@@ -316,12 +315,6 @@ def _ddp_worker(rank: int, port: int, run_dir: str, records: list[MeshRecord], v
     torch.distributed.destroy_process_group()
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("kind", ["pvae", "slt"])
 def test_two_gloo_processes_end_with_identical_weights(kind, records, tmp_path):
@@ -331,7 +324,7 @@ def test_two_gloo_processes_end_with_identical_weights(kind, records, tmp_path):
     if kind == "slt":
         train_vae(small_config(), records, tmp_path / "vae", vae_settings(steps=1), progress=False)
         vae = str(tmp_path / "vae" / "pvae.pt")
-    context = mp.start_processes(_ddp_worker, args=(_free_port(), str(run_dir), records, vae),
+    context = mp.start_processes(_ddp_worker, args=(free_port(), str(run_dir), records, vae),
                                  nprocs=2, join=False, start_method="spawn")
     for _ in range(120):  # at most 2 minutes, then fail instead of hanging
         if context.join(timeout=1):

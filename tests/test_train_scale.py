@@ -6,12 +6,11 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 import textwrap
 import time
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -28,25 +27,18 @@ from poclab.train.engine import LossLog
 from poclab.train.latent_cache import build_latent_cache, latent_cache_path, read_only, read_rows
 from poclab.train.train_slt import SLTTrainConfig, train_slt
 from poclab.train.train_vae import VAETrainConfig, train_vae
+from conftest import MeshRecord, free_port
 from test_checkpoint import small_config
 
 RESOLUTION = 32
 PAPER_E2E_BUDGET_S = 600  # the paper preset's end-to-end test on two CPU cores (measured: docs/training.md)
 
 
-@dataclass(frozen=True)
-class Record:
-    id: str
-    sdf: np.ndarray
-    vertices: np.ndarray
-    faces: np.ndarray
-
-
 @pytest.fixture(scope="module")
-def records() -> list[Record]:
+def records() -> list[MeshRecord]:
     meshes = [trimesh.creation.icosphere(2, radius=r) for r in (0.3, 0.45, 0.6)]
     meshes += [trimesh.creation.box((1.2, 0.6, 0.9)), trimesh.creation.box((0.5, 1.1, 0.7))]
-    return [Record(f"shape{i}", mesh_to_sdf(m, RESOLUTION), np.asarray(m.vertices), np.asarray(m.faces))
+    return [MeshRecord(f"shape{i}", mesh_to_sdf(m, RESOLUTION), np.asarray(m.vertices), np.asarray(m.faces))
             for i, m in enumerate(meshes)]
 
 
@@ -119,7 +111,7 @@ def test_a_run_records_its_peak_memory_beside_an_unchanged_loss_log(records, pva
 # --- several processes encode one cache -------------------------------------------------------------------------
 
 
-def _encode_worker(rank: int, port: int, records: list[Record], vae: str, cache: str) -> None:
+def _encode_worker(rank: int, port: int, records: list[MeshRecord], vae: str, cache: str) -> None:
     """One rank of two: encodes its share of the shapes (one shape per part) and says how many it encoded."""
     from poclab.train.engine import Distributed
 
@@ -138,18 +130,12 @@ def _encode_worker(rank: int, port: int, records: list[Record], vae: str, cache:
     torch.distributed.destroy_process_group()
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.mark.slow
 def test_two_gloo_processes_encode_their_shares_into_the_one_process_cache(records, pvae, tmp_path):
     alone = np.asarray(build_latent_cache(records, pvae, small_config(), tmp_path / "alone", progress=False))
     cache = tmp_path / "two"
     cache.mkdir()
-    context = mp.start_processes(_encode_worker, args=(_free_port(), records, str(pvae), str(cache)),
+    context = mp.start_processes(_encode_worker, args=(free_port(), records, str(pvae), str(cache)),
                                  nprocs=2, join=False, start_method="spawn")
     for _ in range(120):  # at most 2 minutes, then fail instead of hanging
         if context.join(timeout=1):
