@@ -159,3 +159,16 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def join_or_fail(context, what: str, seconds: int = 120) -> None:
+    """Wait for the processes of ``torch.multiprocessing.start_processes(..., join=False)``; kill them and fail the
+    test after ``seconds`` instead of hanging."""
+    import pytest
+
+    for _ in range(seconds):
+        if context.join(timeout=1):
+            return
+    for process in context.processes:
+        process.kill()
+    pytest.fail(f"{what} did not finish in time")

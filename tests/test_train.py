@@ -23,7 +23,7 @@ from poclab.train.engine import LossLog, cosine_lr
 from poclab.train.tile_bank import SOURCE_GRID, TileBankConfig, bank_manifest, build_tile_bank
 from poclab.train.train_slt import SLTTrainConfig, train_slt
 from poclab.train.train_vae import VAETrainConfig, train_vae
-from conftest import MeshRecord, free_port
+from conftest import MeshRecord, free_port, join_or_fail
 from test_checkpoint import small_config
 
 RESOLUTION = 32
@@ -326,13 +326,7 @@ def test_two_gloo_processes_end_with_identical_weights(kind, records, tmp_path):
         vae = str(tmp_path / "vae" / "pvae.pt")
     context = mp.start_processes(_ddp_worker, args=(free_port(), str(run_dir), records, vae),
                                  nprocs=2, join=False, start_method="spawn")
-    for _ in range(120):  # at most 2 minutes, then fail instead of hanging
-        if context.join(timeout=1):
-            break
-    else:
-        for process in context.processes:
-            process.kill()
-        pytest.fail("the two training processes did not finish in time")
+    join_or_fail(context, "the two training processes")
     a = torch.load(run_dir / "rank0.weights", weights_only=True)
     b = torch.load(run_dir / "rank1.weights", weights_only=True)
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)

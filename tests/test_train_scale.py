@@ -27,7 +27,7 @@ from poclab.train.engine import LossLog
 from poclab.train.latent_cache import build_latent_cache, latent_cache_path, read_only, read_rows
 from poclab.train.train_slt import SLTTrainConfig, train_slt
 from poclab.train.train_vae import VAETrainConfig, train_vae
-from conftest import MeshRecord, free_port
+from conftest import MeshRecord, free_port, join_or_fail
 from test_checkpoint import small_config
 
 RESOLUTION = 32
@@ -137,13 +137,7 @@ def test_two_gloo_processes_encode_their_shares_into_the_one_process_cache(recor
     cache.mkdir()
     context = mp.start_processes(_encode_worker, args=(free_port(), records, str(pvae), str(cache)),
                                  nprocs=2, join=False, start_method="spawn")
-    for _ in range(120):  # at most 2 minutes, then fail instead of hanging
-        if context.join(timeout=1):
-            break
-    else:
-        for process in context.processes:
-            process.kill()
-        pytest.fail("the two encoding processes did not finish in time")
+    join_or_fail(context, "the two encoding processes")
     assert [int((cache / f"rank{r}.encoded").read_text()) for r in (0, 1)] == [3, 2]  # shapes 0, 2, 4 and 1, 3
     (final,) = cache.glob("latents-*.npy")
     assert final.read_bytes() == next((tmp_path / "alone").glob("latents-*.npy")).read_bytes()

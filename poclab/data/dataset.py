@@ -198,19 +198,20 @@ def holds_source_files(root: Path, look_at: int = 10_000) -> bool:
     return any(p.suffix.lower() in SOURCE_FORMATS for p in itertools.islice(root.rglob("*"), look_at))
 
 
-def _claim(root: Path, settings: dict) -> None:
-    """Make sure ``root`` is new, empty, or a (partial) build with the same settings; raise DatasetError if not."""
+def _claim(root: Path, settings: dict, index_file: str = INDEX_FILE, read=None, what: str = "data set") -> None:
+    """Refuse (DatasetError) a ``root`` that is not new, empty or a build of these settings (``index_file``, ``read``
+    and ``what`` name another kind of build: a shard, with its own index file and reader)."""
     if root.exists() and not root.is_dir():
         raise DatasetError(f"{root} is a file, not a directory; choose another --out")
-    if (root / INDEX_FILE).is_file():
-        index = read_index(root)
+    if (root / index_file).is_file():
+        index = (read or read_index)(root)
         differing = [k for k, v in settings.items() if index.get(k) != v]
         if differing:
             found = ", ".join(f"{k}={index.get(k)!r}" for k in differing)
-            raise DatasetError(f"{root} holds a data set built with other settings ({found}); "
+            raise DatasetError(f"{root} holds a {what} built with other settings ({found}); "
                                "pick another --out or delete that directory")
     elif root.is_dir() and any(p.name not in (SHAPES_DIR, LOCK_FILE) for p in root.iterdir()):
-        raise DatasetError(f"{root} is not empty and is not a poclab data set; choose a new or empty --out")
+        raise DatasetError(f"{root} is not empty and is not a poclab {what}; choose a new or empty --out")
 
 
 def _stored_faces(path: Path, meta: dict) -> int | None:
@@ -317,8 +318,7 @@ def default_dataset_dir(resolution: int = 64, seed: int = 0) -> Path:
     return cache_root() / f"shapes-r{check_resolution(resolution)}-s{int(seed)}"
 
 
-def ensure_dataset(root: str | os.PathLike | None = None, count: int = DEFAULT_COUNT, resolution: int = 64,
-                   seed: int = 0, progress: bool = True) -> Path:
+def ensure_dataset(root=None, count: int = DEFAULT_COUNT, resolution: int = 64, seed: int = 0, progress=True) -> Path:
     """A complete data set of ``count`` shapes in ``root`` (default :func:`default_dataset_dir`), built first."""
     path = Path(root) if root is not None else default_dataset_dir(resolution, seed)
     if dataset_ready(path, count, resolution, seed):

@@ -237,19 +237,9 @@ def _claim_dir(root: Path, claimed: dict, index_name: str) -> None:
                                f"or join the shards with `poclab dataset merge`")
         _claim(root, claimed)
         return
-    if root.exists() and not root.is_dir():
-        raise DatasetError(f"{root} is a file, not a directory; choose another --out")
     if (root / INDEX_FILE).is_file():
         raise DatasetError(f"{root} holds a data set, not a shard; build the shard into another --out")
-    if (root / SHARD_INDEX).is_file():
-        index = read_shard(root)
-        differing = [k for k, v in claimed.items() if index.get(k) != v]
-        if differing:
-            found = ", ".join(f"{k}={index.get(k)!r}" for k in differing)
-            raise DatasetError(f"{root} holds a shard built with other settings ({found}); "
-                               "pick another --out or delete that directory")
-    elif root.is_dir() and any(p.name not in (SHAPES_DIR, LOCK_FILE) for p in root.iterdir()):
-        raise DatasetError(f"{root} is not empty and is not a poclab shard; choose a new or empty --out")
+    _claim(root, claimed, SHARD_INDEX, read_shard, "shard")
 
 
 def _read(root: Path, index_name: str) -> dict:

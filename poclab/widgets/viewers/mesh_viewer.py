@@ -71,15 +71,10 @@ def make_camera(
 def look_at_quaternion(eye, target, up=(0.0, 1.0, 0.0)) -> tuple[float, float, float, float]:
     """The (x, y, z, w) rotation that turns a camera at ``eye`` (whose local -z is its view) towards ``target``."""
     eye, target, up = (np.asarray(v, dtype=np.float64) for v in (eye, target, up))
-    z = eye - target
-    z /= np.linalg.norm(z)
-    x = np.cross(up, z)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    m = np.stack([x, y, z], axis=1)  # columns: the camera's axes in world coordinates
-    w = np.sqrt(max(1.0 + m[0, 0] + m[1, 1] + m[2, 2], 1e-12)) / 2.0
-    return (float((m[2, 1] - m[1, 2]) / (4 * w)), float((m[0, 2] - m[2, 0]) / (4 * w)),
-            float((m[1, 0] - m[0, 1]) / (4 * w)), float(w))
+    z = (eye - target) / np.linalg.norm(eye - target)
+    x = np.cross(up, z) / np.linalg.norm(np.cross(up, z))
+    axes = np.stack([x, np.cross(z, x), z], axis=1)  # columns: the camera's axes in world coordinates
+    return tuple(float(v) for v in Rotation.from_matrix(axes).as_quat())
 
 
 class MeshViewer(Viewer):

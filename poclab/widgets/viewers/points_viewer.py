@@ -40,9 +40,7 @@ class PointsViewer(Viewer):
             attributes={"position": three.BufferAttribute(zeros), "color": three.BufferAttribute(zeros.copy())}
         )
         self.material = three.PointsMaterial(vertexColors="VertexColors", size=point_size, sizeAttenuation=True)
-        # Not culled: three.js bounds the geometry once, when its buffers are still the zeros above, and would then
-        # cull points that lie away from the origin.
-        self.points = three.Points(self.geometry, self.material, frustumCulled=False)
+        self.points = three.Points(self.geometry, self.material)
         centre = (points.min(axis=0) + points.max(axis=0)) / 2 if len(points) else np.zeros(3)
         extent = float(np.ptp(points, axis=0).max()) if len(points) else 2.0
         # Same viewing direction as MeshViewer, scaled from the cube's size (2) to this point set's extent.
