@@ -4,6 +4,11 @@ The input (a mesh, normalized into the cube, or an SDF ``.npz`` at the model's r
 task's mask hides some of its tiles (known-empty tiles count as given) and the SLT completes them. Because the whole
 shape is at hand, it is also the ground truth: the metrics of the completion are reported unless ``--no-metrics``.
 The mesh is written in cube coordinates, or in the input mesh's coordinates with ``--world``.
+
+``--samples K`` draws K completions from the flow sampler (``poclab.complete.sampling``) instead of the SLT's one
+mean completion, and writes ``OUT/sample_00.obj``, ``OUT/sample_01.obj``, ... into the directory ``-o OUT``. The
+same ``--seed`` gives the same files, byte for byte (it also seeds the random tasks' masks); ``--json`` adds each
+sample's metrics and their diversity (TMD, the mean Chamfer distance between the samples, in CD units).
 """
 
 from __future__ import annotations
@@ -35,7 +40,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("input", type=Path, help="the shape: a mesh file or an SDF .npz at the model's resolution")
     parser.add_argument("--task", required=True, type=str.lower, choices=TASK_NAMES, help="which tiles are given")
     parser.add_argument("--seed", type=int, default=0, help="seed of the random tasks r25/r50/r75 (default 0)")
-    parser.add_argument("-o", "--out", type=Path, required=True, help="output mesh (.obj, .ply, .stl, .off, .glb)")
+    parser.add_argument("-o", "--out", type=Path, required=True,
+                        help="output mesh (.obj, .ply, .stl, .off, .glb); with --samples, a directory")
+    parser.add_argument("--samples", type=int, metavar="K",
+                        help="draw K completions from the flow sampler instead of the SLT's mean completion")
+    parser.add_argument("--sampler", type=Path, help="flow sampler checkpoint (default: the shipped tiny model)")
     parser.add_argument("--checkpoint", type=Path, help="SLT checkpoint (default: the shipped tiny model)")
     parser.add_argument("--vae", type=Path, help="P-VAE checkpoint (default: the shipped tiny model)")
     parser.add_argument("--sign", choices=SIGN_METHODS, default="winding",
@@ -57,6 +66,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.samples is not None:
+        from poclab.cli.complete_samples import run_samples
+
+        return run_samples(args)
+    if args.sampler is not None:
+        raise SDFError("--sampler names the flow sampler of --samples K; add --samples K, or drop --sampler")
     # Imported here so that `poclab --help` does not load torch.
     from poclab.geometry.mesh_io import check_mesh_path, save_mesh
     from poclab.models.masks import task_mask

@@ -17,6 +17,11 @@ paper's numbers of each; its tasks default to Half and Oct, the two the paper ra
     poclab evaluate --slt-ad                   # the shipped tiny P-VAE, SLT and SLT-AD
     poclab evaluate --vae runs/tiny_pvae/pvae.pt --checkpoint runs/tiny_slt/slt.pt --slt-ad runs/tiny_slt_ad/slt.pt
 
+``--samples K`` adds the rows of sampled completions (``poclab.evaluate.sampled_rows``): ``sampler`` (one sample
+per shape, with ``tmd``, the diversity of its K samples), ``sampler best of K`` and ``retrieval best of K`` (the K
+training shapes nearest at the given tiles), each the one with the lowest CD of its K; ``--bar`` then checks the
+sampler's bar too.
+
 ``--bar`` checks the project's quality bar for the shipped tiny models on the report
 (:mod:`poclab.evaluate.quality_bar`: the P-VAE's IoU and F1, the SLT's F1 on Half and R50, and on every task a
 lower mean CD and a higher F1 than both baselines), prints one line per check after the table (``quality_bar`` in
@@ -75,6 +80,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--slt-ad", type=Path, nargs="?", const=Path("shipped"),
         help="SLT-AD checkpoint (alone: the shipped tiny one): add the rows of its chained variants",
     )
+    parser.add_argument("--samples", type=int, metavar="K",
+                        help="add the rows of K sampled completions per shape and task (sampler, sampler best of K, "
+                             "retrieval best of K; TMD in the sampler's row)")
+    parser.add_argument("--sampler", type=Path, help="flow sampler checkpoint (default: the shipped tiny model)")
     parser.add_argument("--vae-only", action="store_true", help="only the P-VAE reconstruction row")
     parser.add_argument("--no-baselines", action="store_true", help="leave out the input-only and retrieval rows")
     parser.add_argument("--bar", action="store_true",
@@ -117,9 +126,14 @@ def run(args: argparse.Namespace) -> int:
     repeated = sorted({t for t in tasks if tasks.count(t) > 1})
     if repeated:
         raise PoclabError(f"--tasks names {', '.join(repeated)} more than once; give each task once")
+    if args.samples is not None and (args.samples < 1 or args.vae_only):
+        raise PoclabError(f"--samples must be a positive number of samples, got {args.samples}" if args.samples < 1
+                          else "--vae-only scores the P-VAE alone; drop --samples, or drop --vae-only")
+    if args.sampler is not None and args.samples is None:
+        raise PoclabError("--sampler names the flow sampler of --samples K; add --samples K, or drop --sampler")
     config = EvaluationConfig(
         tasks=tasks, points=args.points, seed=args.seed, slt=not args.vae_only,
-        baselines=not (args.vae_only or args.no_baselines),
+        baselines=not (args.vae_only or args.no_baselines), samples=args.samples or 0,
     )
     if args.vae_only:
         import torch
@@ -161,7 +175,16 @@ def run(args: argparse.Namespace) -> int:
         _note_other_training_set(args.checkpoint, fingerprint, len(pool), pool_root)
         # The same cache directory as `poclab train slt`, so the latents the SLT trained on are reused.
         index = RetrievalIndex.from_latent_cache(completer, pool, pool_root / "cache", data_fingerprint=fingerprint)
-    report = evaluate(completer, records, config, retrieval_index=index, slt_ad=variants)
+    sampled = None
+    if args.samples is not None:
+        from poclab.complete.completer import checkpoint_path, load_slt_over
+        from poclab.complete.sampling import SampledCompleter, check_sample_count
+
+        check_sample_count(args.samples, resolution)
+        sampler = load_slt_over(completer.config, completer.pvae_path, checkpoint_path(args.sampler, "sampler"),
+                                kind="sampler")
+        sampled = SampledCompleter(completer, sampler.model)
+    report = evaluate(completer, records, config, retrieval_index=index, slt_ad=variants, sampled=sampled)
 
     payload = report.to_json() | {
         "split": args.split, "data": str(root), "preset": completer.config.name, "keep_given": completer.keep_given,

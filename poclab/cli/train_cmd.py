@@ -1,4 +1,4 @@
-"""``poclab train vae|slt``: train the P-VAE or the SDF-Latent-Transformer of a preset.
+"""``poclab train vae|slt|sampler``: train the P-VAE, the SDF-Latent-Transformer or the flow sampler of a preset.
 
 Examples::
 
@@ -8,6 +8,7 @@ Examples::
     poclab train slt --preset tiny --vae runs/tiny_pvae/pvae.pt --targets refined --out runs/tiny_slt_ad   # SLT-AD
     poclab train slt --preset tiny --data DIR --init runs/tiny_slt/slt.pt --out runs/tiny_slt_more   # fine-tune
     poclab train slt --sdf-loss-weight 1 --set sdf_inside_weight=10 --set warmup=100   # any other setting
+    poclab train sampler --preset tiny --init runs/tiny_slt/slt.pt --out runs/tiny_sampler   # sampled completions
     torchrun --nproc_per_node=2 -m poclab train vae --preset tiny --out runs/ddp   # data parallel
 
 Without ``--data`` the embedded synthetic data set is used (built on first use). ``--data DIR`` takes a data set
@@ -23,7 +24,8 @@ of a shape's tiles, so the paper's 200 steps (appendix E.2) for every training s
 and schedule, e.g. to go on learning on a larger data set; the run records the checkpoint's SHA-256. A checkpoint
 with fewer layers than the preset but otherwise the same architecture is grown to the preset's depth first, its new
 layers starting as the identity (``poclab.train.depth_growth.grow_depth``), so that training goes on from the
-function the shallower SLT learned.
+function the shallower SLT learned. ``train sampler`` trains the flow sampler of sampled completions
+(``poclab.models.sampler``), starting from the weights of the SLT given by ``--init`` (default: the shipped one).
 """
 
 from __future__ import annotations
@@ -47,7 +49,8 @@ def register(subparsers) -> None:
     parser = subparsers.add_parser("train", help="train the P-VAE or the SLT", description=__doc__,
                                    formatter_class=argparse.RawDescriptionHelpFormatter)
     models = parser.add_subparsers(dest="model", metavar="MODEL", required=True)
-    for name, helptext in (("vae", "the tile autoencoder (P-VAE)"), ("slt", "the SDF-Latent-Transformer")):
+    for name, helptext in (("vae", "the tile autoencoder (P-VAE)"), ("slt", "the SDF-Latent-Transformer"),
+                           ("sampler", "the flow sampler of sampled completions")):
         p = models.add_parser(name, help=f"train {helptext}")
         p.add_argument("--preset", default="tiny", help="model preset: tiny or paper (default tiny)")
         p.add_argument("--data", type=Path,
@@ -71,6 +74,10 @@ def register(subparsers) -> None:
             p.add_argument("--surface-tiles", type=int, default=64, help="random surface tiles per shape (default 64)")
             p.add_argument("--kl-weight", type=float,
                            help="weight of the KL term (default: the preset's, 1e-6); 0 trains a plain autoencoder")
+        elif name == "sampler":
+            p.add_argument("--vae", type=Path, help="trained P-VAE checkpoint (default: the shipped tiny one)")
+            p.add_argument("--init", type=Path,
+                           help="the SLT checkpoint whose weights the sampler starts from (default: the shipped one)")
         else:
             p.add_argument("--vae", type=Path, help="trained P-VAE checkpoint (default: the shipped tiny one)")
             p.add_argument("--layers", type=int,
@@ -83,7 +90,7 @@ def register(subparsers) -> None:
             p.add_argument("--sdf-loss-weight", type=float, default=0.0,
                            help="weight of an extra loss on masked surface tiles decoded by the P-VAE, against "
                                 "the shape's SDF (default 0: the paper's latent L1 alone; the shipped SLT: 1)")
-        p.set_defaults(func=run_vae if name == "vae" else run_slt)
+        p.set_defaults(func={"vae": run_vae, "slt": run_slt, "sampler": run_sampler}[name])
 
 
 def _setup(args):
@@ -214,6 +221,27 @@ def run_slt(args) -> int:
     result = train_slt(config, train, vae, out, settings, cache_dir=root / "cache", resume=args.resume,
                        progress=not args.quiet)
     _report(out, result, "slt", args.stop_at)
+    return 0
+
+
+def run_sampler(args) -> int:
+    from poclab.models.checkpoint import default_checkpoint
+    from poclab.train.latent_cache import load_frozen_pvae
+    from poclab.train.train_sampler import SamplerTrainConfig, check_run, train_sampler
+
+    config = _setup(args)
+    vae = args.vae or default_checkpoint("pvae")
+    load_frozen_pvae(vae, config)  # a bad --vae fails here, before any data set is built
+    out = args.out or Path("runs") / f"{config.name}_sampler"
+    settings = _checked(SamplerTrainConfig, parse_settings(args.settings, SamplerTrainConfig),
+                        steps=_steps(args, out), batch=args.batch, lr=args.lr, seed=args.seed,
+                        max_minutes=args.max_minutes, stop_at=args.stop_at,
+                        init=None if args.init is None else str(args.init))
+    check_run(config, vae, out, settings, args.resume)  # a wrong --out, --resume or --init fails before the data
+    root, train, _ = _records(args, config)
+    result = train_sampler(config, train, vae, out, settings, cache_dir=root / "cache", resume=args.resume,
+                           progress=not args.quiet)
+    _report(out, result, "sampler", args.stop_at)
     return 0
 
 

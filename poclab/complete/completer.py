@@ -186,7 +186,7 @@ class Completer:
         start = time.perf_counter()
         sdf = check_grid(sdf, self.config.resolution)
         mask = self.check_mask(mask)
-        notes = self._input_notes(sdf, mask)
+        notes = self.input_notes(sdf, mask)
         timings: dict[str, float] = {}
         completed = self.complete_grid(sdf, mask, timings)
         t0 = time.perf_counter()
@@ -221,7 +221,7 @@ class Completer:
         check_model_output(grid, self.pvae_path)
         return grid
 
-    def _input_notes(self, sdf: np.ndarray, mask: np.ndarray) -> list[str]:
+    def input_notes(self, sdf: np.ndarray, mask: np.ndarray) -> list[str]:
         """Warnings about what the given tiles say: nothing at all, or nothing of the shape."""
         if not (~mask).any():
             return [UNCONDITIONAL_WARNING]
@@ -253,9 +253,9 @@ class Completer:
         if not mask.any():
             return np.asarray(sdf, dtype=np.float32).copy()
         unknown = tokens[torch.from_numpy(mask)]
-        return self._paste_unknown(self.pvae.decode_tokens(unknown).numpy(), sdf, mask)
+        return self.paste_unknown(self.pvae.decode_tokens(unknown).numpy(), sdf, mask)
 
-    def _paste_unknown(self, decoded: np.ndarray, sdf: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    def paste_unknown(self, decoded: np.ndarray, sdf: np.ndarray, mask: np.ndarray) -> np.ndarray:
         """``sdf`` with its unknown tiles (``mask`` True) replaced by ``decoded`` [M, p, p, p], tile-normalized."""
         return replace_tiles(sdf, mask, denormalize_grid_tiles(decoded, self.config.resolution), self.config.tile_size)
 
@@ -291,25 +291,26 @@ class Completer:
         return mask.reshape(-1).astype(bool)
 
 
-def load_slt_over(pvae_config: ModelConfig, pvae_path: Path, slt_path: Path) -> Checkpoint:
-    """The SLT checkpoint at ``slt_path``, checked to read the tokens of the P-VAE of ``pvae_config`` saved at
+def load_slt_over(pvae_config: ModelConfig, pvae_path: Path, slt_path: Path, kind: str = "slt") -> Checkpoint:
+    """The SLT checkpoint (or with ``kind="sampler"`` the flow sampler's) at ``slt_path``, checked to read the tokens of the P-VAE of ``pvae_config`` saved at
     ``pvae_path``: the same preset, resolution and P-VAE architecture, and, when the SLT records it, the P-VAE
     file's SHA-256.
 
     Raises:
         CheckpointError: the file is missing, truncated or foreign, or was trained on another P-VAE's latents.
     """
-    slt_ckpt = load_checkpoint(slt_path, "slt", expect_preset=pvae_config.name,
+    slt_ckpt = load_checkpoint(slt_path, kind, expect_preset=pvae_config.name,
                                expect_resolution=pvae_config.resolution)
+    name = "SLT" if kind == "slt" else kind
     if slt_ckpt.config.vae != pvae_config.vae:
         raise CheckpointError(
-            f"the SLT {slt_ckpt.path} was trained on latents of another P-VAE configuration than "
+            f"the {name} {slt_ckpt.path} was trained on latents of another P-VAE configuration than "
             f"{pvae_path}; pass the P-VAE checkpoint it was trained with"
         )
     recorded = slt_ckpt.extra.get("pvae_sha256")
     if recorded is not None and recorded != file_sha256(pvae_path):
         raise CheckpointError(
-            f"the SLT {slt_ckpt.path} was trained on latents of another P-VAE file than {pvae_path}; "
+            f"the {name} {slt_ckpt.path} was trained on latents of another P-VAE file than {pvae_path}; "
             "pass the P-VAE checkpoint it was trained with (--vae)"
         )
     return slt_ckpt

@@ -91,6 +91,11 @@ class RetrievalIndex:
 
         ``exclude_id`` leaves that shape out (a query that is itself in the index must not retrieve itself).
         """
+        return int(self.nearest_k(tokens, mask, 1, exclude_id)[0])
+
+    def nearest_k(self, tokens: np.ndarray, mask: np.ndarray, k: int, exclude_id: str | None = None) -> np.ndarray:
+        """Indices of the ``k`` shapes nearest at the given tiles, nearest first (ties: the lower index first);
+        fewer when the index holds fewer shapes. ``exclude_id`` as in :meth:`nearest`."""
         tokens, mask = np.asarray(tokens, np.float32), np.asarray(mask, bool).reshape(-1)
         if tokens.shape != self.tokens.shape[1:]:
             raise ResolutionError(f"query tokens {tokens.shape} do not match the index's {self.tokens.shape[1:]}")
@@ -100,7 +105,8 @@ class RetrievalIndex:
             distances[np.asarray(self.shape_ids) == str(exclude_id)] = np.inf
             if np.isinf(distances).all():
                 raise DatasetError(f"the retrieval index holds no shape other than {exclude_id!r}")
-        return int(np.argmin(distances))  # first on ties
+        order = np.argsort(distances, kind="stable")[:k]  # stable: the first index on ties
+        return order[np.isfinite(distances[order])]
 
     def paste(self, tokens: np.ndarray, mask: np.ndarray, exclude_id: str | None = None) -> tuple[np.ndarray, int]:
         """``tokens`` [T^3, D] with its unknown tiles replaced by the nearest shape's: -> (tokens, shape index)."""
@@ -109,6 +115,23 @@ class RetrievalIndex:
         pasted = np.array(tokens, dtype=np.float32, copy=True)
         pasted[mask] = self.tokens[j][mask]
         return pasted, j
+
+
+def retrieval_k(
+    completer: Completer, index: RetrievalIndex, sdf: np.ndarray, mask: np.ndarray, k: int,
+    exclude_id: str | None = None,
+) -> list[BaselineResult]:
+    """The retrieval baseline's K candidates for one shape: the unknown tiles of each of the ``k`` training shapes
+    nearest at the given tiles, pasted in turn ("retrieval best of K" keeps the one that scores best)."""
+    mask = completer.check_mask(mask)
+    tokens = completer.encode_grid(sdf, which=~mask).numpy()
+    results = []
+    for j in index.nearest_k(tokens, mask, k, exclude_id):
+        pasted = np.array(tokens, dtype=np.float32, copy=True)
+        pasted[mask] = index.tokens[j][mask]
+        grid = completer.decode_keeping_given(torch.from_numpy(pasted), sdf, mask)
+        results.append(BaselineResult(grid, surface_mesh(grid), index.shape_ids[j]))
+    return results
 
 
 def retrieval(

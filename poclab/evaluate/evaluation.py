@@ -47,9 +47,11 @@ from poclab.evaluate.baselines import RetrievalIndex, input_only, retrieval
 from poclab.complete.completer import Completer
 from poclab.complete.shape_input import partial_mesh, surface_mesh
 from poclab.complete.slt_ad import AD_PLUS_AD, PAPER_SLT_AD, SLT_AD, SLT_PLUS_AD, VariantCompleter
+from poclab.complete.sampling import SampledCompleter
+from poclab.evaluate.sampled_rows import SAMPLER, best_of, sampled_rows
 
 TASK_NAMES = tuple(t.lower() for t in TASKS)  # half, oct, r25, r50, r75
-TABLE_METRICS = ("iou", "f1", "cd", "hd", "nc", "in", "cmp", "uhd")
+TABLE_METRICS = ("iou", "f1", "cd", "hd", "nc", "in", "cmp", "uhd", "tmd")  # tmd: the sampler's row alone
 SLT, INPUT_ONLY, RETRIEVAL, PVAE_RECON, PAPER = "SLT", "input only", "retrieval", "P-VAE recon", "paper"
 AD_VARIANTS = (SLT_AD, SLT_PLUS_AD, AD_PLUS_AD)  # the SLT-AD rows of the paper's Table 5 (the SLT row is SLT's)
 
@@ -78,7 +80,8 @@ class ShapeLike(Protocol):
 @dataclass(frozen=True)
 class EvaluationConfig:
     """What to evaluate: ``tasks``, ``points`` per surface, the ``seed`` of masks and surface samples, and which rows
-    (``slt``: the SLT completions; ``baselines``: input only and, given an index, retrieval; ``vae_recon``)."""
+    (``slt``: the SLT completions; ``baselines``: input only and, given an index, retrieval; ``vae_recon``;
+    ``samples`` K > 0 with a sampler: the rows of :mod:`poclab.evaluate.sampled_rows`)."""
 
     tasks: tuple[str, ...] = TASK_NAMES
     points: int = DEFAULT_POINTS
@@ -86,8 +89,11 @@ class EvaluationConfig:
     slt: bool = True
     baselines: bool = True
     vae_recon: bool = True
+    samples: int = 0
 
     def __post_init__(self) -> None:
+        if self.samples < 0:
+            raise MaskError(f"samples must be >= 0, got {self.samples}")
         unknown = [t for t in self.tasks if t not in TASK_NAMES]
         if unknown:
             raise MaskError(f"unknown task(s) {', '.join(unknown)}; choose from {', '.join(TASK_NAMES)}")
@@ -131,11 +137,12 @@ class EvaluationReport:
 
     def format_table(self) -> str:
         """An aligned text table, grouped by task, the paper's row under ours."""
-        head = ["task", "method", "n"] + [m.upper() for m in TABLE_METRICS] + ["CD MEDIAN"]
+        shown = [m for m in TABLE_METRICS if m != "tmd" or any(r.metrics.get("tmd") is not None for r in self.rows)]
+        head = ["task", "method", "n"] + [m.upper() for m in shown] + ["CD MEDIAN"]
         lines = [head]
         for row in self.rows:
             cells = [row.task, row.method, str(row.n_shapes) if row.n_shapes else "-"]
-            lines.append(cells + [_format_value(row.metrics.get(m)) for m in TABLE_METRICS]
+            lines.append(cells + [_format_value(row.metrics.get(m)) for m in shown]
                          + [_format_value(row.median_cd)])
         widths = [max(len(line[i]) for line in lines) for i in range(len(head))]
         text = ["  ".join(c.ljust(w) if i < 2 else c.rjust(w) for i, (c, w) in enumerate(zip(line, widths)))
@@ -154,10 +161,13 @@ def evaluate(
     retrieval_index: RetrievalIndex | None = None,
     progress: bool = True,
     slt_ad: VariantCompleter | None = None,
+    sampled: SampledCompleter | None = None,
 ) -> EvaluationReport:
     """Score every shape on every task (see the module docstring) and aggregate the table.
 
-    ``slt_ad`` (over the same P-VAE and SLT as ``completer``) adds the rows of the SLT-AD variants.
+    ``slt_ad`` (over the same P-VAE and SLT as ``completer``) adds the rows of the SLT-AD variants; ``sampled``
+    (over the same P-VAE) with ``config.samples`` K > 0 the rows of K sampled completions, their draws seeded per
+    shape like the masks.
     """
     metric_config = MetricConfig(points=config.points, seed=config.seed)
     t = completer.tiles_per_axis
@@ -182,13 +192,18 @@ def evaluate(
             for variant in () if slt_ad is None else AD_VARIANTS:
                 result = slt_ad.complete(gt_sdf, mask, variant)
                 score(variant, task, result.sdf, result.mesh, partial)
+            if sampled is not None and config.samples > 0:
+                sampled_rows(sampled, config.samples, gt_sdf, gt_mesh, mask, partial, metric_config,
+                             mask_seed(config.seed, index), retrieval_index if config.baselines else None, shape.id,
+                             lambda method, metrics: scores.append(dict(shape_id=shape.id, category=shape.category,
+                                                                        method=method, task=task, metrics=metrics)))
             if config.baselines:
                 base = input_only(gt_sdf, mask, completer.config.tile_size)
                 score(INPUT_ONLY, task, base.sdf, base.mesh, partial)
                 if retrieval_index is not None:
                     base = retrieval(completer, retrieval_index, gt_sdf, mask, exclude_id=shape.id)
                     score(RETRIEVAL, task, base.sdf, base.mesh, partial)
-    return EvaluationReport(tuple(aggregate(scores, config.tasks)), tuple(scores), config)
+    return EvaluationReport(tuple(aggregate(scores, config.tasks, config.samples)), tuple(scores), config)
 
 
 def mask_seed(seed: int, index: int) -> int:
@@ -196,7 +211,7 @@ def mask_seed(seed: int, index: int) -> int:
     return int(np.random.SeedSequence([seed, index]).generate_state(1)[0])
 
 
-def aggregate(scores: Sequence[dict[str, Any]], tasks: Sequence[str]) -> list[TableRow]:
+def aggregate(scores: Sequence[dict[str, Any]], tasks: Sequence[str], samples: int = 0) -> list[TableRow]:
     """Rows of the table from per-shape scores: per (method, task), the mean over categories of category means.
 
     The P-VAE row comes first, then each task's rows; every group ends with the paper's row (the paper's SLT) and,
@@ -207,7 +222,10 @@ def aggregate(scores: Sequence[dict[str, Any]], tasks: Sequence[str]) -> list[Ta
         groups[(s["method"], s["task"])][s["category"]].append(table_units(s["metrics"]))
     rows = []
     sections = [("recon", (PVAE_RECON,), PAPER_PVAE)]
-    sections += [(task, (SLT, *AD_VARIANTS, INPUT_ONLY, RETRIEVAL), PAPER_COMPLETION[task]) for task in tasks]
+    sampler_rows = (SAMPLER, best_of(samples, SAMPLER)) if samples else ()
+    retrieval_rows = (RETRIEVAL, best_of(samples, RETRIEVAL)) if samples else (RETRIEVAL,)
+    sections += [(task, (SLT, *AD_VARIANTS, *sampler_rows, INPUT_ONLY, *retrieval_rows), PAPER_COMPLETION[task])
+                 for task in tasks]
     for task, methods, paper in sections:
         present = [m for m in methods if (m, task) in groups]
         for method in present:

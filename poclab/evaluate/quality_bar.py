@@ -6,6 +6,11 @@ The bar (``poclab/weights/MODEL_CARD.md``, "Quality"), on the embedded data set'
 - SLT completion: F1 >= 0.75 on Half and >= 0.90 on R50;
 - on every task, the SLT beats both baselines, "input only" and "retrieval": a lower mean CD and a higher F1.
 
+With the rows of sampled completions (``--samples K``, :mod:`poclab.evaluate.sampled_rows`), the bar of the flow
+sampler joins them: on every task one sample's mean CD at most retrieval's and its F1 within 0.03 of the SLT's, the
+best of K samples a lower mean CD than the best of K retrieved shapes, a TMD above 0, and TMD larger the fewer tiles
+are given (R75 < R50 < R25).
+
 Each criterion is one :class:`BarCheck`. A check whose rows the report lacks (``--no-baselines``, a task left out,
 ``--vae-only``) is *not measured*, never met by default. Means are the table's (means over categories of
 per-category means), so an ``inf`` CD (a completion with no surface) is a miss against any finite baseline, and
@@ -24,10 +29,13 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 from poclab.evaluate.evaluation import INPUT_ONLY, PVAE_RECON, RETRIEVAL, SLT, TASK_NAMES, TableRow, json_safe
+from poclab.evaluate.sampled_rows import SAMPLER, best_of
 
 RECON_FLOORS: dict[str, float] = {"iou": 0.85, "f1": 0.95}  # P-VAE reconstruction, at least
 COMPLETION_F1_FLOORS: dict[str, float] = {"half": 0.75, "r50": 0.90}  # the SLT's F1, at least
 BASELINES = (INPUT_ONLY, RETRIEVAL)  # the SLT must beat both, on every task
+SAMPLER_F1_MARGIN = 0.03  # one sample's F1 at least the SLT's minus this, on every task
+TMD_ORDER = ("r75", "r50", "r25")  # fewer tiles given, more diverse samples
 
 
 @dataclass(frozen=True)
@@ -101,20 +109,50 @@ def check_quality_bar(rows: Sequence[TableRow], retrieval_shapes: int | None = N
             theirs = table.get((baseline, task))
             checks.append(_beats(f"{task} SLT CD < {baseline}", ours, theirs, "cd", lower_is_better=True))
             checks.append(_beats(f"{task} SLT F1 > {baseline}", ours, theirs, "f1", lower_is_better=False))
+    best = sorted({r.method for r in rows if r.method.startswith(f"{SAMPLER} best of ")})
+    if any(method == SAMPLER for method, _ in table):
+        checks += sampler_checks(table, best[0].rsplit(" ", 1)[1] if best else None)
     return QualityBar(tuple(checks), retrieval_shapes)
 
 
-def _at_least(criterion: str, metrics: dict | None, name: str, floor: float) -> BarCheck:
+def sampler_checks(table: dict, k: str | None) -> list[BarCheck]:
+    """The flow sampler's checks (module docstring) on the table {(method, task): metrics}; ``k`` the K of the
+    best-of rows ("5"), None when there are none."""
+    checks = []
+    for task in TASK_NAMES:
+        sample = table.get((SAMPLER, task))
+        checks.append(_beats(f"{task} sampler CD <= retrieval", sample, table.get((RETRIEVAL, task)), "cd",
+                             lower_is_better=True, ties=True))
+        slt_f1 = (table.get((SLT, task)) or {}).get("f1")
+        floor = None if slt_f1 is None else slt_f1 - SAMPLER_F1_MARGIN
+        checks.append(_at_least(f"{task} sampler F1 >= SLT F1 - {SAMPLER_F1_MARGIN}", sample, "f1", floor))
+        if k is not None:
+            checks.append(_beats(f"{task} sampler best of {k} CD < retrieval best of {k}",
+                                 table.get((best_of(int(k), SAMPLER), task)),
+                                 table.get((best_of(int(k), RETRIEVAL), task)), "cd", lower_is_better=True))
+        checks.append(_at_least(f"{task} sampler TMD > 0", sample, "tmd", 0.0, strict=True))
+    for fewer, more in zip(TMD_ORDER, TMD_ORDER[1:]):
+        checks.append(_beats(f"TMD {fewer} < {more}", table.get((SAMPLER, fewer)), table.get((SAMPLER, more)), "tmd",
+                             lower_is_better=True))
+    return checks
+
+
+def _at_least(criterion: str, metrics: dict | None, name: str, floor: float | None, strict: bool = False) -> BarCheck:
     value = None if metrics is None else metrics.get(name)
-    return BarCheck(criterion, value, floor, None if value is None else bool(value >= floor))
+    if value is None or floor is None:
+        return BarCheck(criterion, value, floor, None)
+    return BarCheck(criterion, value, floor, bool(value > floor if strict else value >= floor))
 
 
-def _beats(criterion: str, ours: dict | None, theirs: dict | None, name: str, lower_is_better: bool) -> BarCheck:
+def _beats(criterion: str, ours: dict | None, theirs: dict | None, name: str, lower_is_better: bool,
+           ties: bool = False) -> BarCheck:
     value = None if ours is None else ours.get(name)
     reference = None if theirs is None else theirs.get(name)
     if value is None or reference is None:
         return BarCheck(criterion, value, reference, None)
-    # strict: a tie (two inf CDs, two empty completions) is no win
+    # strict unless ``ties`` ("at most"); two inf CDs (empty completions) are never a win
+    if ties and value == reference:
+        return BarCheck(criterion, value, reference, not math.isinf(value))
     met = value < reference if lower_is_better else value > reference
     return BarCheck(criterion, value, reference, bool(met))
 

@@ -6,7 +6,7 @@ CheckpointError that names it)::
 
     format          "poclab-checkpoint"        tells our files from any other .pt file
     format_version  FORMAT_VERSION             files from a newer poclab are refused, not misread
-    kind            "pvae" | "slt"
+    kind            "pvae" | "slt" | "sampler" (the flow sampler of poclab.models.sampler)
     preset, resolution, tile_size              copied out of the config for quick checks
     config          the ModelConfig as a plain dict
     step            optimizer steps done when it was written
@@ -43,7 +43,7 @@ from poclab.models.config import ModelConfig
 
 FORMAT = "poclab-checkpoint"
 FORMAT_VERSION = 1
-KINDS = ("pvae", "slt")
+KINDS = ("pvae", "slt", "sampler")
 WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
 
 
@@ -61,7 +61,7 @@ class Checkpoint:
 
 
 def default_checkpoint(kind: str) -> Path:
-    """Path of the tiny model shipped inside the package: ``poclab/weights/tiny_pvae.pt`` or ``tiny_slt.pt``."""
+    """Path of the tiny model shipped inside the package: ``poclab/weights/tiny_<kind>.pt``."""
     _check_kind(kind)
     return WEIGHTS_DIR / f"tiny_{kind}.pt"
 
@@ -82,6 +82,10 @@ def build_model(kind: str, config: ModelConfig) -> torch.nn.Module:
         from poclab.models.pvae import PVAE
 
         return PVAE(config.vae)
+    if kind == "sampler":
+        from poclab.models.sampler import FlowSampler
+
+        return FlowSampler(config.slt)
     from poclab.models.slt import SLT
 
     return SLT(config.slt)

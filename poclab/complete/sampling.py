@@ -1,0 +1,178 @@
+"""Sampled completions: K plausible shapes for one partial input, beside the SLT's one mean completion.
+
+:class:`SampledCompleter` has the completer's path with the SLT's single pass replaced by the flow sampler
+(:mod:`poclab.models.sampler`): encode the given tiles with the P-VAE, draw the unknown tokens K times, decode each
+draw's unknown tiles (the given ones keep the input's SDF, as the completer's default ``keep_given="sdf"`` does)
+and run marching cubes. Every sample commits to one completion: a part whose place the given tiles leave open is
+put somewhere, not averaged away.
+
+Sample k of seed s is drawn from its own generator (:func:`sample_seed`), so sample 0 of ``k=5`` is the sample of
+``k=1`` (to float rounding: another batch size sums in another order), and the same seed and K give the same
+bytes. The draws of one call run as one batch through the sampler.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from poclab.errors import ConfigError
+from poclab.complete.completer import (
+    CompletionResult, Completer, check_model_output, checkpoint_path, load_slt_over, _ms,
+)
+from poclab.complete.shape_input import check_grid, surface_mesh
+from poclab.models.masks import task_mask
+from poclab.models.sampler import DEFAULT_STEPS, FlowSampler, sample_noise
+
+# What one sample holds while the others are drawn: the completed grid (float32) and about as much again for its
+# mesh and the decoder's tiles; the memory check of :func:`check_sample_count` uses it.
+BYTES_PER_SAMPLE_PER_VOXEL = 12
+
+
+def sample_seed(seed: int, index: int) -> int:
+    """The seed of sample ``index`` of a call seeded ``seed`` (an independent stream per pair)."""
+    return int(np.random.SeedSequence([int(seed), int(index)]).generate_state(1, np.uint32)[0])
+
+
+def available_memory() -> int | None:
+    """Bytes of memory free for new allocations (Linux, macOS), or None where the system does not say."""
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def check_sample_count(k, resolution: int, free: int | None = None) -> int:
+    """``k`` as an int, or ConfigError when it is not a positive integer or the samples would not fit in memory."""
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
+        raise ConfigError(f"the number of samples must be a positive integer, got {k!r}; ask for --samples 1 or more")
+    free = available_memory() if free is None else free
+    need = int(k) * BYTES_PER_SAMPLE_PER_VOXEL * resolution**3
+    if free is not None and need > free // 2:
+        most = max(1, (free // 2) // (BYTES_PER_SAMPLE_PER_VOXEL * resolution**3))
+        raise ConfigError(f"{k} samples at {resolution}^3 need about {need / 2**30:.1f} GiB, more than half of the "
+                          f"{free / 2**30:.1f} GiB free; ask for at most {most} samples")
+    return int(k)
+
+
+@dataclass(frozen=True)
+class SampleSet:
+    """K sampled completions of one input.
+
+    Attributes:
+        samples: one :class:`~poclab.complete.completer.CompletionResult` per sample, in sample order (its
+            ``timings`` hold the sample's own marching cubes; the other stages run for all samples at once).
+        tokens: [K, T^3, D] the sampled tokens (the given ones are the encoder means of the input's tiles).
+        seeds: the seed of each sample (:func:`sample_seed`).
+        timings: milliseconds: ``encode``, ``sample`` (the token generation of all K), ``decode`` (all K in one
+            decoder batch), ``marching_cubes`` (summed over the samples) and ``total``.
+    """
+
+    samples: tuple[CompletionResult, ...]
+    tokens: torch.Tensor
+    seeds: tuple[int, ...]
+    timings: dict[str, float]
+
+
+class SampledCompleter:
+    """A completer's P-VAE and grid with a flow sampler in place of the SLT's pass.
+
+    Args:
+        completer: supplies the P-VAE, the configuration and the input checks; its SLT gives the mean completion
+            to compare the samples with (``sampled.completer.complete(sdf, mask)``).
+        sampler: a trained :class:`~poclab.models.sampler.FlowSampler` over that P-VAE's tokens.
+        steps: Euler steps per sample (:data:`~poclab.models.sampler.DEFAULT_STEPS`).
+    """
+
+    def __init__(self, completer: Completer, sampler: FlowSampler, steps: int = DEFAULT_STEPS) -> None:
+        if not isinstance(steps, int) or steps < 1:
+            raise ConfigError(f"steps must be a positive integer, got {steps!r}")
+        self.completer = completer
+        self.sampler = sampler.eval()
+        self.config = completer.config
+        self.steps = steps
+
+    @classmethod
+    def from_checkpoints(cls, pvae_path: str | Path | None = None, sampler_path: str | Path | None = None,
+                         slt_path: str | Path | None = None, preset: str | None = None,
+                         steps: int = DEFAULT_STEPS) -> "SampledCompleter":
+        """Load the P-VAE, the sampler and the SLT (the shipped tiny ones when a path is None).
+
+        Raises:
+            CheckpointError: as :meth:`Completer.from_checkpoints`, for the sampler file as for the SLT's.
+        """
+        completer = Completer.from_checkpoints(pvae_path, slt_path, preset)
+        sampler = load_slt_over(completer.config, completer.pvae_path, checkpoint_path(sampler_path, "sampler"),
+                                kind="sampler")
+        return cls(completer, sampler.model, steps)
+
+    @torch.no_grad()
+    def sample_tokens(self, tokens: torch.Tensor, mask: np.ndarray, seeds: list[int]) -> torch.Tensor:
+        """Tokens [T^3, D] (read at the given tiles) and mask (T^3,) -> [len(seeds), T^3, D] sampled tokens."""
+        k, (t, d) = len(seeds), tokens.shape
+        mask_t = torch.from_numpy(np.asarray(mask, bool))[None].expand(k, t)  # [K, T^3]
+        return self.sampler.sample(tokens[None].expand(k, t, d), mask_t, sample_noise(seeds, (t, d)), self.steps)
+
+    def sample(self, sdf: np.ndarray, mask: np.ndarray, k: int = 5, seed: int = 0) -> SampleSet:
+        """K completions of ``sdf`` from its given tiles (``mask`` False), each its own draw.
+
+        Args:
+            sdf: (N, N, N) SDF in cube units; only the given tiles are read.
+            mask: (T^3,) or (T, T, T) bool, True = unknown.
+            k: how many samples.
+            seed: the seed of the draws; the same seed gives the same samples, bit for bit.
+
+        Raises:
+            ResolutionError, MaskError: as :meth:`Completer.complete`.
+            ConfigError: ``k`` is not a positive integer, or K grids would not fit in memory.
+        """
+        start = time.perf_counter()
+        k = check_sample_count(k, self.config.resolution)
+        sdf = check_grid(sdf, self.config.resolution)
+        mask = self.completer.check_mask(mask)
+        notes = self.completer.input_notes(sdf, mask)
+        timings = {"encode": 0.0, "sample": 0.0, "decode": 0.0, "marching_cubes": 0.0}
+        t0 = time.perf_counter()
+        given = self.completer.encode_grid(sdf, which=~mask)  # [T^3, D], zeros at the unknown tiles
+        timings["encode"] = _ms(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        seeds = [sample_seed(seed, i) for i in range(k)]
+        tokens = self.sample_tokens(given, mask, seeds)  # [K, T^3, D]
+        timings["sample"] = _ms(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        grids = self._decode_unknown(tokens, sdf, mask)  # K (N, N, N) grids
+        timings["decode"] = _ms(time.perf_counter() - t0)
+        samples = []
+        for grid in grids:
+            check_model_output(grid, self.completer.pvae_path)
+            t0 = time.perf_counter()
+            mesh = surface_mesh(grid)
+            own = {"marching_cubes": _ms(time.perf_counter() - t0)}
+            timings["marching_cubes"] += own["marching_cubes"]
+            warnings = tuple(notes) + (("the completed SDF has no zero crossing: the mesh is empty",)
+                                       if len(mesh.faces) == 0 else ())
+            samples.append(CompletionResult(grid, mesh, mask, tuple(int(i) for i in np.flatnonzero(~mask)),
+                                            own, warnings))
+        timings = {key: round(value, 3) for key, value in timings.items()}
+        timings["total"] = _ms(time.perf_counter() - start)
+        return SampleSet(tuple(samples), tokens, tuple(seeds), timings)
+
+    def _decode_unknown(self, tokens: torch.Tensor, sdf: np.ndarray, mask: np.ndarray) -> list[np.ndarray]:
+        """[K, T^3, D] tokens -> K grids: ``sdf`` with its unknown tiles decoded, all K in one decoder batch."""
+        if not mask.any():
+            return [np.asarray(sdf, np.float32).copy() for _ in tokens]
+        unknown = tokens[:, torch.from_numpy(mask)]  # [K, M, D]
+        p = self.config.tile_size
+        decoded = self.completer.pvae.decode_tokens(unknown.reshape(-1, unknown.shape[-1])).numpy()
+        decoded = decoded.reshape(len(tokens), -1, p, p, p)  # [K, M, p, p, p], tile-normalized
+        return [self.completer.paste_unknown(tiles, sdf, mask) for tiles in decoded]
+
+    def sample_task(self, sdf: np.ndarray, task: str, k: int = 5, seed: int = 0, mask_seed: int = 0) -> SampleSet:
+        """:meth:`sample` for an evaluation task's mask (``half``, ``oct``, ``r25``, ``r50``, ``r75``)."""
+        return self.sample(sdf, task_mask(task, self.config.tiles_per_axis, mask_seed), k, seed)
+

@@ -1,0 +1,154 @@
+"""Training the flow sampler (:mod:`poclab.models.sampler`) on cached P-VAE means of complete shapes.
+
+The data, the masks and the loop are the SLT's (:mod:`poclab.train.train_slt`): every example is one shape's T
+tokens with a mask from :func:`~poclab.train.train_slt.training_masks`; the P-VAE is frozen and never run, its
+means come from the latent cache. What differs is the loss: every example also draws a flow time t ~ U(0, 1) and
+standard-normal noise (seeded by step, rank and position like the masks), and
+:func:`~poclab.models.sampler.flow_matching_loss` scores the predicted clean tokens at the unknown positions.
+
+The weights start from a trained SLT (``init``; by default the shipped one), so that the untrained sampler predicts
+that SLT's mean; the noise scale is the RMS of the training tokens, computed once and saved with the weights.
+The run directory is laid out as the SLT's (``checkpoint.pt``, ``log.csv``, ``memory.csv`` and, when done,
+``sampler.pt``); its ``extra`` records the P-VAE's and the initial SLT's SHA-256.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+import torch
+
+from poclab.errors import ConfigError, DatasetError
+from poclab.models.checkpoint import default_checkpoint, file_sha256
+from poclab.models.config import ModelConfig
+from poclab.models.sampler import FlowSampler, flow_matching_loss
+from poclab.train.cache_keys import dataset_fingerprint
+from poclab.train.engine import Distributed, LoopConfig, LoopResult, LossLog, run_loop, step_batches, step_seed
+from poclab.train.latent_cache import build_latent_cache, read_only
+from poclab.train.run_dir import NO_TRAINING_SHAPES, RunDir
+from poclab.train.train_slt import batch_rows, initial_slt, training_masks
+
+PRESET_DEFAULTS = {
+    "paper": dict(steps=40_000, batch=64, lr=1e-5, warmup=1000),
+    "tiny": dict(steps=3000, batch=32, lr=1e-4, warmup=100),
+}
+
+
+@dataclass(frozen=True)
+class SamplerTrainConfig:
+    """Settings of a sampler run; ``None`` takes the preset's value (:data:`PRESET_DEFAULTS`).
+
+    ``init`` is the SLT checkpoint the weights start from (None: the shipped tiny SLT); ``random_mask_ratio`` as
+    for the SLT.
+    """
+
+    steps: int | None = None
+    batch: int | None = None
+    lr: float | None = None
+    warmup: int | None = None
+    betas: tuple[float, float] = (0.9, 0.99)
+    weight_decay: float = 0.05
+    random_mask_ratio: float = 0.4
+    seed: int = 0
+    log_every: int = 10
+    checkpoint_every: int = 250
+    max_minutes: float | None = None
+    stop_at: int | None = None
+    init: str | None = None
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.random_mask_ratio <= 1:
+            raise ConfigError(f"random_mask_ratio must lie in [0, 1], got {self.random_mask_ratio}")
+
+
+def token_rms(latents: np.ndarray, chunk: int = 256) -> float:
+    """Root mean square of every number of a (memory-mapped) [S, T, D] cache, read ``chunk`` shapes at a time."""
+    total = sum(float(np.square(latents[i : i + chunk], dtype=np.float64).sum()) for i in range(0, len(latents), chunk))
+    return float(np.sqrt(total / latents.size))
+
+
+def flow_draws(batch: int, seed: int, step: int, rank: int, shape: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+    """(noise [batch, T, D], t [batch]) of one step on one rank, reproducible from (seed, step, rank) and apart from
+    the masks' stream."""
+    generator = torch.Generator().manual_seed(step_seed(seed, step, rank) ^ 0x5A5A5A5A)
+    t = torch.rand(batch, generator=generator)
+    noise = torch.randn((batch, *shape), generator=generator)
+    return noise, t
+
+
+def train_sampler(
+    model_config: ModelConfig,
+    train_records: Sequence,
+    vae_checkpoint: str | os.PathLike,
+    run_dir: str | os.PathLike,
+    train: SamplerTrainConfig = SamplerTrainConfig(),
+    cache_dir: str | os.PathLike | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    on_log: Callable[[dict[str, float]], None] | None = None,
+) -> LoopResult:
+    """Train a flow sampler of ``model_config`` on latents of ``train_records`` encoded by ``vae_checkpoint``."""
+    if len(train_records) == 0:
+        raise DatasetError(NO_TRAINING_SHAPES)
+    train = resolved(train, model_config)
+    init = Path(train.init) if train.init is not None else default_checkpoint("slt")
+    dist = Distributed.from_env()
+    fingerprint = dataset_fingerprint(train_records)
+    extra = {**run_inputs(vae_checkpoint, init), "train_shapes": len(train_records), "train_data_sha256": fingerprint}
+    run = RunDir(run_dir, "sampler", model_config, asdict(train), resume, extra=extra,
+                 defaults=asdict(resolved(SamplerTrainConfig(), model_config)))
+    cache = Path(cache_dir) if cache_dir is not None else run.path / "cache"
+    latents = read_only(build_latent_cache(train_records, vae_checkpoint, model_config, cache, progress,
+                                           None, fingerprint, dist))  # [S, T, D], memory-mapped
+
+    torch.manual_seed(train.seed)
+    model = FlowSampler.from_slt(initial_slt(init, model_config))
+    model.noise_scale.fill_(token_rms(latents))
+    model = model.to(dist.device)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=train.lr, betas=train.betas, weight_decay=train.weight_decay)
+    start = run.restore(model, optimizer)
+    batches = step_batches(len(latents), train.batch, train.seed, start, dist)
+    token_shape = (model_config.n_tokens, model_config.slt.token_dim)
+
+    def loss_fn(module: torch.nn.Module, step: int, indices: np.ndarray):
+        tokens = batch_rows(latents, indices).to(dist.device)  # [b, T, D]
+        mask = training_masks(len(indices), model_config.tiles_per_axis, train.random_mask_ratio, train.seed, step,
+                              dist.rank).to(dist.device)  # [b, T]
+        noise, t = flow_draws(len(indices), train.seed, step, dist.rank, token_shape)
+        loss, _ = flow_matching_loss(module, tokens, mask, noise.to(dist.device), t.to(dist.device),
+                                     model.noise_scale)
+        return loss, {}
+
+    loop = LoopConfig.from_settings(train)
+    log = LossLog(run.path / "log.csv", resume_step=start) if dist.is_main else None
+    save = lambda step, finished: run.save(model, optimizer, step, finished)  # noqa: E731
+    return run_loop(model, optimizer, loop, batches, loss_fn, save, log, dist, start, desc="train sampler",
+                    progress=progress, on_log=on_log)
+
+
+def check_run(model_config: ModelConfig, vae_checkpoint: str | os.PathLike, run_dir: str | os.PathLike,
+              train: SamplerTrainConfig = SamplerTrainConfig(), resume: bool = False) -> None:
+    """The checks :func:`train_sampler` makes of ``run_dir`` and ``init``, before any data set is loaded."""
+    train = resolved(train, model_config)
+    init = Path(train.init) if train.init is not None else default_checkpoint("slt")
+    with torch.random.fork_rng():
+        initial_slt(init, model_config, grow=False)
+    RunDir(run_dir, "sampler", model_config, asdict(train), resume, extra=run_inputs(vae_checkpoint, init),
+           create=False, defaults=asdict(resolved(SamplerTrainConfig(), model_config)))
+
+
+def resolved(train: SamplerTrainConfig, model_config: ModelConfig) -> SamplerTrainConfig:
+    """``train`` with the preset's values where it leaves them to the preset."""
+    preset = PRESET_DEFAULTS.get(model_config.name, PRESET_DEFAULTS["paper"])
+    return replace(train, **{key: value if getattr(train, key) is None else getattr(train, key)
+                             for key, value in preset.items()})
+
+
+def run_inputs(vae_checkpoint: str | os.PathLike, init: Path) -> dict:
+    """What the run learns from besides its shapes: the P-VAE and the SLT it starts from (by SHA-256)."""
+    return {"pvae_sha256": file_sha256(vae_checkpoint) if Path(vae_checkpoint).is_file() else None,
+            "init_sha256": file_sha256(init) if init.is_file() else None}

@@ -1,0 +1,270 @@
+"""The flow sampler of sampled completions: it starts as the SLT, its draws are seeded, it keeps the given tiles,
+it finds both modes of a bimodal toy problem where a regression lands between them, and TMD against brute force."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from poclab.cli import main as cli_main
+from poclab.complete.completer import Completer
+from poclab.complete.sampling import SampledCompleter, check_sample_count, sample_seed
+from poclab.errors import ConfigError
+from poclab.geometry.diversity import mesh_tmd, total_mutual_difference
+from poclab.geometry.tiles import grid_to_tiles
+from poclab.models.checkpoint import default_checkpoint, load_checkpoint, save_checkpoint
+from poclab.models.config import SLTConfig
+from poclab.models.masks import task_mask
+from poclab.models.sampler import FlowSampler, flow_matching_loss, sample_noise
+from poclab.models.slt import SLT, slt_loss
+from poclab.train.engine import LossLog
+from poclab.train.train_sampler import SamplerTrainConfig, train_sampler
+from poclab.train.train_slt import SLTTrainConfig, train_slt
+from poclab.train.train_vae import VAETrainConfig, train_vae
+from conftest import sphere_sdf_grid, small_config
+
+
+def perturbed(sampler: FlowSampler, seed: int = 0) -> FlowSampler:
+    """``sampler`` with random weights in its state and time inputs (which start at zero), so that draws differ."""
+    generator = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for layer in (sampler.state_in, sampler.time_mlp[2]):
+            layer.weight.copy_(0.05 * torch.randn(layer.weight.shape, generator=generator))
+    return sampler.eval()
+
+
+@pytest.fixture(scope="module")
+def shipped() -> Completer:
+    return Completer.from_checkpoints()
+
+
+@pytest.fixture(scope="module")
+def sampled(shipped) -> SampledCompleter:
+    """The shipped P-VAE and SLT with an untrained sampler built from that SLT and perturbed."""
+    return SampledCompleter(shipped, perturbed(FlowSampler.from_slt(shipped.slt)))
+
+
+def test_a_sampler_built_from_an_slt_computes_its_function_whatever_the_state_and_time():
+    torch.manual_seed(0)
+    config = SLTConfig(token_dim=16, tiles_per_axis=2, width=32, heads=4, ff_dim=64, layers=2, dropout=0.0)
+    slt = SLT(config).eval()
+    sampler = FlowSampler.from_slt(slt).eval()
+    tokens, mask = torch.randn(3, 8, 16), torch.rand(3, 8) < 0.5
+    expected = slt(tokens, mask)
+    for t in (0.0, 0.5, 1.0):
+        state = 10 * torch.randn(3, 8, 16)
+        torch.testing.assert_close(sampler(tokens, mask, state, torch.full((3,), t)), expected)
+    drawn = sampler.sample(tokens, mask, torch.randn(3, 8, 16), steps=4)
+    torch.testing.assert_close(drawn[mask], expected[mask])  # the mean at the unknown tokens
+    assert torch.equal(drawn[~mask], tokens[~mask])  # the given tokens as they came
+
+
+def test_flow_matching_loss_reads_the_unknown_tokens_only_and_is_zero_for_a_perfect_prediction():
+    class Oracle(torch.nn.Module):  # predicts x1 exactly: it reads the truth from tokens
+        def forward(self, tokens, mask, state, t):
+            return tokens
+
+    tokens, noise, t = torch.randn(2, 8, 16), torch.randn(2, 8, 16), torch.rand(2)
+    mask = torch.zeros(2, 8, dtype=torch.bool)
+    mask[:, :3] = True
+    loss, _ = flow_matching_loss(Oracle(), tokens, mask, noise, t, torch.tensor(2.0))
+    assert loss.item() == 0.0
+
+    class Zero(torch.nn.Module):
+        def forward(self, tokens, mask, state, t):
+            return torch.zeros_like(tokens)
+
+    loss, _ = flow_matching_loss(Zero(), tokens, mask, noise, t, torch.tensor(2.0))
+    expected = (tokens[mask] / 2.0).square().mean()  # the given tokens' errors do not count
+    torch.testing.assert_close(loss, expected)
+
+
+def test_samples_are_the_same_bytes_for_a_seed_differ_across_seeds_and_keep_the_given_tiles(sampled):
+    sdf = sphere_sdf_grid(64, 0.55, center=(0.1, 0.0, -0.05)).astype(np.float32)
+    mask = task_mask("half", 4)
+    a = sampled.sample(sdf, mask, k=3, seed=7)
+    b = sampled.sample(sdf, mask, k=3, seed=7)
+    assert all(np.array_equal(x.sdf, y.sdf) for x, y in zip(a.samples, b.samples))
+    assert torch.equal(a.tokens, b.tokens)
+    other = sampled.sample(sdf, mask, k=3, seed=8)
+    assert not torch.equal(other.tokens, a.tokens)
+    assert not np.array_equal(a.samples[0].sdf, a.samples[1].sdf)  # two draws of one call differ too
+    given = ~mask
+    for sample in a.samples:
+        assert np.array_equal(grid_to_tiles(sample.sdf, 16)[given], grid_to_tiles(sdf, 16)[given])
+    # sample k does not depend on how many are drawn beside it (but for float rounding: the batch differs)
+    one = sampled.sample(sdf, mask, k=1, seed=7)
+    np.testing.assert_allclose(one.samples[0].sdf, a.samples[0].sdf, atol=1e-4, rtol=0)
+    assert a.seeds == tuple(sample_seed(7, i) for i in range(3))
+
+
+def test_the_number_of_samples_is_checked_in_one_line():
+    for bad in (0, -2, 1.5, True, "3"):
+        with pytest.raises(ConfigError, match="positive integer"):
+            check_sample_count(bad, 64)
+    with pytest.raises(ConfigError, match=r"ask for at most 10 samples"):
+        check_sample_count(100, 64, free=2 * 10 * 12 * 64**3 + 5)
+    assert check_sample_count(np.int64(4), 64, free=2**40) == 4
+
+
+def test_tmd_equals_a_brute_force_reference_and_is_zero_for_identical_samples():
+    rng = np.random.default_rng(0)
+    sets = [rng.normal(size=(n, 3)) for n in (40, 55, 33, 47)]
+
+    def brute_cd(a, b):
+        d = np.linalg.norm(a[:, None] - b[None], axis=-1)
+        return 1000 * (np.mean(d.min(axis=1) ** 2) + np.mean(d.min(axis=0) ** 2))
+
+    k = len(sets)
+    expected = np.mean([np.mean([brute_cd(sets[i], sets[j]) / 2.0**2 for j in range(k) if j != i])
+                        for i in range(k)])
+    assert total_mutual_difference(sets, diagonal=2.0) == pytest.approx(expected, rel=1e-12)
+    assert total_mutual_difference([sets[0]] * 3) == 0.0
+    assert total_mutual_difference(sets[:1]) is None
+    assert total_mutual_difference([sets[0], np.empty((0, 3))]) == float("inf")
+
+
+def test_mesh_tmd_grows_with_the_distance_between_two_spheres():
+    import trimesh
+
+    near = [trimesh.creation.icosphere(3, radius=0.5), trimesh.creation.icosphere(3, radius=0.5)]
+    far = [near[0], near[1].copy().apply_translation((0.3, 0, 0))]
+    same = mesh_tmd(near, near[0], points=4000)
+    apart = mesh_tmd(far, near[0], points=4000)
+    assert same < 0.05 * apart  # only the sampling of one sphere twice
+
+
+def _bimodal_batch(n: int, rng: np.random.Generator, config: SLTConfig, a: float):
+    """Tokens whose 4 unknown tokens are all +a or all -a (a fair coin per example) and whose 4 given tokens are
+    noise that says nothing about which."""
+    tokens = rng.normal(0, 0.3, size=(n, config.n_tokens, config.token_dim)).astype(np.float32)
+    signs = rng.choice([-1.0, 1.0], size=n).astype(np.float32)
+    tokens[:, 4:] = signs[:, None, None] * a
+    mask = np.zeros((n, config.n_tokens), bool)
+    mask[:, 4:] = True
+    return torch.from_numpy(tokens), torch.from_numpy(mask)
+
+
+def test_on_a_bimodal_toy_problem_the_sampler_draws_both_modes_and_the_slt_lands_between():
+    config = SLTConfig(token_dim=4, tiles_per_axis=2, width=32, heads=4, ff_dim=64, layers=2, dropout=0.0)
+    a = 1.0
+    rng = np.random.default_rng(0)
+    torch.manual_seed(0)
+    slt = SLT(config)
+    optimizer = torch.optim.Adam(slt.parameters(), lr=3e-3)
+    for _ in range(300):
+        tokens, mask = _bimodal_batch(64, rng, config, a)
+        loss, _ = slt_loss(slt(tokens, mask), tokens, mask)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    sampler = FlowSampler.from_slt(slt)
+    sampler.noise_scale.fill_(a)
+    optimizer = torch.optim.Adam(sampler.parameters(), lr=3e-3)
+    for _ in range(600):
+        tokens, mask = _bimodal_batch(64, rng, config, a)
+        loss, _ = flow_matching_loss(sampler, tokens, mask, torch.randn(tokens.shape), torch.rand(64),
+                                     sampler.noise_scale)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    slt.eval(), sampler.eval()
+    tokens, mask = _bimodal_batch(64, np.random.default_rng(1), config, a)
+    with torch.no_grad():
+        mean = slt(tokens, mask)[:, 4:].mean(dim=(1, 2))  # [64], one number per example
+    drawn = sampler.sample(tokens, mask, sample_noise(list(range(64)), (8, 4)), steps=8)[:, 4:].mean(dim=(1, 2))
+    assert mean.abs().max() < 0.5 * a  # the regression lies between the modes
+    near_mode = (drawn.abs() - a).abs() < 0.25 * a
+    assert near_mode.float().mean() > 0.9  # samples land near a mode, not between
+    assert (drawn > 0.5 * a).sum() >= 10 and (drawn < -0.5 * a).sum() >= 10  # and both modes are drawn
+
+
+def test_train_sampler_learns_from_cached_latents_and_resumes_exactly(sphere_and_box_records, tmp_path):
+    records = sphere_and_box_records
+    config = small_config()
+    train_vae(config, records, tmp_path / "vae", VAETrainConfig(steps=2, batch=4, lr=3e-3, warmup=1,
+                                                                surface_tiles=4, log_every=1), progress=False)
+    vae = tmp_path / "vae" / "pvae.pt"
+    train_slt(config, records, vae, tmp_path / "slt", SLTTrainConfig(steps=2, batch=2, lr=3e-3, warmup=1),
+              cache_dir=tmp_path / "cache", progress=False)
+    init = str(tmp_path / "slt" / "slt.pt")
+    settings = SamplerTrainConfig(steps=4, batch=2, lr=3e-3, warmup=1, log_every=1, init=init)
+    train_sampler(config, records, vae, tmp_path / "a", settings, cache_dir=tmp_path / "cache", progress=False)
+    train_sampler(config, records, vae, tmp_path / "b", replace(settings, stop_at=2), cache_dir=tmp_path / "cache",
+                  progress=False)
+    train_sampler(config, records, vae, tmp_path / "b", settings, cache_dir=tmp_path / "cache", resume=True,
+                  progress=False)
+    a = load_checkpoint(tmp_path / "a" / "sampler.pt", "sampler")
+    b = load_checkpoint(tmp_path / "b" / "sampler.pt", "sampler")
+    assert all(torch.equal(a.model.state_dict()[k], b.model.state_dict()[k]) for k in a.model.state_dict())
+    assert a.model.noise_scale.item() > 0 and a.model.noise_scale.item() != 1.0  # the tokens' RMS, saved
+    assert len(LossLog.read(tmp_path / "a" / "log.csv")) == 4
+    assert a.extra["init_sha256"] and a.extra["pvae_sha256"]
+
+
+@pytest.fixture(scope="module")
+def sampler_file(shipped, tmp_path_factory):
+    """A sampler checkpoint over the shipped P-VAE: the shipped SLT's weights, perturbed (see :func:`perturbed`)."""
+    path = tmp_path_factory.mktemp("sampler") / "sampler.pt"
+    save_checkpoint(path, perturbed(FlowSampler.from_slt(shipped.slt)), shipped.config, "sampler")
+    return path
+
+
+def test_complete_samples_writes_one_mesh_per_sample_the_same_bytes_for_a_seed(sampler_file, tmp_path, capsys):
+    shape = tmp_path / "ball.npz"
+    np.savez(shape, sdf=sphere_sdf_grid(64, 0.5, center=(0.05, 0.0, 0.0)).astype(np.float32))
+    runs = {}
+    for name, seed in (("a", 3), ("b", 3), ("c", 4)):
+        code = cli_main(["complete", str(shape), "--task", "half", "--samples", "3", "--seed", str(seed),
+                         "--sampler", str(sampler_file), "-o", str(tmp_path / name), "--json", "--points", "5000"])
+        assert code == 0
+        runs[name] = json.loads(capsys.readouterr().out)
+    files = lambda name: [(tmp_path / name / f"sample_{i:02d}.obj").read_bytes() for i in range(3)]  # noqa: E731
+    assert files("a") == files("b") and files("a") != files("c")
+    report = runs["a"]
+    assert len(report["samples"]) == 3 and report["diversity"] > 0
+    assert all(0 <= s["metrics"]["f1"] <= 1 for s in report["samples"])
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--samples", "0"], "positive integer"),
+    (["--samples", "2", "--keep-given", "latents"], "drop them with --samples"),
+    (["--sampler", "x.pt"], "add --samples K"),
+])
+def test_complete_samples_refuses_bad_input_in_one_line(argv, message, tmp_path, capsys):
+    shape = tmp_path / "ball.npz"
+    np.savez(shape, sdf=sphere_sdf_grid(64, 0.5).astype(np.float32))
+    code = cli_main(["complete", str(shape), "--task", "half", "-o", str(tmp_path / "out"), *argv])
+    err = capsys.readouterr().err
+    assert code == 2 and message in err and len(err.strip().splitlines()) == 1
+
+
+def test_evaluate_with_samples_adds_the_sampler_rows_with_tmd(tmp_path, capsys):
+    from completion_helpers import save_small_models
+    from poclab.data.dataset import build_dataset
+
+    root = build_dataset(tmp_path / "ds", count=4, resolution=32, categories=("vase", "mug"),
+                         splits=(0.5, 0.0, 0.5), progress=False)
+    pvae, slt = save_small_models(tmp_path)
+    small = load_checkpoint(slt, "slt")
+    sampler = save_checkpoint(tmp_path / "sampler.pt", perturbed(FlowSampler.from_slt(small.model)), small.config,
+                              "sampler")
+    code = cli_main(["evaluate", "--data", str(root), "--vae", str(pvae), "--checkpoint", str(slt), "--split", "test",
+                     "--tasks", "half,r50", "--samples", "2", "--sampler", str(sampler), "--points", "300", "--json"])
+    assert code == 0
+    report = json.loads(capsys.readouterr().out)
+    rows = {(r["method"], r["task"]): r for r in report["rows"]}
+    for task in ("half", "r50"):
+        assert [r["method"] for r in report["rows"] if r["task"] == task] == [
+            "SLT", "sampler", "sampler best of 2", "input only", "retrieval", "retrieval best of 2", "paper"]
+        cd = lambda method: rows[(method, task)]["metrics"]["cd"]  # noqa: E731
+        assert cd("sampler best of 2") <= cd("sampler") and cd("retrieval best of 2") <= cd("retrieval")
+        assert rows[("sampler", task)]["metrics"]["tmd"] is not None
+        assert rows[("SLT", task)]["metrics"]["tmd"] is None
+    assert cli_main(["evaluate", "--data", str(root), "--vae", str(pvae), "--checkpoint", str(slt),
+                     "--samples", "0"]) == 2
+    assert "positive number of samples" in capsys.readouterr().err
