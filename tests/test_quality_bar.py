@@ -57,3 +57,30 @@ def test_rows_the_report_lacks_are_not_measured_rather_than_met():
     assert len(unmeasured) == 3 * 2 + 2 * 4
     assert bar.missed == () and "not measured" in bar.summary()
     assert check_quality_bar([]).measured == ()
+
+
+def sampler_rows(sample_cd=0.4, sample_f1=0.93, best_cd=0.3, retrieval_best_cd=0.35, tmd=None):
+    """The rows of full_rows() (SLT F1 0.95, retrieval CD 0.5) and those of --samples 5."""
+    tmd = tmd or {"half": 0.2, "oct": 0.4, "r25": 0.3, "r50": 0.2, "r75": 0.1}
+    rows = full_rows()
+    for task in TASK_NAMES:
+        rows += [row("sampler", task, cd=sample_cd, f1=sample_f1, tmd=tmd[task]),
+                 row("sampler best of 5", task, cd=best_cd, f1=sample_f1),
+                 row("retrieval best of 5", task, cd=retrieval_best_cd, f1=0.8)]
+    return rows
+
+
+def test_the_sampler_checks_join_the_bar_with_the_sampler_rows_and_each_can_fail():
+    assert all("sampler" not in c.criterion for c in check_quality_bar(full_rows()).checks)
+    bar = check_quality_bar(sampler_rows())
+    # 24 of the SLT + 5 tasks x (CD vs retrieval, F1 vs SLT, best of 5, TMD > 0) + 2 TMD orderings
+    assert len(bar.checks) == 24 + 5 * 4 + 2 and bar.missed == ()
+    at = check_quality_bar(sampler_rows(sample_cd=0.5, sample_f1=0.92))  # "at most" retrieval, "within 0.03"
+    assert at.missed == ()
+    worse = check_quality_bar(sampler_rows(sample_cd=0.51, sample_f1=0.919, best_cd=0.35))
+    assert {c.criterion for c in worse.missed} == (
+        {f"{t} sampler CD <= retrieval" for t in TASK_NAMES}
+        | {f"{t} sampler F1 >= SLT F1 - 0.03" for t in TASK_NAMES}
+        | {f"{t} sampler best of 5 CD < retrieval best of 5" for t in TASK_NAMES})
+    flat = check_quality_bar(sampler_rows(tmd={"half": 0.0, "oct": 0.4, "r25": 0.3, "r50": 0.3, "r75": 0.1}))
+    assert {c.criterion for c in flat.missed} == {"half sampler TMD > 0", "TMD r50 < r25"}

@@ -21,6 +21,7 @@ from poclab.models.config import SLTConfig
 from poclab.models.masks import task_mask
 from poclab.models.sampler import FlowSampler, flow_matching_loss, sample_noise
 from poclab.models.slt import SLT, slt_loss
+from poclab.train.bimodal_toy import toy_outputs, train_toy_models
 from poclab.train.engine import LossLog
 from poclab.train.train_sampler import SamplerTrainConfig, train_sampler
 from poclab.train.train_slt import SLTTrainConfig, train_slt
@@ -138,48 +139,13 @@ def test_mesh_tmd_grows_with_the_distance_between_two_spheres():
     assert same < 0.05 * apart  # only the sampling of one sphere twice
 
 
-def _bimodal_batch(n: int, rng: np.random.Generator, config: SLTConfig, a: float):
-    """Tokens whose 4 unknown tokens are all +a or all -a (a fair coin per example) and whose 4 given tokens are
-    noise that says nothing about which."""
-    tokens = rng.normal(0, 0.3, size=(n, config.n_tokens, config.token_dim)).astype(np.float32)
-    signs = rng.choice([-1.0, 1.0], size=n).astype(np.float32)
-    tokens[:, 4:] = signs[:, None, None] * a
-    mask = np.zeros((n, config.n_tokens), bool)
-    mask[:, 4:] = True
-    return torch.from_numpy(tokens), torch.from_numpy(mask)
-
-
 def test_on_a_bimodal_toy_problem_the_sampler_draws_both_modes_and_the_slt_lands_between():
-    config = SLTConfig(token_dim=4, tiles_per_axis=2, width=32, heads=4, ff_dim=64, layers=2, dropout=0.0)
-    a = 1.0
-    rng = np.random.default_rng(0)
-    torch.manual_seed(0)
-    slt = SLT(config)
-    optimizer = torch.optim.Adam(slt.parameters(), lr=3e-3)
-    for _ in range(300):
-        tokens, mask = _bimodal_batch(64, rng, config, a)
-        loss, _ = slt_loss(slt(tokens, mask), tokens, mask)
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
-    sampler = FlowSampler.from_slt(slt)
-    sampler.noise_scale.fill_(a)
-    optimizer = torch.optim.Adam(sampler.parameters(), lr=3e-3)
-    for _ in range(600):
-        tokens, mask = _bimodal_batch(64, rng, config, a)
-        loss, _ = flow_matching_loss(sampler, tokens, mask, torch.randn(tokens.shape), torch.rand(64),
-                                     sampler.noise_scale)
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
-    slt.eval(), sampler.eval()
-    tokens, mask = _bimodal_batch(64, np.random.default_rng(1), config, a)
-    with torch.no_grad():
-        mean = slt(tokens, mask)[:, 4:].mean(dim=(1, 2))  # [64], one number per example
-    drawn = sampler.sample(tokens, mask, sample_noise(list(range(64)), (8, 4)), steps=8)[:, 4:].mean(dim=(1, 2))
-    assert mean.abs().max() < 0.5 * a  # the regression lies between the modes
-    near_mode = (drawn.abs() - a).abs() < 0.25 * a
-    assert near_mode.float().mean() > 0.9  # samples land near a mode, not between
+    models = train_toy_models(seed=0)
+    regression, drawn = toy_outputs(models, n=64)
+    a = models.mode
+    assert np.abs(regression).max() < 0.5 * a  # the regression lies between the modes
+    near_mode = np.abs(np.abs(drawn) - a) < 0.25 * a
+    assert near_mode.mean() > 0.9  # samples land near a mode, not between
     assert (drawn > 0.5 * a).sum() >= 10 and (drawn < -0.5 * a).sum() >= 10  # and both modes are drawn
 
 
@@ -268,3 +234,15 @@ def test_evaluate_with_samples_adds_the_sampler_rows_with_tmd(tmp_path, capsys):
     assert cli_main(["evaluate", "--data", str(root), "--vae", str(pvae), "--checkpoint", str(slt),
                      "--samples", "0"]) == 2
     assert "positive number of samples" in capsys.readouterr().err
+
+
+def test_both_presets_have_a_sampler_of_the_slt_s_size_plus_its_state_and_time_inputs():
+    from poclab.models.config import ModelConfig
+
+    for name in ("tiny", "paper"):
+        config = ModelConfig.preset(name).slt
+        with torch.device("meta"):  # the paper's is 2 GB of weights: shapes only
+            sampler, slt = FlowSampler(config), SLT(config)
+        extra = sum(p.numel() for p in sampler.parameters()) - sum(p.numel() for p in slt.parameters())
+        d, w = config.token_dim, config.width
+        assert extra == (d * w + w) + 2 * (w * w + w)  # state_in, then the time MLP's two layers

@@ -26,16 +26,12 @@ from __future__ import annotations
 import json
 import os
 import platform
-import statistics
 import sys
-import time
-from collections.abc import Callable
 from typing import Any
 
-import numpy as np
 import torch
 
-from poclab.geometry.grid import cell_centers
+from poclab.bench.timing import benchmark_shape, median_ms, timed
 from poclab.models.autoregressive import AutoregressiveTransformer
 from poclab.models.checkpoint import default_checkpoint
 from poclab.models.config import ModelConfig
@@ -47,38 +43,6 @@ from poclab.complete.shape_input import surface_mesh
 
 TARGET_SLT_MS = 5.0
 TARGET_ENCODE_SLT_DECODE_MS = 150.0
-
-
-def median_ms(fn: Callable[[], Any], repeats: int, warmup: int = 1) -> float:
-    """Median wall-clock time of ``fn()`` in milliseconds over ``repeats`` runs after ``warmup`` untimed runs."""
-    return timed(fn, repeats, warmup)[0]
-
-
-def timed(fn: Callable[[], Any], repeats: int, warmup: int = 1) -> tuple[float, float]:
-    """Medians of wall-clock and process CPU time (all threads) of ``fn()``, in milliseconds.
-
-    On a machine shared with other work the wall time grows while the CPU time stays close to what the call costs,
-    so both are reported.
-    """
-    for _ in range(warmup):
-        fn()
-    wall, cpu = [], []
-    for _ in range(max(1, repeats)):
-        start, start_cpu = time.perf_counter(), time.process_time()
-        fn()
-        wall.append(1000.0 * (time.perf_counter() - start))
-        cpu.append(1000.0 * (time.process_time() - start_cpu))
-    return round(statistics.median(wall), 3), round(statistics.median(cpu), 3)
-
-
-def benchmark_shape(resolution: int) -> np.ndarray:
-    """(N, N, N) float32 SDF of a sphere of radius 0.5 united with a box on top: a deterministic test shape."""
-    c = cell_centers(resolution)
-    x, y, z = np.meshgrid(c, c, c, indexing="ij")
-    sphere = np.sqrt(x**2 + (y + 0.2) ** 2 + z**2) - 0.5
-    q = np.abs(np.stack([x, y - 0.45, z])) - np.array([0.3, 0.2, 0.3])[:, None, None, None]
-    box = np.linalg.norm(np.maximum(q, 0.0), axis=0) + np.minimum(q.max(axis=0), 0.0)
-    return np.minimum(sphere, box).astype(np.float32)
 
 
 def bench_tiny(completer: Completer, repeats: int) -> dict[str, Any]:
@@ -179,6 +143,16 @@ def run_benchmark(args) -> int:
     }
     print("bench: one forward pass of the paper-size SLT on this CPU (random weights, about 2 GB) ...",
           file=sys.stderr, flush=True)
+    sampler_path = getattr(args, "sampler", None)
+    if sampler_path is not None or default_checkpoint("sampler").is_file():
+        from poclab.bench.sampling import bench_sampler
+        from poclab.complete.completer import checkpoint_path, load_slt_over
+        from poclab.complete.sampling import SampledCompleter
+
+        print("bench: sampled completions with the flow sampler ...", file=sys.stderr, flush=True)
+        sampler = load_slt_over(completer.config, completer.pvae_path, checkpoint_path(sampler_path, "sampler"),
+                                kind="sampler")
+        report["sampler"] = bench_sampler(SampledCompleter(completer, sampler.model), repeats)
     report["paper"] = bench_paper_slt(max(1, min(repeats, 3)))
     if getattr(args, "json", False):
         print(json.dumps(report, indent=2))
@@ -230,6 +204,10 @@ def format_report(report: dict[str, Any]) -> str:
         lines.append(f"  (no ONNX Runtime rows: {tiny['onnx_unavailable']})")
     lines.append(f"  {'autoregressive':<24}{tiny['autoregressive_ms']:>10.3f}  "
                  f"({tiny['autoregressive_over_slt']}x the SLT's single pass)")
+    if "sampler" in report:
+        from poclab.bench.sampling import format_sampler
+
+        lines += format_sampler(report["sampler"])
     lines.append(f"paper preset SLT forward, weights: {paper['weights']}: {paper['slt_forward_ms']:.1f} ms on CPU "
                  f"(paper: {paper['paper_gpu_ms']} ms on a GPU)")
     return "\n".join(lines)

@@ -25,6 +25,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of a summary")
     parser.add_argument("--checkpoint", type=Path, help="model: SLT checkpoint to time (default: the shipped one)")
     parser.add_argument("--vae", type=Path, help="model: P-VAE checkpoint to pair with --checkpoint")
+    parser.add_argument("--sampler", type=Path,
+                        help="model: flow sampler checkpoint to time (default: the shipped one, when there is one)")
     parser.add_argument("--repeats", type=int, help="timed runs per measurement; the median is reported")
     parser.set_defaults(func=run)
 
@@ -33,8 +35,9 @@ def run(args: argparse.Namespace) -> int:
     if args.repeats is not None and args.repeats < 1:
         raise PoclabError(f"--repeats {args.repeats} must be at least 1")
     if args.target == "sdf":
-        if args.checkpoint is not None or args.vae is not None:
-            raise PoclabError("bench sdf times the SDF computation, which uses no model; drop --checkpoint and --vae")
+        if args.checkpoint is not None or args.vae is not None or args.sampler is not None:
+            raise PoclabError("bench sdf times the SDF computation, which uses no model; drop --checkpoint, --vae "
+                              "and --sampler")
         from poclab.bench.sdf import format_report, run_sdf_benchmark
 
         report = run_sdf_benchmark(repeats=args.repeats or 3)

@@ -27,7 +27,7 @@ from poclab.complete.completer import (
 )
 from poclab.complete.shape_input import check_grid, surface_mesh
 from poclab.models.masks import task_mask
-from poclab.models.sampler import DEFAULT_STEPS, FlowSampler, sample_noise
+from poclab.models.sampler import DEFAULT_STEPS, DEFAULT_TEMPERATURE, FlowSampler, sample_noise
 
 # What one sample holds while the others are drawn: the completed grid (float32) and about as much again for its
 # mesh and the decoder's tiles; the memory check of :func:`check_sample_count` uses it.
@@ -87,20 +87,26 @@ class SampledCompleter:
             to compare the samples with (``sampled.completer.complete(sdf, mask)``).
         sampler: a trained :class:`~poclab.models.sampler.FlowSampler` over that P-VAE's tokens.
         steps: Euler steps per sample (:data:`~poclab.models.sampler.DEFAULT_STEPS`).
+        temperature: scale of the source noise (:meth:`~poclab.models.sampler.FlowSampler.sample`; 1 samples
+            the distribution the sampler learned, 0 is deterministic).
     """
 
-    def __init__(self, completer: Completer, sampler: FlowSampler, steps: int = DEFAULT_STEPS) -> None:
+    def __init__(self, completer: Completer, sampler: FlowSampler, steps: int = DEFAULT_STEPS,
+                 temperature: float = DEFAULT_TEMPERATURE) -> None:
         if not isinstance(steps, int) or steps < 1:
             raise ConfigError(f"steps must be a positive integer, got {steps!r}")
+        if not temperature >= 0:
+            raise ConfigError(f"the temperature must be >= 0, got {temperature!r}")
         self.completer = completer
         self.sampler = sampler.eval()
         self.config = completer.config
         self.steps = steps
+        self.temperature = float(temperature)
 
     @classmethod
     def from_checkpoints(cls, pvae_path: str | Path | None = None, sampler_path: str | Path | None = None,
                          slt_path: str | Path | None = None, preset: str | None = None,
-                         steps: int = DEFAULT_STEPS) -> "SampledCompleter":
+                         steps: int = DEFAULT_STEPS, temperature: float = DEFAULT_TEMPERATURE) -> "SampledCompleter":
         """Load the P-VAE, the sampler and the SLT (the shipped tiny ones when a path is None).
 
         Raises:
@@ -109,14 +115,15 @@ class SampledCompleter:
         completer = Completer.from_checkpoints(pvae_path, slt_path, preset)
         sampler = load_slt_over(completer.config, completer.pvae_path, checkpoint_path(sampler_path, "sampler"),
                                 kind="sampler")
-        return cls(completer, sampler.model, steps)
+        return cls(completer, sampler.model, steps, temperature)
 
     @torch.no_grad()
     def sample_tokens(self, tokens: torch.Tensor, mask: np.ndarray, seeds: list[int]) -> torch.Tensor:
         """Tokens [T^3, D] (read at the given tiles) and mask (T^3,) -> [len(seeds), T^3, D] sampled tokens."""
         k, (t, d) = len(seeds), tokens.shape
         mask_t = torch.from_numpy(np.asarray(mask, bool))[None].expand(k, t)  # [K, T^3]
-        return self.sampler.sample(tokens[None].expand(k, t, d), mask_t, sample_noise(seeds, (t, d)), self.steps)
+        return self.sampler.sample(tokens[None].expand(k, t, d), mask_t, sample_noise(seeds, (t, d)), self.steps,
+                                   self.temperature)
 
     def sample(self, sdf: np.ndarray, mask: np.ndarray, k: int = 5, seed: int = 0) -> SampleSet:
         """K completions of ``sdf`` from its given tiles (``mask`` False), each its own draw.

@@ -29,6 +29,7 @@ from poclab.models.config import SLTConfig
 from poclab.models.slt import SLT, TokenEmbedding, check_tokens_and_mask, transformer_stack
 
 DEFAULT_STEPS = 8  # Euler steps of one sample (docs/performance.md measures the cost of each)
+DEFAULT_TEMPERATURE = 1.0  # the scale of the source noise that completions use (the model card measures others)
 
 
 def time_encoding(t: torch.Tensor, width: int) -> torch.Tensor:
@@ -82,16 +83,21 @@ class FlowSampler(nn.Module):
 
     @torch.no_grad()
     def sample(
-        self, tokens: torch.Tensor, mask: torch.Tensor, noise: torch.Tensor, steps: int = DEFAULT_STEPS
+        self, tokens: torch.Tensor, mask: torch.Tensor, noise: torch.Tensor, steps: int = DEFAULT_STEPS,
+        temperature: float = 1.0,
     ) -> torch.Tensor:
         """Tokens [B, T, D] with their unknown positions (``mask`` [B, T] True) drawn from ``noise`` [B, T, D].
 
         ``noise`` is standard normal (the caller draws it with a seeded generator; :func:`sample_noise`); it is
-        scaled by :attr:`noise_scale` here. The given positions are returned as ``tokens`` has them.
+        scaled by :attr:`noise_scale` and by ``temperature`` here: below 1 the draws start closer to the middle of
+        the source distribution, trading diversity for samples nearer the likeliest completions (as the
+        temperature of a language model does). The given positions are returned as ``tokens`` has them.
         """
         if steps < 1:
             raise ConfigError(f"a sample needs at least one flow step, got steps={steps}")
-        state = noise * self.noise_scale  # x0, [B, T, D]
+        if not temperature >= 0:
+            raise ConfigError(f"the temperature must be >= 0, got {temperature}")
+        state = noise * self.noise_scale * temperature  # x0, [B, T, D]
         b = tokens.shape[0]
         for i in range(steps):
             t = i / steps

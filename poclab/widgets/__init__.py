@@ -35,6 +35,8 @@ _LAZY = {
     "ComparisonViewer": "viewers.comparison",
     "plot_comparison": "viewers.comparison",
     "TilePicker": "viewers.tile_picker",
+    "SampleGallery": "viewers.sample_gallery",
+    "plot_samples": "viewers.sample_gallery",
     "PathViewer": "viewers.path_viewer",
     "plot_path": "viewers.path_viewer",
     "plot_path_scores": "viewers.path_viewer",

@@ -1,0 +1,57 @@
+"""``poclab bench`` (model, sampler part): latency of sampled completions with the flow sampler.
+
+On the Half task of the benchmark shape (:func:`poclab.bench.timing.benchmark_shape`), median milliseconds of wall
+clock with the process CPU time beside it:
+
+- ``sample_tokens_1``: the token generation of one sample (every Euler step of
+  :meth:`~poclab.models.sampler.FlowSampler.sample`, batch 1), the given tokens already encoded;
+- ``sample_tokens_5``: the same for five samples, drawn as one batch;
+- ``five_samples_end_to_end``: one :meth:`~poclab.complete.sampling.SampledCompleter.sample` call with K = 5, from
+  the SDF grid to five meshes (encode, generation, the decode of the five samples' unknown tiles, marching cubes).
+
+Targets on 2 CPU cores: one sample's tokens within 100 ms, five samples end to end within 1 s.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from poclab.bench.timing import benchmark_shape, timed
+from poclab.complete.sampling import SampledCompleter, sample_seed
+from poclab.models.masks import task_mask
+
+TARGET_SAMPLE_TOKENS_MS = 100.0
+TARGET_FIVE_SAMPLES_MS = 1000.0
+
+
+def bench_sampler(sampled: SampledCompleter, repeats: int) -> dict[str, Any]:
+    """The timings of the module docstring for ``sampled``, in milliseconds."""
+    config = sampled.config
+    sdf = benchmark_shape(config.resolution)
+    mask = task_mask("half", config.tiles_per_axis)
+    given = sampled.completer.encode_grid(sdf, which=~mask)
+    measured = {
+        "sample_tokens_1": timed(lambda: sampled.sample_tokens(given, mask, [sample_seed(0, 0)]), repeats),
+        "sample_tokens_5": timed(lambda: sampled.sample_tokens(given, mask, [sample_seed(0, i) for i in range(5)]),
+                                 repeats),
+        "five_samples_end_to_end": timed(lambda: sampled.sample(sdf, mask, 5, seed=0), repeats),
+    }
+    stages = {name: wall for name, (wall, _) in measured.items()}
+    targets = {"sample_tokens_1": TARGET_SAMPLE_TOKENS_MS, "five_samples_end_to_end": TARGET_FIVE_SAMPLES_MS}
+    return {
+        "steps": sampled.steps,
+        "median_ms": stages,
+        "median_cpu_ms": {name: cpu for name, (_, cpu) in measured.items()},
+        "targets_ms": targets,
+        "meets_targets": {name: stages[name] <= target for name, target in targets.items()},
+    }
+
+
+def format_sampler(report: dict[str, Any]) -> list[str]:
+    """Lines for the terminal summary."""
+    lines = [f"flow sampler ({report['steps']} Euler steps per sample), Half task, median ms:"]
+    for name, value in report["median_ms"].items():
+        target = report["targets_ms"].get(name)
+        verdict = "" if target is None else f"  (target <= {target:g}: {'ok' if value <= target else 'MISSED'})"
+        lines.append(f"  {name:<24}{value:>10.3f}  cpu {report['median_cpu_ms'][name]:10.3f}{verdict}")
+    return lines
