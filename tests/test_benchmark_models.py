@@ -87,3 +87,19 @@ def test_the_paper_size_slt_runs_a_forward_pass_on_the_cpu():
     report = benchmark_models.bench_paper_slt(repeats=1)
     assert report["preset"] == "paper" and report["parameters"] == expected > 500_000_000
     assert 0 < report["slt_forward_ms"] < 600_000
+
+
+def test_bench_sampler_reports_its_three_timings_against_the_targets():
+    from poclab.bench.sampling import bench_sampler, format_sampler
+    from poclab.complete.sampling import SampledCompleter
+    from poclab.models.sampler import FlowSampler
+
+    completer = small_completer()
+    report = bench_sampler(SampledCompleter(completer, FlowSampler.from_slt(completer.slt), steps=2), repeats=1)
+    assert set(report["median_ms"]) == {"sample_tokens_1", "sample_tokens_5", "five_samples_end_to_end"}
+    assert all(value > 0 for value in report["median_ms"].values()) and report["steps"] == 2
+    assert report["meets_targets"]["sample_tokens_1"] == (report["median_ms"]["sample_tokens_1"] <= 100.0)
+    assert report["meets_targets"]["five_samples_end_to_end"] == (
+        report["median_ms"]["five_samples_end_to_end"] <= 1000.0)
+    text = "\n".join(format_sampler(report))
+    assert "2 Euler steps" in text and "five_samples_end_to_end" in text

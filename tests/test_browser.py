@@ -31,6 +31,7 @@ CANVASES = {
     "06_your_own_mesh.ipynb": 3,
     "08_refinement.ipynb": 2,
     "09_surface_rescue.ipynb": 3,
+    "10_sampling.ipynb": 5,
 }
 # Groups of linked views, as (first canvas, number of canvases) in page order: orbiting the first view of a group
 # must redraw every view of it (input + completion + ground truth; tile mask + partial shape; a path + the truth).
@@ -42,6 +43,7 @@ LINKED_GROUPS = {
     "06_your_own_mesh.ipynb": ((0, 3),),
     "08_refinement.ipynb": ((0, 2),),
     "09_surface_rescue.ipynb": ((0, 3),),
+    "10_sampling.ipynb": ((0, 5),),
 }
 # Every output with an enabled slider gets one moved (its first enabled one unless named here, by the output's place
 # among those outputs): the pictures of that output (its canvases and images) must change. An entry is (slider

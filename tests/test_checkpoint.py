@@ -117,10 +117,12 @@ def test_default_checkpoint_paths():
         default_checkpoint("other")
 
 
-def test_shipped_weights_fit_in_20_megabytes_and_load_as_tiny():
+def test_shipped_weights_fit_in_30_megabytes_and_load_as_tiny():
     folder = default_checkpoint("pvae").parent
     files = sorted(folder.glob("*.pt"))
-    assert {default_checkpoint("pvae"), default_checkpoint("slt")} <= set(files)
-    assert sum(f.stat().st_size for f in files) <= 20_000_000  # the package's budget for weights
-    for path, kind in ((default_checkpoint("pvae"), "pvae"), (default_checkpoint("slt"), "slt")):
+    kinds = ("pvae", "slt", "sampler")
+    assert {default_checkpoint(kind) for kind in kinds} <= set(files)
+    # the package's budget for weights, raised from 20 MB for the flow sampler
+    assert sum(f.stat().st_size for f in files) <= 30_000_000
+    for path, kind in ((default_checkpoint(kind), kind) for kind in kinds):
         assert load_checkpoint(path, kind).config.name == "tiny"

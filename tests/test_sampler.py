@@ -16,11 +16,11 @@ from poclab.complete.sampling import SampledCompleter, check_sample_count, sampl
 from poclab.errors import ConfigError
 from poclab.geometry.diversity import mesh_tmd, total_mutual_difference
 from poclab.geometry.tiles import grid_to_tiles
-from poclab.models.checkpoint import default_checkpoint, load_checkpoint, save_checkpoint
+from poclab.models.checkpoint import load_checkpoint, save_checkpoint
 from poclab.models.config import SLTConfig
 from poclab.models.masks import task_mask
-from poclab.models.sampler import FlowSampler, flow_matching_loss, sample_noise
-from poclab.models.slt import SLT, slt_loss
+from poclab.models.sampler import FlowSampler, flow_matching_loss
+from poclab.models.slt import SLT
 from poclab.train.bimodal_toy import toy_outputs, train_toy_models
 from poclab.train.engine import LossLog
 from poclab.train.train_sampler import SamplerTrainConfig, train_sampler

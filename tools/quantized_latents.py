@@ -3,7 +3,7 @@ reconstruction of test shapes when every token is replaced by its nearest of K k
 
     python tools/quantized_latents.py --cache DIR/cache/latents-....npy --codes 1024 --shapes 16
 
-The codebook is fitted (scipy's k-means++, seeded) on a random subsample of the training tokens; the table compares
+The codebook is fitted by scipy's k-means (seeded, started from random tokens) on a subsample of the training tokens; the table compares
 the reconstruction from the continuous tokens with the one from their quantized codes (mean over shapes, 100k
 points per surface). The model card's "Sampled completions" quotes its output.
 """
@@ -36,7 +36,7 @@ def main() -> None:
     tokens = np.asarray(latents).reshape(-1, latents.shape[-1])
     rng = np.random.default_rng(args.seed)
     fit = tokens[rng.choice(len(tokens), size=min(args.fit_tokens, len(tokens)), replace=False)].astype(np.float64)
-    codebook, _ = kmeans2(fit, args.codes, iter=20, minit="++", seed=args.seed)
+    codebook, _ = kmeans2(fit, args.codes, iter=10, minit="points", seed=args.seed)
     completer = Completer.from_checkpoints()
     shapes = split_subset("test", per_category=max(1, args.shapes // 8), progress=False)
     config = MetricConfig(points=100_000)
