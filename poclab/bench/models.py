@@ -141,8 +141,6 @@ def run_benchmark(args) -> int:
         "load_average_1min": round(os.getloadavg()[0], 2),  # other work on the machine slows every number
         "versions": _versions(),  # the engines behind the numbers
     }
-    print("bench: one forward pass of the paper-size SLT on this CPU (random weights, about 2 GB) ...",
-          file=sys.stderr, flush=True)
     sampler_path = getattr(args, "sampler", None)
     if sampler_path is not None or default_checkpoint("sampler").is_file():
         from poclab.bench.sampling import bench_sampler
@@ -153,6 +151,8 @@ def run_benchmark(args) -> int:
         sampler = load_slt_over(completer.config, completer.pvae_path, checkpoint_path(sampler_path, "sampler"),
                                 kind="sampler")
         report["sampler"] = bench_sampler(SampledCompleter(completer, sampler.model), repeats)
+    print("bench: one forward pass of the paper-size SLT on this CPU (random weights, about 2 GB) ...",
+          file=sys.stderr, flush=True)
     report["paper"] = bench_paper_slt(max(1, min(repeats, 3)))
     if getattr(args, "json", False):
         print(json.dumps(report, indent=2))
