@@ -42,7 +42,7 @@ def test_rows_are_means_of_category_means_and_in_is_a_fraction():
 
 def test_paper_numbers_have_every_task_and_metric():
     assert set(PAPER_COMPLETION) == {"half", "oct", "r25", "r50", "r75"}
-    assert all(set(row) == set(TABLE_METRICS) - {"uhd"} for row in PAPER_COMPLETION.values())
+    assert all(set(row) == set(TABLE_METRICS) - {"uhd", "tmd"} for row in PAPER_COMPLETION.values())  # no samples
     # F1 falls as less is given (R75 > R50 > R25), as in the paper's table
     assert PAPER_COMPLETION["r75"]["f1"] > PAPER_COMPLETION["r50"]["f1"] > PAPER_COMPLETION["r25"]["f1"]
 

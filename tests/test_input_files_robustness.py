@@ -176,7 +176,7 @@ def _altered_checkpoint(path: Path, **changes) -> Path:
     ({"extra": "abc"}, r"is damaged \(extra is a str, not a mapping\)"),
     ({"optimizer": "abc"}, r"is damaged \(optimizer is a str"),
     ({"config": "abc"}, r"is damaged \(config is a str"),
-    ({"kind": "vae"}, r"is damaged \(kind 'vae' is none of pvae, slt\)"),
+    ({"kind": "vae"}, r"is damaged \(kind 'vae' is none of pvae, slt, sampler\)"),
     ({"format_version": "1"}, r"format version '1', which no poclab writes; it is damaged or not a poclab"),
     ({"format_version": 0}, r"format version 0, which no poclab writes"),
     ({"format_version": True}, r"format version True, which no poclab writes"),
