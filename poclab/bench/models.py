@@ -144,13 +144,10 @@ def run_benchmark(args) -> int:
     sampler_path = getattr(args, "sampler", None)
     if sampler_path is not None or default_checkpoint("sampler").is_file():
         from poclab.bench.sampling import bench_sampler
-        from poclab.complete.completer import checkpoint_path, load_slt_over
         from poclab.complete.sampling import SampledCompleter
 
         print("bench: sampled completions with the flow sampler ...", file=sys.stderr, flush=True)
-        sampler = load_slt_over(completer.config, completer.pvae_path, checkpoint_path(sampler_path, "sampler"),
-                                kind="sampler")
-        report["sampler"] = bench_sampler(SampledCompleter(completer, sampler.model), repeats)
+        report["sampler"] = bench_sampler(SampledCompleter.over(completer, sampler_path), repeats)
     print("bench: one forward pass of the paper-size SLT on this CPU (random weights, about 2 GB) ...",
           file=sys.stderr, flush=True)
     report["paper"] = bench_paper_slt(max(1, min(repeats, 3)))

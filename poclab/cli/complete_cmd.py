@@ -74,18 +74,14 @@ def run(args: argparse.Namespace) -> int:
     from poclab.geometry.mesh_io import check_mesh_path, save_mesh
     from poclab.models.masks import task_mask
     from poclab.complete.completer import Completer
-    from poclab.complete.shape_input import load_shape_grid, partial_mesh, surface_mesh
+    from poclab.complete.shape_input import partial_mesh, surface_mesh
 
     check_mesh_path(args.out)  # before the work, not after it
     metric_config = None if args.no_metrics else MetricConfig(points=args.points, seed=args.seed)  # checks --points
 
     completer = Completer.from_checkpoints(args.vae, args.checkpoint, keep_given=args.keep_given,
                                            runtime=args.runtime)
-    shape = load_shape_grid(args.input, completer.config.resolution, sign=args.sign)
-    if args.world and shape.normalization is None:
-        raise SDFError(f"{args.input}: stores no normalization (center, scale), so --world cannot apply; drop --world")
-    if not args.no_metrics:
-        check_has_surface(shape.sdf, args.input, args.sign, "--no-metrics to complete it without scores")
+    shape = load_input(args, completer.config.resolution)
     result = completer.complete(shape.sdf, task_mask(args.task, completer.tiles_per_axis, args.seed))
 
     metrics = None
@@ -100,10 +96,7 @@ def run(args: argparse.Namespace) -> int:
             f"the completion of {args.input} has no surface (its SDF has no zero crossing), so there is no mesh to "
             "write; check that the checkpoints are trained"
         )
-    if args.world:
-        mesh = mesh.copy()
-        mesh.vertices = shape.normalization.invert(mesh.vertices)
-    save_mesh(mesh, args.out)
+    save_mesh(in_output_frame(mesh, shape, args.world), args.out)
 
     report = {
         "input": str(args.input),
@@ -134,6 +127,28 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def load_input(args: argparse.Namespace, resolution: int):
+    """The input shape's grid (``load_shape_grid``), checked for ``--world`` and, unless ``--no-metrics``, for a
+    surface to score against."""
+    from poclab.complete.shape_input import load_shape_grid
+
+    shape = load_shape_grid(args.input, resolution, sign=args.sign)
+    if args.world and shape.normalization is None:
+        raise SDFError(f"{args.input}: stores no normalization (center, scale), so --world cannot apply; drop --world")
+    if not args.no_metrics:
+        check_has_surface(shape.sdf, args.input, args.sign, "--no-metrics to complete it without scores")
+    return shape
+
+
+def in_output_frame(mesh, shape, world: bool):
+    """``mesh`` in cube coordinates, or with ``world`` a copy in the input mesh's coordinates."""
+    if not world:
+        return mesh
+    mesh = mesh.copy()
+    mesh.vertices = shape.normalization.invert(mesh.vertices)
+    return mesh
+
+
 def sample_names(k: int) -> list[str]:
     """``sample_00.obj`` ... for K samples (more digits when K > 100, so that the names sort in sample order)."""
     digits = max(2, len(str(k - 1)))
@@ -143,7 +158,7 @@ def sample_names(k: int) -> list[str]:
 def run_samples(args: argparse.Namespace) -> int:
     """``complete --samples K``: K sampled completions into the directory ``-o``, with their metrics and TMD."""
     from poclab.complete.sampling import SampledCompleter, check_sample_count
-    from poclab.complete.shape_input import load_shape_grid, partial_mesh, surface_mesh
+    from poclab.complete.shape_input import partial_mesh, surface_mesh
     from poclab.geometry.diversity import mesh_tmd
     from poclab.geometry.mesh_io import save_mesh
     from poclab.models.masks import task_mask
@@ -160,11 +175,7 @@ def run_samples(args: argparse.Namespace) -> int:
     sampled = SampledCompleter.from_checkpoints(args.vae, args.sampler, args.checkpoint)
     config = sampled.config
     k = check_sample_count(args.samples, config.resolution)  # before the shape is read (a mesh takes seconds)
-    shape = load_shape_grid(args.input, config.resolution, sign=args.sign)
-    if args.world and shape.normalization is None:
-        raise SDFError(f"{args.input}: stores no normalization (center, scale), so --world cannot apply; drop --world")
-    if not args.no_metrics:
-        check_has_surface(shape.sdf, args.input, args.sign, "--no-metrics to complete it without scores")
+    shape = load_input(args, config.resolution)
     mask = task_mask(args.task, config.tiles_per_axis, args.seed)
     result = sampled.sample(shape.sdf, mask, k, seed=args.seed)
 
@@ -181,11 +192,7 @@ def run_samples(args: argparse.Namespace) -> int:
         diversity = mesh_tmd([s.mesh for s in result.samples], gt_mesh, args.points, args.seed)
     outputs = []
     for name, sample in zip(sample_names(k), result.samples):
-        mesh = sample.mesh
-        if args.world:
-            mesh = mesh.copy()
-            mesh.vertices = shape.normalization.invert(mesh.vertices)
-        outputs.append(str(save_mesh(mesh, args.out / name)))
+        outputs.append(str(save_mesh(in_output_frame(sample.mesh, shape, args.world), args.out / name)))
 
     report = {
         "input": str(args.input),

@@ -177,13 +177,10 @@ def run(args: argparse.Namespace) -> int:
         index = RetrievalIndex.from_latent_cache(completer, pool, pool_root / "cache", data_fingerprint=fingerprint)
     sampled = None
     if args.samples is not None:
-        from poclab.complete.completer import checkpoint_path, load_slt_over
         from poclab.complete.sampling import SampledCompleter, check_sample_count
 
         check_sample_count(args.samples, resolution)
-        sampler = load_slt_over(completer.config, completer.pvae_path, checkpoint_path(args.sampler, "sampler"),
-                                kind="sampler")
-        sampled = SampledCompleter(completer, sampler.model)
+        sampled = SampledCompleter.over(completer, args.sampler)
     report = evaluate(completer, records, config, retrieval_index=index, slt_ad=variants, sampled=sampled)
 
     payload = report.to_json() | {

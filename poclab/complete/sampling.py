@@ -112,7 +112,16 @@ class SampledCompleter:
         Raises:
             CheckpointError: as :meth:`Completer.from_checkpoints`, for the sampler file as for the SLT's.
         """
-        completer = Completer.from_checkpoints(pvae_path, slt_path, preset)
+        return cls.over(Completer.from_checkpoints(pvae_path, slt_path, preset), sampler_path, steps, temperature)
+
+    @classmethod
+    def over(cls, completer: Completer, sampler_path: str | Path | None = None, steps: int = DEFAULT_STEPS,
+             temperature: float = DEFAULT_TEMPERATURE) -> "SampledCompleter":
+        """The sampler at ``sampler_path`` (None: the shipped one) over a loaded ``completer``'s P-VAE.
+
+        Raises:
+            CheckpointError: the file is missing or damaged, or the sampler was trained over another P-VAE.
+        """
         sampler = load_slt_over(completer.config, completer.pvae_path, checkpoint_path(sampler_path, "sampler"),
                                 kind="sampler")
         return cls(completer, sampler.model, steps, temperature)
