@@ -295,6 +295,32 @@ def test_slt_init_starts_from_another_run_grows_shallower_ones_and_refuses_other
                   progress=False)
 
 
+def test_vae_init_starts_from_another_run_and_refuses_other_architectures(records, tmp_path):
+    config = small_config(RESOLUTION)
+    cache = tmp_path / "cache"
+    train_vae(config, records, tmp_path / "a", vae_settings(steps=3), cache_dir=cache, progress=False)
+    start = tmp_path / "a" / "pvae.pt"
+    # With a vanishing learning rate the fine-tuned weights are the initial checkpoint's, and not a fresh start's
+    # (BatchNorm's running statistics move without the optimizer, so only the learned weights are compared).
+    still = vae_settings(steps=1, lr=1e-12, warmup=0, seed=5, kl_weight=1e-3)
+    train_vae(config, records, tmp_path / "c", replace(still, init=str(start)), cache_dir=cache, progress=False)
+    train_vae(config, records, tmp_path / "fresh", still, cache_dir=cache, progress=False)
+    a, c, fresh = (weights(tmp_path / d / "pvae.pt", "pvae") for d in ("a", "c", "fresh"))
+    learned = [k for k in a if not k.endswith(("running_mean", "running_var", "num_batches_tracked"))]
+    assert all(torch.allclose(a[k], c[k], atol=1e-6) for k in learned)
+    assert not all(torch.allclose(a[k], fresh[k], atol=1e-3) for k in learned)
+    extra = load_checkpoint(tmp_path / "c" / "pvae.pt", "pvae").extra
+    assert extra["init_sha256"] == file_sha256(start) and extra["train"]["init"] == str(start)
+    assert extra["train"]["kl_weight"] == 1e-3
+    wider = replace(config, vae=replace(config.vae, encoder_channels=tuple(2 * c for c in config.vae.encoder_channels)))
+    with pytest.raises(CheckpointError, match="another architecture.*encoder_channels"):
+        train_vae(wider, records, tmp_path / "x", replace(still, init=str(start)), cache_dir=cache, progress=False)
+    assert not (tmp_path / "x").exists()  # refused before the run directory is made
+    with pytest.raises(CheckpointError):
+        train_vae(config, records, tmp_path / "y", replace(still, init=str(tmp_path / "missing.pt")),
+                  cache_dir=cache, progress=False)
+
+
 def _ddp_worker(rank: int, port: int, run_dir: str, records: list[MeshRecord], vae: str | None = None) -> None:
     """One rank of a two-process run: the P-VAE's, or with ``vae`` the SLT's over that P-VAE's cached latents. The
     warnings it raised go to ``rank<r>.warnings``, one per line."""

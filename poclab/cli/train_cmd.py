@@ -20,11 +20,11 @@ cache (``poclab.data.mesh_dataset.dataset_for``).
 like the means. The refinement dominates the cost: every step runs the P-VAE decoder forward and backward over all
 of a shape's tiles, so the paper's 200 steps (appendix E.2) for every training shape take hours on a CPU
 (resumable, one cached part per shape; timings in ``docs/performance.md``); the cost grows linearly with
-``--refine-steps``. ``--init CKPT`` starts an SLT from another one's weights (same preset) with a fresh optimizer
-and schedule, e.g. to go on learning on a larger data set; the run records the checkpoint's SHA-256. A checkpoint
-with fewer layers than the preset but otherwise the same architecture is grown to the preset's depth first, its new
-layers starting as the identity (``poclab.train.depth_growth.grow_depth``), so that training goes on from the
-function the shallower SLT learned. ``train sampler`` trains the flow sampler of sampled completions
+``--refine-steps``. ``--init CKPT`` starts a P-VAE or an SLT from another one's weights (same preset) with a fresh
+optimizer and schedule, e.g. to go on learning on a larger data set or with another KL weight; the run records the
+checkpoint's SHA-256. An SLT checkpoint with fewer layers than the preset but otherwise the same architecture is
+grown to the preset's depth first, its new layers starting as the identity (``poclab.train.depth_growth.grow_depth``),
+so that training goes on from the function the shallower SLT learned. ``train sampler`` trains the flow sampler of sampled completions
 (``poclab.models.sampler``), starting from the weights of the SLT given by ``--init`` (default: the shipped one).
 """
 
@@ -74,6 +74,8 @@ def register(subparsers) -> None:
             p.add_argument("--surface-tiles", type=int, default=64, help="random surface tiles per shape (default 64)")
             p.add_argument("--kl-weight", type=float,
                            help="weight of the KL term (default: the preset's, 1e-6); 0 trains a plain autoencoder")
+            p.add_argument("--init", type=Path,
+                           help="start from the weights of this P-VAE checkpoint (fine-tuning; fresh optimizer)")
         elif name == "sampler":
             p.add_argument("--vae", type=Path, help="trained P-VAE checkpoint (default: the shipped tiny one)")
             p.add_argument("--init", type=Path,
@@ -181,8 +183,9 @@ def run_vae(args) -> int:
     settings = _checked(VAETrainConfig, parse_settings(args.settings, VAETrainConfig),
                         steps=_steps(args, out) or VAETrainConfig.steps, batch=args.batch, lr=args.lr,
                         kl_weight=args.kl_weight, seed=args.seed, surface_tiles=args.surface_tiles,
-                        max_minutes=args.max_minutes, stop_at=args.stop_at)
-    check_run(config, out, settings, args.resume)  # a wrong --out, --resume or preset fails before the data set
+                        max_minutes=args.max_minutes, stop_at=args.stop_at,
+                        init=None if args.init is None else str(args.init))
+    check_run(config, out, settings, args.resume)  # a wrong --out, --resume, preset or --init fails before the data
     root, train, val = _records(args, config)
     result = train_vae(config, train, out, settings, val_records=val, cache_dir=root / "cache",
                        resume=args.resume, progress=not args.quiet)

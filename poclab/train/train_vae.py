@@ -25,8 +25,9 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 
-from poclab.errors import ConfigError, DatasetError
+from poclab.errors import CheckpointError, ConfigError, DatasetError
 from poclab.geometry.metrics import MetricConfig, compute_metrics, iou
+from poclab.models.checkpoint import file_sha256, load_checkpoint
 from poclab.models.config import ModelConfig
 from poclab.models.grid_codes import reconstruct_grid
 from poclab.models.pvae import PVAE, pvae_loss
@@ -49,7 +50,9 @@ PRESET_DEFAULTS = {
 @dataclass(frozen=True)
 class VAETrainConfig:
     """Settings of a P-VAE run; ``None`` takes the preset's value (:data:`PRESET_DEFAULTS`; the paper's for a
-    configuration that is no preset). ``kl_weight`` 0 trains a plain autoencoder."""
+    configuration that is no preset). ``kl_weight`` 0 trains a plain autoencoder. ``init`` starts the weights from
+    another P-VAE checkpoint of the same preset and architecture instead of from ``seed`` (fine-tuning, e.g. with
+    another KL weight); the optimizer and the schedule start afresh."""
 
     steps: int = 20_000
     batch: int | None = None
@@ -66,6 +69,7 @@ class VAETrainConfig:
     max_minutes: float | None = None
     stop_at: int | None = None
     val_shapes: int = 4
+    init: str | None = None
 
     def __post_init__(self) -> None:
         if self.kl_weight is not None and not self.kl_weight >= 0:
@@ -118,6 +122,9 @@ def train_vae(
     dist = Distributed.from_env()
     fingerprint = dataset_fingerprint(train_records)  # hashes every shape: once, for the checkpoint and the bank
     extra = {"train_shapes": len(train_records), "train_data_sha256": fingerprint}
+    if train.init is not None:  # checked now, before the tile bank (minutes)
+        initial_pvae(train.init, model_config)
+        extra["init_sha256"] = file_sha256(train.init)
     run = RunDir(run_dir, "pvae", model_config, asdict(train), resume, extra=extra,
                  defaults=asdict(_resolved(VAETrainConfig(), model_config)))
     bank_config = TileBankConfig(
@@ -130,7 +137,10 @@ def train_vae(
     bank: TileBank = build_tile_bank(train_records, bank_config, cache, progress=False, fingerprint=fingerprint)
 
     torch.manual_seed(train.seed)  # the initial weights
-    model = PVAE(model_config.vae).to(dist.device)
+    model = PVAE(model_config.vae)
+    if train.init is not None:
+        model.load_state_dict(initial_pvae(train.init, model_config).float().state_dict())
+    model = model.to(dist.device)
     optimizer = torch.optim.AdamW(model.parameters(), lr=train.lr, weight_decay=0.0)
     start = run.restore(model, optimizer)
 
@@ -162,6 +172,22 @@ def train_vae(
     )
 
 
+def initial_pvae(path: str | os.PathLike, model_config: ModelConfig) -> PVAE:
+    """The P-VAE of checkpoint ``path`` as the start of a run of ``model_config``.
+
+    Raises:
+        CheckpointError: not a P-VAE of this preset and resolution, or one of another architecture.
+    """
+    start_from = load_checkpoint(path, "pvae", expect_preset=model_config.name,
+                                 expect_resolution=model_config.resolution)
+    ours, theirs = asdict(model_config.vae), asdict(start_from.config.vae)
+    if theirs != ours:
+        diff = ", ".join(f"{k} {theirs[k]} (preset: {ours[k]})" for k in ours if theirs[k] != ours[k])
+        raise CheckpointError(f"{path} is a P-VAE of another architecture than preset {model_config.name!r}'s "
+                              f"({diff}); --init needs one of the same architecture")
+    return start_from.model
+
+
 def check_run(
     model_config: ModelConfig, run_dir: str | os.PathLike, train: VAETrainConfig = VAETrainConfig(),
     resume: bool = False,
@@ -172,6 +198,8 @@ def check_run(
     Raises:
         CheckpointError: as :class:`~poclab.train.run_dir.RunDir` (the training shapes are compared later).
     """
+    if train.init is not None:
+        initial_pvae(train.init, model_config)
     RunDir(run_dir, "pvae", model_config, asdict(_resolved(train, model_config)), resume, create=False,
            defaults=asdict(_resolved(VAETrainConfig(), model_config)))
 
