@@ -56,12 +56,7 @@ NOTEBOOKS = list(CANVASES)
 # Checks that fail because of a known bug in a notebook or a viewer, with the bug: the test runs them anyway and ends
 # as an expected failure (xfail) naming them when everything else passed; once one passes, the test fails and asks
 # for its entry here to be removed (a strict xfail). Keys: (notebook, "canvas N" or "slider output K").
-KNOWN_BROKEN: dict[tuple[str, str], str] = {
-    ("01_sdf_and_tiling.ipynb", "canvas 3"): (
-        "PointsViewer (poclab/widgets/viewers/points_viewer.py) draws nothing until the view is orbited; starting its"
-        " camera turned towards the target and turning off frustum culling did not change that"
-    ),
-}
+KNOWN_BROKEN: dict[tuple[str, str], str] = {}
 
 # The notebook runs in the page with one thread: allow several times the run time it states ("Run time: about N s").
 MIN_RUN_TIMEOUT_MS = 90_000

@@ -263,7 +263,12 @@ def test_points_viewer_colours_by_sign():
     position = viewer.geometry.attributes["position"]
     viewer.set_points(points[::-1], np.array([1.0, 0.0, -1.0]))
     assert viewer.geometry.attributes["position"] is position
-    np.testing.assert_allclose(position.array[:3], points[::-1])
+    # drawn around the centre of the points' bounding box, (0.25, 0.25, 0), where the camera looks
+    np.testing.assert_allclose(position.array[:3], points[::-1] - np.array([0.25, 0.25, 0.0]))
+    np.testing.assert_allclose(viewer.controls.target, (0.0, 0.0, 0.0))
+    far = points + np.array([0.5, -0.5, 0.5])  # another tile's samples fill the view the same way
+    viewer.set_points(far, np.zeros(3))
+    np.testing.assert_allclose(position.array[:3], points - np.array([0.25, 0.25, 0.0]), atol=1e-6)
     with pytest.raises(SDFError, match="one value per point"):
         viewer.set_points(points, np.zeros(2))
 

@@ -28,7 +28,8 @@ def diverging_colors(values: np.ndarray) -> np.ndarray:
 class PointsViewer(Viewer):
     """Points (M, 3) in cube units coloured by values (M,); :meth:`set_points` swaps them in place.
 
-    The camera orbits the centre of the first point set given, at a distance that frames it.
+    Each point set is drawn around the centre of its bounding box, so that it fills the view wherever it lies in
+    the cube (one tile's samples, say); the camera frames the size of the first set given.
     """
 
     def __init__(self, points: np.ndarray, values: np.ndarray, *, width: int = 320, height: int = 320,
@@ -41,13 +42,15 @@ class PointsViewer(Viewer):
         )
         self.material = three.PointsMaterial(vertexColors="VertexColors", size=point_size, sizeAttenuation=True)
         self.points = three.Points(self.geometry, self.material)
-        centre = (points.min(axis=0) + points.max(axis=0)) / 2 if len(points) else np.zeros(3)
         extent = float(np.ptp(points, axis=0).max()) if len(points) else 2.0
-        # Same viewing direction as MeshViewer, scaled from the cube's size (2) to this point set's extent.
-        eye = centre + np.asarray(DEFAULT_CAMERA_POSITION) * max(extent, 1e-3) / 2.0
-        self.camera = make_camera(width / height, position=tuple(eye.tolist()), target=tuple(centre.tolist()))
-        scene = three.Scene(children=[self.points, self.camera], background="#f4f4f4")
-        self.controls = three.OrbitControls(controlling=self.camera, target=tuple(centre.tolist()))
+        # The camera orbits the origin, where set_points puts the centre of each point set. An orbit target
+        # elsewhere is not reliable: until the first drag, the browser may turn the camera towards the origin
+        # whatever target the controls were given, and a tile away from the centre of the cube was then not in view.
+        eye = np.asarray(DEFAULT_CAMERA_POSITION) * max(extent, 1e-3) / 2.0  # MeshViewer's direction, scaled
+        self.camera = make_camera(width / height, position=tuple(eye.tolist()), target=(0.0, 0.0, 0.0))
+        # The camera stays out of the scene, as in MeshViewer.
+        scene = three.Scene(children=[self.points], background="#f4f4f4")
+        self.controls = three.OrbitControls(controlling=self.camera, target=(0.0, 0.0, 0.0))
         self.widget = three.Renderer(camera=self.camera, scene=scene, controls=[self.controls],
                                      width=width, height=height)
         self.count = 0
@@ -68,6 +71,8 @@ class PointsViewer(Viewer):
             attributes = {"position": three.BufferAttribute(zeros), "color": three.BufferAttribute(zeros.copy())}
             self.geometry = self.points.geometry = three.BufferGeometry(attributes=attributes)
         colors = diverging_colors(values)
+        if len(points):
+            points = points - (points.min(axis=0) + points.max(axis=0)) / 2  # drawn around the origin
         fill = max(capacity - len(points), 0)
         # Padding repeats the first point: it draws over itself, so no stray point appears at the origin.
         attributes["position"].array = np.concatenate([points, np.repeat(points[:1], fill, axis=0)]).astype(np.float32)
