@@ -204,3 +204,11 @@ def test_shape_path_scores_are_the_steps_done_by_hand(pvae):
     for key, value in expected.items():
         assert row[key] == pytest.approx(value, nan_ok=True)
     assert row["eikonal added"] == pytest.approx(scores.inner_eikonal - scores.end_eikonal, nan_ok=True)
+    # without the round trip: the same path scores, and no round-trip entries
+    quick = shape_path_scores(pvae, start, end, count=5, roundtrip=False)
+    assert quick["round trip ends"] is None and quick["round trip between"] is None
+    for key in ("eikonal ends", "eikonal between", "unevenness", "eikonal added"):
+        assert quick[key] == pytest.approx(row[key], nan_ok=True)
+    # the decodings passed to roundtrip_error are the ones it would make itself
+    np.testing.assert_array_equal(roundtrip_error(pvae, path, decoded=decode_path(pvae, path)),
+                                  roundtrip_error(pvae, path))

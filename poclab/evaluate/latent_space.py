@@ -35,6 +35,8 @@ import torch
 
 from poclab.errors import PoclabError, ResolutionError, SDFError
 from poclab.models.config import PVAEConfig
+from poclab.geometry.tile_sampling import denormalize_grid_tiles
+from poclab.geometry.tiles import tiles_to_grid
 from poclab.models.grid_codes import decode_grid
 from poclab.models.pvae import PVAE
 from poclab.complete.refine import shape_tiles
@@ -186,16 +188,17 @@ def path_smoothness(values: np.ndarray, spacing: float, band: float) -> PathSmoo
     return PathSmoothness(path_fractions(len(values)), eikonal, steps)
 
 
-def roundtrip_error(pvae: PVAE, path: torch.Tensor) -> np.ndarray:
+def roundtrip_error(pvae: PVAE, path: torch.Tensor, decoded: np.ndarray | None = None) -> np.ndarray:
     """(K,) mean ``|D(E(D(z))) - clip(D(z))|`` per point of a path [K, T, D], tile-normalized units.
 
     Decoding a point, encoding the result (posterior mean) and decoding again changes little where the decoder's
     output looks like the data the encoder was trained on, and a lot where it does not. The comparison is with the
-    clipped decoding (:meth:`~poclab.models.pvae.PVAE.clip`), the target the P-VAE was trained to reproduce. Eval
-    mode, no gradients.
+    clipped decoding (:meth:`~poclab.models.pvae.PVAE.clip`), the target the P-VAE was trained to reproduce.
+    ``decoded`` [K, T, p, p, p] is ``decode_path(pvae, path)`` when the caller has it already. Eval mode, no
+    gradients.
     """
     path = torch.as_tensor(path, dtype=torch.float32)
-    decoded = decode_path(pvae, path)  # [K, T, p, p, p]
+    decoded = decode_path(pvae, path) if decoded is None else decoded  # [K, T, p, p, p]
     errors = []
     for tiles in decoded:
         again = pvae.decode_tokens(pvae.encode_tiles(tiles)).numpy()
@@ -220,18 +223,23 @@ def path_summary(smoothness: PathSmoothness, roundtrip: np.ndarray | None = None
     return row
 
 
-def shape_path_scores(pvae: PVAE, start: np.ndarray, end: np.ndarray, count: int = 7) -> dict[str, float | None]:
+def shape_path_scores(
+    pvae: PVAE, start: np.ndarray, end: np.ndarray, count: int = 7, roundtrip: bool = True
+) -> dict[str, float | None]:
     """The :func:`path_summary` row of the straight latent path between two whole shapes, plus ``eikonal added``.
 
     ``start`` and ``end`` are (N, N, N) SDF grids in cube units; every tile of each is encoded (posterior means),
     ``count`` points are decoded along the line between the two codes, and ``eikonal added`` is the eikonal error
     between the ends minus the one at the ends: what the path adds to the decoder's own error on real codes.
+    ``roundtrip=False`` leaves the round trip out (None), which saves two thirds of the P-VAE passes.
     """
     n = int(np.asarray(start).shape[0])
     codes = [pvae.encode_tiles(shape_tiles(pvae, sdf, n)) for sdf in (start, end)]  # 2 x [T, D]
     path = interpolate_tokens(codes[0], codes[1], count)  # [count, T, D]
-    scores = path_smoothness(decode_path(pvae, path, n), 2.0 / n, surface_band(pvae.config, n))
-    row = path_summary(scores, roundtrip_error(pvae, path))
+    tiles = decode_path(pvae, path)  # [count, T, p, p, p], each point decoded once for both scores
+    grids = np.stack([tiles_to_grid(denormalize_grid_tiles(point, n)) for point in tiles]).astype(np.float32)
+    scores = path_smoothness(grids, 2.0 / n, surface_band(pvae.config, n))
+    row = path_summary(scores, roundtrip_error(pvae, path, decoded=tiles) if roundtrip else None)
     row["eikonal added"] = scores.inner_eikonal - scores.end_eikonal
     return row
 
