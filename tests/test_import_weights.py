@@ -19,7 +19,7 @@ from poclab.cli import main
 from poclab.errors import CheckpointError
 from poclab.models.config import ModelConfig, PVAEConfig, SLTConfig
 from poclab.models.import_weights import (
-    PVAE_GAPS, authors_config, check_layout, import_weights, map_pvae, map_slt, pvae_layout, slt_layout,
+    authors_config, check_layout, import_weights, map_pvae, map_slt, pvae_layout, slt_layout,
 )
 
 
@@ -165,7 +165,7 @@ def test_vae_records_the_pvae_hash(tmp_path):
     from poclab.models.checkpoint import file_sha256, load_checkpoint, save_checkpoint
     from poclab.models.pvae import PVAE
 
-    config = authors_small_config()
+    config = authors_config(authors_small_config())  # an SLT of theirs reads their P-VAE's latents
     vae = save_checkpoint(tmp_path / "pvae.pt", PVAE(config.vae), config, "pvae")
     source = write_lightning(tmp_path / "slt.ckpt", random_state(slt_layout(config)))
     out = import_weights(source, "slt", tmp_path / "slt.pt", vae=vae, config=config)
@@ -174,48 +174,108 @@ def test_vae_records_the_pvae_hash(tmp_path):
 
 # --- P-VAE --------------------------------------------------------------------------------------------------------
 
-def test_the_pvae_tensors_with_a_counterpart_compute_their_layers():
-    """Their first and last layers (and every encoder stage) computed by poclab's modules with the mapped tensors."""
+def their_encoder(s: dict, x: torch.Tensor, stages: int) -> torch.Tensor:
+    """Their encoder: per stage four conv-BN-ReLU blocks plus the stage input (broadcast for the SDF, else through
+    conv_map), then a stride-2 conv plus a max-pool of kernel 3 and padding 1 of that sum; a final 1x1 conv."""
+    h = x
+    for stage in range(stages):
+        a, b = 2 * stage + 1, 2 * stage + 2
+        y = h
+        for name in (f"convblock{a}", f"convblock{a}_1", f"convblock{b}", f"convblock{b}_1"):
+            y = their_conv_bn_relu(s, f"encoder.{name}", y)
+        skip = s.get(f"encoder.conv_map{b}.weight")
+        h = y + (h if skip is None else F.conv3d(h, skip, s[f"encoder.conv_map{b}.bias"]))
+        if stage < stages - 1:
+            down = f"encoder.sk{b}"
+            h = F.conv3d(h, s[f"{down}.weight"], s[f"{down}.bias"], stride=2, padding=1) + \
+                F.max_pool3d(h, 3, stride=2, padding=1)
+    return F.conv3d(h, s[f"encoder.conv{2 * stages + 1}.weight"], s[f"encoder.conv{2 * stages + 1}.bias"])
+
+
+def their_rows(out: torch.Tensor) -> torch.Tensor:
+    """Their posterior means, one row of C channels per latent position: [B, 2C, 2, 2, 2] -> [B * 8, C]."""
+    b, c2 = out.shape[:2]
+    return out.permute(0, 2, 3, 4, 1).reshape(b * 8, c2)[:, : c2 // 2]
+
+
+def their_decoder(s: dict, rows: torch.Tensor, layers: list[tuple[int, str | None]]) -> torch.Tensor:
+    """Their decoder on rows [B * 8, C] reshaped straight to [B, C, 2, 2, 2]: per layer conv (+ BN), then ReLU of
+    the transposed conv plus the trilinear upsampling, both of that output; a final 1x1 conv."""
+    c = rows.shape[1]
+    h = rows.reshape(-1, c, 2, 2, 2)
+    for n, norm in layers:
+        y = F.conv3d(h, s[f"decoder.conv{n}.weight"], s[f"decoder.conv{n}.bias"], padding=1)
+        if norm:
+            y = F.batch_norm(y, s[f"{norm}.running_mean"], s[f"{norm}.running_var"], s[f"{norm}.weight"],
+                             s[f"{norm}.bias"], training=False, eps=1e-5)
+        up = F.interpolate(y, scale_factor=2, mode="trilinear", align_corners=False)
+        h = torch.relu(F.conv_transpose3d(y, s[f"decoder.sk{n}.weight"], s[f"decoder.sk{n}.bias"], stride=2,
+                                          padding=1, output_padding=1) + up)
+    return F.conv3d(h, s["decoder.linear_down.weight"], s["decoder.linear_down.bias"])
+
+
+def test_an_imported_pvae_computes_what_the_authors_forward_pass_computes(tmp_path):
+    from poclab.models.checkpoint import load_checkpoint
+
+    config = authors_small_config()  # 8^3 tiles: 3 encoder stages, decoder layers conv5 (BN) and conv4 (none)
+    state = random_state(pvae_layout(config.vae), seed=3)
+    source = write_lightning(tmp_path / "pvae.ckpt", state | {"vae_loss.logvar": torch.tensor(0.2)})
+    ckpt = load_checkpoint(import_weights(source, "pvae", tmp_path / "pvae.pt", config=config), "pvae")
+    assert ckpt.config.vae == authors_config(config).vae and ckpt.extra["imported_from"] == "authors"
+    assert ckpt.extra["source_step"] == 1234 and "norm_first" not in ckpt.extra
+    model = ckpt.model.eval()
+    generator = torch.Generator().manual_seed(4)
+    x = torch.randn(5, 1, 8, 8, 8, generator=generator) * 0.3
+    with torch.no_grad():
+        rows = their_rows(their_encoder(state, x, stages=3))  # [5 * 8, 3]
+        posterior = model.encode(x)
+        # their token is the flat buffer of a tile's rows (position by position); poclab's reads the same numbers
+        torch.testing.assert_close(model.encode_tiles(x[:, 0]), rows.reshape(5, -1), atol=1e-5, rtol=1e-5)
+        expected = their_decoder(state, rows, [(5, "decoder.batchnorm3d5"), (4, None)])
+        torch.testing.assert_close(model.decode(posterior.mode()), expected, atol=1e-5, rtol=1e-5)
+        z = torch.randn(40, 3, generator=generator)  # any rows decode as theirs do
+        torch.testing.assert_close(model.decode_tokens(z.reshape(5, -1)), their_decoder(
+            state, z, [(5, "decoder.batchnorm3d5"), (4, None)])[:, 0], atol=1e-5, rtol=1e-5)
+
+
+def test_the_paper_layout_maps_onto_the_authors_pvae_shape_for_shape():
     from poclab.models.pvae import PVAE
 
+    config = authors_config()
+    mapped = map_pvae(random_state(pvae_layout(config.vae), device="meta"), config.vae)
+    with torch.device("meta"):
+        expected = {k: tuple(v.shape) for k, v in PVAE(config.vae).state_dict().items()}
+    assert {k: tuple(v.shape) for k, v in mapped.items()} == expected
+    # poclab's convs before a BatchNorm have no bias (folded into its running mean): theirs have one each
+    theirs = sum(math.prod(s) for k, s in pvae_layout(config.vae).items() if not k.endswith(("running_mean",
+                                                                                             "running_var", "tracked")))
+    ours = sum(math.prod(s) for k, s in expected.items() if not k.endswith(("running_mean", "running_var", "tracked")))
+    folded = sum(s[0] for k, s in pvae_layout(config.vae).items()
+                 if k.endswith("conv.0.bias") or k in ("decoder.conv7.bias", "decoder.conv6.bias", "decoder.conv5.bias"))
+    assert theirs == 60_382_465 and ours == theirs - folded
+
+
+def test_the_imported_pair_completes_a_shape(tmp_path):
+    """Their P-VAE and their SLT, imported with --vae, load as a completer and complete; their own SLT forward pass
+    on their P-VAE's tokens gives the tokens poclab's completer decodes."""
+    from completion_helpers import sphere_grid
+    from poclab.complete.completer import Completer
+    from poclab.models.masks import task_mask
+
     config = authors_small_config()
-    state = random_state(pvae_layout(config.vae), seed=3)
-    model = PVAE(config.vae).eval()
-    result = model.load_state_dict(map_pvae(state, config.vae), strict=False)
-    assert not result.unexpected_keys
-    assert sorted(result.missing_keys) == [f"decoder.layers.{i}.transposed.{p}" for i in (0, 1)
-                                           for p in ("bias", "weight")]
-    generator = torch.Generator().manual_seed(4)
-    enc, dec = model.encoder.layers, model.decoder.layers
+    pvae_state, slt_state = random_state(pvae_layout(config.vae), seed=5), random_state(slt_layout(config), seed=6)
+    vae = import_weights(write_lightning(tmp_path / "pvae.ckpt", pvae_state), "pvae", tmp_path / "pvae.pt",
+                         config=config)
+    slt = import_weights(write_lightning(tmp_path / "slt.ckpt", slt_state), "slt", tmp_path / "slt.pt", vae=vae,
+                         config=config)
+    completer = Completer.from_checkpoints(vae, slt, preset="paper")
+    sdf, mask = sphere_grid(32, 0.5), task_mask("Half", 4)
+    result = completer.complete(sdf, mask)
+    assert result.sdf.shape == (32, 32, 32) and bool(torch.isfinite(torch.from_numpy(result.sdf)).all())
+    tokens = completer.encode_grid(sdf, which=~mask)  # [64, 24], zeros at the unknown tiles
     with torch.no_grad():
-        x = torch.randn(2, 1, 8, 8, 8, generator=generator)
-        y = x
-        for name in ("convblock1", "convblock1_1", "convblock2", "convblock2_1"):
-            y = their_conv_bn_relu(state, f"encoder.{name}", y)
-        torch.testing.assert_close(enc[0](x), y + x, atol=1e-5, rtol=1e-5)  # stage 1, SDF broadcast onto channels
-        x = torch.randn(2, 4, 4, 4, 4, generator=generator)
-        torch.testing.assert_close(enc[1].conv(x), F.conv3d(x, state["encoder.sk2.weight"], state["encoder.sk2.bias"],
-                                                            stride=2, padding=1), atol=1e-5, rtol=1e-5)
-        y = x
-        for name in ("convblock3", "convblock3_1", "convblock4", "convblock4_1"):
-            y = their_conv_bn_relu(state, f"encoder.{name}", y)
-        skip = F.conv3d(x, state["encoder.conv_map4.weight"], state["encoder.conv_map4.bias"])
-        torch.testing.assert_close(enc[2](x), y + skip, atol=1e-5, rtol=1e-5)
-        h = torch.randn(2, 16, 2, 2, 2, generator=generator)
-        torch.testing.assert_close(enc[-1](h), F.conv3d(h, state["encoder.conv7.weight"], state["encoder.conv7.bias"]),
-                                   atol=1e-5, rtol=1e-5)
-        z = torch.randn(2, 3, 2, 2, 2, generator=generator)  # decoder layer 1: conv5 + batchnorm3d5
-        y = F.conv3d(z, state["decoder.conv5.weight"], state["decoder.conv5.bias"], padding=1)
-        y = F.batch_norm(y, state["decoder.batchnorm3d5.running_mean"], state["decoder.batchnorm3d5.running_var"],
-                         state["decoder.batchnorm3d5.weight"], state["decoder.batchnorm3d5.bias"], eps=1e-5)
-        torch.testing.assert_close(dec[0].norm(dec[0].conv(z)), y, atol=1e-5, rtol=1e-5)
-        u = torch.randn(2, 8, 4, 4, 4, generator=generator)  # the last layer, conv4, has no BatchNorm in theirs
-        torch.testing.assert_close(dec[1].norm(dec[1].conv(u)), F.conv3d(u, state["decoder.conv4.weight"],
-                                                                        state["decoder.conv4.bias"], padding=1),
-                                   atol=1e-5, rtol=1e-5)
-        v = torch.randn(2, 4, 8, 8, 8, generator=generator)
-        torch.testing.assert_close(dec[2](v), F.conv3d(v, state["decoder.linear_down.weight"],
-                                                       state["decoder.linear_down.bias"]), atol=1e-5, rtol=1e-5)
+        expected = their_slt(slt_state, tokens[None], torch.from_numpy(mask)[None], heads=2, layers=2)[0]
+    torch.testing.assert_close(completer.predict_tokens(tokens, mask), expected, atol=1e-4, rtol=1e-4)
 
 
 def test_the_paper_pvae_layout_has_their_names_and_parameter_count():
@@ -227,13 +287,16 @@ def test_the_paper_pvae_layout_has_their_names_and_parameter_count():
     assert 60e6 < params < 66e6  # the paper's 62.6M P-VAE
 
 
-def test_a_pvae_that_fits_their_layout_is_refused_in_one_line(tmp_path):
+def test_an_slt_of_theirs_refuses_a_pvae_of_poclab_s_architecture(tmp_path):
+    from poclab.models.checkpoint import save_checkpoint
+    from poclab.models.pvae import PVAE
+
     config = authors_small_config()
-    source = write_lightning(tmp_path / "pvae.ckpt", random_state(pvae_layout(config.vae)))
-    with pytest.raises(CheckpointError, match="computes another function") as info:
-        import_weights(source, "pvae", tmp_path / "pvae.pt", config=config)
-    assert "\n" not in str(info.value) and all(gap in str(info.value) for gap in PVAE_GAPS)
-    assert not (tmp_path / "pvae.pt").exists()
+    vae = save_checkpoint(tmp_path / "pvae.pt", PVAE(config.vae), config, "pvae")  # poclab's layout, not theirs
+    source = write_lightning(tmp_path / "slt.ckpt", random_state(slt_layout(config)))
+    with pytest.raises(CheckpointError, match="not a P-VAE imported from the authors' code") as info:
+        import_weights(source, "slt", tmp_path / "slt.pt", vae=vae, config=config)
+    assert "\n" not in str(info.value) and not (tmp_path / "slt.pt").exists()
 
 
 # --- errors -------------------------------------------------------------------------------------------------------

@@ -42,6 +42,19 @@ class PVAEConfig:
     The encoder has one residual stage per resolution p, p/2, ..., 2 (so ``log2(p)`` stages, with
     ``encoder_channels[s]`` channels at stage s); the decoder has one DecoderLayer per doubling 2 -> 4 -> ... -> p
     (``log2(p) - 1`` layers, ``decoder_channels[l]`` output channels each), then a 1x1 conv to one channel.
+
+    The last four fields choose between poclab's network (the defaults) and the one of the authors' public code
+    (:data:`AUTHORS_PVAE`, used to run their released weights; ``docs/import_weights.md``):
+
+    - ``pool_kernel``: the downsampling max-pool's kernel (stride 2; padding 1 for kernel 3);
+    - ``transposed_input``: what a decoder layer's transposed convolution reads: the layer's input (``"input"``,
+      in -> out channels) or the output of its conv and BatchNorm (``"conv"``, out -> out channels), as the
+      trilinear branch does;
+    - ``last_decoder_norm``: whether the last decoder layer has a BatchNorm (without one its conv has a bias);
+    - ``latent_layout``: the order of a latent's entries. ``"channels"``: the encoder's [C, 2, 2, 2] output as it
+      is, so a token lists each channel's 8 positions in turn. ``"positions"``: the authors' order, in which that
+      output is reinterpreted position by position (the C channels of position 0, then of position 1, ...),
+      which scrambles it before the decoder sees it.
     """
 
     tile_size: int
@@ -51,6 +64,10 @@ class PVAEConfig:
     blocks_per_stage: int = 4
     logvar_range: tuple[float, float] = (-30.0, 20.0)
     clamp: float | None = None  # in tile-normalized units; one voxel is 1 / tile_size
+    pool_kernel: int = 2
+    transposed_input: str = "input"
+    last_decoder_norm: bool = True
+    latent_layout: str = "channels"
 
     def __post_init__(self) -> None:
         p = self.tile_size
@@ -65,11 +82,21 @@ class PVAEConfig:
             raise ConfigError(f"a {p}^3 tile needs {stages - 1} decoder layers, got {len(self.decoder_channels)}")
         if self.clamp is not None and self.clamp <= 0:
             raise ConfigError(f"clamp must be positive or None, got {self.clamp}")
+        if self.pool_kernel not in (2, 3):
+            raise ConfigError(f"pool_kernel must be 2 or 3, got {self.pool_kernel!r}")
+        if self.transposed_input not in ("input", "conv"):
+            raise ConfigError(f"transposed_input must be 'input' or 'conv', got {self.transposed_input!r}")
+        if self.latent_layout not in ("channels", "positions"):
+            raise ConfigError(f"latent_layout must be 'channels' or 'positions', got {self.latent_layout!r}")
 
     @property
     def token_dim(self) -> int:
         """Numbers per token: latent_channels * 2 * 2 * 2."""
         return self.latent_channels * LATENT_SIZE**3
+
+
+# The P-VAE of the authors' public code, as PVAEConfig settings (``dataclasses.replace(vae, **AUTHORS_PVAE)``).
+AUTHORS_PVAE = dict(pool_kernel=3, transposed_input="conv", last_decoder_norm=False, latent_layout="positions")
 
 
 @dataclass(frozen=True)

@@ -11,6 +11,10 @@ out; what poclab changes is in ``docs/differences.md``):
 - Decoder: one DecoderLayer per doubling, each the sum of a stride-2 ConvTranspose3d branch and a
   Conv3d + BatchNorm3d + trilinear-upsample branch, then ReLU; a final 1x1 conv to one channel.
 
+The four last fields of :class:`~poclab.models.config.PVAEConfig` switch to the network of the authors' public
+code instead (``AUTHORS_PVAE``: a max-pool of kernel 3, the transposed branch fed by the conv + BatchNorm output, no
+BatchNorm in the last decoder layer, latents read position by position), so that their weights run here.
+
 Input values are tile SDFs divided by the tile side (``docs/conventions.md``), clipped to +-``config.clamp`` by
 :meth:`PVAE.clip` (the training loop clips its targets with the same method).
 """
@@ -56,30 +60,42 @@ class EncoderStage(nn.Module):
 
 
 class Downsample(nn.Module):
-    """MaxPool(2) + stride-2 Conv3d of the same input: [B, c, d^3] -> [B, c, (d/2)^3]."""
+    """MaxPool(k, stride 2) + stride-2 Conv3d of the same input: [B, c, d^3] -> [B, c, (d/2)^3].
 
-    def __init__(self, channels: int) -> None:
+    ``pool_kernel`` 2 is poclab's pool; 3 (padding 1, the padding acting as -inf) is the authors' code's.
+    """
+
+    def __init__(self, channels: int, pool_kernel: int = 2) -> None:
         super().__init__()
         self.conv = nn.Conv3d(channels, channels, 3, stride=2, padding=1)
+        self.pool_kernel = pool_kernel
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return F.max_pool3d(x, 2) + self.conv(x)
+        k = self.pool_kernel
+        return F.max_pool3d(x, k, stride=2, padding=(k - 1) // 2) + self.conv(x)
 
 
 class DecoderLayer(nn.Module):
-    """ConvTranspose3d(s2) + (Conv3d, BatchNorm3d, trilinear x2), added, ReLU: [B, c_in, d^3] -> [B, c_out, (2d)^3]."""
+    """ConvTranspose3d(s2) + (Conv3d, BatchNorm3d, trilinear x2), added, ReLU: [B, c_in, d^3] -> [B, c_out, (2d)^3].
 
-    def __init__(self, in_channels: int, out_channels: int) -> None:
+    ``transposed_input="conv"`` feeds the transposed convolution the conv + BatchNorm output (c_out -> c_out) instead
+    of the layer input, and ``norm=False`` drops the BatchNorm (the conv then has a bias): the authors' variant.
+    """
+
+    def __init__(self, in_channels: int, out_channels: int, transposed_input: str = "input", norm: bool = True) -> None:
         super().__init__()
+        self.reads_conv = transposed_input == "conv"
         # kernel 3, stride 2, padding 1: output (d-1)*2 - 2 + 3 + output_padding = 2d needs output_padding 1 (the
         # paper's Table 11 says "output padding 2", which would give 2d + 1, not the table's own output size 2d)
-        self.transposed = nn.ConvTranspose3d(in_channels, out_channels, 3, stride=2, padding=1, output_padding=1)
-        self.conv = nn.Conv3d(in_channels, out_channels, 3, padding=1, bias=False)
-        self.norm = nn.BatchNorm3d(out_channels)
+        self.transposed = nn.ConvTranspose3d(out_channels if self.reads_conv else in_channels, out_channels, 3,
+                                             stride=2, padding=1, output_padding=1)
+        self.conv = nn.Conv3d(in_channels, out_channels, 3, padding=1, bias=not norm)
+        self.norm = nn.BatchNorm3d(out_channels) if norm else nn.Identity()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        side = F.interpolate(self.norm(self.conv(x)), scale_factor=2, mode="trilinear", align_corners=False)
-        return F.relu(self.transposed(x) + side)
+        h = self.norm(self.conv(x))  # [B, c_out, d^3]
+        side = F.interpolate(h, scale_factor=2, mode="trilinear", align_corners=False)
+        return F.relu(self.transposed(h if self.reads_conv else x) + side)
 
 
 class Encoder(nn.Module):
@@ -91,7 +107,7 @@ class Encoder(nn.Module):
         in_channels = 1
         for stage, channels in enumerate(config.encoder_channels):
             if stage > 0:
-                layers.append(Downsample(in_channels))
+                layers.append(Downsample(in_channels, config.pool_kernel))
             layers.append(EncoderStage(in_channels, channels, config.blocks_per_stage))
             in_channels = channels
         layers.append(nn.Conv3d(in_channels, 2 * config.latent_channels, 1))
@@ -108,14 +124,22 @@ class Decoder(nn.Module):
         super().__init__()
         layers: list[nn.Module] = []
         in_channels = config.latent_channels
-        for channels in config.decoder_channels:
-            layers.append(DecoderLayer(in_channels, channels))
+        for index, channels in enumerate(config.decoder_channels):
+            last = index == len(config.decoder_channels) - 1
+            layers.append(DecoderLayer(in_channels, channels, config.transposed_input,
+                                       norm=config.last_decoder_norm or not last))
             in_channels = channels
         layers.append(nn.Conv3d(in_channels, 1, 1))
         self.layers = nn.Sequential(*layers)
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
         return self.layers(z)
+
+
+def _by_positions(latent: torch.Tensor) -> torch.Tensor:
+    """[B, C, 2, 2, 2] -> [B, C, 2, 2, 2] whose flat entries are the input's position by position: entry
+    ``p * C + c`` is channel c at position p (p = 4 i + 2 j + k), where the input's entry ``c * 8 + p`` was."""
+    return latent.permute(0, 2, 3, 4, 1).reshape(latent.shape)
 
 
 class PVAE(nn.Module):
@@ -138,6 +162,8 @@ class PVAE(nn.Module):
         if x.ndim != 5 or tuple(x.shape[1:]) != (1, p, p, p):
             raise ResolutionError(f"P-VAE input must have shape [B, 1, {p}, {p}, {p}], got {tuple(x.shape)}")
         mean, logvar = self.encoder(self.clip(x)).chunk(2, dim=1)  # [B, C, 2, 2, 2] each
+        if self.config.latent_layout == "positions":  # the authors' order: read position by position
+            mean, logvar = (_by_positions(t) for t in (mean, logvar))
         return DiagonalGaussian(mean, logvar, self.config.logvar_range)
 
     def decode(self, z: torch.Tensor) -> torch.Tensor:

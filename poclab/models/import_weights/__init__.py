@@ -21,12 +21,12 @@ both are a reordering of the columns of the first linear map, done exactly. Wher
 lacks is nearly constant over the 4 x 4 x 4 grid and goes into the bias (at the paper's 4096 channels the residual
 is below 1e-7; a configuration where it would exceed 1e-6 is refused).
 
-P-VAE. Their encoder and decoder compute another function than poclab's :class:`~poclab.models.pvae.PVAE`
-(:data:`PVAE_GAPS`): their downsampling max-pool has kernel 3 and padding 1, and their decoder's transposed
-convolution reads the output of the layer's conv and BatchNorm rather than the layer's input. The tensors that have
-a counterpart are mapped (:func:`map_pvae`: conv biases folded into the BatchNorm statistics, the last decoder layer,
-which has no BatchNorm in their code, given an identity one), but :func:`import_weights` refuses to write a P-VAE
-that would not compute their function.
+P-VAE. Their encoder and decoder differ from poclab's defaults in four ways, which :func:`authors_config` selects
+(:data:`~poclab.models.config.AUTHORS_PVAE`): a downsampling max-pool of kernel 3 and padding 1; a decoder whose
+transposed convolution reads the output of the layer's conv and BatchNorm rather than the layer's input; no
+BatchNorm in the last decoder layer; and latents read position by position (their code reshapes the encoder's
+output that way before the decoder and the SLT see it). :func:`map_pvae` then maps every tensor, the conv biases
+folded into the BatchNorm statistics.
 """
 
 from poclab.models.import_weights.layout import (  # noqa: F401  (the public names of the two modules)
@@ -38,7 +38,6 @@ from poclab.models.import_weights.layout import (  # noqa: F401  (the public nam
     IGNORED,
     INV_FREQ_KEY,
     HYPER_PARAMETERS,
-    PVAE_GAPS,
     authors_config,
     read_authors_file,
     strip_prefixes,

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from poclab.errors import CheckpointError
-from poclab.models.config import LATENT_SIZE, ModelConfig, PVAEConfig
+from poclab.models.config import AUTHORS_PVAE, LATENT_SIZE, ModelConfig, PVAEConfig
 
 AUTHORS_REPOSITORY = "https://github.com/cgtuebingen/poc-slt"
 KINDS = ("pvae", "slt")
@@ -39,17 +39,13 @@ HYPER_PARAMETERS = {
     "pvae": {"latent_dim": lambda c: c.vae.latent_channels, "target_resolution": lambda c: c.tile_size},
 }
 
-PVAE_GAPS = (
-    "their encoder downsamples with MaxPool3d(kernel 3, stride 2, padding 1) where poclab's uses kernel 2",
-    "their decoder layers feed the transposed convolution (sk*, out -> out channels) with the conv + BatchNorm output "
-    "where poclab's feed it the layer input (in -> out channels)",
-)
-
-
 def authors_config(config: ModelConfig | None = None) -> ModelConfig:
-    """``config`` (default: the ``paper`` preset) with the SLT's post-LayerNorm layers of the authors' code."""
+    """``config`` (default: the ``paper`` preset) as the authors' code builds it: the P-VAE of
+    :data:`~poclab.models.config.AUTHORS_PVAE` and the SLT's post-LayerNorm layers. An SLT of theirs reads the
+    latents of their P-VAE, so both kinds of import share it."""
     config = config or ModelConfig.preset("paper")
-    return dataclasses.replace(config, slt=dataclasses.replace(config.slt, norm_first=False))
+    return dataclasses.replace(config, vae=dataclasses.replace(config.vae, **AUTHORS_PVAE),
+                               slt=dataclasses.replace(config.slt, norm_first=False))
 
 
 # --- reading their file -------------------------------------------------------------------------------------------

@@ -15,11 +15,10 @@ from poclab.models.config import ModelConfig, PVAEConfig
 from poclab.models.import_weights.layout import (
     _position_labels,
     _position_values,
-        AUTHORS_REPOSITORY,
+    AUTHORS_REPOSITORY,
     KINDS,
     BN_EPS,
     POSITION_TOLERANCE,
-    PVAE_GAPS,
     authors_config,
     read_authors_file,
     _pvae_names,
@@ -96,17 +95,16 @@ def _fold_bn(state: dict[str, torch.Tensor], conv: str, norm: str, ours: str) ->
 
 
 def map_pvae(state: dict[str, torch.Tensor], vae: PVAEConfig) -> dict[str, torch.Tensor]:
-    """poclab's P-VAE tensors that have a counterpart in theirs (checked with :func:`check_layout` first).
-
-    Every key but the decoder's ``transposed`` weights, which have none (:data:`PVAE_GAPS`):
+    """poclab's P-VAE state dict, for ``vae`` of :func:`authors_config`, from their P-VAE tensors (checked with
+    :func:`check_layout` first):
 
     - encoder stage s (``encoder.layers.{2s}``): ConvBlock i <- their i-th ConvBlock of the stage, conv bias folded
       into the BatchNorm's running mean; ``skip`` <- ``conv_map*``;
     - downsampling conv before stage s (``encoder.layers.{2s-1}.conv``) <- ``sk{2s}``;
     - final 1x1 conv (``encoder.layers.{2S-1}``) <- ``conv{2S+1}``, mean channels first as in theirs;
     - decoder layer l: ``conv`` <- ``conv{n}`` (n = 7, 6, 5, 4 for the paper), ``norm`` <- ``batch[nN]orm3d{n}``
-      with the conv bias folded in, or for the last layer, which has no BatchNorm in theirs, an identity BatchNorm
-      (eval mode) whose shift is the conv bias;
+      with the conv bias folded in (the last layer has no BatchNorm in theirs: its conv keeps the bias),
+      ``transposed`` <- ``sk{n}``;
     - the final 1x1 conv (``decoder.layers.{L}``) <- ``linear_down``.
     """
     names = _pvae_names(vae)
@@ -130,11 +128,9 @@ def map_pvae(state: dict[str, torch.Tensor], vae: PVAEConfig) -> dict[str, torch
         if layer["norm"]:
             out |= _fold_bn(state, layer["conv"], layer["norm"], f"{ours}.norm")
         else:
-            c = layer["out"]
-            out |= {f"{ours}.norm.weight": torch.ones(c), f"{ours}.norm.bias": state[f"{layer['conv']}.bias"].float(),
-                    f"{ours}.norm.running_mean": torch.zeros(c),
-                    f"{ours}.norm.running_var": torch.full((c,), 1.0 - BN_EPS),
-                    f"{ours}.norm.num_batches_tracked": torch.tensor(0)}
+            out[f"{ours}.conv.bias"] = state[f"{layer['conv']}.bias"].float()
+        for p in ("weight", "bias"):  # [c, c, 3, 3, 3]: ConvTranspose3d keeps [in, out, ...], here in = out
+            out[f"{ours}.transposed.{p}"] = state[f"{layer['transposed']}.{p}"].float()
     last = f"decoder.layers.{len(names['layers'])}"
     out[f"{last}.weight"], out[f"{last}.bias"] = (state[f"{names['out']}.{p}"].float() for p in ("weight", "bias"))
     return out
@@ -146,7 +142,7 @@ def import_weights(source: str | Path, kind: str, out: str | Path, vae: str | Pa
                    config: ModelConfig | None = None) -> Path:
     """Write the poclab checkpoint ``out`` of ``kind`` from the authors' checkpoint ``source``; returns its path.
 
-    ``config`` defaults to the ``paper`` preset (the SLT gets their post-LayerNorm layers, :func:`authors_config`).
+    ``config`` defaults to the ``paper`` preset, built as the authors' code builds it (:func:`authors_config`).
     ``vae``, for an SLT, is the poclab P-VAE checkpoint it reads: its SHA-256 is recorded as ``pvae_sha256``, which
     the completer then checks; without it nothing is recorded and any P-VAE of the preset is accepted.
     """
@@ -156,26 +152,27 @@ def import_weights(source: str | Path, kind: str, out: str | Path, vae: str | Pa
         raise CheckpointError(f"unknown kind {kind!r}; use one of {', '.join(KINDS)}")
     if vae is not None and kind != "slt":
         raise CheckpointError("--vae names the P-VAE an SLT reads; it applies to --kind slt only")
-    config = authors_config(config) if kind == "slt" else (config or ModelConfig.preset("paper"))
+    config = authors_config(config)
     state, hyper, step = read_authors_file(source)
     check_hyper_parameters(hyper, kind, config)
     check_layout(state, kind, config)
-    if kind == "pvae":
-        map_pvae(state, config.vae)  # every counterpart is checked before the refusal below
-        raise CheckpointError(f"{source} fits the authors' P-VAE layout, but poclab's P-VAE computes another function "
-                              f"({'; '.join(PVAE_GAPS)}), so it cannot run these weights; see docs/import_weights.md")
     extra: dict[str, Any] = {"imported_from": "authors", "authors_repository": AUTHORS_REPOSITORY,
                              "source_file": Path(source).name, "source_sha256": file_sha256(source),
-                             "source_step": step, "norm_first": config.slt.norm_first}
+                             "source_step": step}
+    if kind == "slt":
+        extra["norm_first"] = config.slt.norm_first
     if vae is not None:
         pvae = load_checkpoint(vae, "pvae", expect_preset=config.name, expect_resolution=config.resolution)
         if pvae.config.vae != config.vae:
-            raise CheckpointError(f"--vae {vae} holds a P-VAE of another architecture than preset {config.name!r}'s")
+            raise CheckpointError(f"--vae {vae} is not a P-VAE imported from the authors' code (its architecture "
+                                  "differs); an SLT of theirs reads their P-VAE's latents: import that with "
+                                  "--kind pvae and pass it")
         extra["pvae_sha256"] = file_sha256(vae)
-    mapped = map_slt(state, config)
+    mapped = map_slt(state, config) if kind == "slt" else map_pvae(state, config.vae)
     model = build_model(kind, config)
     try:
         model.load_state_dict(mapped, strict=True)
     except RuntimeError as exc:  # a gap in the table above, not in the file: the file was checked
-        raise CheckpointError(f"the mapped weights do not fit poclab's SLT ({str(exc).splitlines()[0]})") from None
+        raise CheckpointError(f"the mapped weights do not fit poclab's {kind.upper()} "
+                              f"({str(exc).splitlines()[0]})") from None
     return save_checkpoint(out, model, config, kind, step, None, extra)
