@@ -67,6 +67,8 @@ def test_an_exact_distance_field_scores_zero_eikonal_error_and_a_perfect_round_t
     assert scores["eikonal"] == pytest.approx(0.0, abs=1e-6)
     assert scores["surface tiles"] == 0.5  # the planes at 0.1 and -0.2 cross the tile; 0.9 and -3 do not
     assert scores["round trip"] == pytest.approx(0.0, abs=1e-6)
+    quick = latent_probes.decoded_scores(decoder, tokens, roundtrip=False)
+    assert "round trip" not in quick and quick == {k: v for k, v in scores.items() if k != "round trip"}
 
 
 def test_perturbation_is_scaled_by_the_codes_rms_and_seeded():

@@ -43,10 +43,12 @@ def token_statistics(pvae: PVAE, tiles: torch.Tensor) -> dict[str, float]:
     }
 
 
-def decoded_scores(pvae: PVAE, tokens: torch.Tensor, reference: np.ndarray | None = None) -> dict[str, float]:
+def decoded_scores(pvae: PVAE, tokens: torch.Tensor, reference: np.ndarray | None = None,
+                   roundtrip: bool = True) -> dict[str, float]:
     """Decode tokens [T, D] and score the tiles: ``eikonal`` (within the surface band), ``surface tiles`` (the
-    fraction of tiles that hold a surface), ``round trip`` (:func:`~poclab.evaluate.latent_space.roundtrip_error`)
-    and, given ``reference`` tiles [T, p, p, p], ``change``: the mean absolute difference from them."""
+    fraction of tiles that hold a surface), ``round trip`` (:func:`~poclab.evaluate.latent_space.roundtrip_error`;
+    left out with ``roundtrip=False``, which saves two of the three P-VAE passes) and, given ``reference`` tiles
+    [T, p, p, p], ``change``: the mean absolute difference from them."""
     tokens = torch.as_tensor(tokens, dtype=torch.float32)
     if tokens.ndim != 2 or tokens.shape[-1] != pvae.config.token_dim:
         raise ResolutionError(f"tokens must have shape [T, {pvae.config.token_dim}], got {tuple(tokens.shape)}")
@@ -55,14 +57,16 @@ def decoded_scores(pvae: PVAE, tokens: torch.Tensor, reference: np.ndarray | Non
     scores = {
         "eikonal": eikonal_error(decoded, 1.0 / p, surface_band(pvae.config)),
         "surface tiles": float(crossing_tiles(decoded).mean()),
-        "round trip": float(roundtrip_error(pvae, tokens[None])[0]),
     }
+    if roundtrip:
+        scores["round trip"] = float(roundtrip_error(pvae, tokens[None], decoded=decoded[None])[0])
     if reference is not None:
         scores["change"] = float(np.abs(decoded - np.asarray(reference)).mean())
     return scores
 
 
-def perturbed_decoding(pvae: PVAE, tokens: torch.Tensor, relative_sigma: float, seed: int = 0) -> dict[str, float]:
+def perturbed_decoding(pvae: PVAE, tokens: torch.Tensor, relative_sigma: float, seed: int = 0,
+                       roundtrip: bool = True) -> dict[str, float]:
     """:func:`decoded_scores` of ``tokens + n``, n ~ N(0, (relative_sigma * rms)^2) per entry, where ``rms`` is the
     RMS of ``tokens``' entries; ``change`` is measured against the decoding of ``tokens`` themselves.
 
@@ -75,7 +79,7 @@ def perturbed_decoding(pvae: PVAE, tokens: torch.Tensor, relative_sigma: float, 
     rms = tokens.pow(2).mean().sqrt()
     noise = torch.randn(tokens.shape, generator=torch.Generator().manual_seed(int(seed)))
     clean = pvae.decode_tokens(tokens).numpy()
-    return decoded_scores(pvae, tokens + relative_sigma * rms * noise, reference=clean)
+    return decoded_scores(pvae, tokens + relative_sigma * rms * noise, reference=clean, roundtrip=roundtrip)
 
 
 def averaged_code_decoding(pvae: PVAE, token_sets: torch.Tensor) -> dict[str, float]:
@@ -87,9 +91,9 @@ def averaged_code_decoding(pvae: PVAE, token_sets: torch.Tensor) -> dict[str, fl
     return decoded_scores(pvae, token_sets.mean(dim=0))
 
 
-def prior_decoding(pvae: PVAE, count: int, seed: int = 0) -> dict[str, float]:
+def prior_decoding(pvae: PVAE, count: int, seed: int = 0, roundtrip: bool = True) -> dict[str, float]:
     """:func:`decoded_scores` of ``count`` tokens drawn from the standard normal N(0, I) (the VAE's prior)."""
     if isinstance(count, bool) or not isinstance(count, (int, np.integer)) or count < 1:
         raise PoclabError(f"count must be a positive integer, got {count!r}")
     draws = torch.randn(int(count), pvae.config.token_dim, generator=torch.Generator().manual_seed(int(seed)))
-    return decoded_scores(pvae, draws)
+    return decoded_scores(pvae, draws, roundtrip=roundtrip)
