@@ -26,7 +26,7 @@ import os
 import resource
 import sys
 import time
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Callable, Iterator
 
@@ -244,6 +244,14 @@ class LoopConfig:
     def from_settings(cls, settings) -> "LoopConfig":
         """The schedule of a run's settings (a dataclass such as VAETrainConfig): the fields both share."""
         return cls(**{f.name: getattr(settings, f.name) for f in fields(cls) if hasattr(settings, f.name)})
+
+
+def with_preset_defaults(settings, defaults: dict[str, dict], preset: str):
+    """``settings`` (a frozen dataclass of a trainer) with each field it leaves to the preset (``None``) taken from
+    ``defaults[preset]``, or from ``defaults["paper"]`` for a configuration that is no preset."""
+    given = defaults.get(preset, defaults["paper"])
+    return replace(settings, **{key: value if getattr(settings, key) is None else getattr(settings, key)
+                                for key, value in given.items()})
 
 
 @dataclass(frozen=True)

@@ -15,22 +15,24 @@ The run directory is laid out as the SLT's (``checkpoint.pt``, ``log.csv``, ``me
 from __future__ import annotations
 
 import os
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
 import torch
 
-from poclab.errors import ConfigError, DatasetError
+from poclab.errors import DatasetError
 from poclab.models.checkpoint import default_checkpoint, file_sha256
 from poclab.models.config import ModelConfig
 from poclab.models.sampler import FlowSampler, flow_matching_loss
 from poclab.train.cache_keys import dataset_fingerprint
-from poclab.train.engine import Distributed, LoopConfig, LoopResult, LossLog, run_loop, step_batches, step_seed
+from poclab.train.engine import (
+    Distributed, LoopConfig, LoopResult, LossLog, run_loop, step_batches, step_seed, with_preset_defaults,
+)
 from poclab.train.latent_cache import build_latent_cache, read_only
 from poclab.train.run_dir import NO_TRAINING_SHAPES, RunDir
-from poclab.train.train_slt import batch_rows, initial_slt, training_masks
+from poclab.train.train_slt import TokenTrainSettings, batch_rows, initial_slt, training_masks
 
 PRESET_DEFAULTS = {
     "paper": dict(steps=40_000, batch=64, lr=1e-5, warmup=1000),
@@ -39,30 +41,12 @@ PRESET_DEFAULTS = {
 
 
 @dataclass(frozen=True)
-class SamplerTrainConfig:
-    """Settings of a sampler run; ``None`` takes the preset's value (:data:`PRESET_DEFAULTS`).
+class SamplerTrainConfig(TokenTrainSettings):
+    """Settings of a sampler run: the SLT trainer's shared ones (:class:`~poclab.train.train_slt.TokenTrainSettings`);
+    ``None`` takes the preset's value (:data:`PRESET_DEFAULTS`). ``init`` is the SLT checkpoint the weights start
+    from (None: the shipped tiny SLT)."""
 
-    ``init`` is the SLT checkpoint the weights start from (None: the shipped tiny SLT); ``random_mask_ratio`` as
-    for the SLT.
-    """
-
-    steps: int | None = None
-    batch: int | None = None
-    lr: float | None = None
-    warmup: int | None = None
-    betas: tuple[float, float] = (0.9, 0.99)
-    weight_decay: float = 0.05
-    random_mask_ratio: float = 0.4
-    seed: int = 0
-    log_every: int = 10
     checkpoint_every: int = 250
-    max_minutes: float | None = None
-    stop_at: int | None = None
-    init: str | None = None
-
-    def __post_init__(self) -> None:
-        if not 0 <= self.random_mask_ratio <= 1:
-            raise ConfigError(f"random_mask_ratio must lie in [0, 1], got {self.random_mask_ratio}")
 
 
 def token_rms(latents: np.ndarray, chunk: int = 256) -> float:
@@ -143,9 +127,7 @@ def check_run(model_config: ModelConfig, vae_checkpoint: str | os.PathLike, run_
 
 def resolved(train: SamplerTrainConfig, model_config: ModelConfig) -> SamplerTrainConfig:
     """``train`` with the preset's values where it leaves them to the preset."""
-    preset = PRESET_DEFAULTS.get(model_config.name, PRESET_DEFAULTS["paper"])
-    return replace(train, **{key: value if getattr(train, key) is None else getattr(train, key)
-                             for key, value in preset.items()})
+    return with_preset_defaults(train, PRESET_DEFAULTS, model_config.name)
 
 
 def run_inputs(vae_checkpoint: str | os.PathLike, init: Path) -> dict:

@@ -42,7 +42,9 @@ from poclab.models.slt import SLT, slt_loss
 from poclab.train.depth_growth import grow_depth
 from poclab.models.surface_loss import decoded_sdf_loss, pick_surface_tiles
 from poclab.train.cache_keys import dataset_fingerprint
-from poclab.train.engine import Distributed, LoopConfig, LoopResult, LossLog, run_loop, step_batches, step_seed
+from poclab.train.engine import (
+    Distributed, LoopConfig, LoopResult, LossLog, run_loop, step_batches, step_seed, with_preset_defaults,
+)
 from poclab.train.latent_cache import build_latent_cache, load_frozen_pvae, read_only, read_rows
 from poclab.complete.refine import RefineSettings
 from poclab.train.truth_tile_cache import build_truth_tile_cache
@@ -58,19 +60,10 @@ PRESET_DEFAULTS = {
 
 
 @dataclass(frozen=True)
-class SLTTrainConfig:
-    """Settings of an SLT run; ``None`` takes the preset's value (:data:`PRESET_DEFAULTS`; the paper's for a
-    configuration that is no preset).
-
-    ``random_mask_ratio`` is the probability that the Random strategy masks a tile (paper section 3.2).
-    ``targets`` is ``"means"`` (the SLT) or ``"refined"`` (SLT-AD, refined with ``refine``, default
-    :class:`RefineSettings`). ``init`` starts the weights from another SLT checkpoint of the same preset instead of
-    from ``seed`` (fine-tuning, e.g. on a larger data set); the optimizer and the schedule start afresh. An ``init``
-    with fewer layers than the preset, otherwise the same, is grown to the preset's depth by
-    :func:`~poclab.train.depth_growth.grow_depth` (its new layers start as the identity). The new checkpoint's
-    ``extra`` carries the stages it grew from in ``lineage`` (:func:`training_lineage`). ``sdf_weight`` > 0 adds the
-    decoded-SDF term (module docstring) with ``sdf_inside_weight`` and ``sdf_tiles``.
-    """
+class TokenTrainSettings:
+    """The settings that every trainer of a transformer over a shape's tokens has (the SLT's and the flow
+    sampler's); ``None`` takes the preset's value. ``random_mask_ratio`` is the probability that the Random strategy
+    masks a tile (paper section 3.2); ``init`` is a checkpoint whose weights the run starts from."""
 
     steps: int | None = None
     batch: int | None = None
@@ -84,14 +77,35 @@ class SLTTrainConfig:
     checkpoint_every: int = 500
     max_minutes: float | None = None
     stop_at: int | None = None
+    init: str | None = None
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.random_mask_ratio <= 1:
+            raise ConfigError(f"random_mask_ratio must lie in [0, 1], got {self.random_mask_ratio}")
+
+
+@dataclass(frozen=True)
+class SLTTrainConfig(TokenTrainSettings):
+    """Settings of an SLT run (:class:`TokenTrainSettings` and these); ``None`` takes the preset's value
+    (:data:`PRESET_DEFAULTS`; the paper's for a configuration that is no preset).
+
+    ``targets`` is ``"means"`` (the SLT) or ``"refined"`` (SLT-AD, refined with ``refine``, default
+    :class:`RefineSettings`). ``init`` starts the weights from another SLT checkpoint of the same preset instead of
+    from ``seed`` (fine-tuning, e.g. on a larger data set); the optimizer and the schedule start afresh. An ``init``
+    with fewer layers than the preset, otherwise the same, is grown to the preset's depth by
+    :func:`~poclab.train.depth_growth.grow_depth` (its new layers start as the identity). The new checkpoint's
+    ``extra`` carries the stages it grew from in ``lineage`` (:func:`training_lineage`). ``sdf_weight`` > 0 adds the
+    decoded-SDF term (module docstring) with ``sdf_inside_weight`` and ``sdf_tiles``.
+    """
+
     targets: str = "means"
     refine: RefineSettings | None = None
-    init: str | None = None
     sdf_weight: float = 0.0
     sdf_inside_weight: float = 2.0
     sdf_tiles: int = 4
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         if self.targets not in TARGETS:
             raise ConfigError(f"unknown SLT targets {self.targets!r}; choose one of {', '.join(TARGETS)}")
         if not (self.sdf_weight >= 0 and self.sdf_inside_weight >= 0):
@@ -99,8 +113,6 @@ class SLTTrainConfig:
                               f"sdf_weight={self.sdf_weight}, sdf_inside_weight={self.sdf_inside_weight}")
         if self.sdf_tiles <= 0:
             raise ConfigError(f"sdf_tiles must be positive, got {self.sdf_tiles}")
-        if not 0 <= self.random_mask_ratio <= 1:
-            raise ConfigError(f"random_mask_ratio must lie in [0, 1], got {self.random_mask_ratio}")
 
 
 TARGETS = ("means", "refined")
@@ -285,9 +297,8 @@ def check_run(
 
 def _resolved(train: SLTTrainConfig, model_config: ModelConfig) -> SLTTrainConfig:
     """``train`` with the preset's values where it leaves them to the preset, and the refinement of SLT-AD."""
-    preset = PRESET_DEFAULTS.get(model_config.name, PRESET_DEFAULTS["paper"])
-    given = {key: value if getattr(train, key) is None else getattr(train, key) for key, value in preset.items()}
-    return replace(train, **given, refine=(train.refine or RefineSettings()) if train.targets == "refined" else None)
+    train = with_preset_defaults(train, PRESET_DEFAULTS, model_config.name)
+    return replace(train, refine=(train.refine or RefineSettings()) if train.targets == "refined" else None)
 
 
 def _inputs(vae_checkpoint: str | os.PathLike, train: SLTTrainConfig) -> dict:

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import csv
 import os
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -31,7 +31,9 @@ from poclab.models.checkpoint import file_sha256, load_checkpoint
 from poclab.models.config import ModelConfig
 from poclab.models.grid_codes import reconstruct_grid
 from poclab.models.pvae import PVAE, pvae_loss
-from poclab.train.engine import Distributed, LoopConfig, LoopResult, LossLog, run_loop, step_batches
+from poclab.train.engine import (
+    Distributed, LoopConfig, LoopResult, LossLog, run_loop, step_batches, with_preset_defaults,
+)
 from poclab.train.run_dir import NO_TRAINING_SHAPES, RunDir
 from poclab.complete.shape_input import surface_mesh
 from poclab.train.cache_keys import dataset_fingerprint
@@ -206,9 +208,7 @@ def check_run(
 
 def _resolved(train: VAETrainConfig, model_config: ModelConfig) -> VAETrainConfig:
     """``train`` with the preset's values where it leaves them to the preset."""
-    preset = PRESET_DEFAULTS.get(model_config.name, PRESET_DEFAULTS["paper"])
-    return replace(train, **{key: value if getattr(train, key) is None else getattr(train, key)
-                             for key, value in preset.items()})
+    return with_preset_defaults(train, PRESET_DEFAULTS, model_config.name)
 
 
 def _append_row(path: Path, row: dict) -> None:

@@ -17,7 +17,6 @@ from poclab.models.import_weights.layout import (
     _position_values,
     AUTHORS_REPOSITORY,
     KINDS,
-    BN_EPS,
     POSITION_TOLERANCE,
     authors_config,
     read_authors_file,
