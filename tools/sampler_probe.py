@@ -14,7 +14,7 @@ from pathlib import Path
 
 import torch
 
-from poclab.complete.completer import Completer, load_slt_over
+from poclab.complete.completer import Completer
 from poclab.complete.sampling import SampledCompleter
 from poclab.data.dataset import open_split
 from poclab.evaluate.baselines import RetrievalIndex
@@ -28,8 +28,7 @@ def main() -> None:
         int(sys.argv[4]), sys.argv[5]
     points = int(sys.argv[6]) if len(sys.argv) > 6 else 100_000
     completer = Completer.from_checkpoints()
-    sampler = load_slt_over(completer.config, completer.pvae_path, Path(sampler_path), kind="sampler").model
-    sampled = SampledCompleter(completer, sampler, steps=steps, temperature=temperature)
+    sampled = SampledCompleter.over(completer, sampler_path, steps=steps, temperature=temperature)
     records = list(open_split(Path(os.path.expanduser("~/.cache/poclab/shapes-r64-s0")), "test", 64))[:limit]
     pool_root = Path(os.path.expanduser("~/.cache/poclab/shapes-r64-s0-n2560"))
     pool = list(open_split(pool_root, "train", 64))

@@ -24,8 +24,9 @@ of a shape's tiles, so the paper's 200 steps (appendix E.2) for every training s
 optimizer and schedule, e.g. to go on learning on a larger data set or with another KL weight; the run records the
 checkpoint's SHA-256. An SLT checkpoint with fewer layers than the preset but otherwise the same architecture is
 grown to the preset's depth first, its new layers starting as the identity (``poclab.train.depth_growth.grow_depth``),
-so that training goes on from the function the shallower SLT learned. ``train sampler`` trains the flow sampler of sampled completions
-(``poclab.models.sampler``), starting from the weights of the SLT given by ``--init`` (default: the shipped one).
+so that training goes on from the function the shallower SLT learned. ``train sampler`` trains the flow sampler of
+sampled completions (``poclab.models.sampler``), starting from the weights of the SLT given by ``--init`` (default:
+the shipped one).
 """
 
 from __future__ import annotations

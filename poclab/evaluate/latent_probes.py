@@ -23,19 +23,14 @@ import torch
 
 from poclab.errors import PoclabError, ResolutionError
 from poclab.evaluate.latent_space import crossing_tiles, eikonal_error, roundtrip_error, surface_band
-from poclab.models.pvae import PVAE
+from poclab.models.pvae import PVAE, eval_mode
 
 
 def token_statistics(pvae: PVAE, tiles: torch.Tensor) -> dict[str, float]:
     """The posterior of tiles [T, p, p, p] (tile-normalized): ``rms`` of the means' entries, ``posterior std``
     (mean over entries), and ``kl per tile`` (nats, summed over a token's D entries, mean over tiles)."""
-    training = pvae.training
-    pvae.eval()  # BatchNorm with its running statistics, as at inference
-    try:
-        with torch.no_grad():
-            posterior = pvae.encode(torch.as_tensor(tiles, dtype=torch.float32)[:, None])
-    finally:
-        pvae.train(training)
+    with eval_mode(pvae), torch.no_grad():  # BatchNorm with its running statistics, as at inference
+        posterior = pvae.encode(torch.as_tensor(tiles, dtype=torch.float32)[:, None])
     return {
         "rms": float(posterior.mean.pow(2).mean().sqrt()),
         "posterior std": float(posterior.std.mean()),

@@ -35,9 +35,7 @@ import torch
 
 from poclab.errors import PoclabError, ResolutionError, SDFError
 from poclab.models.config import PVAEConfig
-from poclab.geometry.tile_sampling import denormalize_grid_tiles
-from poclab.geometry.tiles import tiles_to_grid
-from poclab.models.grid_codes import decode_grid
+from poclab.models.grid_codes import decode_grid, grid_from_tiles
 from poclab.models.pvae import PVAE
 from poclab.complete.refine import shape_tiles
 
@@ -237,7 +235,7 @@ def shape_path_scores(
     codes = [pvae.encode_tiles(shape_tiles(pvae, sdf, n)) for sdf in (start, end)]  # 2 x [T, D]
     path = interpolate_tokens(codes[0], codes[1], count)  # [count, T, D]
     tiles = decode_path(pvae, path)  # [count, T, p, p, p], each point decoded once for both scores
-    grids = np.stack([tiles_to_grid(denormalize_grid_tiles(point, n)) for point in tiles]).astype(np.float32)
+    grids = np.stack([grid_from_tiles(point, n) for point in tiles])
     scores = path_smoothness(grids, 2.0 / n, surface_band(pvae.config, n))
     row = path_summary(scores, roundtrip_error(pvae, path, decoded=tiles) if roundtrip else None)
     row["eikonal added"] = scores.inner_eikonal - scores.end_eikonal

@@ -39,7 +39,11 @@ def encode_grid(pvae: PVAE, sdf: np.ndarray, resolution: int, which: np.ndarray 
 @torch.no_grad()
 def decode_grid(pvae: PVAE, tokens: torch.Tensor, resolution: int) -> np.ndarray:
     """Tokens [T, D] (token order) -> the (N, N, N) float32 SDF in cube units."""
-    tiles = pvae.decode_tokens(tokens).numpy()  # [T, p, p, p], tile-normalized
+    return grid_from_tiles(pvae.decode_tokens(tokens).numpy(), resolution)
+
+
+def grid_from_tiles(tiles: np.ndarray, resolution: int) -> np.ndarray:
+    """Decoded tiles [T, p, p, p] (tile-normalized, token order) -> the (N, N, N) float32 SDF in cube units."""
     return tiles_to_grid(denormalize_grid_tiles(tiles, resolution)).astype(np.float32)
 
 

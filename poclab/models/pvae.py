@@ -207,7 +207,7 @@ class PVAE(nn.Module):
         device = next(self.parameters()).device
         means = []
         layout = self.memory_format
-        with _eval_mode(self):
+        with eval_mode(self):
             for start in tqdm(range(0, len(tiles), batch_size), desc="encode tiles", disable=not progress):
                 batch = tiles[start : start + batch_size].to(device)[:, None]  # [b, 1, p, p, p]
                 batch = batch.contiguous(memory_format=layout)
@@ -220,7 +220,7 @@ class PVAE(nn.Module):
         device = next(self.parameters()).device
         tiles = []
         layout = self.memory_format
-        with _eval_mode(self):
+        with eval_mode(self):
             for start in tqdm(range(0, len(tokens), batch_size), desc="decode tokens", disable=not progress):
                 z = latents_from_tokens(tokens[start : start + batch_size].to(device), self.config.latent_channels)
                 z = z.contiguous(memory_format=layout)  # [b, C, 2, 2, 2]
@@ -228,7 +228,7 @@ class PVAE(nn.Module):
         return torch.cat(tiles).cpu().contiguous()
 
 
-class _eval_mode:
+class eval_mode:
     """Context manager: put a module in eval mode and restore its previous mode on exit."""
 
     def __init__(self, module: nn.Module) -> None:

@@ -124,8 +124,9 @@ def train_vae(
     dist = Distributed.from_env()
     fingerprint = dataset_fingerprint(train_records)  # hashes every shape: once, for the checkpoint and the bank
     extra = {"train_shapes": len(train_records), "train_data_sha256": fingerprint}
-    if train.init is not None:  # checked now, before the tile bank (minutes)
-        initial_pvae(train.init, model_config)
+    start_from = None
+    if train.init is not None:  # loaded now, before the tile bank (minutes), so that a bad file fails first
+        start_from = initial_pvae(train.init, model_config)
         extra["init_sha256"] = file_sha256(train.init)
     run = RunDir(run_dir, "pvae", model_config, asdict(train), resume, extra=extra,
                  defaults=asdict(_resolved(VAETrainConfig(), model_config)))
@@ -140,8 +141,8 @@ def train_vae(
 
     torch.manual_seed(train.seed)  # the initial weights
     model = PVAE(model_config.vae)
-    if train.init is not None:
-        model.load_state_dict(initial_pvae(train.init, model_config).float().state_dict())
+    if start_from is not None:
+        model.load_state_dict(start_from.state_dict())
     model = model.to(dist.device)
     optimizer = torch.optim.AdamW(model.parameters(), lr=train.lr, weight_decay=0.0)
     start = run.restore(model, optimizer)
