@@ -13,17 +13,17 @@ import torch
 from poclab.cli import main as cli_main
 from poclab.complete.completer import Completer
 from poclab.complete.sampling import SampledCompleter, check_sample_count, sample_seed
-from poclab.errors import ConfigError
+from poclab.errors import CheckpointError, ConfigError
 from poclab.geometry.diversity import mesh_tmd, total_mutual_difference
 from poclab.geometry.tiles import grid_to_tiles
-from poclab.models.checkpoint import load_checkpoint, save_checkpoint
+from poclab.models.checkpoint import file_sha256, load_checkpoint, save_checkpoint
 from poclab.models.config import SLTConfig
 from poclab.models.masks import task_mask
 from poclab.models.sampler import FlowSampler, flow_matching_loss
 from poclab.models.slt import SLT
 from poclab.train.bimodal_toy import toy_outputs, train_toy_models
 from poclab.train.engine import LossLog
-from poclab.train.train_sampler import SamplerTrainConfig, train_sampler
+from poclab.train.train_sampler import SamplerTrainConfig, initial_sampler, train_sampler
 from poclab.train.train_slt import SLTTrainConfig, train_slt
 from poclab.train.train_vae import VAETrainConfig, train_vae
 from conftest import sphere_sdf_grid, small_config
@@ -170,6 +170,43 @@ def test_train_sampler_learns_from_cached_latents_and_resumes_exactly(sphere_and
     assert a.model.noise_scale.item() > 0 and a.model.noise_scale.item() != 1.0  # the tokens' RMS, saved
     assert len(LossLog.read(tmp_path / "a" / "log.csv")) == 4
     assert a.extra["init_sha256"] and a.extra["pvae_sha256"]
+
+
+def test_train_sampler_goes_on_from_a_sampler_and_learns_the_sdf_term(sphere_and_box_records, tmp_path):
+    records = sphere_and_box_records
+    config = small_config()
+    train_vae(config, records, tmp_path / "vae", VAETrainConfig(steps=2, batch=4, lr=3e-3, warmup=1,
+                                                                surface_tiles=4, log_every=1), progress=False)
+    vae = tmp_path / "vae" / "pvae.pt"
+    train_slt(config, records, vae, tmp_path / "slt", SLTTrainConfig(steps=2, batch=2, lr=3e-3, warmup=1),
+              cache_dir=tmp_path / "cache", progress=False)
+    first = SamplerTrainConfig(steps=2, batch=2, lr=3e-3, warmup=1, log_every=1, init=str(tmp_path / "slt" / "slt.pt"))
+    train_sampler(config, records, vae, tmp_path / "first", first, cache_dir=tmp_path / "cache", progress=False)
+    start = tmp_path / "first" / "sampler.pt"
+    # a sampler --init is taken as it is: its weights and its noise scale
+    stored = load_checkpoint(start, "sampler").model.state_dict()
+    taken = initial_sampler(start, config).state_dict()
+    assert taken.keys() == stored.keys() and all(torch.equal(taken[k], stored[k]) for k in stored)
+    runs = {}
+    for name, weight in (("sdf", 1.0), ("plain", 0.0)):
+        settings = replace(first, steps=3, init=str(start), sdf_weight=weight, sdf_tiles=2)
+        train_sampler(config, records, vae, tmp_path / name, settings, cache_dir=tmp_path / "cache", progress=False)
+        runs[name] = load_checkpoint(tmp_path / name / "sampler.pt", "sampler")
+    rows = LossLog.read(tmp_path / "sdf" / "log.csv")
+    assert len(rows) == 3 and all(row["l1_sdf"] > 0 and row["loss"] > row["flow"] for row in rows)
+    assert "l1_sdf" not in LossLog.read(tmp_path / "plain" / "log.csv")[0]
+    a, b = runs["sdf"].model.state_dict(), runs["plain"].model.state_dict()
+    assert not all(torch.equal(a[k], b[k]) for k in a)  # the term is in the gradient
+    assert runs["sdf"].model.noise_scale.item() == stored["noise_scale"].item()
+    assert runs["sdf"].extra["init_sha256"] == file_sha256(start)
+
+
+def test_a_foreign_init_is_refused(sphere_and_box_records, tmp_path):
+    config = small_config()
+    train_vae(config, sphere_and_box_records, tmp_path / "vae", VAETrainConfig(steps=1, batch=4, lr=3e-3, warmup=1,
+                                                                               surface_tiles=4), progress=False)
+    with pytest.raises(CheckpointError, match="needs an SLT or a flow sampler checkpoint"):
+        initial_sampler(tmp_path / "vae" / "pvae.pt", config)
 
 
 @pytest.fixture(scope="module")

@@ -26,7 +26,8 @@ checkpoint's SHA-256. An SLT checkpoint with fewer layers than the preset but ot
 grown to the preset's depth first, its new layers starting as the identity (``poclab.train.depth_growth.grow_depth``),
 so that training goes on from the function the shallower SLT learned. ``train sampler`` trains the flow sampler of
 sampled completions (``poclab.models.sampler``), starting from the weights of the SLT given by ``--init`` (default:
-the shipped one).
+the shipped one), or going on from a sampler checkpoint given by ``--init``. ``--sdf-loss-weight`` adds the
+decoded-SDF term to the SLT's or the sampler's loss (``poclab.train.train_slt.DecodedSDFTerm``).
 """
 
 from __future__ import annotations
@@ -80,7 +81,8 @@ def register(subparsers) -> None:
         elif name == "sampler":
             p.add_argument("--vae", type=Path, help="trained P-VAE checkpoint (default: the shipped tiny one)")
             p.add_argument("--init", type=Path,
-                           help="the SLT checkpoint whose weights the sampler starts from (default: the shipped one)")
+                           help="the SLT checkpoint whose weights the sampler starts from (default: the shipped "
+                                "one), or a sampler checkpoint to fine-tune")
         else:
             p.add_argument("--vae", type=Path, help="trained P-VAE checkpoint (default: the shipped tiny one)")
             p.add_argument("--layers", type=int,
@@ -90,9 +92,10 @@ def register(subparsers) -> None:
             p.add_argument("--init", type=Path,
                            help="start from the weights of this SLT checkpoint (fine-tuning; fresh optimizer); "
                                 "a shallower one is grown to the preset's depth")
+        if name != "vae":
             p.add_argument("--sdf-loss-weight", type=float, default=0.0,
                            help="weight of an extra loss on masked surface tiles decoded by the P-VAE, against "
-                                "the shape's SDF (default 0: the paper's latent L1 alone; the shipped SLT: 1)")
+                                "the shape's SDF (default 0: the latent loss alone; the shipped SLT: 1)")
         p.set_defaults(func={"vae": run_vae, "slt": run_slt, "sampler": run_sampler}[name])
 
 
@@ -208,10 +211,7 @@ def run_slt(args) -> int:
     if refine_given and not refined:
         raise PoclabError(f"--set {', '.join('refine_' + k for k in refine_given)} sets up SLT-AD's refined "
                           "targets, which this run does not use; add --targets refined, or drop it")
-    sdf_given = [name for name in ("sdf_inside_weight", "sdf_tiles") if name in given]
-    if sdf_given and not args.sdf_loss_weight > 0:
-        raise PoclabError(f"--set {', '.join(sdf_given)} sets up the decoded-SDF loss, which this run does not use; "
-                          "add --sdf-loss-weight W (e.g. 1), or drop it")
+    _check_sdf_settings(given, args.sdf_loss_weight)
     refine = _checked(RefineSettings, refine_given, seed=args.seed, flag_prefix="--set refine_") if refined else None
     vae = args.vae or default_checkpoint("pvae")
     load_frozen_pvae(vae, config)  # a bad --vae fails here, before any data set is built
@@ -237,16 +237,25 @@ def run_sampler(args) -> int:
     vae = args.vae or default_checkpoint("pvae")
     load_frozen_pvae(vae, config)  # a bad --vae fails here, before any data set is built
     out = args.out or Path("runs") / f"{config.name}_sampler"
-    settings = _checked(SamplerTrainConfig, parse_settings(args.settings, SamplerTrainConfig),
-                        steps=_steps(args, out), batch=args.batch, lr=args.lr, seed=args.seed,
-                        max_minutes=args.max_minutes, stop_at=args.stop_at,
-                        init=None if args.init is None else str(args.init))
+    given = parse_settings(args.settings, SamplerTrainConfig)
+    _check_sdf_settings(given, args.sdf_loss_weight)
+    settings = _checked(SamplerTrainConfig, given, steps=_steps(args, out), batch=args.batch, lr=args.lr,
+                        seed=args.seed, max_minutes=args.max_minutes, stop_at=args.stop_at,
+                        init=None if args.init is None else str(args.init), sdf_weight=args.sdf_loss_weight)
     check_run(config, vae, out, settings, args.resume)  # a wrong --out, --resume or --init fails before the data
     root, train, _ = _records(args, config)
     result = train_sampler(config, train, vae, out, settings, cache_dir=root / "cache", resume=args.resume,
                            progress=not args.quiet)
     _report(out, result, "sampler", args.stop_at)
     return 0
+
+
+def _check_sdf_settings(given: dict, sdf_weight: float) -> None:
+    """A setting of the decoded-SDF loss given for a run without it is refused rather than silently ignored."""
+    sdf_given = [name for name in ("sdf_inside_weight", "sdf_tiles") if name in given]
+    if sdf_given and not sdf_weight > 0:
+        raise PoclabError(f"--set {', '.join(sdf_given)} sets up the decoded-SDF loss, which this run does not use; "
+                          "add --sdf-loss-weight W (e.g. 1), or drop it")
 
 
 def _is_main_process() -> bool:

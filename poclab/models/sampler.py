@@ -116,8 +116,8 @@ def sample_noise(seeds: list[int], shape: tuple[int, int]) -> torch.Tensor:
 def flow_matching_loss(
     model: nn.Module, tokens: torch.Tensor, mask: torch.Tensor, noise: torch.Tensor, t: torch.Tensor,
     scale: torch.Tensor,
-) -> tuple[torch.Tensor, dict[str, float]]:
-    """Mean squared error of x1_hat at the unknown tokens, in noise-scale units; -> (loss, logs).
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean squared error of x1_hat at the unknown tokens, in noise-scale units; -> (loss, x1_hat [B, T, D]).
 
     ``model`` is a :class:`FlowSampler` (or its DistributedDataParallel wrapper) and ``scale`` its
     :attr:`~FlowSampler.noise_scale`. tokens [B, T, D] (x1 at the unknown positions, the condition at the given
@@ -130,4 +130,4 @@ def flow_matching_loss(
     per_token = ((x1_hat - x1) / scale).square().mean(dim=-1)  # [B, T]
     weight = mask.to(per_token.dtype)
     loss = (per_token * weight).sum() / weight.sum().clamp_min(1)
-    return loss, {"loss": loss.item()}
+    return loss, x1_hat

@@ -8,6 +8,13 @@ standard-normal noise (seeded by step, rank and position like the masks), and
 
 The weights start from a trained SLT (``init``; by default the shipped one), so that the untrained sampler predicts
 that SLT's mean; the noise scale is the RMS of the training tokens, computed once and saved with the weights.
+``init`` may instead be a sampler checkpoint, whose weights and noise scale a fine-tuning run goes on from.
+
+With ``sdf_weight`` > 0 the loss gains the SLT trainer's decoded-SDF term
+(:class:`~poclab.train.train_slt.DecodedSDFTerm`), here on the predicted clean tokens x1_hat: at every flow time the
+prediction is decoded and charged for every voxel that should be inside and is not. The latent loss alone lets a
+thin wall fade where the state still leaves it uncertain; the term is what the shipped SLT learned its last stages
+with.
 The run directory is laid out as the SLT's (``checkpoint.pt``, ``log.csv``, ``memory.csv`` and, when done,
 ``sampler.pt``); its ``extra`` records the P-VAE's and the initial SLT's SHA-256.
 """
@@ -22,8 +29,8 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 
-from poclab.errors import DatasetError
-from poclab.models.checkpoint import default_checkpoint, file_sha256
+from poclab.errors import CheckpointError, DatasetError
+from poclab.models.checkpoint import default_checkpoint, file_sha256, load_checkpoint, read_checkpoint
 from poclab.models.config import ModelConfig
 from poclab.models.sampler import FlowSampler, flow_matching_loss
 from poclab.train.cache_keys import dataset_fingerprint
@@ -32,7 +39,7 @@ from poclab.train.engine import (
 )
 from poclab.train.latent_cache import build_latent_cache, read_only
 from poclab.train.run_dir import NO_TRAINING_SHAPES, RunDir
-from poclab.train.train_slt import TokenTrainSettings, batch_rows, initial_slt, training_masks
+from poclab.train.train_slt import DecodedSDFTerm, TokenTrainSettings, batch_rows, initial_slt, training_masks
 
 PRESET_DEFAULTS = {
     "paper": dict(steps=40_000, batch=64, lr=1e-5, warmup=1000),
@@ -43,8 +50,8 @@ PRESET_DEFAULTS = {
 @dataclass(frozen=True)
 class SamplerTrainConfig(TokenTrainSettings):
     """Settings of a sampler run: the SLT trainer's shared ones (:class:`~poclab.train.train_slt.TokenTrainSettings`);
-    ``None`` takes the preset's value (:data:`PRESET_DEFAULTS`). ``init`` is the SLT checkpoint the weights start
-    from (None: the shipped tiny SLT)."""
+    ``None`` takes the preset's value (:data:`PRESET_DEFAULTS`). ``init`` is the SLT or sampler checkpoint the
+    weights start from (None: the shipped tiny SLT)."""
 
     checkpoint_every: int = 250
 
@@ -90,22 +97,28 @@ def train_sampler(
                                            None, fingerprint, dist))  # [S, T, D], memory-mapped
 
     torch.manual_seed(train.seed)
-    model = FlowSampler.from_slt(initial_slt(init, model_config))
-    model.noise_scale.fill_(token_rms(latents))
+    model = initial_sampler(init, model_config)
+    if init_kind(init) == "slt":
+        model.noise_scale.fill_(token_rms(latents))
     model = model.to(dist.device)
     optimizer = torch.optim.AdamW(model.parameters(), lr=train.lr, betas=train.betas, weight_decay=train.weight_decay)
     start = run.restore(model, optimizer)
     batches = step_batches(len(latents), train.batch, train.seed, start, dist)
     token_shape = (model_config.n_tokens, model_config.slt.token_dim)
+    sdf_term = DecodedSDFTerm.setup(train, model_config, train_records, vae_checkpoint, cache, fingerprint, dist,
+                                    progress)
 
     def loss_fn(module: torch.nn.Module, step: int, indices: np.ndarray):
         tokens = batch_rows(latents, indices).to(dist.device)  # [b, T, D]
         mask = training_masks(len(indices), model_config.tiles_per_axis, train.random_mask_ratio, train.seed, step,
-                              dist.rank).to(dist.device)  # [b, T]
+                              dist.rank)  # [b, T], on the CPU for the SDF term's picks
         noise, t = flow_draws(len(indices), train.seed, step, dist.rank, token_shape)
-        loss, _ = flow_matching_loss(module, tokens, mask, noise.to(dist.device), t.to(dist.device),
-                                     model.noise_scale)
-        return loss, {}
+        loss, x1_hat = flow_matching_loss(module, tokens, mask.to(dist.device), noise.to(dist.device),
+                                          t.to(dist.device), model.noise_scale)
+        if sdf_term is None:
+            return loss, {}
+        term = sdf_term(x1_hat, mask, indices, step)
+        return loss + train.sdf_weight * term, {"flow": loss.detach().item(), "l1_sdf": term.detach().item()}
 
     loop = LoopConfig.from_settings(train)
     log = LossLog(run.path / "log.csv", resume_step=start) if dist.is_main else None
@@ -120,9 +133,32 @@ def check_run(model_config: ModelConfig, vae_checkpoint: str | os.PathLike, run_
     train = resolved(train, model_config)
     init = Path(train.init) if train.init is not None else default_checkpoint("slt")
     with torch.random.fork_rng():
-        initial_slt(init, model_config, grow=False)
+        initial_sampler(init, model_config)
     RunDir(run_dir, "sampler", model_config, asdict(train), resume, extra=run_inputs(vae_checkpoint, init),
            create=False, defaults=asdict(resolved(SamplerTrainConfig(), model_config)))
+
+
+def init_kind(init: Path) -> str:
+    """"slt" or "sampler": the kind of checkpoint ``init`` (CheckpointError for a missing or foreign file)."""
+    kind = read_checkpoint(init)["kind"]
+    if kind not in ("slt", "sampler"):
+        raise CheckpointError(f"{init} holds a {kind} checkpoint; --init needs an SLT or a flow sampler checkpoint")
+    return kind
+
+
+def initial_sampler(init: Path, model_config: ModelConfig) -> FlowSampler:
+    """The sampler a run starts from: built from the SLT of ``init`` (its function, new inputs at zero), or the
+    sampler of ``init`` as it is, noise scale included (fine-tuning)."""
+    if init_kind(init) == "slt":
+        return FlowSampler.from_slt(initial_slt(init, model_config))
+    loaded = load_checkpoint(init, "sampler", expect_preset=model_config.name,
+                             expect_resolution=model_config.resolution)
+    if loaded.config.slt.architecture() != model_config.slt.architecture():
+        raise CheckpointError(f"{init} is a sampler of another architecture than preset {model_config.name!r}'s; "
+                              "--init needs one of the same architecture")
+    sampler = FlowSampler(model_config.slt)
+    sampler.load_state_dict(loaded.model.float().state_dict())
+    return sampler
 
 
 def resolved(train: SamplerTrainConfig, model_config: ModelConfig) -> SamplerTrainConfig:

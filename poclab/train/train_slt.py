@@ -63,7 +63,8 @@ PRESET_DEFAULTS = {
 class TokenTrainSettings:
     """The settings that every trainer of a transformer over a shape's tokens has (the SLT's and the flow
     sampler's); ``None`` takes the preset's value. ``random_mask_ratio`` is the probability that the Random strategy
-    masks a tile (paper section 3.2); ``init`` is a checkpoint whose weights the run starts from."""
+    masks a tile (paper section 3.2); ``init`` is a checkpoint whose weights the run starts from. ``sdf_weight`` > 0
+    adds the decoded-SDF term (:class:`DecodedSDFTerm`) with ``sdf_inside_weight`` and ``sdf_tiles``."""
 
     steps: int | None = None
     batch: int | None = None
@@ -78,10 +79,18 @@ class TokenTrainSettings:
     max_minutes: float | None = None
     stop_at: int | None = None
     init: str | None = None
+    sdf_weight: float = 0.0
+    sdf_inside_weight: float = 2.0
+    sdf_tiles: int = 4
 
     def __post_init__(self) -> None:
         if not 0 <= self.random_mask_ratio <= 1:
             raise ConfigError(f"random_mask_ratio must lie in [0, 1], got {self.random_mask_ratio}")
+        if not (self.sdf_weight >= 0 and self.sdf_inside_weight >= 0):
+            raise ConfigError("the SDF loss weights (--sdf-loss-weight, sdf_inside_weight) must be >= 0, got "
+                              f"sdf_weight={self.sdf_weight}, sdf_inside_weight={self.sdf_inside_weight}")
+        if self.sdf_tiles <= 0:
+            raise ConfigError(f"sdf_tiles must be positive, got {self.sdf_tiles}")
 
 
 @dataclass(frozen=True)
@@ -94,25 +103,16 @@ class SLTTrainConfig(TokenTrainSettings):
     from ``seed`` (fine-tuning, e.g. on a larger data set); the optimizer and the schedule start afresh. An ``init``
     with fewer layers than the preset, otherwise the same, is grown to the preset's depth by
     :func:`~poclab.train.depth_growth.grow_depth` (its new layers start as the identity). The new checkpoint's
-    ``extra`` carries the stages it grew from in ``lineage`` (:func:`training_lineage`). ``sdf_weight`` > 0 adds the
-    decoded-SDF term (module docstring) with ``sdf_inside_weight`` and ``sdf_tiles``.
+    ``extra`` carries the stages it grew from in ``lineage`` (:func:`training_lineage`).
     """
 
     targets: str = "means"
     refine: RefineSettings | None = None
-    sdf_weight: float = 0.0
-    sdf_inside_weight: float = 2.0
-    sdf_tiles: int = 4
 
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.targets not in TARGETS:
             raise ConfigError(f"unknown SLT targets {self.targets!r}; choose one of {', '.join(TARGETS)}")
-        if not (self.sdf_weight >= 0 and self.sdf_inside_weight >= 0):
-            raise ConfigError("the SDF loss weights (--sdf-loss-weight, sdf_inside_weight) must be >= 0, got "
-                              f"sdf_weight={self.sdf_weight}, sdf_inside_weight={self.sdf_inside_weight}")
-        if self.sdf_tiles <= 0:
-            raise ConfigError(f"sdf_tiles must be positive, got {self.sdf_tiles}")
 
 
 TARGETS = ("means", "refined")
@@ -208,18 +208,8 @@ def train_slt(
         return build_latent_cache(train_records, vae_checkpoint, model_config, cache, progress, refine,
                                   fingerprint, dist)
 
-    def truth(show_progress: bool) -> np.ndarray | None:  # the SDF term's ground-truth tiles, memory-mapped
-        if train.sdf_weight == 0:
-            return None
-        return build_truth_tile_cache(train_records, model_config.tile_size, model_config.resolution, cache,
-                                      show_progress, fingerprint)
-
     latents = read_only(cached(None))  # [S, T, D], memory-mapped: a step reads its batch's rows (batch_rows)
     targets = latents if train.refine is None else read_only(cached(train.refine))
-    if dist.is_main:
-        truth(progress)
-    dist.barrier()
-    truth_tiles = truth(False)
 
     torch.manual_seed(train.seed)  # the initial weights
     model = SLT(slt_config)
@@ -229,10 +219,9 @@ def train_slt(
     optimizer = torch.optim.AdamW(model.parameters(), lr=train.lr, betas=train.betas, weight_decay=train.weight_decay)
     start = run.restore(model, optimizer)
     batches = step_batches(len(latents), train.batch, train.seed, start, dist)
-
-    decoder = None
-    if train.sdf_weight > 0:
-        decoder = load_frozen_pvae(vae_checkpoint, model_config).to(dist.device).eval()
+    # after the weights: loading the decoder draws from torch's generator, which dropout reads from next
+    sdf_term = DecodedSDFTerm.setup(train, model_config, train_records, vae_checkpoint, cache, fingerprint, dist,
+                                    progress)
 
     def loss_fn(module: torch.nn.Module, step: int, indices: np.ndarray):
         tokens = batch_rows(latents, indices).to(dist.device)  # [b, T, D]
@@ -243,16 +232,10 @@ def train_slt(
         pred = module(tokens, on_device)  # [b, T, D]
         loss, logs = slt_loss(pred, batch_rows(targets, indices).to(dist.device), on_device)
         logs = {"l1_masked": logs["l1_masked"], "l1_known": logs["l1_known"]}
-        if decoder is not None:
-            truth = read_rows(truth_tiles, indices)  # [b, T, p, p, p], read from the cache file
-            has_surface = torch.from_numpy(np.stack([surface_tiles(shape) for shape in truth]))  # [b, T]
-            # its own stream, so that the masks (and so runs without this term) stay what they were
-            rng = np.random.default_rng([step_seed(train.seed, step, dist.rank), 1])
-            picks = pick_surface_tiles(mask, has_surface, train.sdf_tiles, rng).to(dist.device)
-            sdf_term = decoded_sdf_loss(decoder, pred, torch.from_numpy(truth).to(dist.device), picks,
-                                        train.sdf_inside_weight)
-            loss = loss + train.sdf_weight * sdf_term
-            logs["l1_sdf"] = sdf_term.detach().item()
+        if sdf_term is not None:
+            term = sdf_term(pred, mask, indices, step)
+            loss = loss + train.sdf_weight * term
+            logs["l1_sdf"] = term.detach().item()
         return loss, logs
 
     loop = LoopConfig.from_settings(train)
@@ -262,6 +245,44 @@ def train_slt(
         model, optimizer, loop, batches, loss_fn, save, log, dist, start, desc="train slt", progress=progress,
         on_log=on_log,
     )
+
+
+class DecodedSDFTerm:
+    """The decoded-SDF term of a token trainer (module docstring): ``term(pred, mask, indices, step)`` decodes up to
+    ``sdf_tiles`` masked surface tiles per example of the predicted tokens pred [b, T, D] with the frozen P-VAE and
+    scores them against the shapes' cached ground-truth tiles (:func:`~poclab.models.surface_loss.decoded_sdf_loss`).
+    ``mask`` [b, T] is on the CPU; ``indices`` are the batch's rows of the cache."""
+
+    def __init__(self, decoder: torch.nn.Module, truth_tiles: np.ndarray, train: TokenTrainSettings,
+                 dist: Distributed) -> None:
+        self.decoder, self.truth_tiles, self.train, self.dist = decoder, truth_tiles, train, dist
+
+    @classmethod
+    def setup(cls, train: TokenTrainSettings, model_config: ModelConfig, train_records: Sequence,
+              vae_checkpoint: str | os.PathLike, cache: Path, fingerprint: str, dist: Distributed,
+              progress: bool) -> "DecodedSDFTerm | None":
+        """The term of a run, or None when ``train.sdf_weight`` is 0; rank 0 caches the ground-truth tiles."""
+        if train.sdf_weight == 0:
+            return None
+
+        def truth(show_progress: bool) -> np.ndarray:  # memory-mapped
+            return build_truth_tile_cache(train_records, model_config.tile_size, model_config.resolution, cache,
+                                          show_progress, fingerprint)
+
+        if dist.is_main:
+            truth(progress)
+        dist.barrier()
+        decoder = load_frozen_pvae(vae_checkpoint, model_config).to(dist.device).eval()
+        return cls(decoder, truth(False), train, dist)
+
+    def __call__(self, pred: torch.Tensor, mask: torch.Tensor, indices: np.ndarray, step: int) -> torch.Tensor:
+        truth = read_rows(self.truth_tiles, indices)  # [b, T, p, p, p], read from the cache file
+        has_surface = torch.from_numpy(np.stack([surface_tiles(shape) for shape in truth]))  # [b, T]
+        # its own stream, so that the masks (and so runs without this term) stay what they were
+        rng = np.random.default_rng([step_seed(self.train.seed, step, self.dist.rank), 1])
+        picks = pick_surface_tiles(mask, has_surface, self.train.sdf_tiles, rng).to(self.dist.device)
+        return decoded_sdf_loss(self.decoder, pred, torch.from_numpy(truth).to(self.dist.device), picks,
+                                self.train.sdf_inside_weight)
 
 
 def batch_rows(cache: np.ndarray, indices: np.ndarray) -> torch.Tensor:
