@@ -149,14 +149,19 @@ def test_on_a_bimodal_toy_problem_the_sampler_draws_both_modes_and_the_slt_lands
     assert (drawn > 0.5 * a).sum() >= 10 and (drawn < -0.5 * a).sum() >= 10  # and both modes are drawn
 
 
-def test_train_sampler_learns_from_cached_latents_and_resumes_exactly(sphere_and_box_records, tmp_path):
-    records = sphere_and_box_records
-    config = small_config()
+def small_vae_and_slt(records, config, tmp_path):
+    """Two steps each of a P-VAE and an SLT (tmp_path / "slt" / "slt.pt") over it; -> the P-VAE's file."""
     train_vae(config, records, tmp_path / "vae", VAETrainConfig(steps=2, batch=4, lr=3e-3, warmup=1,
                                                                 surface_tiles=4, log_every=1), progress=False)
     vae = tmp_path / "vae" / "pvae.pt"
     train_slt(config, records, vae, tmp_path / "slt", SLTTrainConfig(steps=2, batch=2, lr=3e-3, warmup=1),
               cache_dir=tmp_path / "cache", progress=False)
+    return vae
+
+
+def test_train_sampler_learns_from_cached_latents_and_resumes_exactly(sphere_and_box_records, tmp_path):
+    records, config = sphere_and_box_records, small_config()
+    vae = small_vae_and_slt(records, config, tmp_path)
     init = str(tmp_path / "slt" / "slt.pt")
     settings = SamplerTrainConfig(steps=4, batch=2, lr=3e-3, warmup=1, log_every=1, init=init)
     train_sampler(config, records, vae, tmp_path / "a", settings, cache_dir=tmp_path / "cache", progress=False)
@@ -173,13 +178,8 @@ def test_train_sampler_learns_from_cached_latents_and_resumes_exactly(sphere_and
 
 
 def test_train_sampler_goes_on_from_a_sampler_and_learns_the_sdf_term(sphere_and_box_records, tmp_path):
-    records = sphere_and_box_records
-    config = small_config()
-    train_vae(config, records, tmp_path / "vae", VAETrainConfig(steps=2, batch=4, lr=3e-3, warmup=1,
-                                                                surface_tiles=4, log_every=1), progress=False)
-    vae = tmp_path / "vae" / "pvae.pt"
-    train_slt(config, records, vae, tmp_path / "slt", SLTTrainConfig(steps=2, batch=2, lr=3e-3, warmup=1),
-              cache_dir=tmp_path / "cache", progress=False)
+    records, config = sphere_and_box_records, small_config()
+    vae = small_vae_and_slt(records, config, tmp_path)
     first = SamplerTrainConfig(steps=2, batch=2, lr=3e-3, warmup=1, log_every=1, init=str(tmp_path / "slt" / "slt.pt"))
     train_sampler(config, records, vae, tmp_path / "first", first, cache_dir=tmp_path / "cache", progress=False)
     start = tmp_path / "first" / "sampler.pt"
