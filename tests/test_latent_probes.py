@@ -46,6 +46,14 @@ class PlaneDecoder:
         return tiles
 
 
+def test_tile_l1_of_planes_is_their_offset():
+    decoder = PlaneDecoder()
+    tokens = torch.zeros(3, 4)
+    tokens[:, 0] = torch.tensor([0.0, 0.1, -0.2])
+    tiles = decoder.decode_tokens(torch.zeros(3, 4))  # the plane through the middle, for every tile
+    assert latent_probes.tile_l1(decoder, tokens, tiles).numpy() == pytest.approx([0.0, 0.1, 0.2], abs=1e-6)
+
+
 def test_token_statistics_match_the_gaussian_formulas(pvae, codes):
     tiles = pvae.decode_tokens(codes[0])
     stats = latent_probes.token_statistics(pvae, tiles)

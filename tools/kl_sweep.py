@@ -45,7 +45,7 @@ def score(path: Path, records: list, config) -> dict[str, float]:
     codes = torch.stack([model.encode_tiles(t) for t in tiles])  # [S, T, D]
     row: dict[str, float] = {"kl weight": recorded_kl_weight(path)}
     row |= reconstruction_scores(model, records, config)
-    row["l1"] = float(np.mean([(model.decode_tokens(c) - model.clip(t)).abs().mean() for c, t in zip(codes, tiles)]))
+    row["l1"] = float(np.mean([latent_probes.tile_l1(model, c, t).mean() for c, t in zip(codes, tiles)]))
     stats = [latent_probes.token_statistics(model, t) for t in tiles]
     row |= {key: float(np.mean([s[key] for s in stats])) for key in stats[0]}
     for sigma in (0.5, 1.0):

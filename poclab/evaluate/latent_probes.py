@@ -5,6 +5,7 @@ other ways too: it regresses the *mean* of the completions the given tiles allow
 never exact (a code plus an error). These probes decode such points and score them like the paths:
 
 - :func:`token_statistics`: the size of the codes and of the posterior (what the KL term acts on directly);
+- :func:`tile_l1`: how far the decoding of codes is from the tiles they encode;
 - :func:`perturbed_decoding`: decode codes plus Gaussian noise whose size is a fraction of the codes' own RMS, so
   that latent spaces of different scales are compared at the same *relative* distance from their codes;
 - :func:`averaged_code_decoding`: decode the average of the codes of the same tile position in several shapes,
@@ -36,6 +37,15 @@ def token_statistics(pvae: PVAE, tiles: torch.Tensor) -> dict[str, float]:
         "posterior std": float(posterior.std.mean()),
         "kl per tile": float(posterior.kl().mean()),
     }
+
+
+def tile_l1(pvae: PVAE, tokens: torch.Tensor, tiles: torch.Tensor) -> torch.Tensor:
+    """Per tile, the mean absolute difference between the decoding of tokens [T, D] and tiles [T, p, p, p]
+    (tile-normalized, clipped to the P-VAE's clamp as its decoder's output is) -> [T]: the reconstruction error
+    that the P-VAE's own loss charges."""
+    with torch.no_grad():
+        decoded = pvae.decode_tokens(torch.as_tensor(tokens, dtype=torch.float32))  # [T, p, p, p]
+        return (decoded - pvae.clip(torch.as_tensor(tiles, dtype=torch.float32))).abs().mean(dim=(1, 2, 3))
 
 
 def decoded_scores(pvae: PVAE, tokens: torch.Tensor, reference: np.ndarray | None = None,
