@@ -15,8 +15,9 @@ With ``sdf_weight`` > 0 the loss gains the SLT trainer's decoded-SDF term
 prediction is decoded and charged for every voxel that should be inside and is not. The latent loss alone lets a
 thin wall fade where the state still leaves it uncertain; the term is what the shipped SLT learned its last stages
 with.
+
 The run directory is laid out as the SLT's (``checkpoint.pt``, ``log.csv``, ``memory.csv`` and, when done,
-``sampler.pt``); its ``extra`` records the P-VAE's and the initial SLT's SHA-256.
+``sampler.pt``); its ``extra`` records the SHA-256 of the P-VAE and of the checkpoint the weights started from.
 """
 
 from __future__ import annotations
