@@ -185,7 +185,7 @@ def test_train_sampler_goes_on_from_a_sampler_and_learns_the_sdf_term(sphere_and
     start = tmp_path / "first" / "sampler.pt"
     # a sampler --init is taken as it is: its weights and its noise scale
     stored = load_checkpoint(start, "sampler").model.state_dict()
-    taken = initial_sampler(start, config).state_dict()
+    taken = initial_sampler(start, config)[0].state_dict()
     assert taken.keys() == stored.keys() and all(torch.equal(taken[k], stored[k]) for k in stored)
     runs = {}
     for name, weight in (("sdf", 1.0), ("plain", 0.0)):

@@ -4,8 +4,8 @@ reconstruction of test shapes when every token is replaced by its nearest of K k
     python tools/quantized_latents.py --cache DIR/cache/latents-....npy --codes 1024 --shapes 16
 
 The codebook is fitted by scipy's k-means (seeded, started from random tokens) on a subsample of the training
-tokens; the table compares the reconstruction from the continuous tokens with the one from their quantized codes (mean over shapes, 100k
-points per surface). The model card's "Sampled completions" quotes its output.
+tokens; the table compares the reconstruction from the continuous tokens with the one from their quantized codes
+(mean over shapes, 100k points per surface). The model card's "Sampled completions" quotes its output.
 """
 
 from __future__ import annotations

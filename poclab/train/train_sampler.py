@@ -12,9 +12,8 @@ that SLT's mean; the noise scale is the RMS of the training tokens, computed onc
 
 With ``sdf_weight`` > 0 the loss gains the SLT trainer's decoded-SDF term
 (:class:`~poclab.train.train_slt.DecodedSDFTerm`), here on the predicted clean tokens x1_hat: at every flow time the
-prediction is decoded and charged for every voxel that should be inside and is not. The latent loss alone lets a
-thin wall fade where the state still leaves it uncertain; the term is what the shipped SLT learned its last stages
-with.
+prediction is decoded and compared with the shape's SDF. The latent loss alone lets a thin wall fade where the
+state still leaves it uncertain; the decoded SDF sees every voxel of it.
 
 The run directory is laid out as the SLT's (``checkpoint.pt``, ``log.csv``, ``memory.csv`` and, when done,
 ``sampler.pt``); its ``extra`` records the SHA-256 of the P-VAE and of the checkpoint the weights started from.
@@ -98,8 +97,8 @@ def train_sampler(
                                            None, fingerprint, dist))  # [S, T, D], memory-mapped
 
     torch.manual_seed(train.seed)
-    model = initial_sampler(init, model_config)
-    if init_kind(init) == "slt":
+    model, init_kind = initial_sampler(init, model_config)
+    if init_kind == "slt":  # a new sampler: its noise scale is the training tokens' RMS
         model.noise_scale.fill_(token_rms(latents))
     model = model.to(dist.device)
     optimizer = torch.optim.AdamW(model.parameters(), lr=train.lr, betas=train.betas, weight_decay=train.weight_decay)
@@ -139,27 +138,26 @@ def check_run(model_config: ModelConfig, vae_checkpoint: str | os.PathLike, run_
            create=False, defaults=asdict(resolved(SamplerTrainConfig(), model_config)))
 
 
-def init_kind(init: Path) -> str:
-    """"slt" or "sampler": the kind of checkpoint ``init`` (CheckpointError for a missing or foreign file)."""
-    kind = read_checkpoint(init)["kind"]
+def initial_sampler(init: Path, model_config: ModelConfig) -> tuple[FlowSampler, str]:
+    """(the sampler a run starts from, the kind of ``init``): built from the SLT of ``init`` (its function, new
+    inputs at zero; "slt"), or the sampler of ``init`` as it is, noise scale included (fine-tuning; "sampler").
+
+    Raises:
+        CheckpointError: ``init`` is missing, of another kind, or of another preset or architecture.
+    """
+    kind = read_checkpoint(init, mmap=True)["kind"]  # the metadata only; the loader below reads the weights
     if kind not in ("slt", "sampler"):
         raise CheckpointError(f"{init} holds a {kind} checkpoint; --init needs an SLT or a flow sampler checkpoint")
-    return kind
-
-
-def initial_sampler(init: Path, model_config: ModelConfig) -> FlowSampler:
-    """The sampler a run starts from: built from the SLT of ``init`` (its function, new inputs at zero), or the
-    sampler of ``init`` as it is, noise scale included (fine-tuning)."""
-    if init_kind(init) == "slt":
-        return FlowSampler.from_slt(initial_slt(init, model_config))
+    if kind == "slt":
+        return FlowSampler.from_slt(initial_slt(init, model_config)), kind
     loaded = load_checkpoint(init, "sampler", expect_preset=model_config.name,
                              expect_resolution=model_config.resolution)
     if loaded.config.slt.architecture() != model_config.slt.architecture():
         raise CheckpointError(f"{init} is a sampler of another architecture than preset {model_config.name!r}'s; "
                               "--init needs one of the same architecture")
-    sampler = FlowSampler(model_config.slt)
+    sampler = FlowSampler(model_config.slt)  # the preset's dropout, the stored weights
     sampler.load_state_dict(loaded.model.float().state_dict())
-    return sampler
+    return sampler, kind
 
 
 def resolved(train: SamplerTrainConfig, model_config: ModelConfig) -> SamplerTrainConfig:

@@ -269,11 +269,10 @@ class DecodedSDFTerm:
             return build_truth_tile_cache(train_records, model_config.tile_size, model_config.resolution, cache,
                                           show_progress, fingerprint)
 
-        if dist.is_main:
-            truth(progress)
+        tiles = truth(progress) if dist.is_main else None  # rank 0 builds the cache; the others open it after
         dist.barrier()
         decoder = load_frozen_pvae(vae_checkpoint, model_config).to(dist.device).eval()
-        return cls(decoder, truth(False), train, dist)
+        return cls(decoder, tiles if tiles is not None else truth(False), train, dist)
 
     def __call__(self, pred: torch.Tensor, mask: torch.Tensor, indices: np.ndarray, step: int) -> torch.Tensor:
         truth = read_rows(self.truth_tiles, indices)  # [b, T, p, p, p], read from the cache file
