@@ -17,11 +17,12 @@ install: $(BIN)/python
 lab: install
 	$(BIN)/jupyter lab notebooks/00_quickstart.ipynb
 
-# Strict nbval compares printed digits with the stored outputs, so the notebooks run on one thread (the order of
-# floating-point sums) and with the same x86 kernels on every CPU: torch picks AVX-512, MKL and oneDNN their own
-# code paths per processor, and the last bits that differ move sampled surface points and training steps. Keep in
-# step with tools/run_notebooks.py, which stores those outputs.
-NOTEBOOK_ENV := OMP_NUM_THREADS=1 ATEN_CPU_CAPABILITY=avx2 MKL_CBWR=AVX2 ONEDNN_MAX_CPU_ISA=AVX2
+# nbval compares the printed numbers with the stored outputs (to a unit of the last printed digit, by
+# notebooks/conftest.py), so the notebooks run on one thread (the order of floating-point sums) and with the same x86
+# kernels on every CPU: torch and oneDNN pick their code paths per processor, and MKL keeps to one on processors of
+# every vendor only in its COMPATIBLE mode (on AMD it ignores MKL_CBWR=AVX2). Keep in step with
+# tools/run_notebooks.py, which stores those outputs.
+NOTEBOOK_ENV := OMP_NUM_THREADS=1 ATEN_CPU_CAPABILITY=avx2 MKL_CBWR=COMPATIBLE ONEDNN_MAX_CPU_ISA=AVX2
 
 # Unit tests, then every notebook executed by nbval.
 test: install

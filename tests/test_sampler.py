@@ -64,6 +64,17 @@ def test_a_sampler_built_from_an_slt_computes_its_function_whatever_the_state_an
     assert torch.equal(drawn[~mask], tokens[~mask])  # the given tokens as they came
 
 
+def test_a_sampler_built_from_a_double_precision_slt_keeps_its_precision_bit_for_bit():
+    torch.manual_seed(0)
+    config = SLTConfig(token_dim=4, tiles_per_axis=2, width=32, heads=4, ff_dim=64, layers=2, dropout=0.0)
+    slt = SLT(config).double().eval()
+    sampler = FlowSampler.from_slt(slt).eval()
+    assert all(p.dtype == torch.float64 for p in sampler.parameters())
+    tokens, mask = torch.randn(2, 8, 4, dtype=torch.float64), torch.rand(2, 8) < 0.5
+    torch.testing.assert_close(sampler(tokens, mask, tokens, torch.full((2,), 0.5)), slt(tokens, mask),
+                               rtol=1e-12, atol=1e-12)
+
+
 def test_flow_matching_loss_reads_the_unknown_tokens_only_and_is_zero_for_a_perfect_prediction():
     class Oracle(torch.nn.Module):  # predicts x1 exactly: it reads the truth from tokens
         def forward(self, tokens, mask, state, t):
@@ -147,6 +158,7 @@ def test_on_a_bimodal_toy_problem_the_sampler_draws_both_modes_and_the_slt_lands
     near_mode = np.abs(np.abs(drawn) - a) < 0.25 * a
     assert near_mode.mean() > 0.9  # samples land near a mode, not between
     assert (drawn > 0.5 * a).sum() >= 10 and (drawn < -0.5 * a).sum() >= 10  # and both modes are drawn
+    assert regression.dtype == drawn.dtype == np.float64 and torch.get_default_dtype() == torch.float32
 
 
 def small_vae_and_slt(records, config, tmp_path):

@@ -37,7 +37,8 @@ TEMPLATE_DIR = SITE_TOOLS / "templates"
 TEMPLATE = "poclab_site"
 DEFAULT_OUT = ROOT / "build" / "site"
 # The same environment as tools/run_notebooks.py and the Makefile's NOTEBOOK_ENV, so the pages show the stored digits.
-NOTEBOOK_ENV = {"OMP_NUM_THREADS": "1", "ATEN_CPU_CAPABILITY": "avx2", "MKL_CBWR": "AVX2", "ONEDNN_MAX_CPU_ISA": "AVX2"}
+NOTEBOOK_ENV = {"OMP_NUM_THREADS": "1", "ATEN_CPU_CAPABILITY": "avx2", "MKL_CBWR": "COMPATIBLE",
+                "ONEDNN_MAX_CPU_ISA": "AVX2"}
 BANNER = "3D views orbit offline; sliders that run Python need `make lab`"
 MATHJAX_CONFIG = "TeX-AMS_CHTML-full,Safe"
 # What the pages use of each npm package (relative to its folder), copied to assets/<name>/.

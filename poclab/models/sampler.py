@@ -67,7 +67,7 @@ class FlowSampler(nn.Module):
     @classmethod
     def from_slt(cls, slt: SLT) -> "FlowSampler":
         """A sampler that computes ``slt``'s function (whatever state and time it is given) until it is trained."""
-        sampler = cls(slt.config)
+        sampler = cls(slt.config).to(slt.mask_token.dtype)  # the SLT's precision too
         missing, unexpected = sampler.load_state_dict(slt.state_dict(), strict=False)
         assert not unexpected, unexpected  # the SLT's every weight has a place here
         return sampler
@@ -78,7 +78,7 @@ class FlowSampler(nn.Module):
         x = torch.where(unknown, self.mask_token, tokens)  # [B, T, D]: as in the SLT, nothing of the truth leaks
         h = self.embed(x)  # [B, T, width]
         h = h + unknown * self.state_in(state / self.noise_scale)  # the state enters at the unknown positions only
-        h = h + self.time_mlp(time_encoding(t, self.config.width))[:, None]  # [B, 1, width], every position
+        h = h + self.time_mlp(time_encoding(t, self.config.width).to(h.dtype))[:, None]  # [B, 1, width], every position
         return self.up(self.norm(self.blocks(h)))  # [B, T, D]
 
     @torch.no_grad()
