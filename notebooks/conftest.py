@@ -6,9 +6,9 @@ sums, and those bits can differ between processors even on one thread with fixed
 NOTEBOOK_ENV): torch, MKL and oneDNN choose code paths and block sizes per processor model. So this file makes nbval
 compare the numbers in a text output with a tolerance, and everything else in it exactly:
 
-- by default a decimal may differ from the stored one by two units of its last printed digit or by 0.1 %, an integer
-  by 0.1 % (a count under 1,000 must match): enough for rounding noise in a metric table or the few triangles that
-  marching cubes adds or drops when an SDF value near zero changes sign, never for a changed result;
+- by default a decimal may differ from the stored one by a unit of its last printed digit or by 0.01 %, an integer
+  by 0.1 % (so a count under 1,000 must match): enough for rounding noise in a metric table or the few triangles
+  that marching cubes adds or drops where an SDF value near zero changes sign, never for a changed result;
 - in a cell tagged ``numbers-from-training`` (cell metadata, invisible when the notebook is read) the numbers come
   from a model trained in the notebook, where each optimizer step carries a difference forward: 5 %, or three units
   of the last printed digit.
@@ -33,13 +33,14 @@ NUMBER = re.compile(r"(?<![\w.])[-+]?\d+(?:\.(\d+))?(?:[eE]([-+]?\d+))?(?![\w])"
 
 @dataclass(frozen=True)
 class Tolerance:
-    relative: float  # of the stored number's magnitude
-    last_digit_units: float  # units of the stored number's last printed digit
-    integers_by_units: bool  # whether the last-digit allowance applies to integers too
+    relative: float  # of a stored decimal's magnitude
+    integer_relative: float  # of a stored integer's magnitude
+    last_digit_units: float  # units of a stored decimal's last printed digit
+    integers_by_units: bool  # whether integers are allowed last_digit_units too
 
 
-DEFAULT = Tolerance(relative=1e-4, last_digit_units=1, integers_by_units=False)
-TRAINING = Tolerance(relative=5e-2, last_digit_units=3, integers_by_units=True)
+DEFAULT = Tolerance(relative=1e-4, integer_relative=1e-3, last_digit_units=1, integers_by_units=False)
+TRAINING = Tolerance(relative=5e-2, integer_relative=5e-2, last_digit_units=3, integers_by_units=True)
 
 
 def _last_digit_unit(match: re.Match) -> float | None:
@@ -60,11 +61,12 @@ def numbers_close(test: str, stored: str, tolerance: Tolerance = DEFAULT) -> boo
     for new, old in zip(test_numbers, stored_numbers):
         a, b = float(new.group(0)), float(old.group(0))
         unit = _last_digit_unit(old)
-        allowed = tolerance.relative * abs(b)
         if unit is not None:
-            allowed = max(allowed, tolerance.last_digit_units * unit)
-        elif tolerance.integers_by_units:
-            allowed = max(allowed, tolerance.last_digit_units)
+            allowed = max(tolerance.relative * abs(b), tolerance.last_digit_units * unit)
+        else:
+            allowed = tolerance.integer_relative * abs(b)
+            if tolerance.integers_by_units:
+                allowed = max(allowed, tolerance.last_digit_units)
         if not math.isclose(a, b, rel_tol=0.0, abs_tol=allowed * (1 + 1e-9)):
             return False
     return True

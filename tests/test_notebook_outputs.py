@@ -25,15 +25,16 @@ def outputs():
 def test_rounding_noise_in_the_last_digit_passes_and_a_changed_result_does_not(outputs):
     stored = "half  SLT  0.8894  40.655  11.3959"
     assert outputs.numbers_close("half  SLT  0.8895  40.656  11.3960", stored)
-    assert not outputs.numbers_close("half  SLT  0.8897  40.655  11.3959", stored)  # three units
+    assert not outputs.numbers_close("half  SLT  0.8896  40.655  11.3959", stored)  # two units
     assert not outputs.numbers_close("half  SLT  0.8894  40.670  11.3959", stored)
     assert not outputs.numbers_close("half  SLT  0.8894  40.655  11.3959  1.0", stored)  # one number more
 
 
-def test_integers_pass_within_a_tenth_of_a_permille_and_small_counts_must_match(outputs):
-    assert outputs.numbers_close("completion: 34190 faces", "completion: 34192 faces")
+def test_integers_pass_within_a_permille_and_small_counts_must_match(outputs):
+    assert outputs.numbers_close("completion: 34196 faces", "completion: 34190 faces")
     assert not outputs.numbers_close("completion: 34150 faces", "completion: 34192 faces")
     assert not outputs.numbers_close("42 near +1", "43 near +1")
+    assert not outputs.numbers_close("8 of 64 tiles given", "8 of 63 tiles given")
 
 
 def test_a_training_cell_allows_more_but_not_anything(outputs):
