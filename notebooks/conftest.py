@@ -8,7 +8,8 @@ compare the numbers in a text output with a tolerance, and everything else in it
 
 - by default a decimal may differ from the stored one by a unit of its last printed digit or by 0.01 %, an integer
   by 0.1 % (so a count under 1,000 must match): enough for rounding noise in a metric table or the few triangles
-  that marching cubes adds or drops where an SDF value near zero changes sign, never for a changed result;
+  that marching cubes adds or drops where an SDF value near zero changes sign, too little for a changed model or
+  metric to pass;
 - in a cell tagged ``numbers-from-training`` (cell metadata, invisible when the notebook is read) the numbers come
   from a model trained in the notebook, where each optimizer step carries a difference forward: 5 %, or three units
   of the last printed digit.
@@ -100,6 +101,8 @@ def _with_stored_numbers(test_outputs, stored_outputs, tolerance: Tolerance) -> 
     return snapped
 
 
+# nbval has no hook for a comparison of one's own, so its method is wrapped: an output within tolerance of the stored
+# one takes the stored text, and nbval's exact comparison (and its report of a difference) does the rest.
 _compare_exactly = IPyNbCell.compare_outputs
 
 
