@@ -77,27 +77,30 @@ def _texts(output) -> dict[str, str]:
     """The text an output shows, by where it sits: a stream's text, or a result's plain-text form."""
     if output.get("output_type") == "stream":
         return {"text": output.get("text", "")}
-    data = output.get("data", {})
-    return {key: data[key] for key in ("text/plain",) if isinstance(data.get(key), str)}
+    text = output.get("data", {}).get("text/plain")
+    return {"text/plain": text} if isinstance(text, str) else {}
+
+
+def _with_stored_text(test, stored, key: str):
+    """``test`` with the text at ``key`` (a stream's "text", or a result's "text/plain") taken from ``stored``."""
+    test = nbformat.from_dict(dict(test))
+    if key == "text":
+        test["text"] = stored["text"]
+    else:
+        test["data"] = dict(test["data"], **{key: stored["data"][key]})
+    return test
 
 
 def _with_stored_numbers(test_outputs, stored_outputs, tolerance: Tolerance) -> list:
     """``test_outputs``, where a text is within tolerance of the stored one, with the stored text in its place."""
-    snapped = []
-    for position, test in enumerate(test_outputs):
-        stored = stored_outputs[position] if position < len(stored_outputs) else None
-        same_kind = stored is not None and test.get("output_type") == stored.get("output_type") and (
-            test.get("name") == stored.get("name"))
-        if same_kind:
-            stored_texts = _texts(stored)
-            for key, text in _texts(test).items():
-                if key in stored_texts and numbers_close(text, stored_texts[key], tolerance):
-                    test = nbformat.from_dict(dict(test))
-                    if key == "text":
-                        test["text"] = stored_texts[key]
-                    else:
-                        test["data"] = dict(test["data"], **{key: stored_texts[key]})
-        snapped.append(test)
+    snapped = list(test_outputs)
+    for position, (test, stored) in enumerate(zip(test_outputs, stored_outputs)):
+        if (test.get("output_type"), test.get("name")) != (stored.get("output_type"), stored.get("name")):
+            continue
+        stored_texts = _texts(stored)
+        for key, text in _texts(test).items():
+            if key in stored_texts and numbers_close(text, stored_texts[key], tolerance):
+                snapped[position] = _with_stored_text(snapped[position], stored, key)
     return snapped
 
 

@@ -28,7 +28,8 @@ GIVEN = 4  # the first four tokens are given, the last four unknown
 
 @contextmanager
 def double_precision():
-    """Every tensor and module made inside is float64 (torch's default dtype, restored on the way out)."""
+    """Every tensor and module made inside is float64 (torch's default dtype, restored on the way out); a
+    context manager, or a decorator of a function that runs inside it."""
     previous = torch.get_default_dtype()
     torch.set_default_dtype(torch.float64)
     try:
@@ -57,42 +58,41 @@ class ToyModels:
     mode: float
 
 
+@double_precision()
 def train_toy_models(seed: int = 0, slt_steps: int = 300, sampler_steps: int = 600, mode: float = 1.0,
                      lr: float = 3e-3, batch: int = 64) -> ToyModels:
     """Train both toy models with Adam, seeded, in double precision; a few seconds on a CPU."""
-    with double_precision():
-        rng = np.random.default_rng(seed)
-        torch.manual_seed(seed)
-        slt = SLT(TOY_CONFIG)
-        optimizer = torch.optim.Adam(slt.parameters(), lr=lr)
-        for _ in range(slt_steps):
-            tokens, mask = bimodal_batch(batch, rng, mode)
-            loss, _ = slt_loss(slt(tokens, mask), tokens, mask)
-            optimizer.zero_grad()
-            loss.backward()
-            optimizer.step()
-        sampler = FlowSampler.from_slt(slt)
-        sampler.noise_scale.fill_(mode)  # the RMS of the unknown tokens
-        optimizer = torch.optim.Adam(sampler.parameters(), lr=lr)
-        generator = torch.Generator().manual_seed(seed)
-        for _ in range(sampler_steps):
-            tokens, mask = bimodal_batch(batch, rng, mode)
-            noise = torch.randn(tokens.shape, generator=generator)
-            t = torch.rand(batch, generator=generator)
-            loss, _ = flow_matching_loss(sampler, tokens, mask, noise, t, sampler.noise_scale)
-            optimizer.zero_grad()
-            loss.backward()
-            optimizer.step()
-        return ToyModels(slt.eval(), sampler.eval(), mode)
+    rng = np.random.default_rng(seed)
+    torch.manual_seed(seed)
+    slt = SLT(TOY_CONFIG)
+    optimizer = torch.optim.Adam(slt.parameters(), lr=lr)
+    for _ in range(slt_steps):
+        tokens, mask = bimodal_batch(batch, rng, mode)
+        loss, _ = slt_loss(slt(tokens, mask), tokens, mask)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    sampler = FlowSampler.from_slt(slt)
+    sampler.noise_scale.fill_(mode)  # the RMS of the unknown tokens
+    optimizer = torch.optim.Adam(sampler.parameters(), lr=lr)
+    generator = torch.Generator().manual_seed(seed)
+    for _ in range(sampler_steps):
+        tokens, mask = bimodal_batch(batch, rng, mode)
+        noise, t = torch.randn(tokens.shape, generator=generator), torch.rand(batch, generator=generator)
+        loss, _ = flow_matching_loss(sampler, tokens, mask, noise, t, sampler.noise_scale)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    return ToyModels(slt.eval(), sampler.eval(), mode)
 
 
+@double_precision()
 @torch.no_grad()
 def toy_outputs(models: ToyModels, n: int = 64, seed: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """(regression [n], samples [n]): the mean of the four unknown tokens' numbers per example, for the SLT's
     prediction and for one draw of the sampler each, on ``n`` fresh examples."""
-    with double_precision():
-        tokens, mask = bimodal_batch(n, np.random.default_rng(seed), models.mode)
-        regression = models.slt(tokens, mask)[:, GIVEN:].mean(dim=(1, 2))
-        noise = sample_noise(list(range(n)), tuple(tokens.shape[1:]))
-        drawn = models.sampler.sample(tokens, mask, noise, steps=8)[:, GIVEN:].mean(dim=(1, 2))
-        return regression.numpy(), drawn.numpy()
+    tokens, mask = bimodal_batch(n, np.random.default_rng(seed), models.mode)
+    regression = models.slt(tokens, mask)[:, GIVEN:].mean(dim=(1, 2))
+    noise = sample_noise(list(range(n)), tuple(tokens.shape[1:]))
+    drawn = models.sampler.sample(tokens, mask, noise, steps=8)[:, GIVEN:].mean(dim=(1, 2))
+    return regression.numpy(), drawn.numpy()
