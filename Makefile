@@ -17,12 +17,9 @@ install: $(BIN)/python
 lab: install
 	$(BIN)/jupyter lab notebooks/00_quickstart.ipynb
 
-# nbval compares the printed numbers with the stored outputs (to a unit of the last printed digit, by
-# notebooks/conftest.py), so the notebooks run on one thread (the order of floating-point sums) and with the same x86
-# kernels on every CPU: torch and oneDNN pick their code paths per processor, and MKL keeps to one on processors of
-# every vendor only in its COMPATIBLE mode (on AMD it ignores MKL_CBWR=AVX2). Keep in step with
-# tools/run_notebooks.py, which stores those outputs.
-NOTEBOOK_ENV := OMP_NUM_THREADS=1 ATEN_CPU_CAPABILITY=avx2 MKL_CBWR=COMPATIBLE ONEDNN_MAX_CPU_ISA=AVX2
+# The environment nbval checks the notebooks' stored outputs in: one thread and the same x86 kernels on every CPU
+# (tools/notebook_env.py says why; tools/run_notebooks.py stores the outputs in it).
+NOTEBOOK_ENV := $(shell $(PYTHON) tools/notebook_env.py)
 
 # Unit tests, then every notebook executed by nbval.
 test: install

@@ -48,3 +48,19 @@ def test_no_source_cites_a_file_the_repository_does_not_hold():
     files = [p for p in ROOT.glob("poclab/**/*.py")] + list(ROOT.glob("docs/*.md")) + [ROOT / "README.md"]
     cited = [str(p.relative_to(ROOT)) for p in files if re.search(r"\bSPEC\b", p.read_text())]
     assert cited == []
+
+
+def test_the_notebook_environment_is_written_as_it_is_defined():
+    """tools/notebook_env.py defines the environment; the pages that show the nbval command spell it the same."""
+    sys.path.insert(0, str(ROOT / "tools"))
+    try:
+        from notebook_env import shell_assignments
+    finally:
+        sys.path.remove(str(ROOT / "tools"))
+    words = shell_assignments()
+    assert words.startswith("OMP_NUM_THREADS=1 ")
+    for page in (ROOT / "notebooks" / "README.md", ROOT / "docs" / "exercises.md"):
+        assert words in page.read_text(), f"{page.relative_to(ROOT)} runs nbval in another environment than {words}"
+    make = subprocess.run(["make", "-n", "test"], cwd=ROOT, capture_output=True, text=True)  # prints, runs nothing
+    assert make.returncode == 0, make.stderr
+    assert f"{words} .venv/bin/python -m pytest --nbval notebooks" in make.stdout

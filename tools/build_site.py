@@ -29,6 +29,8 @@ import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
+from notebook_env import NOTEBOOK_ENV  # the environment of the stored outputs, so the pages show their digits
+
 ROOT = Path(__file__).resolve().parents[1]
 NOTEBOOKS = ROOT / "notebooks"
 SITE_TOOLS = ROOT / "tools" / "site"
@@ -36,9 +38,6 @@ NODE_MODULES = SITE_TOOLS / "node_modules"
 TEMPLATE_DIR = SITE_TOOLS / "templates"
 TEMPLATE = "poclab_site"
 DEFAULT_OUT = ROOT / "build" / "site"
-# The same environment as tools/run_notebooks.py and the Makefile's NOTEBOOK_ENV, so the pages show the stored digits.
-NOTEBOOK_ENV = {"OMP_NUM_THREADS": "1", "ATEN_CPU_CAPABILITY": "avx2", "MKL_CBWR": "COMPATIBLE",
-                "ONEDNN_MAX_CPU_ISA": "AVX2"}
 BANNER = "3D views orbit offline; sliders that run Python need `make lab`"
 MATHJAX_CONFIG = "TeX-AMS_CHTML-full,Safe"
 # What the pages use of each npm package (relative to its folder), copied to assets/<name>/.

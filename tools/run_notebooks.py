@@ -21,12 +21,11 @@ from pathlib import Path
 import nbformat
 from nbclient import NotebookClient
 
+from notebook_env import NOTEBOOK_ENV  # this file's folder is on sys.path when it runs as a script
+
 ROOT = Path(__file__).resolve().parents[1]
-# The test command runs nbval with one thread and fixed x86 kernels (NOTEBOOK_ENV in the Makefile), and the last
-# digits of some printed metrics depend on both (the order of floating-point sums, the vector width of torch's,
-# MKL's and oneDNN's kernels): execute the same way so the stored outputs match.
-NOTEBOOK_ENV = {"OMP_NUM_THREADS": "1", "ATEN_CPU_CAPABILITY": "avx2", "MKL_CBWR": "COMPATIBLE",
-                "ONEDNN_MAX_CPU_ISA": "AVX2"}
+# nbval checks the stored outputs in NOTEBOOK_ENV (one thread, fixed x86 kernels): execute the same way so that they
+# match.
 os.environ.update(NOTEBOOK_ENV)
 
 
