@@ -19,7 +19,7 @@ from poclab.geometry.tiles import grid_to_tiles
 from poclab.models.checkpoint import file_sha256, load_checkpoint, save_checkpoint
 from poclab.models.config import SLTConfig
 from poclab.models.masks import task_mask
-from poclab.models.sampler import FlowSampler, flow_matching_loss
+from poclab.models.sampler import DEFAULT_STEPS, DEFAULT_TEMPERATURE, FlowSampler, flow_matching_loss
 from poclab.models.slt import SLT
 from poclab.train.bimodal_toy import toy_outputs, train_toy_models
 from poclab.train.engine import LossLog
@@ -245,10 +245,38 @@ def test_complete_samples_writes_one_mesh_per_sample_the_same_bytes_for_a_seed(s
     assert all(0 <= s["metrics"]["f1"] <= 1 for s in report["samples"])
 
 
+def test_complete_samples_at_temperature_zero_are_one_shape_and_the_report_says_how_they_were_drawn(
+        sampler_file, tmp_path, capsys):
+    shape = tmp_path / "ball.npz"
+    np.savez(shape, sdf=sphere_sdf_grid(64, 0.5, center=(0.05, 0.0, 0.0)).astype(np.float32))
+    reports = {}
+    for name, extra in (("cold", ["--temperature", "0", "--flow-steps", "3"]), ("warm", ["--flow-steps", "3"])):
+        code = cli_main(["complete", str(shape), "--task", "half", "--samples", "3", "--sampler", str(sampler_file),
+                         "-o", str(tmp_path / name), "--json", "--no-metrics", *extra])
+        assert code == 0
+        reports[name] = json.loads(capsys.readouterr().out)
+    files = lambda name: [(tmp_path / name / f"sample_{i:02d}.obj").read_bytes() for i in range(3)]  # noqa: E731
+    assert len(set(files("cold"))) == 1 and len(set(files("warm"))) == 3  # no noise: every draw the same
+    assert (reports["cold"]["temperature"], reports["cold"]["flow_steps"]) == (0.0, 3)
+    assert (reports["warm"]["temperature"], reports["warm"]["flow_steps"]) == (DEFAULT_TEMPERATURE, 3)
+
+
+def test_the_command_line_s_sampling_defaults_are_the_library_s():
+    from poclab.cli import common
+
+    assert (common.DEFAULT_TEMPERATURE, common.DEFAULT_FLOW_STEPS) == (DEFAULT_TEMPERATURE, DEFAULT_STEPS)
+    sampled = SampledCompleter.from_checkpoints()
+    assert (sampled.temperature, sampled.steps) == (DEFAULT_TEMPERATURE, DEFAULT_STEPS)
+
+
 @pytest.mark.parametrize("argv, message", [
     (["--samples", "0"], "positive integer"),
     (["--samples", "2", "--keep-given", "latents"], "drop them with --samples"),
     (["--sampler", "x.pt"], "add --samples K"),
+    (["--temperature", "0.7"], "--temperature set the flow sampler of --samples K; add --samples K"),
+    (["--samples", "2", "--temperature", "-1"], "--temperature must be a number >= 0"),
+    (["--samples", "2", "--temperature", "nan"], "--temperature must be a number >= 0"),
+    (["--samples", "2", "--flow-steps", "0"], "--flow-steps must be at least 1"),
 ])
 def test_complete_samples_refuses_bad_input_in_one_line(argv, message, tmp_path, capsys):
     shape = tmp_path / "ball.npz"
@@ -280,9 +308,13 @@ def test_evaluate_with_samples_adds_the_sampler_rows_with_tmd(tmp_path, capsys):
         assert cd("sampler best of 2") <= cd("sampler") and cd("retrieval best of 2") <= cd("retrieval")
         assert rows[("sampler", task)]["metrics"]["tmd"] is not None
         assert rows[("SLT", task)]["metrics"]["tmd"] is None
+    assert report["sampling"] == {"temperature": DEFAULT_TEMPERATURE, "flow_steps": DEFAULT_STEPS}
     assert cli_main(["evaluate", "--data", str(root), "--vae", str(pvae), "--checkpoint", str(slt),
                      "--samples", "0"]) == 2
     assert "positive number of samples" in capsys.readouterr().err
+    assert cli_main(["evaluate", "--data", str(root), "--vae", str(pvae), "--checkpoint", str(slt),
+                     "--flow-steps", "4"]) == 2
+    assert "--flow-steps set the flow sampler of --samples K" in capsys.readouterr().err
 
 
 def test_both_presets_have_a_sampler_of_the_slt_s_size_plus_its_state_and_time_inputs():

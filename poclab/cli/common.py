@@ -103,3 +103,37 @@ def format_json(value, indent: int = 2, _depth: int = 0) -> str:
         items = (f"{inner}{format_json(item, indent, _depth + 1)}" for item in value)
         return "[\n" + ",\n".join(items) + f"\n{pad}]"
     return json.dumps(value)
+
+
+# poclab.models.sampler's DEFAULT_TEMPERATURE and DEFAULT_STEPS, written out so that `poclab --help` does not load
+# torch (tests/test_sampler.py keeps them equal).
+DEFAULT_TEMPERATURE = 0.5
+DEFAULT_FLOW_STEPS = 8
+
+
+def add_sampling_arguments(parser) -> None:
+    """``--temperature`` and ``--flow-steps``, the flow sampler's two settings, for a command with ``--samples``."""
+    parser.add_argument("--temperature", type=float, metavar="T",
+                        help=f"with --samples: scale of the sampler's source noise (default {DEFAULT_TEMPERATURE}; "
+                             "0 makes every sample the same, 1 draws from what the sampler learned)")
+    parser.add_argument("--flow-steps", type=int, metavar="N",
+                        help=f"with --samples: Euler steps per sample (default {DEFAULT_FLOW_STEPS})")
+
+
+def check_sampling_arguments(args) -> None:
+    """PoclabError when a sampler setting is given without ``--samples`` or is out of range."""
+    given = [flag for flag, value in (("--sampler", args.sampler), ("--temperature", args.temperature),
+                                      ("--flow-steps", args.flow_steps)) if value is not None]
+    if given and args.samples is None:
+        raise PoclabError(f"{' and '.join(given)} set the flow sampler of --samples K; add --samples K, or drop "
+                          f"{'it' if len(given) == 1 else 'them'}")
+    if args.temperature is not None and not (math.isfinite(args.temperature) and args.temperature >= 0):
+        raise PoclabError(f"--temperature must be a number >= 0, got {args.temperature}")
+    if args.flow_steps is not None and args.flow_steps < 1:
+        raise PoclabError(f"--flow-steps must be at least 1, got {args.flow_steps}")
+
+
+def sampling_settings(args) -> dict:
+    """The keyword arguments of ``SampledCompleter`` that ``--temperature`` and ``--flow-steps`` set."""
+    return {"temperature": DEFAULT_TEMPERATURE if args.temperature is None else args.temperature,
+            "steps": DEFAULT_FLOW_STEPS if args.flow_steps is None else args.flow_steps}

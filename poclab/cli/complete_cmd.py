@@ -9,6 +9,7 @@ The mesh is written in cube coordinates, or in the input mesh's coordinates with
 mean completion, and writes ``OUT/sample_00.obj``, ``OUT/sample_01.obj``, ... into the directory ``-o OUT``. The
 same ``--seed`` gives the same files, byte for byte (it also seeds the random tasks' masks); ``--json`` adds each
 sample's metrics and their diversity (TMD, the mean Chamfer distance between the samples, in CD units).
+``--temperature`` scales the sampler's source noise and ``--flow-steps`` sets its Euler steps per sample.
 """
 
 from __future__ import annotations
@@ -16,7 +17,10 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from poclab.cli.common import check_has_surface, finite_or_none, format_json, format_metric
+from poclab.cli.common import (
+    add_sampling_arguments, check_has_surface, check_sampling_arguments, finite_or_none, format_json, format_metric,
+    sampling_settings,
+)
 from poclab.errors import PoclabError, SDFError
 from poclab.geometry.metrics import MetricConfig, compute_metrics
 from poclab.geometry.sdf import SIGN_METHODS
@@ -45,6 +49,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--samples", type=int, metavar="K",
                         help="draw K completions from the flow sampler instead of the SLT's mean completion")
     parser.add_argument("--sampler", type=Path, help="flow sampler checkpoint (default: the shipped tiny model)")
+    add_sampling_arguments(parser)
     parser.add_argument("--checkpoint", type=Path, help="SLT checkpoint (default: the shipped tiny model)")
     parser.add_argument("--vae", type=Path, help="P-VAE checkpoint (default: the shipped tiny model)")
     parser.add_argument("--sign", choices=SIGN_METHODS, default="winding",
@@ -68,8 +73,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.samples is not None:
         return run_samples(args)
-    if args.sampler is not None:
-        raise SDFError("--sampler names the flow sampler of --samples K; add --samples K, or drop --sampler")
+    check_sampling_arguments(args)
     # Imported here so that `poclab --help` does not load torch.
     from poclab.geometry.mesh_io import check_mesh_path, save_mesh
     from poclab.models.masks import task_mask
@@ -108,6 +112,8 @@ def run(args: argparse.Namespace) -> int:
         "resolution": completer.config.resolution,
         "tiles": completer.config.n_tokens,
         "given_tiles": list(result.given),
+        "temperature": sampled.temperature,
+        "flow_steps": sampled.steps,
         "timings_ms": result.timings,
         "warnings": list(result.warnings),
         "metrics": None if metrics is None else {k: finite_or_none(v) for k, v in metrics.items()},
@@ -165,6 +171,7 @@ def run_samples(args: argparse.Namespace) -> int:
 
     if args.samples < 1:
         raise PoclabError(f"--samples must be a positive integer, got {args.samples}; ask for --samples 1 or more")
+    check_sampling_arguments(args)
     if args.keep_given != "sdf" or args.runtime != "torch":
         raise PoclabError("--keep-given and --runtime apply to the SLT's completion; drop them with --samples")
     if args.out.exists() and not args.out.is_dir():
@@ -172,7 +179,7 @@ def run_samples(args: argparse.Namespace) -> int:
     if not args.out.parent.exists():
         raise PoclabError(f"-o {args.out}: directory {args.out.parent} does not exist; create it first")
     metric_config = None if args.no_metrics else MetricConfig(points=args.points, seed=args.seed)
-    sampled = SampledCompleter.from_checkpoints(args.vae, args.sampler, args.checkpoint)
+    sampled = SampledCompleter.from_checkpoints(args.vae, args.sampler, args.checkpoint, **sampling_settings(args))
     config = sampled.config
     k = check_sample_count(args.samples, config.resolution)  # before the shape is read (a mesh takes seconds)
     shape = load_input(args, config.resolution)
@@ -203,6 +210,8 @@ def run_samples(args: argparse.Namespace) -> int:
         "resolution": config.resolution,
         "tiles": config.n_tokens,
         "given_tiles": list(result.samples[0].given),
+        "temperature": sampled.temperature,
+        "flow_steps": sampled.steps,
         "timings_ms": result.timings,
         "warnings": list(result.samples[0].warnings),
         "diversity": finite_or_none(diversity),

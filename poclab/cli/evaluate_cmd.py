@@ -20,7 +20,8 @@ paper's numbers of each; its tasks default to Half and Oct, the two the paper ra
 ``--samples K`` adds the rows of sampled completions (``poclab.evaluate.sampled_rows``): ``sampler`` (one sample
 per shape, with ``tmd``, the diversity of its K samples), ``sampler best of K`` and ``retrieval best of K`` (the K
 training shapes nearest at the given tiles), each the one with the lowest CD of its K; ``--bar`` then checks the
-sampler's bar too.
+sampler's bar too. ``--temperature`` and ``--flow-steps`` change how the samples are drawn (the defaults are the
+shipped sampler's; the model card says how they were chosen).
 
 ``--bar`` checks the project's quality bar for the shipped tiny models on the report
 (:mod:`poclab.evaluate.quality_bar`: the P-VAE's IoU and F1, the SLT's F1 on Half and R50, and on every task a
@@ -37,7 +38,10 @@ import sys
 from pathlib import Path
 
 from poclab.atomic import atomic_write, check_writable
-from poclab.cli.common import check_output_file, data_root, embedded_dataset, format_json
+from poclab.cli.common import (
+    add_sampling_arguments, check_output_file, check_sampling_arguments, data_root, embedded_dataset, format_json,
+    sampling_settings,
+)
 from poclab.cli.complete_cmd import KEEP_GIVEN, RUNTIME_HELP, RUNTIMES
 from poclab.errors import PoclabError
 from poclab.geometry.surface_sampling import DEFAULT_POINTS
@@ -84,6 +88,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="add the rows of K sampled completions per shape and task (sampler, sampler best of K, "
                              "retrieval best of K; TMD in the sampler's row)")
     parser.add_argument("--sampler", type=Path, help="flow sampler checkpoint (default: the shipped tiny model)")
+    add_sampling_arguments(parser)
     parser.add_argument("--vae-only", action="store_true", help="only the P-VAE reconstruction row")
     parser.add_argument("--no-baselines", action="store_true", help="leave out the input-only and retrieval rows")
     parser.add_argument("--bar", action="store_true",
@@ -129,8 +134,7 @@ def run(args: argparse.Namespace) -> int:
     if args.samples is not None and (args.samples < 1 or args.vae_only):
         raise PoclabError(f"--samples must be a positive number of samples, got {args.samples}" if args.samples < 1
                           else "--vae-only scores the P-VAE alone; drop --samples, or drop --vae-only")
-    if args.sampler is not None and args.samples is None:
-        raise PoclabError("--sampler names the flow sampler of --samples K; add --samples K, or drop --sampler")
+    check_sampling_arguments(args)
     config = EvaluationConfig(
         tasks=tasks, points=args.points, seed=args.seed, slt=not args.vae_only,
         baselines=not (args.vae_only or args.no_baselines), samples=args.samples or 0,
@@ -180,12 +184,13 @@ def run(args: argparse.Namespace) -> int:
         from poclab.complete.sampling import SampledCompleter, check_sample_count
 
         check_sample_count(args.samples, resolution)
-        sampled = SampledCompleter.over(completer, args.sampler)
+        sampled = SampledCompleter.over(completer, args.sampler, **sampling_settings(args))
     report = evaluate(completer, records, config, retrieval_index=index, slt_ad=variants, sampled=sampled)
 
     payload = report.to_json() | {
         "split": args.split, "data": str(root), "preset": completer.config.name, "keep_given": completer.keep_given,
         "runtime": completer.runtime,
+        "sampling": None if sampled is None else {"temperature": sampled.temperature, "flow_steps": sampled.steps},
         "retrieval_data": str(pool_root) if config.baselines else None, "retrieval_shapes": len(pool),
     }
     searched = len(pool) if config.baselines and index is not None else None
