@@ -112,8 +112,6 @@ def run(args: argparse.Namespace) -> int:
         "resolution": completer.config.resolution,
         "tiles": completer.config.n_tokens,
         "given_tiles": list(result.given),
-        "temperature": sampled.temperature,
-        "flow_steps": sampled.steps,
         "timings_ms": result.timings,
         "warnings": list(result.warnings),
         "metrics": None if metrics is None else {k: finite_or_none(v) for k, v in metrics.items()},
