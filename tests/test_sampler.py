@@ -259,6 +259,9 @@ def test_complete_samples_at_temperature_zero_are_one_shape_and_the_report_says_
     assert len(set(files("cold"))) == 1 and len(set(files("warm"))) == 3  # no noise: every draw the same
     assert (reports["cold"]["temperature"], reports["cold"]["flow_steps"]) == (0.0, 3)
     assert (reports["warm"]["temperature"], reports["warm"]["flow_steps"]) == (DEFAULT_TEMPERATURE, 3)
+    assert cli_main(["complete", str(shape), "--task", "half", "--samples", "2", "--sampler", str(sampler_file),
+                     "-o", str(tmp_path / "text"), "--no-metrics", "--temperature", "0.25", "--flow-steps", "2"]) == 0
+    assert "temperature 0.25, 2 flow steps" in capsys.readouterr().out
 
 
 def test_the_command_line_s_sampling_defaults_are_the_library_s():

@@ -221,7 +221,8 @@ def run_samples(args: argparse.Namespace) -> int:
         print(format_json(report))
         return 0
     print(f"sampled {k} completions of {args.input} ({args.task}: {len(result.samples[0].given)} of "
-          f"{config.n_tokens} tiles given) -> {args.out}/, {result.timings['total']:.0f} ms")
+          f"{config.n_tokens} tiles given; temperature {sampled.temperature:g}, {sampled.steps} flow steps) -> "
+          f"{args.out}/, {result.timings['total']:.0f} ms")
     for note in result.samples[0].warnings:
         print(f"warning: {note}")
     for i, scores in enumerate(metrics):
