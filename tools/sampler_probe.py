@@ -6,8 +6,9 @@
 
 SPLIT is ``test`` unless given; settings are chosen on ``val`` and then reported on ``test``. Retrieval searches
 the training split of ``~/.cache/poclab/shapes-r64-s0-n2560`` (the sampler's and the shipped SLT's last training
-set), K = 5, one thread. ``poclab evaluate --samples 5`` gives the same rows at the default temperature and steps;
-the model card's "Sampled completions" quotes this script's output for the others.
+set), K = 5, one thread. ``poclab evaluate --samples 5 --temperature T --flow-steps S --split SPLIT --limit N``
+scores the same settings (with the P-VAE and input-only rows besides); this script stays because the model card's
+"Sampled completions" quotes its output.
 """
 
 import os
