@@ -91,7 +91,7 @@ def test_the_paper_size_slt_runs_a_forward_pass_on_the_cpu():
 
 def test_bench_sampler_reports_its_three_timings_against_the_targets():
     from poclab.bench.sampling import bench_sampler, format_sampler
-    from poclab.complete.sampling import SampledCompleter
+    from poclab.complete.sampling import DEFAULT_OVERSAMPLE, SampledCompleter
     from poclab.models.sampler import FlowSampler
 
     completer = small_completer()
@@ -103,3 +103,4 @@ def test_bench_sampler_reports_its_three_timings_against_the_targets():
         report["median_ms"]["five_samples_end_to_end"] <= 1000.0)
     text = "\n".join(format_sampler(report))
     assert "2 Euler steps" in text and "five_samples_end_to_end" in text
+    assert report["oversample"] == DEFAULT_OVERSAMPLE and "candidates per kept" in text

@@ -4,6 +4,7 @@ it finds both modes of a bimodal toy problem where a regression lands between th
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import replace
 
 import numpy as np
@@ -12,7 +13,9 @@ import torch
 
 from poclab.cli import main as cli_main
 from poclab.complete.completer import Completer
-from poclab.complete.sampling import SampledCompleter, check_sample_count, sample_seed
+from poclab.complete.sampling import (
+    DEFAULT_OVERSAMPLE, SampledCompleter, check_sample_count, farthest_point_selection, sample_seed,
+)
 from poclab.errors import CheckpointError, ConfigError
 from poclab.geometry.diversity import mesh_tmd, total_mutual_difference
 from poclab.geometry.tiles import grid_to_tiles
@@ -111,7 +114,47 @@ def test_samples_are_the_same_bytes_for_a_seed_differ_across_seeds_and_keep_the_
     # sample k does not depend on how many are drawn beside it (but for float rounding: the batch differs)
     one = sampled.sample(sdf, mask, k=1, seed=7)
     np.testing.assert_allclose(one.samples[0].sdf, a.samples[0].sdf, atol=1e-4, rtol=0)
-    assert a.seeds == tuple(sample_seed(7, i) for i in range(3))
+    drawn = [sample_seed(7, i) for i in range(3 * sampled.oversample)]  # the candidates' seeds
+    assert a.seeds[0] == drawn[0] and set(a.seeds) <= set(drawn) and len(set(a.seeds)) == 3
+
+
+def test_farthest_point_selection_spreads_points_on_a_line_and_matches_a_naive_loop():
+    line = torch.arange(11.0)[:, None]  # points 0, 1, ..., 10 on a line
+    assert farthest_point_selection(line, 3) == [0, 10, 5]  # the first, the far end, then the middle
+    assert farthest_point_selection(line, 1) == [0]
+
+    def naive(points, k):  # the rule written out: max over candidates of min over the kept
+        kept = [0]
+        while len(kept) < k:
+            gaps = [min(math.dist(points[i], points[j]) for j in kept) for i in range(len(points))]
+            kept.append(max(range(len(points)), key=lambda i: (gaps[i], -i)))
+        return kept
+
+    features = torch.randn(30, 4, 5, generator=torch.Generator().manual_seed(0))  # [M, tokens, D]
+    assert farthest_point_selection(features, 7) == naive(features.reshape(30, -1).tolist(), 7)
+    for bad in (0, 31):
+        with pytest.raises(ConfigError, match="cannot keep"):
+            farthest_point_selection(features, bad)
+
+
+def test_oversampling_keeps_k_spread_candidates_the_first_draw_first(shipped, sampled):
+    sdf = sphere_sdf_grid(64, 0.55, center=(0.1, 0.0, -0.05)).astype(np.float32)
+    mask = task_mask("oct", 4)
+    given = shipped.encode_grid(sdf, which=~mask)
+    seeds = [sample_seed(3, i) for i in range(4 * 4)]
+    candidates = sampled.sample_tokens(given, mask, seeds)  # [16, T^3, D]
+    picked = farthest_point_selection(candidates[:, torch.from_numpy(mask)], 4)
+    spread = SampledCompleter(shipped, sampled.sampler, oversample=4).sample(sdf, mask, k=4, seed=3)
+    assert spread.seeds == tuple(seeds[i] for i in picked) and picked[0] == 0
+    torch.testing.assert_close(spread.tokens, candidates[picked])
+    plain = SampledCompleter(shipped, sampled.sampler, oversample=1).sample(sdf, mask, k=4, seed=3)
+    assert plain.seeds == tuple(seeds[:4])  # oversample 1: the first K draws, as drawn
+    torch.testing.assert_close(plain.tokens[0], spread.tokens[0])  # sample 0 is the same either way
+    one = SampledCompleter(shipped, sampled.sampler, oversample=4).sample(sdf, mask, k=1, seed=3)
+    assert one.seeds == (seeds[0],)  # one sample draws one candidate
+    for bad in (0, 2.0, True):
+        with pytest.raises(ConfigError, match="oversample must be a positive integer"):
+            SampledCompleter(shipped, sampled.sampler, oversample=bad)
 
 
 def test_the_number_of_samples_is_checked_in_one_line():
@@ -258,18 +301,21 @@ def test_complete_samples_at_temperature_zero_are_one_shape_and_the_report_says_
     files = lambda name: [(tmp_path / name / f"sample_{i:02d}.obj").read_bytes() for i in range(3)]  # noqa: E731
     assert len(set(files("cold"))) == 1 and len(set(files("warm"))) == 3  # no noise: every draw the same
     assert (reports["cold"]["temperature"], reports["cold"]["flow_steps"]) == (0.0, 3)
+    assert reports["cold"]["oversample"] == DEFAULT_OVERSAMPLE
     assert (reports["warm"]["temperature"], reports["warm"]["flow_steps"]) == (DEFAULT_TEMPERATURE, 3)
     assert cli_main(["complete", str(shape), "--task", "half", "--samples", "2", "--sampler", str(sampler_file),
                      "-o", str(tmp_path / "text"), "--no-metrics", "--temperature", "0.25", "--flow-steps", "2"]) == 0
-    assert "temperature 0.25, 2 flow steps" in capsys.readouterr().out
+    assert f"temperature 0.25, 2 flow steps, {2 * DEFAULT_OVERSAMPLE} drawn" in capsys.readouterr().out
 
 
 def test_the_command_line_s_sampling_defaults_are_the_library_s():
     from poclab.cli import common
 
-    assert (common.DEFAULT_TEMPERATURE, common.DEFAULT_FLOW_STEPS) == (DEFAULT_TEMPERATURE, DEFAULT_STEPS)
+    assert (common.DEFAULT_TEMPERATURE, common.DEFAULT_FLOW_STEPS, common.DEFAULT_OVERSAMPLE) == (
+        DEFAULT_TEMPERATURE, DEFAULT_STEPS, DEFAULT_OVERSAMPLE)
     sampled = SampledCompleter.from_checkpoints()
-    assert (sampled.temperature, sampled.steps) == (DEFAULT_TEMPERATURE, DEFAULT_STEPS)
+    assert (sampled.temperature, sampled.steps, sampled.oversample) == (
+        DEFAULT_TEMPERATURE, DEFAULT_STEPS, DEFAULT_OVERSAMPLE)
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -280,6 +326,8 @@ def test_the_command_line_s_sampling_defaults_are_the_library_s():
     (["--samples", "2", "--temperature", "-1"], "--temperature must be a number >= 0"),
     (["--samples", "2", "--temperature", "nan"], "--temperature must be a number >= 0"),
     (["--samples", "2", "--flow-steps", "0"], "--flow-steps must be at least 1"),
+    (["--oversample", "2"], "--oversample set the flow sampler of --samples K; add --samples K"),
+    (["--samples", "2", "--oversample", "0"], "--oversample must be at least 1"),
 ])
 def test_complete_samples_refuses_bad_input_in_one_line(argv, message, tmp_path, capsys):
     shape = tmp_path / "ball.npz"
@@ -311,7 +359,8 @@ def test_evaluate_with_samples_adds_the_sampler_rows_with_tmd(tmp_path, capsys):
         assert cd("sampler best of 2") <= cd("sampler") and cd("retrieval best of 2") <= cd("retrieval")
         assert rows[("sampler", task)]["metrics"]["tmd"] is not None
         assert rows[("SLT", task)]["metrics"]["tmd"] is None
-    assert report["sampling"] == {"temperature": DEFAULT_TEMPERATURE, "flow_steps": DEFAULT_STEPS}
+    assert report["sampling"] == {"temperature": DEFAULT_TEMPERATURE, "flow_steps": DEFAULT_STEPS,
+                                  "oversample": DEFAULT_OVERSAMPLE}
     assert cli_main(["evaluate", "--data", str(root), "--vae", str(pvae), "--checkpoint", str(slt),
                      "--samples", "0"]) == 2
     assert "positive number of samples" in capsys.readouterr().err

@@ -7,7 +7,8 @@ clock with the process CPU time beside it:
   :meth:`~poclab.models.sampler.FlowSampler.sample`, batch 1), the given tokens already encoded;
 - ``sample_tokens_5``: the same for five samples, drawn as one batch;
 - ``five_samples_end_to_end``: one :meth:`~poclab.complete.sampling.SampledCompleter.sample` call with K = 5, from
-  the SDF grid to five meshes (encode, generation, the decode of the five samples' unknown tiles, marching cubes).
+  the SDF grid to five meshes (encode, the generation of 5 x ``oversample`` candidates and the choice of five
+  spread ones, the decode of the five samples' unknown tiles, marching cubes).
 
 Targets on 2 CPU cores: one sample's tokens within 100 ms, five samples end to end within 1 s.
 """
@@ -40,6 +41,7 @@ def bench_sampler(sampled: SampledCompleter, repeats: int) -> dict[str, Any]:
     targets = {"sample_tokens_1": TARGET_SAMPLE_TOKENS_MS, "five_samples_end_to_end": TARGET_FIVE_SAMPLES_MS}
     return {
         "steps": sampled.steps,
+        "oversample": sampled.oversample,
         "median_ms": stages,
         "median_cpu_ms": {name: cpu for name, (_, cpu) in measured.items()},
         "targets_ms": targets,
@@ -49,7 +51,8 @@ def bench_sampler(sampled: SampledCompleter, repeats: int) -> dict[str, Any]:
 
 def format_sampler(report: dict[str, Any]) -> list[str]:
     """Lines for the terminal summary."""
-    lines = [f"flow sampler ({report['steps']} Euler steps per sample), Half task, median ms:"]
+    lines = [f"flow sampler ({report['steps']} Euler steps per sample, {report['oversample']} candidates per kept "
+             "sample), Half task, median ms:"]
     for name, value in report["median_ms"].items():
         target = report["targets_ms"].get(name)
         verdict = "" if target is None else f"  (target <= {target:g}: {'ok' if value <= target else 'MISSED'})"

@@ -105,25 +105,30 @@ def format_json(value, indent: int = 2, _depth: int = 0) -> str:
     return json.dumps(value)
 
 
-# poclab.models.sampler's DEFAULT_TEMPERATURE and DEFAULT_STEPS, written out so that `poclab --help` does not load
-# torch (tests/test_sampler.py keeps them equal).
+# poclab.models.sampler's DEFAULT_TEMPERATURE and DEFAULT_STEPS and poclab.complete.sampling's DEFAULT_OVERSAMPLE,
+# written out so that `poclab --help` does not load torch (tests/test_sampler.py keeps them equal).
 DEFAULT_TEMPERATURE = 0.5
 DEFAULT_FLOW_STEPS = 8
+DEFAULT_OVERSAMPLE = 4
 
 
 def add_sampling_arguments(parser) -> None:
-    """``--temperature`` and ``--flow-steps``, the flow sampler's two settings, for a command with ``--samples``."""
+    """``--temperature``, ``--flow-steps`` and ``--oversample``, the flow sampler's settings, for ``--samples``."""
     parser.add_argument("--temperature", type=float, metavar="T",
                         help=f"with --samples: scale of the sampler's source noise (default {DEFAULT_TEMPERATURE}; "
                              "0 makes every sample the same, 1 draws from what the sampler learned)")
     parser.add_argument("--flow-steps", type=int, metavar="N",
                         help=f"with --samples: Euler steps per sample (default {DEFAULT_FLOW_STEPS})")
+    parser.add_argument("--oversample", type=int, metavar="M",
+                        help=f"with --samples K > 1: draw M x K candidates and keep K spread ones (default "
+                             f"{DEFAULT_OVERSAMPLE}; 1 keeps the first K draws)")
 
 
 def check_sampling_arguments(args) -> None:
     """PoclabError when a sampler setting is given without ``--samples`` or is out of range."""
     given = [flag for flag, value in (("--sampler", args.sampler), ("--temperature", args.temperature),
-                                      ("--flow-steps", args.flow_steps)) if value is not None]
+                                      ("--flow-steps", args.flow_steps), ("--oversample", args.oversample))
+             if value is not None]
     if given and args.samples is None:
         raise PoclabError(f"{' and '.join(given)} set the flow sampler of --samples K; add --samples K, or drop "
                           f"{'it' if len(given) == 1 else 'them'}")
@@ -131,9 +136,12 @@ def check_sampling_arguments(args) -> None:
         raise PoclabError(f"--temperature must be a number >= 0, got {args.temperature}")
     if args.flow_steps is not None and args.flow_steps < 1:
         raise PoclabError(f"--flow-steps must be at least 1, got {args.flow_steps}")
+    if args.oversample is not None and args.oversample < 1:
+        raise PoclabError(f"--oversample must be at least 1, got {args.oversample}; 1 keeps the first K draws")
 
 
 def sampling_settings(args) -> dict:
-    """The keyword arguments of ``SampledCompleter`` that ``--temperature`` and ``--flow-steps`` set."""
+    """The keyword arguments of ``SampledCompleter`` that ``--temperature``, ``--flow-steps`` and ``--oversample`` set."""
     return {"temperature": DEFAULT_TEMPERATURE if args.temperature is None else args.temperature,
-            "steps": DEFAULT_FLOW_STEPS if args.flow_steps is None else args.flow_steps}
+            "steps": DEFAULT_FLOW_STEPS if args.flow_steps is None else args.flow_steps,
+            "oversample": DEFAULT_OVERSAMPLE if args.oversample is None else args.oversample}

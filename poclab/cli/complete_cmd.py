@@ -9,7 +9,8 @@ The mesh is written in cube coordinates, or in the input mesh's coordinates with
 mean completion, and writes ``OUT/sample_00.obj``, ``OUT/sample_01.obj``, ... into the directory ``-o OUT``. The
 same ``--seed`` gives the same files, byte for byte (it also seeds the random tasks' masks); ``--json`` adds each
 sample's metrics and their diversity (TMD, the mean Chamfer distance between the samples, in CD units).
-``--temperature`` scales the sampler's source noise and ``--flow-steps`` sets its Euler steps per sample.
+``--temperature`` scales the sampler's source noise, ``--flow-steps`` sets its Euler steps per sample and
+``--oversample M`` how many candidates it draws per kept sample (K spread ones of M x K draws).
 """
 
 from __future__ import annotations
@@ -210,6 +211,7 @@ def run_samples(args: argparse.Namespace) -> int:
         "given_tiles": list(result.samples[0].given),
         "temperature": sampled.temperature,
         "flow_steps": sampled.steps,
+        "oversample": sampled.oversample,
         "timings_ms": result.timings,
         "warnings": list(result.samples[0].warnings),
         "diversity": finite_or_none(diversity),
@@ -221,7 +223,8 @@ def run_samples(args: argparse.Namespace) -> int:
         print(format_json(report))
         return 0
     print(f"sampled {k} completions of {args.input} ({args.task}: {len(result.samples[0].given)} of "
-          f"{config.n_tokens} tiles given; temperature {sampled.temperature:g}, {sampled.steps} flow steps) -> "
+          f"{config.n_tokens} tiles given; temperature {sampled.temperature:g}, {sampled.steps} flow steps, "
+          f"{k if k == 1 else k * sampled.oversample} drawn) -> "
           f"{args.out}/, {result.timings['total']:.0f} ms")
     for note in result.samples[0].warnings:
         print(f"warning: {note}")

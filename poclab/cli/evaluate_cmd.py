@@ -20,8 +20,8 @@ paper's numbers of each; its tasks default to Half and Oct, the two the paper ra
 ``--samples K`` adds the rows of sampled completions (``poclab.evaluate.sampled_rows``): ``sampler`` (one sample
 per shape, with ``tmd``, the diversity of its K samples), ``sampler best of K`` and ``retrieval best of K`` (the K
 training shapes nearest at the given tiles), each the one with the lowest CD of its K; ``--bar`` then checks the
-sampler's bar too. ``--temperature`` and ``--flow-steps`` change how the samples are drawn (the defaults are the
-shipped sampler's; the model card says how they were chosen).
+sampler's bar too. ``--temperature``, ``--flow-steps`` and ``--oversample`` change how the samples are drawn (the
+defaults are the shipped sampler's; the model card says how they were chosen).
 
 ``--bar`` checks the project's quality bar for the shipped tiny models on the report
 (:mod:`poclab.evaluate.quality_bar`: the P-VAE's IoU and F1, the SLT's F1 on Half and R50, and on every task a
@@ -190,7 +190,8 @@ def run(args: argparse.Namespace) -> int:
     payload = report.to_json() | {
         "split": args.split, "data": str(root), "preset": completer.config.name, "keep_given": completer.keep_given,
         "runtime": completer.runtime,
-        "sampling": None if sampled is None else {"temperature": sampled.temperature, "flow_steps": sampled.steps},
+        "sampling": None if sampled is None else {
+            "temperature": sampled.temperature, "flow_steps": sampled.steps, "oversample": sampled.oversample},
         "retrieval_data": str(pool_root) if config.baselines else None, "retrieval_shapes": len(pool),
     }
     searched = len(pool) if config.baselines and index is not None else None

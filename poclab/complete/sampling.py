@@ -9,6 +9,13 @@ put somewhere, not averaged away.
 Sample k of seed s is drawn from its own generator (:func:`sample_seed`), so sample 0 of ``k=5`` is the sample of
 ``k=1`` (to float rounding: another batch size sums in another order), and the same seed and K give the same
 bytes. The draws of one call run as one batch through the sampler.
+
+**Spread samples.** Independent draws can repeat one another: where a part's place is open, all K may put it in the
+same place or all leave it out. For K > 1 the completer therefore draws ``oversample`` x K candidates and keeps K of
+them by greedy farthest-point selection in token space (:func:`farthest_point_selection`): the first draw, then
+each time the candidate farthest from those kept. Each kept sample is still one draw of the sampler, and sample 0
+is the same as without the selection; the set of K covers more of what the given tiles allow. The truth plays no
+part in the choice.
 """
 
 from __future__ import annotations
@@ -28,6 +35,8 @@ from poclab.complete.completer import (
 from poclab.complete.shape_input import check_grid, surface_mesh
 from poclab.models.masks import task_mask
 from poclab.models.sampler import DEFAULT_STEPS, DEFAULT_TEMPERATURE, FlowSampler, sample_noise
+
+DEFAULT_OVERSAMPLE = 4  # candidates drawn per kept sample when K > 1 (chosen by measurement: the model card)
 
 # What one sample holds while the others are drawn: the completed grid (float32) and about as much again for its
 # mesh and the decoder's tiles; the memory check of :func:`check_sample_count` uses it.
@@ -60,6 +69,23 @@ def check_sample_count(k, resolution: int, free: int | None = None) -> int:
     return int(k)
 
 
+def farthest_point_selection(features: torch.Tensor, k: int) -> list[int]:
+    """Indices of ``k`` of the M rows of ``features`` [M, F], spread out: row 0 first, then each time the row whose
+    Euclidean distance to the nearest row kept so far is largest (the greedy max-min rule of Gonzalez, 1985; the
+    lowest index on ties). ``k`` must be at most M."""
+    m = features.shape[0]
+    if not 1 <= k <= m:
+        raise ConfigError(f"cannot keep {k} of {m} candidates; ask for between 1 and {m}")
+    flat = features.reshape(m, -1).double()  # double: the distances of near-identical draws stay ordered
+    chosen = [0]
+    nearest = torch.linalg.vector_norm(flat - flat[0], dim=1)  # [M] distance to the nearest kept row
+    for _ in range(k - 1):
+        nxt = int(torch.argmax(nearest))  # argmax returns the first maximum: the lowest index on ties
+        chosen.append(nxt)
+        nearest = torch.minimum(nearest, torch.linalg.vector_norm(flat - flat[nxt], dim=1))
+    return chosen
+
+
 @dataclass(frozen=True)
 class SampleSet:
     """K sampled completions of one input.
@@ -68,9 +94,9 @@ class SampleSet:
         samples: one :class:`~poclab.complete.completer.CompletionResult` per sample, in sample order (its
             ``timings`` hold the sample's own marching cubes; the other stages run for all samples at once).
         tokens: [K, T^3, D] the sampled tokens (the given ones are the encoder means of the input's tiles).
-        seeds: the seed of each sample (:func:`sample_seed`).
-        timings: milliseconds: ``encode``, ``sample`` (the token generation of all K), ``decode`` (all K in one
-            decoder batch), ``marching_cubes`` (summed over the samples) and ``total``.
+        seeds: the seed of each sample (:func:`sample_seed`; with oversampling, the kept candidates' seeds).
+        timings: milliseconds: ``encode``, ``sample`` (the token generation of all candidates and the selection),
+            ``decode`` (all K in one decoder batch), ``marching_cubes`` (summed over the samples) and ``total``.
     """
 
     samples: tuple[CompletionResult, ...]
@@ -89,34 +115,40 @@ class SampledCompleter:
         steps: Euler steps per sample (:data:`~poclab.models.sampler.DEFAULT_STEPS`).
         temperature: scale of the source noise (:meth:`~poclab.models.sampler.FlowSampler.sample`; 1 samples
             the distribution the sampler learned, 0 is deterministic).
+        oversample: candidates drawn per kept sample when K > 1 (the module docstring); 1 keeps the first K draws.
     """
 
     def __init__(self, completer: Completer, sampler: FlowSampler, steps: int = DEFAULT_STEPS,
-                 temperature: float = DEFAULT_TEMPERATURE) -> None:
+                 temperature: float = DEFAULT_TEMPERATURE, oversample: int = DEFAULT_OVERSAMPLE) -> None:
         if not isinstance(steps, int) or steps < 1:
             raise ConfigError(f"steps must be a positive integer, got {steps!r}")
         if not temperature >= 0:
             raise ConfigError(f"the temperature must be >= 0, got {temperature!r}")
+        if isinstance(oversample, bool) or not isinstance(oversample, int) or oversample < 1:
+            raise ConfigError(f"oversample must be a positive integer, got {oversample!r}; 1 keeps every draw")
         self.completer = completer
         self.sampler = sampler.eval()
         self.config = completer.config
         self.steps = steps
         self.temperature = float(temperature)
+        self.oversample = oversample
 
     @classmethod
     def from_checkpoints(cls, pvae_path: str | Path | None = None, sampler_path: str | Path | None = None,
                          slt_path: str | Path | None = None, preset: str | None = None,
-                         steps: int = DEFAULT_STEPS, temperature: float = DEFAULT_TEMPERATURE) -> "SampledCompleter":
+                         steps: int = DEFAULT_STEPS, temperature: float = DEFAULT_TEMPERATURE,
+                         oversample: int = DEFAULT_OVERSAMPLE) -> "SampledCompleter":
         """Load the P-VAE, the sampler and the SLT (the shipped tiny ones when a path is None).
 
         Raises:
             CheckpointError: as :meth:`Completer.from_checkpoints`, for the sampler file as for the SLT's.
         """
-        return cls.over(Completer.from_checkpoints(pvae_path, slt_path, preset), sampler_path, steps, temperature)
+        return cls.over(Completer.from_checkpoints(pvae_path, slt_path, preset), sampler_path, steps, temperature,
+                        oversample)
 
     @classmethod
     def over(cls, completer: Completer, sampler_path: str | Path | None = None, steps: int = DEFAULT_STEPS,
-             temperature: float = DEFAULT_TEMPERATURE) -> "SampledCompleter":
+             temperature: float = DEFAULT_TEMPERATURE, oversample: int = DEFAULT_OVERSAMPLE) -> "SampledCompleter":
         """The sampler at ``sampler_path`` (None: the shipped one) over a loaded ``completer``'s P-VAE.
 
         Raises:
@@ -124,7 +156,7 @@ class SampledCompleter:
         """
         sampler = load_slt_over(completer.config, completer.pvae_path, checkpoint_path(sampler_path, "sampler"),
                                 kind="sampler")
-        return cls(completer, sampler.model, steps, temperature)
+        return cls(completer, sampler.model, steps, temperature, oversample)
 
     @torch.no_grad()
     def sample_tokens(self, tokens: torch.Tensor, mask: np.ndarray, seeds: list[int]) -> torch.Tensor:
@@ -135,7 +167,8 @@ class SampledCompleter:
                                    self.temperature)
 
     def sample(self, sdf: np.ndarray, mask: np.ndarray, k: int = 5, seed: int = 0) -> SampleSet:
-        """K completions of ``sdf`` from its given tiles (``mask`` False), each its own draw.
+        """K completions of ``sdf`` from its given tiles (``mask`` False), each its own draw (for K > 1, K spread
+        ones of ``oversample`` x K draws: the module docstring).
 
         Args:
             sdf: (N, N, N) SDF in cube units; only the given tiles are read.
@@ -157,8 +190,11 @@ class SampledCompleter:
         given = self.completer.encode_grid(sdf, which=~mask)  # [T^3, D], zeros at the unknown tiles
         timings["encode"] = _ms(time.perf_counter() - t0)
         t0 = time.perf_counter()
-        seeds = [sample_seed(seed, i) for i in range(k)]
-        tokens = self.sample_tokens(given, mask, seeds)  # [K, T^3, D]
+        seeds = [sample_seed(seed, i) for i in range(k * self.oversample if k > 1 else 1)]
+        tokens = self.sample_tokens(given, mask, seeds)  # [K * oversample, T^3, D]
+        if len(seeds) > k:  # keep K spread candidates, judged at the unknown tokens only
+            keep = farthest_point_selection(tokens[:, torch.from_numpy(mask)], k)
+            tokens, seeds = tokens[keep], [seeds[i] for i in keep]  # [K, T^3, D]
         timings["sample"] = _ms(time.perf_counter() - t0)
         t0 = time.perf_counter()
         grids = self._decode_unknown(tokens, sdf, mask)  # K (N, N, N) grids
