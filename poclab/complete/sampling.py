@@ -14,8 +14,8 @@ bytes. The draws of one call run as one batch through the sampler.
 same place or all leave it out. For K > 1 the completer therefore draws ``oversample`` x K candidates and keeps K of
 them by greedy farthest-point selection in token space (:func:`farthest_point_selection`): the first draw, then
 each time the candidate farthest from those kept. Each kept sample is still one draw of the sampler, and sample 0
-is the same as without the selection; the set of K covers more of what the given tiles allow. The truth plays no
-part in the choice.
+is the same as without the selection; the K differ more from one another than K independent draws (what that does
+to the best of K: the model card, "Spread samples"). The truth plays no part in the choice.
 """
 
 from __future__ import annotations
