@@ -122,6 +122,7 @@ def test_farthest_point_selection_spreads_points_on_a_line_and_matches_a_naive_l
     line = torch.arange(11.0)[:, None]  # points 0, 1, ..., 10 on a line
     assert farthest_point_selection(line, 3) == [0, 10, 5]  # the first, the far end, then the middle
     assert farthest_point_selection(line, 1) == [0]
+    assert farthest_point_selection(torch.zeros(6, 3), 3) == [0, 1, 2]  # identical draws (temperature 0)
 
     def naive(points, k):  # the rule written out: max over candidates of min over the kept
         kept = [0]
@@ -302,6 +303,7 @@ def test_complete_samples_at_temperature_zero_are_one_shape_and_the_report_says_
     assert len(set(files("cold"))) == 1 and len(set(files("warm"))) == 3  # no noise: every draw the same
     assert (reports["cold"]["temperature"], reports["cold"]["flow_steps"]) == (0.0, 3)
     assert reports["cold"]["oversample"] == DEFAULT_OVERSAMPLE
+    assert len({s["seed"] for s in reports["cold"]["samples"]}) == 3  # identical draws, yet three kept, not one thrice
     assert (reports["warm"]["temperature"], reports["warm"]["flow_steps"]) == (DEFAULT_TEMPERATURE, 3)
     assert cli_main(["complete", str(shape), "--task", "half", "--samples", "2", "--sampler", str(sampler_file),
                      "-o", str(tmp_path / "text"), "--no-metrics", "--temperature", "0.25", "--flow-steps", "2"]) == 0

@@ -72,7 +72,7 @@ def check_sample_count(k, resolution: int, free: int | None = None) -> int:
 def farthest_point_selection(features: torch.Tensor, k: int) -> list[int]:
     """Indices of ``k`` of the M rows of ``features`` [M, F], spread out: row 0 first, then each time the row whose
     Euclidean distance to the nearest row kept so far is largest (the greedy max-min rule of Gonzalez, 1985; the
-    lowest index on ties). ``k`` must be at most M."""
+    lowest index on ties; a row is never kept twice, so identical rows give 0, 1, 2, ...). ``k`` must be at most M."""
     m = features.shape[0]
     if not 1 <= k <= m:
         raise ConfigError(f"cannot keep {k} of {m} candidates; ask for between 1 and {m}")
@@ -80,6 +80,7 @@ def farthest_point_selection(features: torch.Tensor, k: int) -> list[int]:
     chosen = [0]
     nearest = torch.linalg.vector_norm(flat - flat[0], dim=1)  # [M] distance to the nearest kept row
     for _ in range(k - 1):
+        nearest[chosen] = -1.0  # kept rows are out of the running, even where every distance is 0
         nxt = int(torch.argmax(nearest))  # argmax returns the first maximum: the lowest index on ties
         chosen.append(nxt)
         nearest = torch.minimum(nearest, torch.linalg.vector_norm(flat - flat[nxt], dim=1))
