@@ -209,9 +209,7 @@ def run_samples(args: argparse.Namespace) -> int:
         "resolution": config.resolution,
         "tiles": config.n_tokens,
         "given_tiles": list(result.samples[0].given),
-        "temperature": sampled.temperature,
-        "flow_steps": sampled.steps,
-        "oversample": sampled.oversample,
+        **sampled.settings,
         "timings_ms": result.timings,
         "warnings": list(result.samples[0].warnings),
         "diversity": finite_or_none(diversity),
@@ -224,7 +222,7 @@ def run_samples(args: argparse.Namespace) -> int:
         return 0
     print(f"sampled {k} completions of {args.input} ({args.task}: {len(result.samples[0].given)} of "
           f"{config.n_tokens} tiles given; temperature {sampled.temperature:g}, {sampled.steps} flow steps, "
-          f"{k if k == 1 else k * sampled.oversample} drawn) -> "
+          f"{sampled.candidate_count(k)} drawn) -> "
           f"{args.out}/, {result.timings['total']:.0f} ms")
     for note in result.samples[0].warnings:
         print(f"warning: {note}")

@@ -190,8 +190,7 @@ def run(args: argparse.Namespace) -> int:
     payload = report.to_json() | {
         "split": args.split, "data": str(root), "preset": completer.config.name, "keep_given": completer.keep_given,
         "runtime": completer.runtime,
-        "sampling": None if sampled is None else {
-            "temperature": sampled.temperature, "flow_steps": sampled.steps, "oversample": sampled.oversample},
+        "sampling": None if sampled is None else sampled.settings,
         "retrieval_data": str(pool_root) if config.baselines else None, "retrieval_shapes": len(pool),
     }
     searched = len(pool) if config.baselines and index is not None else None

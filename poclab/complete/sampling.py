@@ -134,6 +134,15 @@ class SampledCompleter:
         self.temperature = float(temperature)
         self.oversample = oversample
 
+    def candidate_count(self, k: int) -> int:
+        """How many draws :meth:`sample` makes for ``k`` samples: ``oversample`` x K, or one for K = 1."""
+        return k * self.oversample if k > 1 else 1
+
+    @property
+    def settings(self) -> dict:
+        """How the samples are drawn, as the reports record it: ``temperature``, ``flow_steps``, ``oversample``."""
+        return {"temperature": self.temperature, "flow_steps": self.steps, "oversample": self.oversample}
+
     @classmethod
     def from_checkpoints(cls, pvae_path: str | Path | None = None, sampler_path: str | Path | None = None,
                          slt_path: str | Path | None = None, preset: str | None = None,
@@ -191,7 +200,7 @@ class SampledCompleter:
         given = self.completer.encode_grid(sdf, which=~mask)  # [T^3, D], zeros at the unknown tiles
         timings["encode"] = _ms(time.perf_counter() - t0)
         t0 = time.perf_counter()
-        seeds = [sample_seed(seed, i) for i in range(k * self.oversample if k > 1 else 1)]
+        seeds = [sample_seed(seed, i) for i in range(self.candidate_count(k))]
         tokens = self.sample_tokens(given, mask, seeds)  # [K * oversample, T^3, D]
         if len(seeds) > k:  # keep K spread candidates, judged at the unknown tokens only
             keep = farthest_point_selection(tokens[:, torch.from_numpy(mask)], k)
