@@ -57,6 +57,13 @@ def atomic_write(path: str | os.PathLike, write: Callable[[BinaryIO], object]) -
     return path
 
 
+def is_partial_write(path: str | os.PathLike) -> bool:
+    """Whether ``path`` is named as the temporary file of an :func:`atomic_write` (``.<name>.<random>.tmp``): one
+    in progress in another process, or left by a process that was killed before it could remove it."""
+    name = Path(path).name
+    return name.startswith(".") and name.endswith(".tmp") and name.count(".") >= 3
+
+
 def check_writable(path: str | os.PathLike) -> Path:
     """Raise OSError naming ``path`` unless a file can be written there now.
 

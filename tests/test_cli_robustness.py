@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from completion_helpers import save_small_models, small_config
-from poclab.atomic import atomic_write, check_writable
+from poclab.atomic import atomic_write, check_writable, is_partial_write
 from poclab.cli import main
 from poclab.cli.common import format_json
 from poclab.errors import CheckpointError
@@ -45,6 +45,20 @@ def test_atomic_write_keeps_the_error_of_a_file_the_writer_reads(tmp_path):
     with pytest.raises(FileNotFoundError) as error:
         atomic_write(tmp_path / "out.bin", write)
     assert error.value.filename == str(tmp_path / "source.bin")
+
+
+def test_the_temporary_file_of_a_write_in_progress_is_known_by_its_name(tmp_path):
+    seen = {}
+
+    def write(handle):  # what another process would find in the folder while this write is under way
+        seen.update({p.name: is_partial_write(p) for p in tmp_path.iterdir()})
+        handle.write(b"{}")
+
+    atomic_write(tmp_path / "index.json", write)
+    assert len(seen) == 1 and list(seen.values()) == [True]
+    assert not any(is_partial_write(p) for p in tmp_path.iterdir())  # index.json itself, once in place
+    for name in ("notes.tmp", ".tmp", ".hidden", "index.json", ".index.json"):
+        assert not is_partial_write(tmp_path / name), name
 
 
 def test_check_writable(tmp_path):

@@ -169,6 +169,20 @@ def test_a_mesh_with_no_inside_is_named_and_two_processes_build_one_directory(so
     assert len(ShapeDataset(roots[0], "all")) == 9
 
 
+def test_a_build_starting_while_another_writes_its_first_index_goes_ahead(source, tmp_path):
+    # The moment the two-process test above can hit: the other builder holds the lock and its first index is
+    # still a temporary file. Waiting for the lock is right; refusing the folder as someone else's is not.
+    root = tmp_path / "shared"
+    root.mkdir()
+    (root / ".index.json.k2v9a_1x.tmp").write_bytes(b'{"format": "poc')
+    assert read_index(build_mesh_dataset(source, root, resolution=RES, progress=False))["complete"]
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "index.json.tmp").write_text("not ours")  # not the name of a poclab write
+    with pytest.raises(DatasetError, match="is not empty and is not a poclab data set"):
+        build_mesh_dataset(source, foreign, resolution=RES, progress=False)
+
+
 def test_a_new_category_folder_is_added_and_a_removed_file_leaves(source, tmp_path):
     root = build_mesh_dataset(source, tmp_path / "data", resolution=RES, progress=False)
     (source / "rings").mkdir()

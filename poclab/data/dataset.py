@@ -29,7 +29,7 @@ import numpy as np
 import trimesh
 from tqdm.auto import tqdm
 
-from poclab.atomic import atomic_write
+from poclab.atomic import atomic_write, is_partial_write
 from poclab.data.shapes import CATEGORIES, GENERATOR_VERSION, check_categories, make_shape
 from poclab.errors import DatasetError
 from poclab.geometry.grid import check_resolution
@@ -210,7 +210,9 @@ def _claim(root: Path, settings: dict, index_file: str = INDEX_FILE, read=None, 
             found = ", ".join(f"{k}={index.get(k)!r}" for k in differing)
             raise DatasetError(f"{root} holds a {what} built with other settings ({found}); "
                                "pick another --out or delete that directory")
-    elif root.is_dir() and any(p.name not in (SHAPES_DIR, LOCK_FILE) for p in root.iterdir()):
+    # another process's first index write may be under way: its temporary file is not someone else's data
+    elif root.is_dir() and any(p.name not in (SHAPES_DIR, LOCK_FILE) and not is_partial_write(p)
+                               for p in root.iterdir()):
         raise DatasetError(f"{root} is not empty and is not a poclab {what}; choose a new or empty --out")
 
 
