@@ -199,8 +199,8 @@ def holds_source_files(root: Path, look_at: int = 10_000) -> bool:
 
 
 def _claim(root: Path, settings: dict, index_file: str = INDEX_FILE, read=None, what: str = "data set") -> None:
-    """Refuse (DatasetError) a ``root`` that is not new, empty or a build of these settings (``index_file``, ``read``
-    and ``what`` name another kind of build: a shard, with its own index file and reader)."""
+    """Refuse (DatasetError) a ``root`` that is not new, empty (but for a build's lock, shapes and another builder's
+    temporary first index) or a build of these settings (``index_file``, ``read``, ``what``: those of a shard)."""
     if root.exists() and not root.is_dir():
         raise DatasetError(f"{root} is a file, not a directory; choose another --out")
     if (root / index_file).is_file():
@@ -210,9 +210,7 @@ def _claim(root: Path, settings: dict, index_file: str = INDEX_FILE, read=None, 
             found = ", ".join(f"{k}={index.get(k)!r}" for k in differing)
             raise DatasetError(f"{root} holds a {what} built with other settings ({found}); "
                                "pick another --out or delete that directory")
-    # another process's first index write may be under way: its temporary file is not someone else's data
-    elif root.is_dir() and any(p.name not in (SHAPES_DIR, LOCK_FILE) and not is_partial_write(p)
-                               for p in root.iterdir()):
+    elif root.is_dir() and not all(f.name in (SHAPES_DIR, LOCK_FILE) or is_partial_write(f) for f in root.iterdir()):
         raise DatasetError(f"{root} is not empty and is not a poclab {what}; choose a new or empty --out")
 
 
