@@ -25,6 +25,7 @@ def _read_umask() -> int:
 
 
 _UMASK = _read_umask()
+_TEMP_SUFFIX = ".tmp"  # a temporary file is ``.<name>.<random>`` + this (atomic_write, is_partial_write)
 
 
 def atomic_write(path: str | os.PathLike, write: Callable[[BinaryIO], object]) -> Path:
@@ -35,7 +36,7 @@ def atomic_write(path: str | os.PathLike, write: Callable[[BinaryIO], object]) -
     path = Path(path)
     prefix = f".{path.name}."
     try:
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=prefix, suffix=".tmp")
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=prefix, suffix=_TEMP_SUFFIX)
     except OSError as exc:
         raise _about(exc, path) from None
     try:
@@ -61,7 +62,7 @@ def is_partial_write(path: str | os.PathLike) -> bool:
     """Whether ``path`` is named as the temporary file of an :func:`atomic_write` (``.<name>.<random>.tmp``): one
     in progress in another process, or left by a process that was killed before it could remove it."""
     name = Path(path).name
-    return name.startswith(".") and name.endswith(".tmp") and name.count(".") >= 3
+    return name.startswith(".") and name.endswith(_TEMP_SUFFIX) and name.count(".") >= 3
 
 
 def check_writable(path: str | os.PathLike) -> Path:
