@@ -10,7 +10,8 @@ from completion_helpers import keep_given_tiles, save_small_models, small_comple
 from poclab.data.dataset import ShapeRecord
 from poclab.errors import DatasetError
 from poclab.models.masks import task_mask
-from poclab.evaluate.baselines import RetrievalIndex, input_only, retrieval
+from poclab.complete.retrieval_index import RetrievalIndex
+from poclab.evaluate.baselines import input_only, retrieval
 from poclab.complete.completer import Completer
 from poclab.models.grid_codes import encode_grid
 from poclab.complete.shape_input import partial_sdf

@@ -12,7 +12,7 @@ from completion_helpers import small_completer, sphere_grid, with_surface
 from poclab.errors import MaskError
 from poclab.geometry.metrics import iou
 from poclab.models.masks import task_mask
-from poclab.evaluate.baselines import RetrievalIndex
+from poclab.complete.retrieval_index import RetrievalIndex
 from poclab.evaluate.evaluation import (
     PAPER_COMPLETION, TABLE_METRICS, EvaluationConfig, aggregate, evaluate, mask_seed,
 )

@@ -362,7 +362,7 @@ def test_evaluate_with_samples_adds_the_sampler_rows_with_tmd(tmp_path, capsys):
         assert rows[("sampler", task)]["metrics"]["tmd"] is not None
         assert rows[("SLT", task)]["metrics"]["tmd"] is None
     assert report["sampling"] == {"temperature": DEFAULT_TEMPERATURE, "flow_steps": DEFAULT_STEPS,
-                                  "oversample": DEFAULT_OVERSAMPLE}
+                                  "oversample": DEFAULT_OVERSAMPLE, "neighbours": None}
     assert cli_main(["evaluate", "--data", str(root), "--vae", str(pvae), "--checkpoint", str(slt),
                      "--samples", "0"]) == 2
     assert "positive number of samples" in capsys.readouterr().err

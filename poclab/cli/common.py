@@ -105,15 +105,18 @@ def format_json(value, indent: int = 2, _depth: int = 0) -> str:
     return json.dumps(value)
 
 
-# poclab.models.sampler's DEFAULT_TEMPERATURE and DEFAULT_STEPS and poclab.complete.sampling's DEFAULT_OVERSAMPLE,
-# written out so that `poclab --help` does not load torch (tests/test_sampler.py keeps them equal).
+# poclab.models.sampler's DEFAULT_TEMPERATURE and DEFAULT_STEPS and poclab.complete.sampling's DEFAULT_OVERSAMPLE
+# and DEFAULT_NEIGHBOUR_TIME, written out so that `poclab --help` does not load torch (tests/test_sampler.py keeps
+# them equal).
 DEFAULT_TEMPERATURE = 0.5
 DEFAULT_FLOW_STEPS = 8
 DEFAULT_OVERSAMPLE = 4
+DEFAULT_NEIGHBOUR_TIME = 0.3
 
 
 def add_sampling_arguments(parser) -> None:
-    """``--temperature``, ``--flow-steps`` and ``--oversample``, the flow sampler's settings, for ``--samples``."""
+    """``--temperature``, ``--flow-steps``, ``--oversample``, ``--neighbours`` and ``--neighbour-time``, the flow
+    sampler's settings, for ``--samples``."""
     parser.add_argument("--temperature", type=float, metavar="T",
                         help=f"with --samples: scale of the sampler's source noise (default {DEFAULT_TEMPERATURE}; "
                              "0 makes every sample the same, 1 draws from what the sampler learned)")
@@ -122,12 +125,20 @@ def add_sampling_arguments(parser) -> None:
     parser.add_argument("--oversample", type=int, metavar="M",
                         help=f"with --samples K > 1: draw M x K candidates and keep K spread ones (default "
                              f"{DEFAULT_OVERSAMPLE}; 1 keeps the first K draws)")
+    parser.add_argument("--neighbours", type=Path, metavar="DATA",
+                        help="with --samples K > 1: start samples 1 to K-1 from the K-1 training shapes of this data "
+                             "set nearest at the given tiles (neighbour starts; its latents are encoded once and "
+                             "cached in DATA/cache)")
+    parser.add_argument("--neighbour-time", type=float, metavar="T",
+                        help=f"with --neighbours: the flow time in [0, 1) at which a neighbour start begins "
+                             f"(default {DEFAULT_NEIGHBOUR_TIME}; 0 ignores the neighbour, near 1 keeps it)")
 
 
 def check_sampling_arguments(args) -> None:
     """PoclabError when a sampler setting is given without ``--samples`` or is out of range."""
     given = [flag for flag, value in (("--sampler", args.sampler), ("--temperature", args.temperature),
-                                      ("--flow-steps", args.flow_steps), ("--oversample", args.oversample))
+                                      ("--flow-steps", args.flow_steps), ("--oversample", args.oversample),
+                                      ("--neighbours", args.neighbours), ("--neighbour-time", args.neighbour_time))
              if value is not None]
     if given and args.samples is None:
         raise PoclabError(f"{' and '.join(given)} set the flow sampler of --samples K; add --samples K, or drop "
@@ -138,10 +149,33 @@ def check_sampling_arguments(args) -> None:
         raise PoclabError(f"--flow-steps must be at least 1, got {args.flow_steps}")
     if args.oversample is not None and args.oversample < 1:
         raise PoclabError(f"--oversample must be at least 1, got {args.oversample}; 1 keeps the first K draws")
+    if args.neighbour_time is not None and args.neighbours is None:
+        raise PoclabError("--neighbour-time sets the start of neighbour starts; add --neighbours DATA, or drop it")
+    if args.neighbour_time is not None and not 0 <= args.neighbour_time < 1:
+        raise PoclabError(f"--neighbour-time must be in [0, 1), got {args.neighbour_time}")
 
 
 def sampling_settings(args) -> dict:
-    """The keyword arguments of ``SampledCompleter`` that ``--temperature``, ``--flow-steps`` and ``--oversample`` set."""
+    """The keyword arguments of ``SampledCompleter`` that ``--temperature``, ``--flow-steps``, ``--oversample`` and
+    ``--neighbour-time`` set (the neighbours themselves: :func:`training_latents`)."""
     return {"temperature": DEFAULT_TEMPERATURE if args.temperature is None else args.temperature,
             "steps": DEFAULT_FLOW_STEPS if args.flow_steps is None else args.flow_steps,
-            "oversample": DEFAULT_OVERSAMPLE if args.oversample is None else args.oversample}
+            "oversample": DEFAULT_OVERSAMPLE if args.oversample is None else args.oversample,
+            "neighbour_time": DEFAULT_NEIGHBOUR_TIME if args.neighbour_time is None else args.neighbour_time}
+
+
+def training_latents(root: Path, completer, progress: bool = True):
+    """The P-VAE latents of the train split of the data set ``root`` as a ``RetrievalIndex``, from its cache
+    folder (the one ``poclab train slt`` fills), encoding what the cache lacks; -> (index, data fingerprint)."""
+    from poclab.complete.retrieval_index import RetrievalIndex
+    from poclab.data.dataset import open_split
+    from poclab.errors import DatasetError
+    from poclab.train.cache_keys import dataset_fingerprint
+
+    records = list(open_split(root, "train", completer.config.resolution))
+    if not records:
+        raise DatasetError(f"the train split of {root} holds no shapes; name a data set with training shapes")
+    fingerprint = dataset_fingerprint(records)  # hashes every shape: once, for the cache key and any note
+    index = RetrievalIndex.from_latent_cache(completer, records, Path(root) / "cache", progress=progress,
+                                             data_fingerprint=fingerprint)
+    return index, fingerprint

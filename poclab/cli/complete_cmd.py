@@ -10,7 +10,9 @@ mean completion, and writes ``OUT/sample_00.obj``, ``OUT/sample_01.obj``, ... in
 same ``--seed`` gives the same files, byte for byte (it also seeds the random tasks' masks); ``--json`` adds each
 sample's metrics and their diversity (TMD, the mean Chamfer distance between the samples, in CD units).
 ``--temperature`` scales the sampler's source noise, ``--flow-steps`` sets its Euler steps per sample and
-``--oversample M`` how many candidates it draws per kept sample (K spread ones of M x K draws).
+``--oversample M`` how many candidates it draws per kept sample (K spread ones of M x K draws). ``--neighbours
+DATA`` starts samples 1 to K-1 from the K-1 training shapes of the data set DATA nearest at the given tiles
+(neighbour starts, ``poclab.complete.sampling``), at flow time ``--neighbour-time``.
 """
 
 from __future__ import annotations
@@ -19,8 +21,8 @@ import argparse
 from pathlib import Path
 
 from poclab.cli.common import (
-    add_sampling_arguments, check_has_surface, check_sampling_arguments, finite_or_none, format_json, format_metric,
-    sampling_settings,
+    add_sampling_arguments, check_has_surface, check_sampling_arguments, data_root, finite_or_none, format_json,
+    format_metric, sampling_settings, training_latents,
 )
 from poclab.errors import PoclabError, SDFError
 from poclab.geometry.metrics import MetricConfig, compute_metrics
@@ -162,6 +164,7 @@ def sample_names(k: int) -> list[str]:
 
 def run_samples(args: argparse.Namespace) -> int:
     """``complete --samples K``: K sampled completions into the directory ``-o``, with their metrics and TMD."""
+    from poclab.complete.completer import Completer
     from poclab.complete.sampling import SampledCompleter, check_sample_count
     from poclab.complete.shape_input import partial_mesh, surface_mesh
     from poclab.geometry.diversity import mesh_tmd
@@ -178,9 +181,12 @@ def run_samples(args: argparse.Namespace) -> int:
     if not args.out.parent.exists():
         raise PoclabError(f"-o {args.out}: directory {args.out.parent} does not exist; create it first")
     metric_config = None if args.no_metrics else MetricConfig(points=args.points, seed=args.seed)
-    sampled = SampledCompleter.from_checkpoints(args.vae, args.sampler, args.checkpoint, **sampling_settings(args))
-    config = sampled.config
+    completer = Completer.from_checkpoints(args.vae, args.checkpoint)
+    config = completer.config
     k = check_sample_count(args.samples, config.resolution)  # before the shape is read (a mesh takes seconds)
+    neighbours = None if args.neighbours is None else training_latents(data_root(args.neighbours, config.resolution),
+                                                                        completer)[0]
+    sampled = SampledCompleter.over(completer, args.sampler, **sampling_settings(args), neighbours=neighbours)
     shape = load_input(args, config.resolution)
     mask = task_mask(args.task, config.tiles_per_axis, args.seed)
     result = sampled.sample(shape.sdf, mask, k, seed=args.seed)
@@ -213,16 +219,19 @@ def run_samples(args: argparse.Namespace) -> int:
         "timings_ms": result.timings,
         "warnings": list(result.samples[0].warnings),
         "diversity": finite_or_none(diversity),
-        "samples": [{"output": out, "seed": seed, "faces": int(len(s.mesh.faces)),
+        "samples": [{"output": out, "seed": seed, "start": start, "faces": int(len(s.mesh.faces)),
                      "metrics": None if not metrics else {m: finite_or_none(v) for m, v in metrics[i].items()}}
-                    for i, (out, seed, s) in enumerate(zip(outputs, result.seeds, result.samples))],
+                    for i, (out, seed, start, s) in enumerate(zip(outputs, result.seeds, result.starts,
+                                                                  result.samples))],
     }
     if args.json:
         print(format_json(report))
         return 0
+    from_neighbours = sum(start is not None for start in result.starts)
+    started = f", {from_neighbours} started from neighbours" if from_neighbours else ""
     print(f"sampled {k} completions of {args.input} ({args.task}: {len(result.samples[0].given)} of "
           f"{config.n_tokens} tiles given; temperature {sampled.temperature:g}, {sampled.steps} flow steps, "
-          f"{sampled.candidate_count(k)} drawn) -> "
+          f"{sampled.candidate_count(k)} drawn{started}) -> "
           f"{args.out}/, {result.timings['total']:.0f} ms")
     for note in result.samples[0].warnings:
         print(f"warning: {note}")

@@ -40,7 +40,7 @@ from pathlib import Path
 from poclab.atomic import atomic_write, check_writable
 from poclab.cli.common import (
     add_sampling_arguments, check_output_file, check_sampling_arguments, data_root, embedded_dataset, format_json,
-    sampling_settings,
+    sampling_settings, training_latents,
 )
 from poclab.cli.complete_cmd import KEEP_GIVEN, RUNTIME_HELP, RUNTIMES
 from poclab.errors import PoclabError
@@ -102,8 +102,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from poclab.data.dataset import open_split
     from poclab.errors import DatasetError
-    from poclab.evaluate.baselines import RetrievalIndex
-    from poclab.train.cache_keys import dataset_fingerprint
     from poclab.complete.completer import Completer
     from poclab.evaluate.evaluation import EvaluationConfig, evaluate
     from poclab.evaluate.quality_bar import check_quality_bar
@@ -168,32 +166,36 @@ def run(args: argparse.Namespace) -> int:
     if not records:
         raise DatasetError(f"the {args.split} split of {root} holds no shapes; pick another --split or --data")
 
-    index, pool = None, []
+    index = None
     pool_root = data_root(args.retrieval_data, resolution) if args.retrieval_data else root
     if config.baselines:
-        pool = list(open_split(pool_root, "train", completer.config.resolution))
-        if not pool:
+        if not any(True for _ in open_split(pool_root, "train", resolution)):
             raise DatasetError(f"the train split of {pool_root} holds no shapes for the retrieval baseline; pass "
                                "--retrieval-data with a data set that has training shapes, or --no-baselines")
-        fingerprint = dataset_fingerprint(pool)  # hashes every shape: once, for the note and the cache
-        _note_other_training_set(args.checkpoint, fingerprint, len(pool), pool_root)
         # The same cache directory as `poclab train slt`, so the latents the SLT trained on are reused.
-        index = RetrievalIndex.from_latent_cache(completer, pool, pool_root / "cache", data_fingerprint=fingerprint)
+        index, fingerprint = training_latents(pool_root, completer)
+        _note_other_training_set(args.checkpoint, fingerprint, len(index.shape_ids), pool_root)
     sampled = None
     if args.samples is not None:
         from poclab.complete.sampling import SampledCompleter, check_sample_count
 
         check_sample_count(args.samples, resolution)
-        sampled = SampledCompleter.over(completer, args.sampler, **sampling_settings(args))
+        neighbours = None
+        if args.neighbours is not None:
+            neighbour_root = data_root(args.neighbours, resolution)
+            neighbours = index if index is not None and neighbour_root == pool_root else (
+                training_latents(neighbour_root, completer)[0])
+        sampled = SampledCompleter.over(completer, args.sampler, **sampling_settings(args), neighbours=neighbours)
     report = evaluate(completer, records, config, retrieval_index=index, slt_ad=variants, sampled=sampled)
 
     payload = report.to_json() | {
         "split": args.split, "data": str(root), "preset": completer.config.name, "keep_given": completer.keep_given,
         "runtime": completer.runtime,
         "sampling": None if sampled is None else sampled.settings,
-        "retrieval_data": str(pool_root) if config.baselines else None, "retrieval_shapes": len(pool),
+        "retrieval_data": str(pool_root) if config.baselines else None,
+        "retrieval_shapes": 0 if index is None else len(index.shape_ids),
     }
-    searched = len(pool) if config.baselines and index is not None else None
+    searched = len(index.shape_ids) if config.baselines and index is not None else None
     bar = check_quality_bar(report.rows, searched) if args.bar else None
     if bar is not None:
         payload["quality_bar"] = bar.to_json()

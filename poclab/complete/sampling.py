@@ -16,6 +16,15 @@ them by greedy farthest-point selection in token space (:func:`farthest_point_se
 each time the candidate farthest from those kept. Each kept sample is still one draw of the sampler, and sample 0
 is the same as without the selection; the K differ more from one another than K independent draws (what that does
 to the best of K: the model card, "Spread samples"). The truth plays no part in the choice.
+
+**Neighbour starts.** Given the P-VAE latents of a set of training shapes (a
+:class:`~poclab.complete.retrieval_index.RetrievalIndex`, ``neighbours=``), samples 1 to K - 1 start instead from
+the K - 1 training shapes nearest at the given tiles, nearest first: the flow begins at time ``neighbour_time`` on
+the straight path from the sample's noise to that shape's tokens (SDEdit, Meng et al. 2022;
+:meth:`~poclab.models.sampler.FlowSampler.sample`) and carries it to a completion of this input. Sample 0 is still
+a draw from noise alone, the same as without neighbours. A retrieved shape brings whole parts where the given tiles
+leave their place open; the flow fits it to the given tiles. The truth plays no part here either: only the given
+tiles choose the neighbours (what this does to the best of K: the model card, "Neighbour starts").
 """
 
 from __future__ import annotations
@@ -32,11 +41,13 @@ from poclab.errors import ConfigError
 from poclab.complete.completer import (
     CompletionResult, Completer, check_model_output, checkpoint_path, load_slt_over, _ms,
 )
+from poclab.complete.retrieval_index import RetrievalIndex
 from poclab.complete.shape_input import check_grid, surface_mesh
 from poclab.models.masks import task_mask
 from poclab.models.sampler import DEFAULT_STEPS, DEFAULT_TEMPERATURE, FlowSampler, sample_noise
 
 DEFAULT_OVERSAMPLE = 4  # candidates drawn per kept sample when K > 1 (chosen by measurement: the model card)
+DEFAULT_NEIGHBOUR_TIME = 0.3  # the flow time at which neighbour starts begin (chosen by measurement: the model card)
 
 # What one sample holds while the others are drawn: the completed grid (float32) and about as much again for its
 # mesh and the decoder's tiles; the memory check of :func:`check_sample_count` uses it.
@@ -96,6 +107,8 @@ class SampleSet:
             ``timings`` hold the sample's own marching cubes; the other stages run for all samples at once).
         tokens: [K, T^3, D] the sampled tokens (the given ones are the encoder means of the input's tiles).
         seeds: the seed of each sample (:func:`sample_seed`; with oversampling, the kept candidates' seeds).
+        starts: per sample, the id of the training shape it started from (neighbour starts), or None for a
+            draw from noise alone.
         timings: milliseconds: ``encode``, ``sample`` (the token generation of all candidates and the selection),
             ``decode`` (all K in one decoder batch), ``marching_cubes`` (summed over the samples) and ``total``.
     """
@@ -104,6 +117,7 @@ class SampleSet:
     tokens: torch.Tensor
     seeds: tuple[int, ...]
     timings: dict[str, float]
+    starts: tuple[str | None, ...] = ()
 
 
 class SampledCompleter:
@@ -117,48 +131,65 @@ class SampledCompleter:
         temperature: scale of the source noise (:meth:`~poclab.models.sampler.FlowSampler.sample`; 1 samples
             the distribution the sampler learned, 0 is deterministic).
         oversample: candidates drawn per kept sample when K > 1 (the module docstring); 1 keeps the first K draws.
+        neighbours: the latents of training shapes for neighbour starts (the module docstring), or None. With
+            them, K samples are K draws (``oversample`` does not apply).
+        neighbour_time: the flow time in [0, 1) at which a neighbour start begins: 0 ignores the neighbour, near
+            1 keeps it nearly as it is.
     """
 
     def __init__(self, completer: Completer, sampler: FlowSampler, steps: int = DEFAULT_STEPS,
-                 temperature: float = DEFAULT_TEMPERATURE, oversample: int = DEFAULT_OVERSAMPLE) -> None:
+                 temperature: float = DEFAULT_TEMPERATURE, oversample: int = DEFAULT_OVERSAMPLE,
+                 neighbours: RetrievalIndex | None = None, neighbour_time: float = DEFAULT_NEIGHBOUR_TIME) -> None:
         if not isinstance(steps, int) or steps < 1:
             raise ConfigError(f"steps must be a positive integer, got {steps!r}")
         if not temperature >= 0:
             raise ConfigError(f"the temperature must be >= 0, got {temperature!r}")
         if isinstance(oversample, bool) or not isinstance(oversample, int) or oversample < 1:
             raise ConfigError(f"oversample must be a positive integer, got {oversample!r}; 1 keeps every draw")
+        if not 0 <= neighbour_time < 1:
+            raise ConfigError(f"neighbour_time must be in [0, 1), got {neighbour_time!r}")
         self.completer = completer
         self.sampler = sampler.eval()
         self.config = completer.config
         self.steps = steps
         self.temperature = float(temperature)
         self.oversample = oversample
+        self.neighbours = neighbours
+        self.neighbour_time = float(neighbour_time)
 
     def candidate_count(self, k: int) -> int:
-        """How many draws :meth:`sample` makes for ``k`` samples: ``oversample`` x K, or one for K = 1."""
-        return k * self.oversample if k > 1 else 1
+        """How many draws :meth:`sample` makes for ``k`` samples: ``oversample`` x K, or one for K = 1 (K with
+        neighbour starts)."""
+        return k * self.oversample if k > 1 and self.neighbours is None else k
 
     @property
     def settings(self) -> dict:
-        """How the samples are drawn, as the reports record it: ``temperature``, ``flow_steps``, ``oversample``."""
-        return {"temperature": self.temperature, "flow_steps": self.steps, "oversample": self.oversample}
+        """How the samples are drawn, as the reports record it: ``temperature``, ``flow_steps``, ``oversample``
+        and ``neighbours`` (None, or the number of training shapes and the start time of neighbour starts)."""
+        neighbours = None if self.neighbours is None else {"shapes": len(self.neighbours.shape_ids),
+                                                           "start_time": self.neighbour_time}
+        return {"temperature": self.temperature, "flow_steps": self.steps, "oversample": self.oversample,
+                "neighbours": neighbours}
 
     @classmethod
     def from_checkpoints(cls, pvae_path: str | Path | None = None, sampler_path: str | Path | None = None,
                          slt_path: str | Path | None = None, preset: str | None = None,
                          steps: int = DEFAULT_STEPS, temperature: float = DEFAULT_TEMPERATURE,
-                         oversample: int = DEFAULT_OVERSAMPLE) -> "SampledCompleter":
+                         oversample: int = DEFAULT_OVERSAMPLE, neighbours: RetrievalIndex | None = None,
+                         neighbour_time: float = DEFAULT_NEIGHBOUR_TIME) -> "SampledCompleter":
         """Load the P-VAE, the sampler and the SLT (the shipped tiny ones when a path is None).
 
         Raises:
             CheckpointError: as :meth:`Completer.from_checkpoints`, for the sampler file as for the SLT's.
         """
         return cls.over(Completer.from_checkpoints(pvae_path, slt_path, preset), sampler_path, steps, temperature,
-                        oversample)
+                        oversample, neighbours, neighbour_time)
 
     @classmethod
     def over(cls, completer: Completer, sampler_path: str | Path | None = None, steps: int = DEFAULT_STEPS,
-             temperature: float = DEFAULT_TEMPERATURE, oversample: int = DEFAULT_OVERSAMPLE) -> "SampledCompleter":
+             temperature: float = DEFAULT_TEMPERATURE, oversample: int = DEFAULT_OVERSAMPLE,
+             neighbours: RetrievalIndex | None = None,
+             neighbour_time: float = DEFAULT_NEIGHBOUR_TIME) -> "SampledCompleter":
         """The sampler at ``sampler_path`` (None: the shipped one) over a loaded ``completer``'s P-VAE.
 
         Raises:
@@ -166,17 +197,28 @@ class SampledCompleter:
         """
         sampler = load_slt_over(completer.config, completer.pvae_path, checkpoint_path(sampler_path, "sampler"),
                                 kind="sampler")
-        return cls(completer, sampler.model, steps, temperature, oversample)
+        return cls(completer, sampler.model, steps, temperature, oversample, neighbours, neighbour_time)
 
     @torch.no_grad()
-    def sample_tokens(self, tokens: torch.Tensor, mask: np.ndarray, seeds: list[int]) -> torch.Tensor:
-        """Tokens [T^3, D] (read at the given tiles) and mask (T^3,) -> [len(seeds), T^3, D] sampled tokens."""
+    def sample_tokens(self, tokens: torch.Tensor, mask: np.ndarray, seeds: list[int],
+                      starts: torch.Tensor | None = None) -> torch.Tensor:
+        """Tokens [T^3, D] (read at the given tiles) and mask (T^3,) -> [len(seeds), T^3, D] sampled tokens.
+
+        ``starts`` [len(seeds) - 1, T^3, D]: the neighbours' tokens that samples 1, 2, ... start from (sample 0
+        starts from noise alone), at :attr:`neighbour_time`.
+        """
         k, (t, d) = len(seeds), tokens.shape
         mask_t = torch.from_numpy(np.asarray(mask, bool))[None].expand(k, t)  # [K, T^3]
+        start, start_time = None, 0.0
+        if starts is not None:
+            start = torch.cat([torch.zeros(1, t, d, dtype=starts.dtype), starts])  # [K, T^3, D]; row 0 unused
+            start_time = torch.full((k,), self.neighbour_time)
+            start_time[0] = 0.0
         return self.sampler.sample(tokens[None].expand(k, t, d), mask_t, sample_noise(seeds, (t, d)), self.steps,
-                                   self.temperature)
+                                   self.temperature, start, start_time)
 
-    def sample(self, sdf: np.ndarray, mask: np.ndarray, k: int = 5, seed: int = 0) -> SampleSet:
+    def sample(self, sdf: np.ndarray, mask: np.ndarray, k: int = 5, seed: int = 0,
+               exclude_id: str | None = None) -> SampleSet:
         """K completions of ``sdf`` from its given tiles (``mask`` False), each its own draw (for K > 1, K spread
         ones of ``oversample`` x K draws: the module docstring).
 
@@ -185,10 +227,13 @@ class SampledCompleter:
             mask: (T^3,) or (T, T, T) bool, True = unknown.
             k: how many samples.
             seed: the seed of the draws; the same seed gives the same samples, bit for bit.
+            exclude_id: with neighbour starts, a training shape never to start from (the input's own id, when
+                the input may be one of them).
 
         Raises:
             ResolutionError, MaskError: as :meth:`Completer.complete`.
-            ConfigError: ``k`` is not a positive integer, or K grids would not fit in memory.
+            ConfigError: ``k`` is not a positive integer, K grids would not fit in memory, or the neighbours
+                hold fewer than K - 1 shapes.
         """
         start = time.perf_counter()
         k = check_sample_count(k, self.config.resolution)
@@ -201,7 +246,16 @@ class SampledCompleter:
         timings["encode"] = _ms(time.perf_counter() - t0)
         t0 = time.perf_counter()
         seeds = [sample_seed(seed, i) for i in range(self.candidate_count(k))]
-        tokens = self.sample_tokens(given, mask, seeds)  # [K * oversample, T^3, D]
+        starts = (None,) * k
+        if self.neighbours is not None and k > 1:
+            nearest = self.neighbours.nearest_k(given.numpy(), mask, k - 1, exclude_id)  # chosen by the given tiles
+            if len(nearest) < k - 1:
+                raise ConfigError(f"{k} samples start K - 1 = {k - 1} of them from neighbours, but the neighbours "
+                                  f"hold {len(nearest)} other shapes; ask for at most {len(nearest) + 1} samples")
+            starts = (None, *(self.neighbours.shape_ids[j] for j in nearest))
+            tokens = self.sample_tokens(given, mask, seeds, torch.from_numpy(self.neighbours.tokens[nearest]))
+        else:
+            tokens = self.sample_tokens(given, mask, seeds)  # [K * oversample, T^3, D]
         if len(seeds) > k:  # keep K spread candidates, judged at the unknown tokens only
             keep = farthest_point_selection(tokens[:, torch.from_numpy(mask)], k)
             tokens, seeds = tokens[keep], [seeds[i] for i in keep]  # [K, T^3, D]
@@ -222,7 +276,7 @@ class SampledCompleter:
                                             own, warnings))
         timings = {key: round(value, 3) for key, value in timings.items()}
         timings["total"] = _ms(time.perf_counter() - start)
-        return SampleSet(tuple(samples), tokens, tuple(seeds), timings)
+        return SampleSet(tuple(samples), tokens, tuple(seeds), timings, starts)
 
     def _decode_unknown(self, tokens: torch.Tensor, sdf: np.ndarray, mask: np.ndarray) -> list[np.ndarray]:
         """[K, T^3, D] tokens -> K grids: ``sdf`` with its unknown tiles decoded, all K in one decoder batch."""

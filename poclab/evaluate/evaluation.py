@@ -43,7 +43,8 @@ from poclab.errors import MaskError
 from poclab.geometry.metrics import MetricConfig, compute_metrics, table_units
 from poclab.geometry.surface_sampling import DEFAULT_POINTS
 from poclab.models.masks import TASKS, task_mask
-from poclab.evaluate.baselines import RetrievalIndex, input_only, retrieval
+from poclab.complete.retrieval_index import RetrievalIndex
+from poclab.evaluate.baselines import input_only, retrieval
 from poclab.complete.completer import Completer
 from poclab.complete.shape_input import partial_mesh, surface_mesh
 from poclab.complete.slt_ad import AD_PLUS_AD, PAPER_SLT_AD, SLT_AD, SLT_PLUS_AD, VariantCompleter

@@ -20,7 +20,8 @@ from typing import Callable
 import numpy as np
 
 from poclab.complete.sampling import SampledCompleter
-from poclab.evaluate.baselines import RetrievalIndex, retrieval_k
+from poclab.complete.retrieval_index import RetrievalIndex
+from poclab.evaluate.baselines import retrieval_k
 from poclab.geometry.diversity import mesh_tmd
 from poclab.geometry.metrics import MetricConfig, compute_metrics
 
@@ -52,7 +53,7 @@ def sampled_rows(
     score: Callable[[str, dict], None] = lambda method, metrics: None,
 ) -> None:
     """Score the rows of the module docstring for one shape and mask; ``score(method, metrics)`` records each."""
-    samples = sampled.sample(gt_sdf, mask, k, seed=seed).samples
+    samples = sampled.sample(gt_sdf, mask, k, seed=seed, exclude_id=exclude_id).samples
     scored = [compute_metrics(s.mesh, gt_mesh, partial, s.sdf, gt_sdf, metric_config) for s in samples]
     tmd = mesh_tmd([s.mesh for s in samples], gt_mesh, metric_config.points, metric_config.seed)
     score(SAMPLER, {**scored[0], "tmd": tmd})

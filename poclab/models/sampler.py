@@ -84,7 +84,7 @@ class FlowSampler(nn.Module):
     @torch.no_grad()
     def sample(
         self, tokens: torch.Tensor, mask: torch.Tensor, noise: torch.Tensor, steps: int = DEFAULT_STEPS,
-        temperature: float = 1.0,
+        temperature: float = 1.0, start: torch.Tensor | None = None, start_time: torch.Tensor | float = 0.0,
     ) -> torch.Tensor:
         """Tokens [B, T, D] with their unknown positions (``mask`` [B, T] True) drawn from ``noise`` [B, T, D].
 
@@ -92,16 +92,27 @@ class FlowSampler(nn.Module):
         scaled by :attr:`noise_scale` and by ``temperature`` here: below 1 the draws start closer to the middle of
         the source distribution, trading diversity for samples nearer the likeliest completions (as the
         temperature of a language model does). The given positions are returned as ``tokens`` has them.
+
+        ``start`` [B, T, D] and ``start_time`` (a float or [B] in [0, 1)) start the flow part-way, as SDEdit
+        (Meng et al. 2022) does: from ``x_t0 = (1 - t0) x0 + t0 start``, the point of the straight path from the
+        noise x0 to ``start`` at time t0, and the ``steps`` Euler steps cover t0 to 1. A row with t0 = 0 is a draw
+        from noise alone, whatever ``start`` holds there.
         """
         if steps < 1:
             raise ConfigError(f"a sample needs at least one flow step, got steps={steps}")
         if not temperature >= 0:
             raise ConfigError(f"the temperature must be >= 0, got {temperature}")
-        state = noise * self.noise_scale * temperature  # x0, [B, T, D]
         b = tokens.shape[0]
+        t0 = torch.as_tensor(start_time, dtype=torch.float32).expand(b)  # [B]
+        if not bool(((t0 >= 0) & (t0 < 1)).all()):
+            raise ConfigError(f"a flow starts at a time in [0, 1), got {start_time}")
+        state = noise * self.noise_scale * temperature  # x0, [B, T, D]
+        if start is not None:
+            w = t0.to(state.dtype)[:, None, None]  # [B, 1, 1]
+            state = (1 - w) * state + w * start.to(state.dtype)  # x_t0
         for i in range(steps):
-            t = i / steps
-            x1_hat = self(tokens, mask, state, torch.full((b,), t))  # [B, T, D]
+            t = t0 + (1 - t0) * (i / steps)  # [B]
+            x1_hat = self(tokens, mask, state, t)  # [B, T, D]
             state = x1_hat if i == steps - 1 else state + (x1_hat - state) / (steps - i)  # dt / (1 - t)
         return torch.where(mask[..., None], state, tokens)
 
