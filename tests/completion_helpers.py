@@ -17,6 +17,7 @@ from poclab.geometry.tiles import grid_to_tiles, tiles_to_grid
 from poclab.models.checkpoint import save_checkpoint
 from poclab.models.config import ModelConfig, PVAEConfig, SLTConfig
 from poclab.models.pvae import PVAE
+from poclab.models.sampler import FlowSampler
 from poclab.models.slt import SLT
 from poclab.complete.completer import Completer
 
@@ -40,6 +41,30 @@ def save_small_models(directory: Path, seed: int = 0) -> tuple[Path, Path]:
     pvae = save_checkpoint(directory / "pvae.pt", completer.pvae, completer.config, kind="pvae")
     slt = save_checkpoint(directory / "slt.pt", completer.slt, completer.config, kind="slt")
     return pvae, slt
+
+
+def perturbed(sampler: FlowSampler, seed: int = 0) -> FlowSampler:
+    """``sampler`` with random weights in its state and time inputs (which start at zero), so that draws differ."""
+    generator = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for layer in (sampler.state_in, sampler.time_mlp[2]):
+            layer.weight.copy_(0.05 * torch.randn(layer.weight.shape, generator=generator))
+    return sampler.eval()
+
+
+def small_data_set_and_sampler(directory: Path) -> tuple[Path, Path, Path, Path]:
+    """A data set of four shapes at 32^3 (two train, two test) and the checkpoints of :func:`save_small_models`
+    with a perturbed sampler over them; -> (data set, pvae path, slt path, sampler path)."""
+    from poclab.data.dataset import build_dataset
+    from poclab.models.checkpoint import load_checkpoint
+
+    root = build_dataset(directory / "ds", count=4, resolution=32, categories=("vase", "mug"),
+                         splits=(0.5, 0.0, 0.5), progress=False)
+    pvae, slt = save_small_models(directory)
+    small = load_checkpoint(slt, "slt")
+    sampler = save_checkpoint(directory / "sampler.pt", perturbed(FlowSampler.from_slt(small.model)), small.config,
+                              "sampler")
+    return Path(root), pvae, slt, sampler
 
 
 def sphere_grid(resolution: int, radius: float, center=(0.0, 0.0, 0.0)) -> np.ndarray:

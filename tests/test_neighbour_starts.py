@@ -16,7 +16,6 @@ from poclab.complete.retrieval_index import RetrievalIndex
 from poclab.complete.sampling import DEFAULT_NEIGHBOUR_TIME, SampledCompleter, sample_seed
 from poclab.errors import ConfigError
 from poclab.geometry.tiles import grid_to_tiles
-from poclab.models.checkpoint import load_checkpoint, save_checkpoint
 from poclab.models.config import SLTConfig
 from poclab.models.masks import task_mask
 from poclab.models.sampler import FlowSampler, sample_noise
@@ -129,16 +128,10 @@ def test_the_command_line_s_neighbour_time_is_the_library_s():
 
 
 def test_complete_and_evaluate_start_samples_from_the_neighbours_of_a_data_set(tmp_path, capsys):
-    from completion_helpers import save_small_models
-    from poclab.data.dataset import build_dataset, open_split
-    from test_sampler import perturbed
+    from completion_helpers import small_data_set_and_sampler
+    from poclab.data.dataset import open_split
 
-    root = build_dataset(tmp_path / "ds", count=4, resolution=32, categories=("vase", "mug"),
-                         splits=(0.5, 0.0, 0.5), progress=False)
-    pvae, slt = save_small_models(tmp_path)
-    small = load_checkpoint(slt, "slt")
-    sampler = save_checkpoint(tmp_path / "sampler.pt", perturbed(FlowSampler.from_slt(small.model)), small.config,
-                              "sampler")
+    root, pvae, slt, sampler = small_data_set_and_sampler(tmp_path)
     models = ["--vae", str(pvae), "--checkpoint", str(slt), "--sampler", str(sampler)]
     train_ids = {r.id for r in open_split(root, "train", 32)}
     test_shape = next(iter(open_split(root, "test", 32)))

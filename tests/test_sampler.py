@@ -29,16 +29,8 @@ from poclab.train.engine import LossLog
 from poclab.train.train_sampler import SamplerTrainConfig, initial_sampler, train_sampler
 from poclab.train.train_slt import SLTTrainConfig, train_slt
 from poclab.train.train_vae import VAETrainConfig, train_vae
+from completion_helpers import perturbed, small_data_set_and_sampler
 from conftest import sphere_sdf_grid, small_config
-
-
-def perturbed(sampler: FlowSampler, seed: int = 0) -> FlowSampler:
-    """``sampler`` with random weights in its state and time inputs (which start at zero), so that draws differ."""
-    generator = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        for layer in (sampler.state_in, sampler.time_mlp[2]):
-            layer.weight.copy_(0.05 * torch.randn(layer.weight.shape, generator=generator))
-    return sampler.eval()
 
 
 @pytest.fixture(scope="module")
@@ -340,15 +332,7 @@ def test_complete_samples_refuses_bad_input_in_one_line(argv, message, tmp_path,
 
 
 def test_evaluate_with_samples_adds_the_sampler_rows_with_tmd(tmp_path, capsys):
-    from completion_helpers import save_small_models
-    from poclab.data.dataset import build_dataset
-
-    root = build_dataset(tmp_path / "ds", count=4, resolution=32, categories=("vase", "mug"),
-                         splits=(0.5, 0.0, 0.5), progress=False)
-    pvae, slt = save_small_models(tmp_path)
-    small = load_checkpoint(slt, "slt")
-    sampler = save_checkpoint(tmp_path / "sampler.pt", perturbed(FlowSampler.from_slt(small.model)), small.config,
-                              "sampler")
+    root, pvae, slt, sampler = small_data_set_and_sampler(tmp_path)
     code = cli_main(["evaluate", "--data", str(root), "--vae", str(pvae), "--checkpoint", str(slt), "--split", "test",
                      "--tasks", "half,r50", "--samples", "2", "--sampler", str(sampler), "--points", "300", "--json"])
     assert code == 0
