@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from completion_helpers import small_completer
+from completion_helpers import small_completer, sphere_grid
 from poclab.geometry.grid import cell_centers
 from poclab.bench import models as benchmark_models
 from poclab.bench.models import bench_tiny, benchmark_shape, format_report, median_ms
@@ -104,3 +104,11 @@ def test_bench_sampler_reports_its_three_timings_against_the_targets():
     text = "\n".join(format_sampler(report))
     assert "2 Euler steps" in text and "five_samples_end_to_end" in text
     assert report["oversample"] == DEFAULT_OVERSAMPLE and "candidates per kept" in text
+    from poclab.complete.retrieval_index import RetrievalIndex
+
+    balls = [(f"ball{i}", sphere_grid(32, 0.3 + 0.1 * i)) for i in range(4)]
+    started = bench_sampler(SampledCompleter(completer, FlowSampler.from_slt(completer.slt), steps=2), repeats=1,
+                            neighbours=RetrievalIndex.from_grids(completer, balls, progress=False))
+    assert started["median_ms"]["five_samples_neighbour_starts"] > 0
+    assert started["meets_targets"]["five_samples_neighbour_starts"] == (
+        started["median_ms"]["five_samples_neighbour_starts"] <= 1000.0)

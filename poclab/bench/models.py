@@ -146,8 +146,13 @@ def run_benchmark(args) -> int:
         from poclab.bench.sampling import bench_sampler
         from poclab.complete.sampling import SampledCompleter
 
+        neighbours = None
+        if getattr(args, "neighbours", None) is not None:
+            from poclab.complete.retrieval_index import RetrievalIndex
+
+            neighbours = RetrievalIndex.from_training_split(completer, args.neighbours)
         print("bench: sampled completions with the flow sampler ...", file=sys.stderr, flush=True)
-        report["sampler"] = bench_sampler(SampledCompleter.over(completer, sampler_path), repeats)
+        report["sampler"] = bench_sampler(SampledCompleter.over(completer, sampler_path), repeats, neighbours)
     print("bench: one forward pass of the paper-size SLT on this CPU (random weights, about 2 GB) ...",
           file=sys.stderr, flush=True)
     report["paper"] = bench_paper_slt(max(1, min(repeats, 3)))

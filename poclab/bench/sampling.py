@@ -8,7 +8,9 @@ clock with the process CPU time beside it:
 - ``sample_tokens_5``: the same for five samples, drawn as one batch;
 - ``five_samples_end_to_end``: one :meth:`~poclab.complete.sampling.SampledCompleter.sample` call with K = 5, from
   the SDF grid to five meshes (encode, the generation of 5 x ``oversample`` candidates and the choice of five
-  spread ones, the decode of the five samples' unknown tiles, marching cubes).
+  spread ones, the decode of the five samples' unknown tiles, marching cubes);
+- ``five_samples_neighbour_starts`` (when neighbours are given): the same call with neighbour starts, which draws
+  five candidates, four of them from the training shapes nearest at the given tiles (their search included).
 
 Targets on 2 CPU cores: one sample's tokens within 100 ms, five samples end to end within 1 s.
 """
@@ -18,6 +20,7 @@ from __future__ import annotations
 from typing import Any
 
 from poclab.bench.timing import benchmark_shape, timed
+from poclab.complete.retrieval_index import RetrievalIndex
 from poclab.complete.sampling import SampledCompleter, sample_seed
 from poclab.models.masks import task_mask
 
@@ -25,8 +28,9 @@ TARGET_SAMPLE_TOKENS_MS = 100.0
 TARGET_FIVE_SAMPLES_MS = 1000.0
 
 
-def bench_sampler(sampled: SampledCompleter, repeats: int) -> dict[str, Any]:
-    """The timings of the module docstring for ``sampled``, in milliseconds."""
+def bench_sampler(sampled: SampledCompleter, repeats: int,
+                  neighbours: RetrievalIndex | None = None) -> dict[str, Any]:
+    """The timings of the module docstring for ``sampled`` (and with ``neighbours``), in milliseconds."""
     config = sampled.config
     sdf = benchmark_shape(config.resolution)
     mask = task_mask("half", config.tiles_per_axis)
@@ -37,8 +41,14 @@ def bench_sampler(sampled: SampledCompleter, repeats: int) -> dict[str, Any]:
                                  repeats),
         "five_samples_end_to_end": timed(lambda: sampled.sample(sdf, mask, 5, seed=0), repeats),
     }
+    if neighbours is not None:
+        started = SampledCompleter(sampled.completer, sampled.sampler, sampled.steps, sampled.temperature,
+                                   sampled.oversample, neighbours)
+        measured["five_samples_neighbour_starts"] = timed(lambda: started.sample(sdf, mask, 5, seed=0), repeats)
     stages = {name: wall for name, (wall, _) in measured.items()}
     targets = {"sample_tokens_1": TARGET_SAMPLE_TOKENS_MS, "five_samples_end_to_end": TARGET_FIVE_SAMPLES_MS}
+    if neighbours is not None:
+        targets["five_samples_neighbour_starts"] = TARGET_FIVE_SAMPLES_MS
     return {
         "steps": sampled.steps,
         "oversample": sampled.oversample,

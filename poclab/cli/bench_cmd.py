@@ -27,6 +27,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--vae", type=Path, help="model: P-VAE checkpoint to pair with --checkpoint")
     parser.add_argument("--sampler", type=Path,
                         help="model: flow sampler checkpoint to time (default: the shipped one, when there is one)")
+    parser.add_argument("--neighbours", type=Path, metavar="DATA",
+                        help="model: also time five samples with neighbour starts from DATA's training shapes")
     parser.add_argument("--repeats", type=int, help="timed runs per measurement; the median is reported")
     parser.set_defaults(func=run)
 
@@ -35,9 +37,9 @@ def run(args: argparse.Namespace) -> int:
     if args.repeats is not None and args.repeats < 1:
         raise PoclabError(f"--repeats {args.repeats} must be at least 1")
     if args.target == "sdf":
-        if args.checkpoint is not None or args.vae is not None or args.sampler is not None:
-            raise PoclabError("bench sdf times the SDF computation, which uses no model; drop --checkpoint, --vae "
-                              "and --sampler")
+        if any(value is not None for value in (args.checkpoint, args.vae, args.sampler, args.neighbours)):
+            raise PoclabError("bench sdf times the SDF computation, which uses no model; drop --checkpoint, --vae, "
+                              "--sampler and --neighbours")
         from poclab.bench.sdf import format_report, run_sdf_benchmark
 
         report = run_sdf_benchmark(repeats=args.repeats or 3)

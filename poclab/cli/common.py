@@ -157,25 +157,9 @@ def check_sampling_arguments(args) -> None:
 
 def sampling_settings(args) -> dict:
     """The keyword arguments of ``SampledCompleter`` that ``--temperature``, ``--flow-steps``, ``--oversample`` and
-    ``--neighbour-time`` set (the neighbours themselves: :func:`training_latents`)."""
+    ``--neighbour-time`` set (the neighbours themselves: ``RetrievalIndex.from_training_split``)."""
     return {"temperature": DEFAULT_TEMPERATURE if args.temperature is None else args.temperature,
             "steps": DEFAULT_FLOW_STEPS if args.flow_steps is None else args.flow_steps,
             "oversample": DEFAULT_OVERSAMPLE if args.oversample is None else args.oversample,
             "neighbour_time": DEFAULT_NEIGHBOUR_TIME if args.neighbour_time is None else args.neighbour_time}
 
-
-def training_latents(root: Path, completer, progress: bool = True):
-    """The P-VAE latents of the train split of the data set ``root`` as a ``RetrievalIndex``, from its cache
-    folder (the one ``poclab train slt`` fills), encoding what the cache lacks; -> (index, data fingerprint)."""
-    from poclab.complete.retrieval_index import RetrievalIndex
-    from poclab.data.dataset import open_split
-    from poclab.errors import DatasetError
-    from poclab.train.cache_keys import dataset_fingerprint
-
-    records = list(open_split(root, "train", completer.config.resolution))
-    if not records:
-        raise DatasetError(f"the train split of {root} holds no shapes; name a data set with training shapes")
-    fingerprint = dataset_fingerprint(records)  # hashes every shape: once, for the cache key and any note
-    index = RetrievalIndex.from_latent_cache(completer, records, Path(root) / "cache", progress=progress,
-                                             data_fingerprint=fingerprint)
-    return index, fingerprint

@@ -40,7 +40,7 @@ from pathlib import Path
 from poclab.atomic import atomic_write, check_writable
 from poclab.cli.common import (
     add_sampling_arguments, check_output_file, check_sampling_arguments, data_root, embedded_dataset, format_json,
-    sampling_settings, training_latents,
+    sampling_settings,
 )
 from poclab.cli.complete_cmd import KEEP_GIVEN, RUNTIME_HELP, RUNTIMES
 from poclab.errors import PoclabError
@@ -100,6 +100,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from poclab.complete.retrieval_index import RetrievalIndex
     from poclab.data.dataset import open_split
     from poclab.errors import DatasetError
     from poclab.complete.completer import Completer
@@ -173,8 +174,8 @@ def run(args: argparse.Namespace) -> int:
             raise DatasetError(f"the train split of {pool_root} holds no shapes for the retrieval baseline; pass "
                                "--retrieval-data with a data set that has training shapes, or --no-baselines")
         # The same cache directory as `poclab train slt`, so the latents the SLT trained on are reused.
-        index, fingerprint = training_latents(pool_root, completer)
-        _note_other_training_set(args.checkpoint, fingerprint, len(index.shape_ids), pool_root)
+        index = RetrievalIndex.from_training_split(completer, pool_root)
+        _note_other_training_set(args.checkpoint, index.data_fingerprint, len(index.shape_ids), pool_root)
     sampled = None
     if args.samples is not None:
         from poclab.complete.sampling import SampledCompleter, check_sample_count
@@ -184,7 +185,7 @@ def run(args: argparse.Namespace) -> int:
         if args.neighbours is not None:
             neighbour_root = data_root(args.neighbours, resolution)
             neighbours = index if index is not None and neighbour_root == pool_root else (
-                training_latents(neighbour_root, completer)[0])
+                RetrievalIndex.from_training_split(completer, neighbour_root))
         sampled = SampledCompleter.over(completer, args.sampler, **sampling_settings(args), neighbours=neighbours)
     report = evaluate(completer, records, config, retrieval_index=index, slt_ad=variants, sampled=sampled)
 

@@ -27,6 +27,7 @@ class RetrievalIndex:
 
     tokens: np.ndarray
     shape_ids: tuple[str, ...]
+    data_fingerprint: str | None = None  # of the shapes it holds, when it was read from a data set's cache
 
     def __post_init__(self) -> None:
         if self.tokens.ndim != 3 or len(self.tokens) != len(self.shape_ids):
@@ -49,6 +50,21 @@ class RetrievalIndex:
         tokens = build_latent_cache(records, completer.pvae_path, completer.config, cache_dir, progress=progress,
                                     data_fingerprint=data_fingerprint)
         return cls(np.asarray(tokens, np.float32), tuple(str(r.id) for r in records))
+
+    @classmethod
+    def from_training_split(cls, completer: Completer, root: str | os.PathLike,
+                            progress: bool = True) -> "RetrievalIndex":
+        """The latents of the train split of the data set at ``root``, from its cache folder (the one
+        ``poclab train slt`` fills, so the latents the SLT learned from are reused), encoding what it lacks."""
+        from poclab.data.dataset import open_split
+        from poclab.train.cache_keys import dataset_fingerprint
+
+        records = list(open_split(root, "train", completer.config.resolution))
+        if not records:
+            raise DatasetError(f"the train split of {root} holds no shapes; name a data set with training shapes")
+        fingerprint = dataset_fingerprint(records)  # hashes every shape: once, for the cache key and the record
+        index = cls.from_latent_cache(completer, records, os.path.join(root, "cache"), progress, fingerprint)
+        return cls(index.tokens, index.shape_ids, fingerprint)
 
     @classmethod
     def from_grids(
