@@ -41,14 +41,13 @@ def bench_sampler(sampled: SampledCompleter, repeats: int,
                                  repeats),
         "five_samples_end_to_end": timed(lambda: sampled.sample(sdf, mask, 5, seed=0), repeats),
     }
+    targets = {"sample_tokens_1": TARGET_SAMPLE_TOKENS_MS, "five_samples_end_to_end": TARGET_FIVE_SAMPLES_MS}
     if neighbours is not None:
         started = SampledCompleter(sampled.completer, sampled.sampler, sampled.steps, sampled.temperature,
                                    sampled.oversample, neighbours)
         measured["five_samples_neighbour_starts"] = timed(lambda: started.sample(sdf, mask, 5, seed=0), repeats)
-    stages = {name: wall for name, (wall, _) in measured.items()}
-    targets = {"sample_tokens_1": TARGET_SAMPLE_TOKENS_MS, "five_samples_end_to_end": TARGET_FIVE_SAMPLES_MS}
-    if neighbours is not None:
         targets["five_samples_neighbour_starts"] = TARGET_FIVE_SAMPLES_MS
+    stages = {name: wall for name, (wall, _) in measured.items()}
     return {
         "steps": sampled.steps,
         "oversample": sampled.oversample,

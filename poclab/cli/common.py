@@ -162,4 +162,3 @@ def sampling_settings(args) -> dict:
             "steps": DEFAULT_FLOW_STEPS if args.flow_steps is None else args.flow_steps,
             "oversample": DEFAULT_OVERSAMPLE if args.oversample is None else args.oversample,
             "neighbour_time": DEFAULT_NEIGHBOUR_TIME if args.neighbour_time is None else args.neighbour_time}
-

@@ -189,14 +189,14 @@ def run(args: argparse.Namespace) -> int:
         sampled = SampledCompleter.over(completer, args.sampler, **sampling_settings(args), neighbours=neighbours)
     report = evaluate(completer, records, config, retrieval_index=index, slt_ad=variants, sampled=sampled)
 
+    searched = None if index is None else len(index.shape_ids)  # an index exists only with the baselines
     payload = report.to_json() | {
         "split": args.split, "data": str(root), "preset": completer.config.name, "keep_given": completer.keep_given,
         "runtime": completer.runtime,
         "sampling": None if sampled is None else sampled.settings,
         "retrieval_data": str(pool_root) if config.baselines else None,
-        "retrieval_shapes": 0 if index is None else len(index.shape_ids),
+        "retrieval_shapes": searched or 0,
     }
-    searched = len(index.shape_ids) if config.baselines and index is not None else None
     bar = check_quality_bar(report.rows, searched) if args.bar else None
     if bar is not None:
         payload["quality_bar"] = bar.to_json()

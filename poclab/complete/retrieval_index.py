@@ -49,7 +49,7 @@ class RetrievalIndex:
             raise CheckpointError("the latent cache is keyed by a P-VAE checkpoint file; load the completer from one")
         tokens = build_latent_cache(records, completer.pvae_path, completer.config, cache_dir, progress=progress,
                                     data_fingerprint=data_fingerprint)
-        return cls(np.asarray(tokens, np.float32), tuple(str(r.id) for r in records))
+        return cls(np.asarray(tokens, np.float32), tuple(str(r.id) for r in records), data_fingerprint)
 
     @classmethod
     def from_training_split(cls, completer: Completer, root: str | os.PathLike,
@@ -63,8 +63,7 @@ class RetrievalIndex:
         if not records:
             raise DatasetError(f"the train split of {root} holds no shapes; name a data set with training shapes")
         fingerprint = dataset_fingerprint(records)  # hashes every shape: once, for the cache key and the record
-        index = cls.from_latent_cache(completer, records, os.path.join(root, "cache"), progress, fingerprint)
-        return cls(index.tokens, index.shape_ids, fingerprint)
+        return cls.from_latent_cache(completer, records, os.path.join(root, "cache"), progress, fingerprint)
 
     @classmethod
     def from_grids(
