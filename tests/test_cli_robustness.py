@@ -107,7 +107,7 @@ def test_evaluate_without_training_shapes_says_which_rows_need_them(small_run, c
               "--points", "300"]
     assert main(common) == 2
     err = capsys.readouterr().err
-    assert "holds no shapes for the retrieval baseline;" in err and "--no-baselines" in err
+    assert "holds no shapes; the retrieval baseline needs them" in err and "--no-baselines" in err
     assert len(err.splitlines()) == 1
     assert main([*common, "--no-baselines"]) == 0
 

@@ -162,3 +162,11 @@ def sampling_settings(args) -> dict:
             "steps": DEFAULT_FLOW_STEPS if args.flow_steps is None else args.flow_steps,
             "oversample": DEFAULT_OVERSAMPLE if args.oversample is None else args.oversample,
             "neighbour_time": DEFAULT_NEIGHBOUR_TIME if args.neighbour_time is None else args.neighbour_time}
+
+
+def neighbour_index(completer, data, resolution: int):
+    """The ``RetrievalIndex`` of neighbour starts: the training shapes of the data set ``--neighbours`` names."""
+    from poclab.complete.retrieval_index import RetrievalIndex
+
+    return RetrievalIndex.from_training_split(completer, data_root(data, resolution),
+                                              fix="neighbour starts start from them: name another --neighbours DATA")

@@ -21,8 +21,8 @@ import argparse
 from pathlib import Path
 
 from poclab.cli.common import (
-    add_sampling_arguments, check_has_surface, check_sampling_arguments, data_root, finite_or_none, format_json,
-    format_metric, sampling_settings,
+    add_sampling_arguments, check_has_surface, check_sampling_arguments, finite_or_none, format_json,
+    format_metric, neighbour_index, sampling_settings,
 )
 from poclab.errors import PoclabError, SDFError
 from poclab.geometry.metrics import MetricConfig, compute_metrics
@@ -165,7 +165,6 @@ def sample_names(k: int) -> list[str]:
 def run_samples(args: argparse.Namespace) -> int:
     """``complete --samples K``: K sampled completions into the directory ``-o``, with their metrics and TMD."""
     from poclab.complete.completer import Completer
-    from poclab.complete.retrieval_index import RetrievalIndex
     from poclab.complete.sampling import SampledCompleter, check_sample_count
     from poclab.complete.shape_input import partial_mesh, surface_mesh
     from poclab.geometry.diversity import mesh_tmd
@@ -185,8 +184,7 @@ def run_samples(args: argparse.Namespace) -> int:
     completer = Completer.from_checkpoints(args.vae, args.checkpoint)
     config = completer.config
     k = check_sample_count(args.samples, config.resolution)  # before the shape is read (a mesh takes seconds)
-    neighbours = None if args.neighbours is None else RetrievalIndex.from_training_split(
-        completer, data_root(args.neighbours, config.resolution))
+    neighbours = None if args.neighbours is None else neighbour_index(completer, args.neighbours, config.resolution)
     sampled = SampledCompleter.over(completer, args.sampler, **sampling_settings(args), neighbours=neighbours)
     shape = load_input(args, config.resolution)
     mask = task_mask(args.task, config.tiles_per_axis, args.seed)

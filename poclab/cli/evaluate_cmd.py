@@ -40,7 +40,7 @@ from pathlib import Path
 from poclab.atomic import atomic_write, check_writable
 from poclab.cli.common import (
     add_sampling_arguments, check_output_file, check_sampling_arguments, data_root, embedded_dataset, format_json,
-    sampling_settings,
+    neighbour_index, sampling_settings,
 )
 from poclab.cli.complete_cmd import KEEP_GIVEN, RUNTIME_HELP, RUNTIMES
 from poclab.errors import PoclabError
@@ -170,11 +170,10 @@ def run(args: argparse.Namespace) -> int:
     index = None
     pool_root = data_root(args.retrieval_data, resolution) if args.retrieval_data else root
     if config.baselines:
-        if not any(True for _ in open_split(pool_root, "train", resolution)):
-            raise DatasetError(f"the train split of {pool_root} holds no shapes for the retrieval baseline; pass "
-                               "--retrieval-data with a data set that has training shapes, or --no-baselines")
         # The same cache directory as `poclab train slt`, so the latents the SLT trained on are reused.
-        index = RetrievalIndex.from_training_split(completer, pool_root)
+        index = RetrievalIndex.from_training_split(
+            completer, pool_root, fix="the retrieval baseline needs them: pass --retrieval-data with a data set that "
+                                      "has training shapes, or --no-baselines")
         _note_other_training_set(args.checkpoint, index.data_fingerprint, len(index.shape_ids), pool_root)
     sampled = None
     if args.samples is not None:
@@ -185,7 +184,7 @@ def run(args: argparse.Namespace) -> int:
         if args.neighbours is not None:
             neighbour_root = data_root(args.neighbours, resolution)
             neighbours = index if index is not None and neighbour_root == pool_root else (
-                RetrievalIndex.from_training_split(completer, neighbour_root))
+                neighbour_index(completer, neighbour_root, resolution))
         sampled = SampledCompleter.over(completer, args.sampler, **sampling_settings(args), neighbours=neighbours)
     report = evaluate(completer, records, config, retrieval_index=index, slt_ad=variants, sampled=sampled)
 

@@ -52,16 +52,20 @@ class RetrievalIndex:
         return cls(np.asarray(tokens, np.float32), tuple(str(r.id) for r in records), data_fingerprint)
 
     @classmethod
-    def from_training_split(cls, completer: Completer, root: str | os.PathLike,
-                            progress: bool = True) -> "RetrievalIndex":
+    def from_training_split(cls, completer: Completer, root: str | os.PathLike, progress: bool = True,
+                            fix: str = "name a data set with training shapes") -> "RetrievalIndex":
         """The latents of the train split of the data set at ``root``, from its cache folder (the one
-        ``poclab train slt`` fills, so the latents the SLT learned from are reused), encoding what it lacks."""
+        ``poclab train slt`` fills, so the latents the SLT learned from are reused), encoding what it lacks.
+
+        Raises:
+            DatasetError: the train split holds no shapes; ``fix`` ends the message (what the caller should do).
+        """
         from poclab.data.dataset import open_split
         from poclab.train.cache_keys import dataset_fingerprint
 
         records = list(open_split(root, "train", completer.config.resolution))
         if not records:
-            raise DatasetError(f"the train split of {root} holds no shapes; name a data set with training shapes")
+            raise DatasetError(f"the train split of {root} holds no shapes; {fix}")
         fingerprint = dataset_fingerprint(records)  # hashes every shape: once, for the cache key and the record
         return cls.from_latent_cache(completer, records, os.path.join(root, "cache"), progress, fingerprint)
 
