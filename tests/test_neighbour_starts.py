@@ -107,6 +107,13 @@ def test_neighbour_starts_keep_sample_zero_start_the_others_from_the_nearest_sha
     assert started.sample(sdf, mask, k=1, seed=5).starts == (None,)  # one sample: no neighbour to start from
     assert started.settings["neighbours"] == {"shapes": 5, "start_time": 0.9}
     assert plain.settings["neighbours"] is None
+    # with_neighbours keeps every other setting and draws the same samples as a completer built with them
+    again = plain.with_neighbours(bank)
+    assert again.settings == plain.settings | {"neighbours": {"shapes": 5, "start_time": plain.neighbour_time}}
+    assert again.with_neighbours(None).settings == plain.settings
+    c = SampledCompleter.over(plain.completer, neighbours=bank).sample(sdf, mask, k=3, seed=2)
+    assert c.starts == again.sample(sdf, mask, k=3, seed=2).starts
+    assert torch.equal(c.tokens, again.sample(sdf, mask, k=3, seed=2).tokens)
 
 
 def test_neighbour_starts_leave_out_the_excluded_shape_and_refuse_too_many_samples_in_one_line(bank_and_sampled):

@@ -43,8 +43,7 @@ def bench_sampler(sampled: SampledCompleter, repeats: int,
     }
     targets = {"sample_tokens_1": TARGET_SAMPLE_TOKENS_MS, "five_samples_end_to_end": TARGET_FIVE_SAMPLES_MS}
     if neighbours is not None:
-        started = SampledCompleter(sampled.completer, sampled.sampler, sampled.steps, sampled.temperature,
-                                   sampled.oversample, neighbours)
+        started = sampled.with_neighbours(neighbours)
         measured["five_samples_neighbour_starts"] = timed(lambda: started.sample(sdf, mask, 5, seed=0), repeats)
         targets["five_samples_neighbour_starts"] = TARGET_FIVE_SAMPLES_MS
     stages = {name: wall for name, (wall, _) in measured.items()}

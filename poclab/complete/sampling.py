@@ -162,6 +162,11 @@ class SampledCompleter:
         neighbour starts)."""
         return k * self.oversample if k > 1 and self.neighbours is None else k
 
+    def with_neighbours(self, neighbours: RetrievalIndex | None) -> "SampledCompleter":
+        """The same models and settings, with ``neighbours`` for neighbour starts (None: without them)."""
+        return SampledCompleter(self.completer, self.sampler, self.steps, self.temperature, self.oversample,
+                                neighbours, self.neighbour_time)
+
     @property
     def settings(self) -> dict:
         """How the samples are drawn, as the reports record it: ``temperature``, ``flow_steps``, ``oversample``
