@@ -58,7 +58,7 @@ def test_a_start_at_time_t0_is_the_point_of_the_straight_path_there_and_the_step
 
 
 def test_a_start_at_time_zero_is_a_draw_from_noise_bit_for_bit():
-    shipped = SampledCompleter.from_checkpoints()
+    shipped = SampledCompleter.from_checkpoints(mean_time=0.0)  # every sample a draw from noise alone
     given = torch.randn(64, shipped.config.slt.token_dim, generator=torch.Generator().manual_seed(0))
     mask = task_mask("oct", 4)
     seeds = [sample_seed(1, i) for i in range(3)]

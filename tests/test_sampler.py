@@ -10,11 +10,13 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import torch
+import trimesh
 
 from poclab.cli import main as cli_main
 from poclab.complete.completer import Completer
 from poclab.complete.sampling import (
-    DEFAULT_OVERSAMPLE, SampledCompleter, check_sample_count, farthest_point_selection, sample_seed,
+    DEFAULT_FIRST_STEPS, DEFAULT_MEAN_TIME, DEFAULT_OVERSAMPLE, SampledCompleter, check_sample_count,
+    farthest_point_selection, sample_seed,
 )
 from poclab.errors import CheckpointError, ConfigError
 from poclab.geometry.diversity import mesh_tmd, total_mutual_difference
@@ -22,7 +24,7 @@ from poclab.geometry.tiles import grid_to_tiles
 from poclab.models.checkpoint import file_sha256, load_checkpoint, save_checkpoint
 from poclab.models.config import SLTConfig
 from poclab.models.masks import task_mask
-from poclab.models.sampler import DEFAULT_STEPS, DEFAULT_TEMPERATURE, FlowSampler, flow_matching_loss
+from poclab.models.sampler import DEFAULT_STEPS, DEFAULT_TEMPERATURE, FlowSampler, flow_matching_loss, sample_noise
 from poclab.models.slt import SLT
 from poclab.train.bimodal_toy import toy_outputs, train_toy_models
 from poclab.train.engine import LossLog
@@ -150,6 +152,34 @@ def test_oversampling_keeps_k_spread_candidates_the_first_draw_first(shipped, sa
             SampledCompleter(shipped, sampled.sampler, oversample=bad)
 
 
+def test_sample_zero_is_the_flow_from_the_slt_s_mean_and_the_others_are_draws_from_noise(shipped, sampled):
+    given = torch.randn(64, shipped.config.slt.token_dim, generator=torch.Generator().manual_seed(2))
+    mask = task_mask("r25", 4, seed=1)
+    seeds = [sample_seed(4, i) for i in range(3)]
+    k, (t, d) = 3, given.shape
+    tokens = sampled.sample_tokens(given, mask, seeds)  # [3, T^3, D]
+    mask_t = torch.from_numpy(mask)[None].expand(k, t)
+    noise = sample_noise(seeds, (t, d))
+    mean = shipped.predict_tokens(given, mask)
+    first = sampled.sampler.sample(given[None], mask_t[:1], noise[:1], DEFAULT_FIRST_STEPS, sampled.temperature,
+                                   mean[None], DEFAULT_MEAN_TIME)
+    torch.testing.assert_close(tokens[:1], first, atol=1e-5, rtol=0)
+    free = sampled.sampler.sample(given[None].expand(k, t, d), mask_t, noise, sampled.steps, sampled.temperature)
+    torch.testing.assert_close(tokens[1:], free[1:], atol=1e-5, rtol=0)
+    assert not torch.allclose(tokens[0], free[0], atol=1e-3)  # the mean start moves sample 0
+    # mean_time 0: sample 0 is the free draw too
+    no_mean = SampledCompleter(shipped, sampled.sampler, mean_time=0.0)
+    torch.testing.assert_close(no_mean.sample_tokens(given, mask, seeds), free, atol=1e-5, rtol=0)
+    assert no_mean.settings["first_sample"] is None
+    assert sampled.settings["first_sample"] == {"mean_time": DEFAULT_MEAN_TIME, "flow_steps": DEFAULT_FIRST_STEPS}
+    for bad in ({"mean_time": 1.0}, {"mean_time": -0.1}):
+        with pytest.raises(ConfigError, match=r"mean_time must be in \[0, 1\)"):
+            SampledCompleter(shipped, sampled.sampler, **bad)
+    for bad in (0, 1.5, True):
+        with pytest.raises(ConfigError, match="first_steps must be a positive integer"):
+            SampledCompleter(shipped, sampled.sampler, first_steps=bad)
+
+
 def test_the_number_of_samples_is_checked_in_one_line():
     for bad in (0, -2, 1.5, True, "3"):
         with pytest.raises(ConfigError, match="positive integer"):
@@ -194,6 +224,10 @@ def test_on_a_bimodal_toy_problem_the_sampler_draws_both_modes_and_the_slt_lands
     near_mode = np.abs(np.abs(drawn) - a) < 0.25 * a
     assert near_mode.mean() > 0.9  # samples land near a mode, not between
     assert (drawn > 0.5 * a).sum() >= 10 and (drawn < -0.5 * a).sum() >= 10  # and both modes are drawn
+    # sample 0's start from the regression's mean, part of the way along the path, still lands on a mode
+    from_mean = toy_outputs(models, n=64, mean_time=DEFAULT_MEAN_TIME, steps=DEFAULT_FIRST_STEPS)[1]
+    assert (np.abs(np.abs(from_mean) - a) < 0.25 * a).mean() > 0.9
+    assert (from_mean > 0.5 * a).sum() >= 10 and (from_mean < -0.5 * a).sum() >= 10
     assert regression.dtype == drawn.dtype == np.float64 and torch.get_default_dtype() == torch.float32
 
 
@@ -286,13 +320,22 @@ def test_complete_samples_at_temperature_zero_are_one_shape_and_the_report_says_
     shape = tmp_path / "ball.npz"
     np.savez(shape, sdf=sphere_sdf_grid(64, 0.5, center=(0.05, 0.0, 0.0)).astype(np.float32))
     reports = {}
-    for name, extra in (("cold", ["--temperature", "0", "--flow-steps", "3"]), ("warm", ["--flow-steps", "3"])):
+    for name, extra in (("cold", ["--temperature", "0", "--flow-steps", "3", "--mean-time", "0"]),
+                        ("warm", ["--flow-steps", "3"]), ("cold_mean", ["--temperature", "0", "--flow-steps", "3"])):
         code = cli_main(["complete", str(shape), "--task", "half", "--samples", "3", "--sampler", str(sampler_file),
                          "-o", str(tmp_path / name), "--json", "--no-metrics", *extra])
         assert code == 0
         reports[name] = json.loads(capsys.readouterr().out)
     files = lambda name: [(tmp_path / name / f"sample_{i:02d}.obj").read_bytes() for i in range(3)]  # noqa: E731
     assert len(set(files("cold"))) == 1 and len(set(files("warm"))) == 3  # no noise: every draw the same
+    # ... but sample 0 starts from the SLT's mean, unless --mean-time 0 says otherwise
+    cold_mean = [trimesh.load(tmp_path / "cold_mean" / f"sample_{i:02d}.obj") for i in range(3)]
+    def same(a, b):  # the same mesh to float rounding (samples 1 and 2 come from one batch of eleven draws)
+        return a.vertices.shape == b.vertices.shape and np.allclose(a.vertices, b.vertices, atol=1e-4)
+
+    assert same(cold_mean[1], cold_mean[2]) and not same(cold_mean[0], cold_mean[1])
+    assert reports["cold"]["first_sample"] is None
+    assert reports["cold_mean"]["first_sample"] == {"mean_time": DEFAULT_MEAN_TIME, "flow_steps": DEFAULT_FIRST_STEPS}
     assert (reports["cold"]["temperature"], reports["cold"]["flow_steps"]) == (0.0, 3)
     assert reports["cold"]["oversample"] == DEFAULT_OVERSAMPLE
     assert len({s["seed"] for s in reports["cold"]["samples"]}) == 3  # identical draws, yet three kept, not one thrice
@@ -305,11 +348,12 @@ def test_complete_samples_at_temperature_zero_are_one_shape_and_the_report_says_
 def test_the_command_line_s_sampling_defaults_are_the_library_s():
     from poclab.cli import common
 
-    assert (common.DEFAULT_TEMPERATURE, common.DEFAULT_FLOW_STEPS, common.DEFAULT_OVERSAMPLE) == (
-        DEFAULT_TEMPERATURE, DEFAULT_STEPS, DEFAULT_OVERSAMPLE)
+    assert (common.DEFAULT_TEMPERATURE, common.DEFAULT_FLOW_STEPS, common.DEFAULT_OVERSAMPLE,
+            common.DEFAULT_MEAN_TIME, common.DEFAULT_FIRST_STEPS) == (
+        DEFAULT_TEMPERATURE, DEFAULT_STEPS, DEFAULT_OVERSAMPLE, DEFAULT_MEAN_TIME, DEFAULT_FIRST_STEPS)
     sampled = SampledCompleter.from_checkpoints()
-    assert (sampled.temperature, sampled.steps, sampled.oversample) == (
-        DEFAULT_TEMPERATURE, DEFAULT_STEPS, DEFAULT_OVERSAMPLE)
+    assert (sampled.temperature, sampled.steps, sampled.oversample, sampled.mean_time, sampled.first_steps) == (
+        DEFAULT_TEMPERATURE, DEFAULT_STEPS, DEFAULT_OVERSAMPLE, DEFAULT_MEAN_TIME, DEFAULT_FIRST_STEPS)
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -346,7 +390,8 @@ def test_evaluate_with_samples_adds_the_sampler_rows_with_tmd(tmp_path, capsys):
         assert rows[("sampler", task)]["metrics"]["tmd"] is not None
         assert rows[("SLT", task)]["metrics"]["tmd"] is None
     assert report["sampling"] == {"temperature": DEFAULT_TEMPERATURE, "flow_steps": DEFAULT_STEPS,
-                                  "oversample": DEFAULT_OVERSAMPLE, "neighbours": None}
+                                  "oversample": DEFAULT_OVERSAMPLE, "neighbours": None,
+                                  "first_sample": {"mean_time": DEFAULT_MEAN_TIME, "flow_steps": DEFAULT_FIRST_STEPS}}
     assert cli_main(["evaluate", "--data", str(root), "--vae", str(pvae), "--checkpoint", str(slt),
                      "--samples", "0"]) == 2
     assert "positive number of samples" in capsys.readouterr().err

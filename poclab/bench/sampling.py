@@ -3,9 +3,9 @@
 On the Half task of the benchmark shape (:func:`poclab.bench.timing.benchmark_shape`), median milliseconds of wall
 clock with the process CPU time beside it:
 
-- ``sample_tokens_1``: the token generation of one sample (every Euler step of
-  :meth:`~poclab.models.sampler.FlowSampler.sample`, batch 1), the given tokens already encoded;
-- ``sample_tokens_5``: the same for five samples, drawn as one batch;
+- ``sample_tokens_1``: the token generation of one sample, the given tokens already encoded: sample 0, so the
+  SLT's pass for its start and its Euler steps from there (:meth:`SampledCompleter.sample_tokens`);
+- ``sample_tokens_5``: the same for five samples (sample 0, then four draws from noise in one batch);
 - ``five_samples_end_to_end``: one :meth:`~poclab.complete.sampling.SampledCompleter.sample` call with K = 5, from
   the SDF grid to five meshes (encode, the generation of 5 x ``oversample`` candidates and the choice of five
   spread ones, the decode of the five samples' unknown tiles, marching cubes);

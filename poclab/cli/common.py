@@ -105,23 +105,26 @@ def format_json(value, indent: int = 2, _depth: int = 0) -> str:
     return json.dumps(value)
 
 
-# poclab.models.sampler's DEFAULT_TEMPERATURE and DEFAULT_STEPS and poclab.complete.sampling's DEFAULT_OVERSAMPLE
-# and DEFAULT_NEIGHBOUR_TIME, written out so that `poclab --help` does not load torch (tests/test_sampler.py keeps
-# them equal).
+# poclab.models.sampler's DEFAULT_TEMPERATURE and DEFAULT_STEPS and poclab.complete.sampling's DEFAULT_OVERSAMPLE,
+# DEFAULT_NEIGHBOUR_TIME, DEFAULT_MEAN_TIME and DEFAULT_FIRST_STEPS, written out so that `poclab --help` does not
+# load torch (tests/test_sampler.py keeps them equal).
 DEFAULT_TEMPERATURE = 0.5
 DEFAULT_FLOW_STEPS = 8
 DEFAULT_OVERSAMPLE = 4
 DEFAULT_NEIGHBOUR_TIME = 0.3
+DEFAULT_MEAN_TIME = 0.3
+DEFAULT_FIRST_STEPS = 4
 
 
 def add_sampling_arguments(parser) -> None:
-    """``--temperature``, ``--flow-steps``, ``--oversample``, ``--neighbours`` and ``--neighbour-time``, the flow
-    sampler's settings, for ``--samples``."""
+    """``--temperature``, ``--flow-steps``, ``--oversample``, ``--neighbours``, ``--neighbour-time``,
+    ``--mean-time`` and ``--first-steps``, the flow sampler's settings, for ``--samples``."""
     parser.add_argument("--temperature", type=float, metavar="T",
                         help=f"with --samples: scale of the sampler's source noise (default {DEFAULT_TEMPERATURE}; "
                              "0 makes every sample the same, 1 draws from what the sampler learned)")
     parser.add_argument("--flow-steps", type=int, metavar="N",
-                        help=f"with --samples: Euler steps per sample (default {DEFAULT_FLOW_STEPS})")
+                        help=f"with --samples: Euler steps per sample, sample 0's aside (default "
+                             f"{DEFAULT_FLOW_STEPS})")
     parser.add_argument("--oversample", type=int, metavar="M",
                         help=f"with --samples K > 1: draw M x K candidates and keep K spread ones (default "
                              f"{DEFAULT_OVERSAMPLE}; 1 keeps the first K draws)")
@@ -132,13 +135,20 @@ def add_sampling_arguments(parser) -> None:
     parser.add_argument("--neighbour-time", type=float, metavar="T",
                         help=f"with --neighbours: the flow time in [0, 1) at which a neighbour start begins "
                              f"(default {DEFAULT_NEIGHBOUR_TIME}; 0 ignores the neighbour, near 1 keeps it)")
+    parser.add_argument("--mean-time", type=float, metavar="T",
+                        help=f"with --samples: the flow time in [0, 1) at which sample 0 starts from the SLT's mean "
+                             f"(default {DEFAULT_MEAN_TIME}; 0 draws it from noise alone, with --flow-steps)")
+    parser.add_argument("--first-steps", type=int, metavar="N",
+                        help=f"with --samples: sample 0's Euler steps from --mean-time (default "
+                             f"{DEFAULT_FIRST_STEPS})")
 
 
 def check_sampling_arguments(args) -> None:
     """PoclabError when a sampler setting is given without ``--samples`` or is out of range."""
     given = [flag for flag, value in (("--sampler", args.sampler), ("--temperature", args.temperature),
                                       ("--flow-steps", args.flow_steps), ("--oversample", args.oversample),
-                                      ("--neighbours", args.neighbours), ("--neighbour-time", args.neighbour_time))
+                                      ("--neighbours", args.neighbours), ("--neighbour-time", args.neighbour_time),
+                                      ("--mean-time", args.mean_time), ("--first-steps", args.first_steps))
              if value is not None]
     if given and args.samples is None:
         raise PoclabError(f"{' and '.join(given)} set the flow sampler of --samples K; add --samples K, or drop "
@@ -153,15 +163,25 @@ def check_sampling_arguments(args) -> None:
         raise PoclabError("--neighbour-time sets the start of neighbour starts; add --neighbours DATA, or drop it")
     if args.neighbour_time is not None and not 0 <= args.neighbour_time < 1:
         raise PoclabError(f"--neighbour-time must be in [0, 1), got {args.neighbour_time}")
+    if args.mean_time is not None and not 0 <= args.mean_time < 1:
+        raise PoclabError(f"--mean-time must be in [0, 1), got {args.mean_time}; 0 draws sample 0 from noise alone")
+    if args.first_steps is not None and args.first_steps < 1:
+        raise PoclabError(f"--first-steps must be at least 1, got {args.first_steps}")
+    if args.first_steps is not None and args.mean_time == 0:
+        raise PoclabError("--first-steps counts sample 0's steps from the SLT's mean, which --mean-time 0 leaves "
+                          "out (sample 0 then takes --flow-steps); drop one of them")
 
 
 def sampling_settings(args) -> dict:
-    """The keyword arguments of ``SampledCompleter`` that ``--temperature``, ``--flow-steps``, ``--oversample`` and
-    ``--neighbour-time`` set (the neighbours themselves: ``RetrievalIndex.from_training_split``)."""
+    """The keyword arguments of ``SampledCompleter`` that ``--temperature``, ``--flow-steps``, ``--oversample``,
+    ``--neighbour-time``, ``--mean-time`` and ``--first-steps`` set (the neighbours themselves:
+    :func:`neighbour_index`)."""
     return {"temperature": DEFAULT_TEMPERATURE if args.temperature is None else args.temperature,
             "steps": DEFAULT_FLOW_STEPS if args.flow_steps is None else args.flow_steps,
             "oversample": DEFAULT_OVERSAMPLE if args.oversample is None else args.oversample,
-            "neighbour_time": DEFAULT_NEIGHBOUR_TIME if args.neighbour_time is None else args.neighbour_time}
+            "neighbour_time": DEFAULT_NEIGHBOUR_TIME if args.neighbour_time is None else args.neighbour_time,
+            "mean_time": DEFAULT_MEAN_TIME if args.mean_time is None else args.mean_time,
+            "first_steps": DEFAULT_FIRST_STEPS if args.first_steps is None else args.first_steps}
 
 
 def neighbour_index(completer, data, resolution: int):

@@ -8,11 +8,20 @@ put somewhere, not averaged away.
 
 Sample k of seed s is drawn from its own generator (:func:`sample_seed`), so sample 0 of ``k=5`` is the sample of
 ``k=1`` (to float rounding: another batch size sums in another order), and the same seed and K give the same
-bytes. The draws of one call run as one batch through the sampler.
+bytes. The draws of one call run as one batch through the sampler (sample 0 in a batch of its own).
+
+**Sample 0 starts from the SLT's mean.** Sample 0 is the one completion a user who asks for one gets, and the one
+the one-sample rows of ``poclab evaluate`` score. It begins at flow time ``mean_time`` on the straight path from its
+noise to the SLT's prediction (one SLT pass; the same SDEdit start as neighbour starts, below) and takes
+``first_steps`` Euler steps from there. The mean says where the parts most likely are, the flow commits to one
+completion near it: on the bimodal toy problem (:mod:`poclab.train.bimodal_toy`) such a start still lands on a
+mode, not between them (``tests/test_sampler.py``). A free draw from noise alone strays further: where the given
+tiles say little, its parts can land anywhere (what each costs, task by task: the model card, "Sample 0 from the
+SLT's mean"). ``mean_time=0`` makes sample 0 a draw from noise alone, with ``steps`` like the others.
 
 **Spread samples.** Independent draws can repeat one another: where a part's place is open, all K may put it in the
 same place or all leave it out. For K > 1 the completer therefore draws ``oversample`` x K candidates and keeps K of
-them by greedy farthest-point selection in token space (:func:`farthest_point_selection`): the first draw, then
+them by greedy farthest-point selection in token space (:func:`farthest_point_selection`): sample 0, then
 each time the candidate farthest from those kept. Each kept sample is still one draw of the sampler, and sample 0
 is the same as without the selection; the K differ more from one another than K independent draws (what that does
 to the best of K: the model card, "Spread samples"). The truth plays no part in the choice.
@@ -22,7 +31,7 @@ to the best of K: the model card, "Spread samples"). The truth plays no part in 
 the K - 1 training shapes nearest at the given tiles, nearest first: the flow begins at time ``neighbour_time`` on
 the straight path from the sample's noise to that shape's tokens (SDEdit, Meng et al. 2022;
 :meth:`~poclab.models.sampler.FlowSampler.sample`) and carries it to a completion of this input. Sample 0 is still
-a draw from noise alone, the same as without neighbours. A retrieved shape brings whole parts where the given tiles
+the same as without neighbours. A retrieved shape brings whole parts where the given tiles
 leave their place open; the flow fits it to the given tiles. The truth plays no part here either: only the given
 tiles choose the neighbours (what this does to the best of K: the model card, "Neighbour starts").
 """
@@ -48,6 +57,8 @@ from poclab.models.sampler import DEFAULT_STEPS, DEFAULT_TEMPERATURE, FlowSample
 
 DEFAULT_OVERSAMPLE = 4  # candidates drawn per kept sample when K > 1 (chosen by measurement: the model card)
 DEFAULT_NEIGHBOUR_TIME = 0.3  # the flow time at which neighbour starts begin (chosen by measurement: the model card)
+DEFAULT_MEAN_TIME = 0.3  # the flow time at which sample 0 starts from the SLT's mean (chosen by measurement)
+DEFAULT_FIRST_STEPS = 4  # the Euler steps of sample 0 from there (chosen by measurement: the model card)
 
 # What one sample holds while the others are drawn: the completed grid (float32) and about as much again for its
 # mesh and the decoder's tiles; the memory check of :func:`check_sample_count` uses it.
@@ -107,8 +118,8 @@ class SampleSet:
             ``timings`` hold the sample's own marching cubes; the other stages run for all samples at once).
         tokens: [K, T^3, D] the sampled tokens (the given ones are the encoder means of the input's tiles).
         seeds: the seed of each sample (:func:`sample_seed`; with oversampling, the kept candidates' seeds).
-        starts: per sample, the id of the training shape it started from (neighbour starts), or None for a
-            draw from noise alone.
+        starts: per sample, the id of the training shape it started from (neighbour starts), or None (sample 0,
+            which starts from the SLT's mean, and draws from noise alone).
         timings: milliseconds: ``encode``, ``sample`` (the token generation of all candidates and the selection),
             ``decode`` (all K in one decoder batch), ``marching_cubes`` (summed over the samples) and ``total``.
     """
@@ -135,11 +146,15 @@ class SampledCompleter:
             them, K samples are K draws (``oversample`` does not apply).
         neighbour_time: the flow time in [0, 1) at which a neighbour start begins: 0 ignores the neighbour, near
             1 keeps it nearly as it is.
+        mean_time: the flow time in [0, 1) at which sample 0 starts from the SLT's mean (the module docstring);
+            0 makes it a draw from noise alone, with ``steps``.
+        first_steps: sample 0's Euler steps from ``mean_time`` to 1 (when ``mean_time`` > 0).
     """
 
     def __init__(self, completer: Completer, sampler: FlowSampler, steps: int = DEFAULT_STEPS,
                  temperature: float = DEFAULT_TEMPERATURE, oversample: int = DEFAULT_OVERSAMPLE,
-                 neighbours: RetrievalIndex | None = None, neighbour_time: float = DEFAULT_NEIGHBOUR_TIME) -> None:
+                 neighbours: RetrievalIndex | None = None, neighbour_time: float = DEFAULT_NEIGHBOUR_TIME,
+                 mean_time: float = DEFAULT_MEAN_TIME, first_steps: int = DEFAULT_FIRST_STEPS) -> None:
         if not isinstance(steps, int) or steps < 1:
             raise ConfigError(f"steps must be a positive integer, got {steps!r}")
         if not temperature >= 0:
@@ -148,6 +163,10 @@ class SampledCompleter:
             raise ConfigError(f"oversample must be a positive integer, got {oversample!r}; 1 keeps every draw")
         if not 0 <= neighbour_time < 1:
             raise ConfigError(f"neighbour_time must be in [0, 1), got {neighbour_time!r}")
+        if not 0 <= mean_time < 1:
+            raise ConfigError(f"mean_time must be in [0, 1), got {mean_time!r}; 0 draws sample 0 from noise alone")
+        if isinstance(first_steps, bool) or not isinstance(first_steps, int) or first_steps < 1:
+            raise ConfigError(f"first_steps must be a positive integer, got {first_steps!r}")
         self.completer = completer
         self.sampler = sampler.eval()
         self.config = completer.config
@@ -156,6 +175,8 @@ class SampledCompleter:
         self.oversample = oversample
         self.neighbours = neighbours
         self.neighbour_time = float(neighbour_time)
+        self.mean_time = float(mean_time)
+        self.first_steps = first_steps
 
     def candidate_count(self, k: int) -> int:
         """How many draws :meth:`sample` makes for ``k`` samples: ``oversample`` x K, or one for K = 1 (K with
@@ -165,36 +186,39 @@ class SampledCompleter:
     def with_neighbours(self, neighbours: RetrievalIndex | None) -> "SampledCompleter":
         """The same models and settings, with ``neighbours`` for neighbour starts (None: without them)."""
         return SampledCompleter(self.completer, self.sampler, self.steps, self.temperature, self.oversample,
-                                neighbours, self.neighbour_time)
+                                neighbours, self.neighbour_time, self.mean_time, self.first_steps)
 
     @property
     def settings(self) -> dict:
-        """How the samples are drawn, as the reports record it: ``temperature``, ``flow_steps``, ``oversample``
-        and ``neighbours`` (None, or the number of training shapes and the start time of neighbour starts)."""
+        """How the samples are drawn, as the reports record it: ``temperature``, ``flow_steps``, ``oversample``,
+        ``neighbours`` (None, or the number of training shapes and the start time of neighbour starts) and
+        ``first_sample`` (the start time and steps of sample 0 from the SLT's mean; None: a draw from noise)."""
         neighbours = None if self.neighbours is None else {"shapes": len(self.neighbours.shape_ids),
                                                            "start_time": self.neighbour_time}
+        first = None if self.mean_time == 0 else {"mean_time": self.mean_time, "flow_steps": self.first_steps}
         return {"temperature": self.temperature, "flow_steps": self.steps, "oversample": self.oversample,
-                "neighbours": neighbours}
+                "neighbours": neighbours, "first_sample": first}
 
     @classmethod
     def from_checkpoints(cls, pvae_path: str | Path | None = None, sampler_path: str | Path | None = None,
                          slt_path: str | Path | None = None, preset: str | None = None,
                          steps: int = DEFAULT_STEPS, temperature: float = DEFAULT_TEMPERATURE,
                          oversample: int = DEFAULT_OVERSAMPLE, neighbours: RetrievalIndex | None = None,
-                         neighbour_time: float = DEFAULT_NEIGHBOUR_TIME) -> "SampledCompleter":
+                         neighbour_time: float = DEFAULT_NEIGHBOUR_TIME, mean_time: float = DEFAULT_MEAN_TIME,
+                         first_steps: int = DEFAULT_FIRST_STEPS) -> "SampledCompleter":
         """Load the P-VAE, the sampler and the SLT (the shipped tiny ones when a path is None).
 
         Raises:
             CheckpointError: as :meth:`Completer.from_checkpoints`, for the sampler file as for the SLT's.
         """
         return cls.over(Completer.from_checkpoints(pvae_path, slt_path, preset), sampler_path, steps, temperature,
-                        oversample, neighbours, neighbour_time)
+                        oversample, neighbours, neighbour_time, mean_time, first_steps)
 
     @classmethod
     def over(cls, completer: Completer, sampler_path: str | Path | None = None, steps: int = DEFAULT_STEPS,
              temperature: float = DEFAULT_TEMPERATURE, oversample: int = DEFAULT_OVERSAMPLE,
-             neighbours: RetrievalIndex | None = None,
-             neighbour_time: float = DEFAULT_NEIGHBOUR_TIME) -> "SampledCompleter":
+             neighbours: RetrievalIndex | None = None, neighbour_time: float = DEFAULT_NEIGHBOUR_TIME,
+             mean_time: float = DEFAULT_MEAN_TIME, first_steps: int = DEFAULT_FIRST_STEPS) -> "SampledCompleter":
         """The sampler at ``sampler_path`` (None: the shipped one) over a loaded ``completer``'s P-VAE.
 
         Raises:
@@ -202,25 +226,39 @@ class SampledCompleter:
         """
         sampler = load_slt_over(completer.config, completer.pvae_path, checkpoint_path(sampler_path, "sampler"),
                                 kind="sampler")
-        return cls(completer, sampler.model, steps, temperature, oversample, neighbours, neighbour_time)
+        return cls(completer, sampler.model, steps, temperature, oversample, neighbours, neighbour_time, mean_time,
+                   first_steps)
 
     @torch.no_grad()
     def sample_tokens(self, tokens: torch.Tensor, mask: np.ndarray, seeds: list[int],
                       starts: torch.Tensor | None = None) -> torch.Tensor:
         """Tokens [T^3, D] (read at the given tiles) and mask (T^3,) -> [len(seeds), T^3, D] sampled tokens.
 
-        ``starts`` [len(seeds) - 1, T^3, D]: the neighbours' tokens that samples 1, 2, ... start from (sample 0
-        starts from noise alone), at :attr:`neighbour_time`.
+        Sample 0 starts from the SLT's mean at :attr:`mean_time` (from noise alone when it is 0); ``starts``
+        [len(seeds) - 1, T^3, D]: the neighbours' tokens that samples 1, 2, ... start from, at
+        :attr:`neighbour_time` (without them, those are draws from noise alone).
         """
         k, (t, d) = len(seeds), tokens.shape
         mask_t = torch.from_numpy(np.asarray(mask, bool))[None].expand(k, t)  # [K, T^3]
+        noise = sample_noise(seeds, (t, d))  # [K, T^3, D]
+        first_from_mean = self.mean_time > 0
         start, start_time = None, 0.0
         if starts is not None:
             start = torch.cat([torch.zeros(1, t, d, dtype=starts.dtype), starts])  # [K, T^3, D]; row 0 unused
             start_time = torch.full((k,), self.neighbour_time)
             start_time[0] = 0.0
-        return self.sampler.sample(tokens[None].expand(k, t, d), mask_t, sample_noise(seeds, (t, d)), self.steps,
-                                   self.temperature, start, start_time)
+        if not first_from_mean:
+            return self.sampler.sample(tokens[None].expand(k, t, d), mask_t, noise, self.steps, self.temperature,
+                                       start, start_time)
+        mean = self.completer.predict_tokens(tokens, mask)  # [T^3, D], the SLT's one pass
+        first = self.sampler.sample(tokens[None], mask_t[:1], noise[:1], self.first_steps, self.temperature,
+                                    mean[None], self.mean_time)  # [1, T^3, D]
+        if k == 1:
+            return first
+        rest = self.sampler.sample(tokens[None].expand(k - 1, t, d), mask_t[1:], noise[1:], self.steps,
+                                   self.temperature, None if start is None else start[1:],
+                                   0.0 if starts is None else start_time[1:])  # [K - 1, T^3, D]
+        return torch.cat([first, rest])
 
     def sample(self, sdf: np.ndarray, mask: np.ndarray, k: int = 5, seed: int = 0,
                exclude_id: str | None = None) -> SampleSet:
