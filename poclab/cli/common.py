@@ -121,7 +121,7 @@ def add_sampling_arguments(parser) -> None:
     ``--mean-time`` and ``--first-steps``, the flow sampler's settings, for ``--samples``."""
     parser.add_argument("--temperature", type=float, metavar="T",
                         help=f"with --samples: scale of the sampler's source noise (default {DEFAULT_TEMPERATURE}; "
-                             "0 makes every sample the same, 1 draws from what the sampler learned)")
+                             "0 makes every draw from noise the same, 1 draws from what the sampler learned)")
     parser.add_argument("--flow-steps", type=int, metavar="N",
                         help=f"with --samples: Euler steps per sample, sample 0's aside (default "
                              f"{DEFAULT_FLOW_STEPS})")
