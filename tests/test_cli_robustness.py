@@ -7,10 +7,12 @@ import json
 import pickle
 import warnings
 
+import numpy as np
 import pytest
 import torch
 
 from completion_helpers import save_small_models, small_config
+from conftest import sphere_sdf_grid
 from poclab.atomic import atomic_write, check_writable, is_partial_write
 from poclab.cli import main
 from poclab.cli.common import format_json
@@ -110,6 +112,18 @@ def test_evaluate_without_training_shapes_says_which_rows_need_them(small_run, c
     assert "holds no shapes; the retrieval baseline needs them" in err and "--no-baselines" in err
     assert len(err.splitlines()) == 1
     assert main([*common, "--no-baselines"]) == 0
+
+
+def test_neighbour_starts_without_training_shapes_say_which_option_to_change(small_run, tmp_path, capsys):
+    root, pvae, slt = small_run  # no shape in its train split
+    ball = tmp_path / "ball.npz"
+    np.savez(ball, sdf=sphere_sdf_grid(32, 0.5).astype(np.float32))
+    assert main(["complete", str(ball), "--task", "half", "--samples", "2", "--vae", str(pvae), "--checkpoint",
+                 str(slt), "--neighbours", str(root), "-o", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert "train split" in err
+    assert "holds no shapes; neighbour starts start from them: name another --neighbours" in err
+    assert len(err.splitlines()) == 1 and not (tmp_path / "out").exists()
 
 
 def test_evaluate_prints_its_report_before_writing_it(small_run, tmp_path, capsys, monkeypatch):
