@@ -184,9 +184,10 @@ def sampling_settings(args) -> dict:
             "first_steps": DEFAULT_FIRST_STEPS if args.first_steps is None else args.first_steps}
 
 
-def neighbour_index(completer, data, resolution: int):
-    """The ``RetrievalIndex`` of neighbour starts: the training shapes of the data set ``--neighbours`` names."""
+def neighbour_index(completer, root: Path):
+    """The ``RetrievalIndex`` of neighbour starts: the training shapes of the data set at ``root``, the one
+    ``--neighbours`` names (:func:`data_root` of it)."""
     from poclab.complete.retrieval_index import RetrievalIndex
 
-    return RetrievalIndex.from_training_split(completer, data_root(data, resolution),
+    return RetrievalIndex.from_training_split(completer, root,
                                               fix="neighbour starts start from them: name another --neighbours DATA")

@@ -21,7 +21,7 @@ import argparse
 from pathlib import Path
 
 from poclab.cli.common import (
-    add_sampling_arguments, check_has_surface, check_sampling_arguments, finite_or_none, format_json,
+    add_sampling_arguments, check_has_surface, check_sampling_arguments, data_root, finite_or_none, format_json,
     format_metric, neighbour_index, sampling_settings,
 )
 from poclab.errors import PoclabError, SDFError
@@ -184,7 +184,8 @@ def run_samples(args: argparse.Namespace) -> int:
     completer = Completer.from_checkpoints(args.vae, args.checkpoint)
     config = completer.config
     k = check_sample_count(args.samples, config.resolution)  # before the shape is read (a mesh takes seconds)
-    neighbours = None if args.neighbours is None else neighbour_index(completer, args.neighbours, config.resolution)
+    neighbours = None if args.neighbours is None else neighbour_index(
+        completer, data_root(args.neighbours, config.resolution))
     sampled = SampledCompleter.over(completer, args.sampler, **sampling_settings(args), neighbours=neighbours)
     shape = load_input(args, config.resolution)
     mask = task_mask(args.task, config.tiles_per_axis, args.seed)

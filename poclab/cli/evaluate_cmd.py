@@ -184,7 +184,7 @@ def run(args: argparse.Namespace) -> int:
         if args.neighbours is not None:
             neighbour_root = data_root(args.neighbours, resolution)
             neighbours = index if index is not None and neighbour_root == pool_root else (
-                neighbour_index(completer, neighbour_root, resolution))
+                neighbour_index(completer, neighbour_root))
         sampled = SampledCompleter.over(completer, args.sampler, **sampling_settings(args), neighbours=neighbours)
     report = evaluate(completer, records, config, retrieval_index=index, slt_ad=variants, sampled=sampled)
 

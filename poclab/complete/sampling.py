@@ -241,13 +241,12 @@ class SampledCompleter:
         k, (t, d) = len(seeds), tokens.shape
         mask_t = torch.from_numpy(np.asarray(mask, bool))[None].expand(k, t)  # [K, T^3]
         noise = sample_noise(seeds, (t, d))  # [K, T^3, D]
-        first_from_mean = self.mean_time > 0
-        start, start_time = None, 0.0
-        if starts is not None:
-            start = torch.cat([torch.zeros(1, t, d, dtype=starts.dtype), starts])  # [K, T^3, D]; row 0 unused
-            start_time = torch.full((k,), self.neighbour_time)
-            start_time[0] = 0.0
-        if not first_from_mean:
+        others_time = 0.0 if starts is None else self.neighbour_time  # where samples 1, 2, ... begin
+        if self.mean_time == 0:  # sample 0 a draw from noise too: all K in one batch
+            start, start_time = None, 0.0
+            if starts is not None:
+                start = torch.cat([torch.zeros_like(starts[:1]), starts])  # [K, T^3, D]; row 0 unused at t0 = 0
+                start_time = torch.tensor([0.0] + [others_time] * (k - 1))
             return self.sampler.sample(tokens[None].expand(k, t, d), mask_t, noise, self.steps, self.temperature,
                                        start, start_time)
         mean = self.completer.predict_tokens(tokens, mask)  # [T^3, D], the SLT's one pass
@@ -255,10 +254,9 @@ class SampledCompleter:
                                     mean[None], self.mean_time)  # [1, T^3, D]
         if k == 1:
             return first
-        rest = self.sampler.sample(tokens[None].expand(k - 1, t, d), mask_t[1:], noise[1:], self.steps,
-                                   self.temperature, None if start is None else start[1:],
-                                   0.0 if starts is None else start_time[1:])  # [K - 1, T^3, D]
-        return torch.cat([first, rest])
+        others = self.sampler.sample(tokens[None].expand(k - 1, t, d), mask_t[1:], noise[1:], self.steps,
+                                     self.temperature, starts, others_time)  # [K - 1, T^3, D]
+        return torch.cat([first, others])
 
     def sample(self, sdf: np.ndarray, mask: np.ndarray, k: int = 5, seed: int = 0,
                exclude_id: str | None = None) -> SampleSet:
