@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 import textwrap
@@ -19,6 +20,7 @@ import torch
 import torch.multiprocessing as mp
 import trimesh
 
+from poclab.atomic import reserved_memmap
 from poclab.cli import main as cli_main
 from poclab.geometry.sdf import mesh_to_sdf
 from poclab.models.checkpoint import load_checkpoint
@@ -32,6 +34,7 @@ from test_checkpoint import small_config
 
 RESOLUTION = 32
 PAPER_E2E_BUDGET_S = 600  # the paper preset's end-to-end test on two CPU cores (measured: docs/training.md)
+PAPER_DISK_BYTES = 12 * 2**30  # its data set and checkpoints take some 9.1 GiB of tmp_path
 
 
 @pytest.fixture(scope="module")
@@ -52,7 +55,7 @@ def pvae(records, tmp_path_factory) -> Path:
 
 def _cache_file(path: Path, rows: int, row_shape: tuple[int, ...]) -> np.ndarray:
     """A float32 .npy file whose row i holds i + (position within the row) / 1e4, returned memory-mapped."""
-    out = np.lib.format.open_memmap(path, mode="w+", dtype=np.float32, shape=(rows, *row_shape))
+    out = reserved_memmap(path, np.float32, (rows, *row_shape))  # a full disk: an error, not a Bus error
     pattern = (np.arange(int(np.prod(row_shape)), dtype=np.float32) / 1e4).reshape(row_shape)
     for start in range(0, rows, 256):
         stop = min(rows, start + 256)
@@ -208,6 +211,9 @@ def test_reading_every_row_of_a_memory_mapped_cache_grows_a_process_by_less_than
 def test_the_paper_preset_builds_trains_completes_and_evaluates_on_a_cpu(tmp_path, capsys):
     """Four meshes at 128^3: the data set, one step of the paper P-VAE (62.6M parameters) and of the paper SLT
     (545.7M, AdamW: some 9 GB with its gradients and moments), a completion and an evaluation, through the CLI."""
+    free = shutil.disk_usage(tmp_path).free
+    assert free > PAPER_DISK_BYTES, (f"the paper preset's checkpoints need about {PAPER_DISK_BYTES / 2**30:.0f} GiB "
+                                     f"in {tmp_path}, which has {free / 2**30:.1f} GiB free; free some space")
     source = tmp_path / "meshes"
     shapes = {"sphere": trimesh.creation.icosphere(3, radius=0.6), "box": trimesh.creation.box((1.2, 0.8, 1.0)),
               "torus": trimesh.creation.torus(0.55, 0.25, major_sections=48, minor_sections=24),

@@ -30,6 +30,7 @@ import numpy as np
 import trimesh
 from tqdm.auto import tqdm
 
+from poclab.atomic import reserved_memmap
 from poclab.errors import DatasetError
 from poclab.geometry.tile_sampling import normalized_grid_tiles, sample_surface_tiles
 from poclab.train.cache_keys import cache_key, dataset_fingerprint
@@ -136,7 +137,7 @@ def build_tile_bank(records: Sequence, config: TileBankConfig, cache_dir: str | 
     total = sum(len(c["sources"]) for c in chunks)
     p = config.tile_size
     values_tmp = directory / ".values.tmp.npy"
-    values = np.lib.format.open_memmap(values_tmp, mode="w+", dtype=np.float16, shape=(total, p, p, p))
+    values = reserved_memmap(values_tmp, np.float16, (total, p, p, p))
     shape_ids = np.empty(total, np.int32)
     sources = np.empty(total, np.int8)
     min_abs = np.empty(total, np.float32)

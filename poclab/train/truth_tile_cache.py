@@ -23,6 +23,7 @@ from typing import Sequence
 import numpy as np
 from tqdm.auto import tqdm
 
+from poclab.atomic import reserved_memmap
 from poclab.errors import DatasetError
 from poclab.geometry.tile_sampling import normalized_grid_tiles
 from poclab.train.cache_keys import cache_key, dataset_fingerprint
@@ -60,7 +61,7 @@ def build_truth_tile_cache(
         shape = (len(records), tiles_per_axis**3, tile_size, tile_size, tile_size)
         tmp = final.with_name(f".{final.name}.tmp.npy")
         try:
-            out = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float32, shape=shape)
+            out = reserved_memmap(tmp, np.float32, shape)
             for i in tqdm(range(len(records)), desc="tile shapes", unit="shape", disable=not progress):
                 sdf = records[i].sdf
                 if sdf.shape != (resolution,) * 3:
