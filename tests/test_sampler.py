@@ -15,8 +15,8 @@ import trimesh
 from poclab.cli import main as cli_main
 from poclab.complete.completer import Completer
 from poclab.complete.sampling import (
-    DEFAULT_FIRST_STEPS, DEFAULT_MEAN_TIME, DEFAULT_OVERSAMPLE, SampledCompleter, check_sample_count,
-    farthest_point_selection, sample_seed,
+    DEFAULT_FIRST_STEPS, DEFAULT_FIRST_TEMPERATURE, DEFAULT_MEAN_TIME, DEFAULT_OVERSAMPLE, SampledCompleter,
+    check_sample_count, farthest_point_selection, sample_seed,
 )
 from poclab.errors import CheckpointError, ConfigError
 from poclab.geometry.diversity import mesh_tmd, total_mutual_difference
@@ -33,6 +33,10 @@ from poclab.train.train_slt import SLTTrainConfig, train_slt
 from poclab.train.train_vae import VAETrainConfig, train_vae
 from completion_helpers import perturbed, small_data_set_and_sampler
 from conftest import sphere_sdf_grid, small_config
+
+# what a report records of sample 0 drawn with the defaults (``settings["first_sample"]``)
+FIRST_SAMPLE = {"mean_time": DEFAULT_MEAN_TIME, "flow_steps": DEFAULT_FIRST_STEPS,
+                "temperature": DEFAULT_FIRST_TEMPERATURE}
 
 
 @pytest.fixture(scope="module")
@@ -161,8 +165,8 @@ def test_sample_zero_is_the_flow_from_the_slt_s_mean_and_the_others_are_draws_fr
     mask_t = torch.from_numpy(mask)[None].expand(k, t)
     noise = sample_noise(seeds, (t, d))
     mean = shipped.predict_tokens(given, mask)
-    first = sampled.sampler.sample(given[None], mask_t[:1], noise[:1], DEFAULT_FIRST_STEPS, sampled.temperature,
-                                   mean[None], DEFAULT_MEAN_TIME)
+    first = sampled.sampler.sample(given[None], mask_t[:1], noise[:1], DEFAULT_FIRST_STEPS,
+                                   DEFAULT_FIRST_TEMPERATURE, mean[None], DEFAULT_MEAN_TIME)
     torch.testing.assert_close(tokens[:1], first, atol=1e-5, rtol=0)
     free = sampled.sampler.sample(given[None].expand(k, t, d), mask_t, noise, sampled.steps, sampled.temperature)
     torch.testing.assert_close(tokens[1:], free[1:], atol=1e-5, rtol=0)
@@ -171,13 +175,22 @@ def test_sample_zero_is_the_flow_from_the_slt_s_mean_and_the_others_are_draws_fr
     no_mean = SampledCompleter(shipped, sampled.sampler, mean_time=0.0)
     torch.testing.assert_close(no_mean.sample_tokens(given, mask, seeds), free, atol=1e-5, rtol=0)
     assert no_mean.settings["first_sample"] is None
-    assert sampled.settings["first_sample"] == {"mean_time": DEFAULT_MEAN_TIME, "flow_steps": DEFAULT_FIRST_STEPS}
+    assert sampled.settings["first_sample"] == FIRST_SAMPLE
     for bad in ({"mean_time": 1.0}, {"mean_time": -0.1}):
         with pytest.raises(ConfigError, match=r"mean_time must be in \[0, 1\)"):
             SampledCompleter(shipped, sampled.sampler, **bad)
     for bad in (0, 1.5, True):
         with pytest.raises(ConfigError, match="first_steps must be a positive integer"):
             SampledCompleter(shipped, sampled.sampler, first_steps=bad)
+    with pytest.raises(ConfigError, match="first_temperature must be >= 0"):
+        SampledCompleter(shipped, sampled.sampler, first_temperature=-0.1)
+    # sample 0's temperature is its own: the others' does not move it, its own does
+    hotter = SampledCompleter(shipped, sampled.sampler, temperature=0.9).sample_tokens(given, mask, seeds)
+    torch.testing.assert_close(hotter[:1], tokens[:1], atol=1e-5, rtol=0)
+    assert not torch.allclose(hotter[1:], tokens[1:], atol=1e-3)
+    own = SampledCompleter(shipped, sampled.sampler, first_temperature=0.9).sample_tokens(given, mask, seeds)
+    assert not torch.allclose(own[:1], tokens[:1], atol=1e-3)
+    torch.testing.assert_close(own[1:], tokens[1:], atol=1e-5, rtol=0)
 
 
 def test_the_number_of_samples_is_checked_in_one_line():
@@ -224,10 +237,13 @@ def test_on_a_bimodal_toy_problem_the_sampler_draws_both_modes_and_the_slt_lands
     near_mode = np.abs(np.abs(drawn) - a) < 0.25 * a
     assert near_mode.mean() > 0.9  # samples land near a mode, not between
     assert (drawn > 0.5 * a).sum() >= 10 and (drawn < -0.5 * a).sum() >= 10  # and both modes are drawn
-    # sample 0's start from the regression's mean, part of the way along the path, still lands on a mode
-    from_mean = toy_outputs(models, n=64, mean_time=DEFAULT_MEAN_TIME, steps=DEFAULT_FIRST_STEPS)[1]
-    assert (np.abs(np.abs(from_mean) - a) < 0.25 * a).mean() > 0.9
-    assert (from_mean > 0.5 * a).sum() >= 10 and (from_mean < -0.5 * a).sum() >= 10
+    # sample 0's start from the regression's mean, part of the way along the path, still lands on a mode, at the
+    # temperature of the others and at its own lower one (which draws the two modes less evenly)
+    for temperature in (1.0, DEFAULT_FIRST_TEMPERATURE):
+        from_mean = toy_outputs(models, n=64, mean_time=DEFAULT_MEAN_TIME, steps=DEFAULT_FIRST_STEPS,
+                                temperature=temperature)[1]
+        assert (np.abs(np.abs(from_mean) - a) < 0.25 * a).mean() > 0.9, temperature
+        assert (from_mean > 0.5 * a).sum() >= 5 and (from_mean < -0.5 * a).sum() >= 5, temperature
     assert regression.dtype == drawn.dtype == np.float64 and torch.get_default_dtype() == torch.float32
 
 
@@ -335,7 +351,7 @@ def test_complete_samples_at_temperature_zero_are_one_shape_and_the_report_says_
 
     assert same(cold_mean[1], cold_mean[2]) and not same(cold_mean[0], cold_mean[1])
     assert reports["cold"]["first_sample"] is None
-    assert reports["cold_mean"]["first_sample"] == {"mean_time": DEFAULT_MEAN_TIME, "flow_steps": DEFAULT_FIRST_STEPS}
+    assert reports["cold_mean"]["first_sample"] == FIRST_SAMPLE
     assert (reports["cold"]["temperature"], reports["cold"]["flow_steps"]) == (0.0, 3)
     assert reports["cold"]["oversample"] == DEFAULT_OVERSAMPLE
     assert len({s["seed"] for s in reports["cold"]["samples"]}) == 3  # identical draws, yet three kept, not one thrice
@@ -343,18 +359,20 @@ def test_complete_samples_at_temperature_zero_are_one_shape_and_the_report_says_
     assert cli_main(["complete", str(shape), "--task", "half", "--samples", "2", "--sampler", str(sampler_file),
                      "-o", str(tmp_path / "text"), "--no-metrics", "--temperature", "0.25", "--flow-steps", "2"]) == 0
     assert (f"temperature 0.25, 2 flow steps, {2 * DEFAULT_OVERSAMPLE} drawn, sample 0 from the SLT's mean at t "
-            f"{DEFAULT_MEAN_TIME:g} ({DEFAULT_FIRST_STEPS} steps)") in capsys.readouterr().out
+            f"{DEFAULT_MEAN_TIME:g} ({DEFAULT_FIRST_STEPS} steps, temperature {DEFAULT_FIRST_TEMPERATURE:g})") in capsys.readouterr().out
 
 
 def test_the_command_line_s_sampling_defaults_are_the_library_s():
     from poclab.cli import common
 
     assert (common.DEFAULT_TEMPERATURE, common.DEFAULT_FLOW_STEPS, common.DEFAULT_OVERSAMPLE,
-            common.DEFAULT_MEAN_TIME, common.DEFAULT_FIRST_STEPS) == (
-        DEFAULT_TEMPERATURE, DEFAULT_STEPS, DEFAULT_OVERSAMPLE, DEFAULT_MEAN_TIME, DEFAULT_FIRST_STEPS)
+            common.DEFAULT_MEAN_TIME, common.DEFAULT_FIRST_STEPS, common.DEFAULT_FIRST_TEMPERATURE) == (
+        DEFAULT_TEMPERATURE, DEFAULT_STEPS, DEFAULT_OVERSAMPLE, DEFAULT_MEAN_TIME, DEFAULT_FIRST_STEPS,
+        DEFAULT_FIRST_TEMPERATURE)
     sampled = SampledCompleter.from_checkpoints()
-    assert (sampled.temperature, sampled.steps, sampled.oversample, sampled.mean_time, sampled.first_steps) == (
-        DEFAULT_TEMPERATURE, DEFAULT_STEPS, DEFAULT_OVERSAMPLE, DEFAULT_MEAN_TIME, DEFAULT_FIRST_STEPS)
+    assert (sampled.temperature, sampled.steps, sampled.oversample, sampled.mean_time, sampled.first_steps,
+            sampled.first_temperature) == (DEFAULT_TEMPERATURE, DEFAULT_STEPS, DEFAULT_OVERSAMPLE,
+                                           DEFAULT_MEAN_TIME, DEFAULT_FIRST_STEPS, DEFAULT_FIRST_TEMPERATURE)
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -367,6 +385,14 @@ def test_the_command_line_s_sampling_defaults_are_the_library_s():
     (["--samples", "2", "--flow-steps", "0"], "--flow-steps must be at least 1"),
     (["--oversample", "2"], "--oversample set the flow sampler of --samples K; add --samples K"),
     (["--samples", "2", "--oversample", "0"], "--oversample must be at least 1"),
+    (["--samples", "2", "--mean-time", "1"], "--mean-time must be in [0, 1)"),
+    (["--samples", "2", "--first-steps", "0"], "--first-steps must be at least 1"),
+    (["--samples", "2", "--first-temperature", "-1"], "--first-temperature must be a number >= 0"),
+    (["--first-temperature", "0.2"], "--first-temperature set the flow sampler of --samples K; add --samples K"),
+    (["--samples", "2", "--mean-time", "0", "--first-temperature", "0.2"],
+     "--first-temperature sets sample 0's draw from the SLT's mean, which --mean-time 0 leaves out"),
+    (["--samples", "2", "--mean-time", "0", "--first-steps", "2"],
+     "--first-steps sets sample 0's draw from the SLT's mean, which --mean-time 0 leaves out"),
 ])
 def test_complete_samples_refuses_bad_input_in_one_line(argv, message, tmp_path, capsys):
     shape = tmp_path / "ball.npz"
@@ -392,7 +418,7 @@ def test_evaluate_with_samples_adds_the_sampler_rows_with_tmd(tmp_path, capsys):
         assert rows[("SLT", task)]["metrics"]["tmd"] is None
     assert report["sampling"] == {"temperature": DEFAULT_TEMPERATURE, "flow_steps": DEFAULT_STEPS,
                                   "oversample": DEFAULT_OVERSAMPLE, "neighbours": None,
-                                  "first_sample": {"mean_time": DEFAULT_MEAN_TIME, "flow_steps": DEFAULT_FIRST_STEPS}}
+                                  "first_sample": FIRST_SAMPLE}
     assert cli_main(["evaluate", "--data", str(root), "--vae", str(pvae), "--checkpoint", str(slt),
                      "--samples", "0"]) == 2
     assert "positive number of samples" in capsys.readouterr().err

@@ -106,19 +106,20 @@ def format_json(value, indent: int = 2, _depth: int = 0) -> str:
 
 
 # poclab.models.sampler's DEFAULT_TEMPERATURE and DEFAULT_STEPS and poclab.complete.sampling's DEFAULT_OVERSAMPLE,
-# DEFAULT_NEIGHBOUR_TIME, DEFAULT_MEAN_TIME and DEFAULT_FIRST_STEPS, written out so that `poclab --help` does not
-# load torch (tests/test_sampler.py keeps them equal).
+# DEFAULT_NEIGHBOUR_TIME, DEFAULT_MEAN_TIME, DEFAULT_FIRST_STEPS and DEFAULT_FIRST_TEMPERATURE, written out so that
+# `poclab --help` does not load torch (tests/test_sampler.py keeps them equal).
 DEFAULT_TEMPERATURE = 0.5
 DEFAULT_FLOW_STEPS = 8
 DEFAULT_OVERSAMPLE = 4
 DEFAULT_NEIGHBOUR_TIME = 0.3
 DEFAULT_MEAN_TIME = 0.3
 DEFAULT_FIRST_STEPS = 4
+DEFAULT_FIRST_TEMPERATURE = 0.3
 
 
 def add_sampling_arguments(parser) -> None:
     """``--temperature``, ``--flow-steps``, ``--oversample``, ``--neighbours``, ``--neighbour-time``,
-    ``--mean-time`` and ``--first-steps``, the flow sampler's settings, for ``--samples``."""
+    ``--mean-time``, ``--first-steps`` and ``--first-temperature``, the flow sampler's settings, for ``--samples``."""
     parser.add_argument("--temperature", type=float, metavar="T",
                         help=f"with --samples: scale of the sampler's source noise (default {DEFAULT_TEMPERATURE}; "
                              "0 makes every draw from noise the same, 1 draws from what the sampler learned)")
@@ -141,6 +142,9 @@ def add_sampling_arguments(parser) -> None:
     parser.add_argument("--first-steps", type=int, metavar="N",
                         help=f"with --samples: sample 0's Euler steps from --mean-time (default "
                              f"{DEFAULT_FIRST_STEPS})")
+    parser.add_argument("--first-temperature", type=float, metavar="T",
+                        help=f"with --samples: the temperature of sample 0's draw from --mean-time (default "
+                             f"{DEFAULT_FIRST_TEMPERATURE}; the other samples take --temperature)")
 
 
 def check_sampling_arguments(args) -> None:
@@ -148,7 +152,8 @@ def check_sampling_arguments(args) -> None:
     given = [flag for flag, value in (("--sampler", args.sampler), ("--temperature", args.temperature),
                                       ("--flow-steps", args.flow_steps), ("--oversample", args.oversample),
                                       ("--neighbours", args.neighbours), ("--neighbour-time", args.neighbour_time),
-                                      ("--mean-time", args.mean_time), ("--first-steps", args.first_steps))
+                                      ("--mean-time", args.mean_time), ("--first-steps", args.first_steps),
+                                      ("--first-temperature", args.first_temperature))
              if value is not None]
     if given and args.samples is None:
         raise PoclabError(f"{' and '.join(given)} set the flow sampler of --samples K; add --samples K, or drop "
@@ -167,21 +172,28 @@ def check_sampling_arguments(args) -> None:
         raise PoclabError(f"--mean-time must be in [0, 1), got {args.mean_time}; 0 draws sample 0 from noise alone")
     if args.first_steps is not None and args.first_steps < 1:
         raise PoclabError(f"--first-steps must be at least 1, got {args.first_steps}")
-    if args.first_steps is not None and args.mean_time == 0:
-        raise PoclabError("--first-steps counts sample 0's steps from the SLT's mean, which --mean-time 0 leaves "
-                          "out (sample 0 then takes --flow-steps); drop one of them")
+    if args.first_temperature is not None and not (math.isfinite(args.first_temperature)
+                                                   and args.first_temperature >= 0):
+        raise PoclabError(f"--first-temperature must be a number >= 0, got {args.first_temperature}")
+    for flag, value, other in (("--first-steps", args.first_steps, "--flow-steps"),
+                               ("--first-temperature", args.first_temperature, "--temperature")):
+        if value is not None and args.mean_time == 0:
+            raise PoclabError(f"{flag} sets sample 0's draw from the SLT's mean, which --mean-time 0 leaves out "
+                              f"(sample 0 then takes {other}); drop one of them")
 
 
 def sampling_settings(args) -> dict:
     """The keyword arguments of ``SampledCompleter`` that ``--temperature``, ``--flow-steps``, ``--oversample``,
-    ``--neighbour-time``, ``--mean-time`` and ``--first-steps`` set (the neighbours themselves:
+    ``--neighbour-time``, ``--mean-time``, ``--first-steps`` and ``--first-temperature`` set (the neighbours themselves:
     :func:`neighbour_index`)."""
     return {"temperature": DEFAULT_TEMPERATURE if args.temperature is None else args.temperature,
             "steps": DEFAULT_FLOW_STEPS if args.flow_steps is None else args.flow_steps,
             "oversample": DEFAULT_OVERSAMPLE if args.oversample is None else args.oversample,
             "neighbour_time": DEFAULT_NEIGHBOUR_TIME if args.neighbour_time is None else args.neighbour_time,
             "mean_time": DEFAULT_MEAN_TIME if args.mean_time is None else args.mean_time,
-            "first_steps": DEFAULT_FIRST_STEPS if args.first_steps is None else args.first_steps}
+            "first_steps": DEFAULT_FIRST_STEPS if args.first_steps is None else args.first_steps,
+            "first_temperature": (DEFAULT_FIRST_TEMPERATURE if args.first_temperature is None
+                                  else args.first_temperature)}
 
 
 def neighbour_index(completer, root: Path):

@@ -230,7 +230,8 @@ def run_samples(args: argparse.Namespace) -> int:
     from_neighbours = sum(start is not None for start in result.starts)
     started = f", {from_neighbours} started from neighbours" if from_neighbours else ""
     if sampled.mean_time > 0:
-        started += f", sample 0 from the SLT's mean at t {sampled.mean_time:g} ({sampled.first_steps} steps)"
+        started += (f", sample 0 from the SLT's mean at t {sampled.mean_time:g} ({sampled.first_steps} steps, "
+                    f"temperature {sampled.first_temperature:g})")
     print(f"sampled {k} completions of {args.input} ({args.task}: {len(result.samples[0].given)} of "
           f"{config.n_tokens} tiles given; temperature {sampled.temperature:g}, {sampled.steps} flow steps, "
           f"{sampled.candidate_count(k)} drawn{started}) -> "

@@ -13,7 +13,8 @@ bytes. The draws of one call run as one batch through the sampler (sample 0 in a
 **Sample 0 starts from the SLT's mean.** Sample 0 is the one completion a user who asks for one gets, and the one
 the one-sample rows of ``poclab evaluate`` score. It begins at flow time ``mean_time`` on the straight path from its
 noise to the SLT's prediction (one SLT pass; the same SDEdit start as neighbour starts, below) and takes
-``first_steps`` Euler steps from there. The mean says where the parts most likely are, the flow commits to one
+``first_steps`` Euler steps from there, with its noise scaled by ``first_temperature`` (lower than the others':
+it is the one answer, not one of several). The mean says where the parts most likely are, the flow commits to one
 completion near it: on the bimodal toy problem (:mod:`poclab.train.bimodal_toy`) such a start still lands on a
 mode, not between them (``tests/test_sampler.py``). A free draw from noise alone strays further: where the given
 tiles say little, its parts can land anywhere (what each costs, task by task: the model card, "Sample 0 from the
@@ -59,6 +60,7 @@ DEFAULT_OVERSAMPLE = 4  # candidates drawn per kept sample when K > 1 (chosen by
 DEFAULT_NEIGHBOUR_TIME = 0.3  # the flow time at which neighbour starts begin (chosen by measurement: the model card)
 DEFAULT_MEAN_TIME = 0.3  # the flow time at which sample 0 starts from the SLT's mean (chosen by measurement)
 DEFAULT_FIRST_STEPS = 4  # the Euler steps of sample 0 from there (chosen by measurement: the model card)
+DEFAULT_FIRST_TEMPERATURE = 0.3  # the temperature of sample 0's draw from there (chosen by measurement)
 
 # What one sample holds while the others are drawn: the completed grid (float32) and about as much again for its
 # mesh and the decoder's tiles; the memory check of :func:`check_sample_count` uses it.
@@ -149,16 +151,20 @@ class SampledCompleter:
         mean_time: the flow time in [0, 1) at which sample 0 starts from the SLT's mean (the module docstring);
             0 makes it a draw from noise alone, with ``steps``.
         first_steps: sample 0's Euler steps from ``mean_time`` to 1 (when ``mean_time`` > 0).
+        first_temperature: the temperature of sample 0's draw from the SLT's mean (when ``mean_time`` > 0; a
+            draw from noise alone has ``temperature``).
     """
 
     def __init__(self, completer: Completer, sampler: FlowSampler, steps: int = DEFAULT_STEPS,
                  temperature: float = DEFAULT_TEMPERATURE, oversample: int = DEFAULT_OVERSAMPLE,
                  neighbours: RetrievalIndex | None = None, neighbour_time: float = DEFAULT_NEIGHBOUR_TIME,
-                 mean_time: float = DEFAULT_MEAN_TIME, first_steps: int = DEFAULT_FIRST_STEPS) -> None:
+                 mean_time: float = DEFAULT_MEAN_TIME, first_steps: int = DEFAULT_FIRST_STEPS,
+                 first_temperature: float = DEFAULT_FIRST_TEMPERATURE) -> None:
         if not isinstance(steps, int) or steps < 1:
             raise ConfigError(f"steps must be a positive integer, got {steps!r}")
-        if not temperature >= 0:
-            raise ConfigError(f"the temperature must be >= 0, got {temperature!r}")
+        for name, value in (("the temperature", temperature), ("first_temperature", first_temperature)):
+            if not value >= 0:
+                raise ConfigError(f"{name} must be >= 0, got {value!r}")
         if isinstance(oversample, bool) or not isinstance(oversample, int) or oversample < 1:
             raise ConfigError(f"oversample must be a positive integer, got {oversample!r}; 1 keeps every draw")
         if not 0 <= neighbour_time < 1:
@@ -177,6 +183,7 @@ class SampledCompleter:
         self.neighbour_time = float(neighbour_time)
         self.mean_time = float(mean_time)
         self.first_steps = first_steps
+        self.first_temperature = float(first_temperature)
 
     def candidate_count(self, k: int) -> int:
         """How many draws :meth:`sample` makes for ``k`` samples: ``oversample`` x K, or one for K = 1 (K with
@@ -186,16 +193,19 @@ class SampledCompleter:
     def with_neighbours(self, neighbours: RetrievalIndex | None) -> "SampledCompleter":
         """The same models and settings, with ``neighbours`` for neighbour starts (None: without them)."""
         return SampledCompleter(self.completer, self.sampler, self.steps, self.temperature, self.oversample,
-                                neighbours, self.neighbour_time, self.mean_time, self.first_steps)
+                                neighbours, self.neighbour_time, self.mean_time, self.first_steps,
+                                self.first_temperature)
 
     @property
     def settings(self) -> dict:
         """How the samples are drawn, as the reports record it: ``temperature``, ``flow_steps``, ``oversample``,
         ``neighbours`` (None, or the number of training shapes and the start time of neighbour starts) and
-        ``first_sample`` (the start time and steps of sample 0 from the SLT's mean; None: a draw from noise)."""
+        ``first_sample`` (the start time, steps and temperature of sample 0 from the SLT's mean; None: a draw from
+        noise)."""
         neighbours = None if self.neighbours is None else {"shapes": len(self.neighbours.shape_ids),
                                                            "start_time": self.neighbour_time}
-        first = None if self.mean_time == 0 else {"mean_time": self.mean_time, "flow_steps": self.first_steps}
+        first = None if self.mean_time == 0 else {"mean_time": self.mean_time, "flow_steps": self.first_steps,
+                                                  "temperature": self.first_temperature}
         return {"temperature": self.temperature, "flow_steps": self.steps, "oversample": self.oversample,
                 "neighbours": neighbours, "first_sample": first}
 
@@ -205,20 +215,22 @@ class SampledCompleter:
                          steps: int = DEFAULT_STEPS, temperature: float = DEFAULT_TEMPERATURE,
                          oversample: int = DEFAULT_OVERSAMPLE, neighbours: RetrievalIndex | None = None,
                          neighbour_time: float = DEFAULT_NEIGHBOUR_TIME, mean_time: float = DEFAULT_MEAN_TIME,
-                         first_steps: int = DEFAULT_FIRST_STEPS) -> "SampledCompleter":
+                         first_steps: int = DEFAULT_FIRST_STEPS,
+                         first_temperature: float = DEFAULT_FIRST_TEMPERATURE) -> "SampledCompleter":
         """Load the P-VAE, the sampler and the SLT (the shipped tiny ones when a path is None).
 
         Raises:
             CheckpointError: as :meth:`Completer.from_checkpoints`, for the sampler file as for the SLT's.
         """
         return cls.over(Completer.from_checkpoints(pvae_path, slt_path, preset), sampler_path, steps, temperature,
-                        oversample, neighbours, neighbour_time, mean_time, first_steps)
+                        oversample, neighbours, neighbour_time, mean_time, first_steps, first_temperature)
 
     @classmethod
     def over(cls, completer: Completer, sampler_path: str | Path | None = None, steps: int = DEFAULT_STEPS,
              temperature: float = DEFAULT_TEMPERATURE, oversample: int = DEFAULT_OVERSAMPLE,
              neighbours: RetrievalIndex | None = None, neighbour_time: float = DEFAULT_NEIGHBOUR_TIME,
-             mean_time: float = DEFAULT_MEAN_TIME, first_steps: int = DEFAULT_FIRST_STEPS) -> "SampledCompleter":
+             mean_time: float = DEFAULT_MEAN_TIME, first_steps: int = DEFAULT_FIRST_STEPS,
+             first_temperature: float = DEFAULT_FIRST_TEMPERATURE) -> "SampledCompleter":
         """The sampler at ``sampler_path`` (None: the shipped one) over a loaded ``completer``'s P-VAE.
 
         Raises:
@@ -227,14 +239,15 @@ class SampledCompleter:
         sampler = load_slt_over(completer.config, completer.pvae_path, checkpoint_path(sampler_path, "sampler"),
                                 kind="sampler")
         return cls(completer, sampler.model, steps, temperature, oversample, neighbours, neighbour_time, mean_time,
-                   first_steps)
+                   first_steps, first_temperature)
 
     @torch.no_grad()
     def sample_tokens(self, tokens: torch.Tensor, mask: np.ndarray, seeds: list[int],
                       starts: torch.Tensor | None = None) -> torch.Tensor:
         """Tokens [T^3, D] (read at the given tiles) and mask (T^3,) -> [len(seeds), T^3, D] sampled tokens.
 
-        Sample 0 starts from the SLT's mean at :attr:`mean_time` (from noise alone when it is 0); ``starts``
+        Sample 0 starts from the SLT's mean at :attr:`mean_time`, at :attr:`first_temperature` (from noise alone,
+        at :attr:`temperature`, when it is 0); ``starts``
         [len(seeds) - 1, T^3, D]: the neighbours' tokens that samples 1, 2, ... start from, at
         :attr:`neighbour_time` (without them, those are draws from noise alone).
         """
@@ -250,7 +263,7 @@ class SampledCompleter:
             return self.sampler.sample(tokens[None].expand(k, t, d), mask_t, noise, self.steps, self.temperature,
                                        start, start_time)
         mean = self.completer.predict_tokens(tokens, mask)  # [T^3, D], the SLT's one pass
-        first = self.sampler.sample(tokens[None], mask_t[:1], noise[:1], self.first_steps, self.temperature,
+        first = self.sampler.sample(tokens[None], mask_t[:1], noise[:1], self.first_steps, self.first_temperature,
                                     mean[None], self.mean_time)  # [1, T^3, D]
         if k == 1:
             return first

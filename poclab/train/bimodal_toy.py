@@ -88,14 +88,14 @@ def train_toy_models(seed: int = 0, slt_steps: int = 300, sampler_steps: int = 6
 
 @double_precision()
 @torch.no_grad()
-def toy_outputs(models: ToyModels, n: int = 64, seed: int = 1, mean_time: float = 0.0,
-                steps: int = 8) -> tuple[np.ndarray, np.ndarray]:
+def toy_outputs(models: ToyModels, n: int = 64, seed: int = 1, mean_time: float = 0.0, steps: int = 8,
+                temperature: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """(regression [n], samples [n]): the mean of the four unknown tokens' numbers per example, for the SLT's
     prediction and for one draw of the sampler each, on ``n`` fresh examples. ``mean_time`` > 0 starts each draw
     from the SLT's prediction at that flow time, as sample 0 of :class:`~poclab.complete.sampling.SampledCompleter`
-    starts."""
+    starts (at its ``first_temperature``, pass ``temperature``; 1 draws what the sampler learned)."""
     tokens, mask = bimodal_batch(n, np.random.default_rng(seed), models.mode)
     predicted = models.slt(tokens, mask)
     noise = sample_noise(list(range(n)), tuple(tokens.shape[1:]))
-    drawn = models.sampler.sample(tokens, mask, noise, steps, start=predicted, start_time=mean_time)
+    drawn = models.sampler.sample(tokens, mask, noise, steps, temperature, predicted, mean_time)
     return predicted[:, GIVEN:].mean(dim=(1, 2)).numpy(), drawn[:, GIVEN:].mean(dim=(1, 2)).numpy()
