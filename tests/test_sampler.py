@@ -359,7 +359,8 @@ def test_complete_samples_at_temperature_zero_are_one_shape_and_the_report_says_
     assert cli_main(["complete", str(shape), "--task", "half", "--samples", "2", "--sampler", str(sampler_file),
                      "-o", str(tmp_path / "text"), "--no-metrics", "--temperature", "0.25", "--flow-steps", "2"]) == 0
     assert (f"temperature 0.25, 2 flow steps, {2 * DEFAULT_OVERSAMPLE} drawn, sample 0 from the SLT's mean at t "
-            f"{DEFAULT_MEAN_TIME:g} ({DEFAULT_FIRST_STEPS} steps, temperature {DEFAULT_FIRST_TEMPERATURE:g})") in capsys.readouterr().out
+            f"{DEFAULT_MEAN_TIME:g} ({DEFAULT_FIRST_STEPS} steps, temperature {DEFAULT_FIRST_TEMPERATURE:g})"
+            ) in capsys.readouterr().out
 
 
 def test_the_command_line_s_sampling_defaults_are_the_library_s():

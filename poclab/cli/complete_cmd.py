@@ -63,7 +63,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--no-metrics", action="store_true", help="skip scoring against the input shape")
     parser.add_argument(
         "--keep-given", choices=KEEP_GIVEN, default="sdf",
-        help="what the completion keeps of the given tiles: the input's SDF (default), its latents, or the SLT's output",
+        help="what the completion keeps of the given tiles: the input's SDF (default), its latents, or the SLT's "
+             "output",
     )
     parser.add_argument(
         "--runtime", choices=RUNTIMES, default="torch",
