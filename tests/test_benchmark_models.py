@@ -91,11 +91,13 @@ def test_the_paper_size_slt_runs_a_forward_pass_on_the_cpu():
 
 def test_bench_sampler_reports_its_three_timings_against_the_targets():
     from poclab.bench.sampling import bench_sampler, format_sampler
-    from poclab.complete.sampling import DEFAULT_OVERSAMPLE, SampledCompleter
+    from poclab.complete.sampling import SampledCompleter
+    from poclab.complete.sampling_settings import SamplingSettings
     from poclab.models.sampler import FlowSampler
 
     completer = small_completer()
-    report = bench_sampler(SampledCompleter(completer, FlowSampler.from_slt(completer.slt), steps=2), repeats=1)
+    sampled = SampledCompleter(completer, FlowSampler.from_slt(completer.slt), SamplingSettings(steps=2))
+    report = bench_sampler(sampled, repeats=1)
     assert set(report["median_ms"]) == {"sample_tokens_1", "sample_tokens_5", "five_samples_end_to_end"}
     assert all(value > 0 for value in report["median_ms"].values()) and report["steps"] == 2
     assert report["meets_targets"]["sample_tokens_1"] == (report["median_ms"]["sample_tokens_1"] <= 100.0)
@@ -103,11 +105,11 @@ def test_bench_sampler_reports_its_three_timings_against_the_targets():
         report["median_ms"]["five_samples_end_to_end"] <= 1000.0)
     text = "\n".join(format_sampler(report))
     assert "2 Euler steps" in text and "five_samples_end_to_end" in text
-    assert report["oversample"] == DEFAULT_OVERSAMPLE and "candidates per kept" in text
+    assert report["oversample"] == SamplingSettings().oversample and "candidates per kept" in text
     from poclab.complete.retrieval_index import RetrievalIndex
 
     balls = [(f"ball{i}", sphere_grid(32, 0.3 + 0.1 * i)) for i in range(4)]
-    started = bench_sampler(SampledCompleter(completer, FlowSampler.from_slt(completer.slt), steps=2), repeats=1,
+    started = bench_sampler(sampled, repeats=1,
                             neighbours=RetrievalIndex.from_grids(completer, balls, progress=False))
     assert started["median_ms"]["five_samples_neighbour_starts"] > 0
     assert started["meets_targets"]["five_samples_neighbour_starts"] == (

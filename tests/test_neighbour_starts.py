@@ -13,7 +13,8 @@ import torch
 from poclab.cli import main as cli_main
 from poclab.complete.completer import Completer
 from poclab.complete.retrieval_index import RetrievalIndex
-from poclab.complete.sampling import DEFAULT_NEIGHBOUR_TIME, SampledCompleter, sample_seed
+from poclab.complete.sampling import SampledCompleter, sample_seed
+from poclab.complete.sampling_settings import SamplingSettings
 from poclab.errors import ConfigError
 from poclab.geometry.tiles import grid_to_tiles
 from poclab.models.config import SLTConfig
@@ -58,15 +59,16 @@ def test_a_start_at_time_t0_is_the_point_of_the_straight_path_there_and_the_step
 
 
 def test_a_start_at_time_zero_is_a_draw_from_noise_bit_for_bit():
-    shipped = SampledCompleter.from_checkpoints(mean_time=0.0)  # every sample a draw from noise alone
+    shipped = SampledCompleter.from_checkpoints(settings=SamplingSettings(mean_time=0.0))  # all draws from noise
     given = torch.randn(64, shipped.config.slt.token_dim, generator=torch.Generator().manual_seed(0))
     mask = task_mask("oct", 4)
     seeds = [sample_seed(1, i) for i in range(3)]
     plain = shipped.sample_tokens(given, mask, seeds)
     k, (t, d) = 3, given.shape
     mask_t = torch.from_numpy(mask)[None].expand(k, t)
-    started = shipped.sampler.sample(given[None].expand(k, t, d), mask_t, sample_noise(seeds, (t, d)), shipped.steps,
-                                     shipped.temperature, start=torch.randn(k, t, d), start_time=0.0)
+    started = shipped.sampler.sample(given[None].expand(k, t, d), mask_t, sample_noise(seeds, (t, d)),
+                                     shipped.settings.steps, shipped.settings.temperature,
+                                     start=torch.randn(k, t, d), start_time=0.0)
     assert torch.equal(plain, started)
 
 
@@ -78,7 +80,7 @@ def bank_and_sampled():
              for i, r in enumerate((0.3, 0.4, 0.5, 0.6, 0.7))]
     bank = RetrievalIndex.from_grids(completer, balls, progress=False)
     plain = SampledCompleter.over(completer)
-    started = SampledCompleter.over(completer, neighbours=bank, neighbour_time=0.9)
+    started = SampledCompleter.over(completer, settings=SamplingSettings(neighbour_time=0.9), neighbours=bank)
     return bank, plain, started
 
 
@@ -105,12 +107,14 @@ def test_neighbour_starts_keep_sample_zero_start_the_others_from_the_nearest_sha
     b = started.sample(sdf, mask, k=4, seed=5)
     assert all(np.array_equal(x.sdf, y.sdf) for x, y in zip(a.samples, b.samples))
     assert started.sample(sdf, mask, k=1, seed=5).starts == (None,)  # one sample: no neighbour to start from
-    assert started.settings["neighbours"] == {"shapes": 5, "start_time": 0.9}
-    assert plain.settings["neighbours"] is None
+    assert started.report()["neighbours"] == {"shapes": 5, "start_time": 0.9}
+    assert plain.report()["neighbours"] is None
     # with_neighbours keeps every other setting and draws the same samples as a completer built with them
     again = plain.with_neighbours(bank)
-    assert again.settings == plain.settings | {"neighbours": {"shapes": 5, "start_time": plain.neighbour_time}}
-    assert again.with_neighbours(None).settings == plain.settings
+    assert again.settings == plain.settings
+    assert again.report() == plain.report() | {"neighbours": {"shapes": 5,
+                                                              "start_time": plain.settings.neighbour_time}}
+    assert again.with_neighbours(None).report() == plain.report()
     c = SampledCompleter.over(plain.completer, neighbours=bank).sample(sdf, mask, k=3, seed=2)
     assert c.starts == again.sample(sdf, mask, k=3, seed=2).starts
     assert torch.equal(c.tokens, again.sample(sdf, mask, k=3, seed=2).tokens)
@@ -124,14 +128,6 @@ def test_neighbour_starts_leave_out_the_excluded_shape_and_refuse_too_many_sampl
     assert nearest not in started.sample(sdf, mask, k=3, seed=0, exclude_id=nearest).starts
     with pytest.raises(ConfigError, match="the neighbours hold 5 other shapes; ask for at most 6 samples"):
         started.sample(sdf, mask, k=7)
-    with pytest.raises(ConfigError, match=r"neighbour_time must be in \[0, 1\)"):
-        SampledCompleter(started.completer, started.sampler, neighbours=bank, neighbour_time=1.0)
-
-
-def test_the_command_line_s_neighbour_time_is_the_library_s():
-    from poclab.cli.common import DEFAULT_NEIGHBOUR_TIME as written_out
-
-    assert written_out == DEFAULT_NEIGHBOUR_TIME
 
 
 def test_complete_and_evaluate_start_samples_from_the_neighbours_of_a_data_set(tmp_path, capsys):
@@ -149,7 +145,7 @@ def test_complete_and_evaluate_start_samples_from_the_neighbours_of_a_data_set(t
     assert code == 0
     report = json.loads(capsys.readouterr().out)
     assert report["samples"][0]["start"] is None and report["samples"][1]["start"] in train_ids
-    assert report["neighbours"] == {"shapes": len(train_ids), "start_time": DEFAULT_NEIGHBOUR_TIME}
+    assert report["neighbours"] == {"shapes": len(train_ids), "start_time": SamplingSettings().neighbour_time}
     code = cli_main(["evaluate", "--data", str(root), "--split", "test", "--tasks", "half", "--samples", "2",
                      "--neighbours", str(root), "--neighbour-time", "0.5", "--points", "300", "--json", *models])
     assert code == 0

@@ -3,8 +3,12 @@ it finds both modes of a bimodal toy problem where a regression lands between th
 
 from __future__ import annotations
 
+import argparse
+import dataclasses
 import json
 import math
+import subprocess
+import sys
 from dataclasses import replace
 
 import numpy as np
@@ -14,17 +18,15 @@ import trimesh
 
 from poclab.cli import main as cli_main
 from poclab.complete.completer import Completer
-from poclab.complete.sampling import (
-    DEFAULT_FIRST_STEPS, DEFAULT_FIRST_TEMPERATURE, DEFAULT_MEAN_TIME, DEFAULT_OVERSAMPLE, SampledCompleter,
-    check_sample_count, farthest_point_selection, sample_seed,
-)
+from poclab.complete.sampling import SampledCompleter, check_sample_count, farthest_point_selection, sample_seed
+from poclab.complete.sampling_settings import SamplingSettings
 from poclab.errors import CheckpointError, ConfigError
 from poclab.geometry.diversity import mesh_tmd, total_mutual_difference
 from poclab.geometry.tiles import grid_to_tiles
 from poclab.models.checkpoint import file_sha256, load_checkpoint, save_checkpoint
 from poclab.models.config import SLTConfig
 from poclab.models.masks import task_mask
-from poclab.models.sampler import DEFAULT_STEPS, DEFAULT_TEMPERATURE, FlowSampler, flow_matching_loss, sample_noise
+from poclab.models.sampler import DEFAULT_STEPS, FlowSampler, flow_matching_loss, sample_noise
 from poclab.models.slt import SLT
 from poclab.train.bimodal_toy import toy_outputs, train_toy_models
 from poclab.train.engine import LossLog
@@ -34,9 +36,10 @@ from poclab.train.train_vae import VAETrainConfig, train_vae
 from completion_helpers import perturbed, small_data_set_and_sampler
 from conftest import sphere_sdf_grid, small_config
 
-# what a report records of sample 0 drawn with the defaults (``settings["first_sample"]``)
-FIRST_SAMPLE = {"mean_time": DEFAULT_MEAN_TIME, "flow_steps": DEFAULT_FIRST_STEPS,
-                "temperature": DEFAULT_FIRST_TEMPERATURE}
+DEFAULTS = SamplingSettings()
+# what a report records of sample 0 drawn with the defaults (``report()["first_sample"]``)
+FIRST_SAMPLE = {"mean_time": DEFAULTS.mean_time, "flow_steps": DEFAULTS.first_steps,
+                "temperature": DEFAULTS.first_temperature}
 
 
 @pytest.fixture(scope="module")
@@ -112,7 +115,7 @@ def test_samples_are_the_same_bytes_for_a_seed_differ_across_seeds_and_keep_the_
     # sample k does not depend on how many are drawn beside it (but for float rounding: the batch differs)
     one = sampled.sample(sdf, mask, k=1, seed=7)
     np.testing.assert_allclose(one.samples[0].sdf, a.samples[0].sdf, atol=1e-4, rtol=0)
-    drawn = [sample_seed(7, i) for i in range(3 * sampled.oversample)]  # the candidates' seeds
+    drawn = [sample_seed(7, i) for i in range(3 * sampled.settings.oversample)]  # the candidates' seeds
     assert a.seeds[0] == drawn[0] and set(a.seeds) <= set(drawn) and len(set(a.seeds)) == 3
 
 
@@ -143,17 +146,14 @@ def test_oversampling_keeps_k_spread_candidates_the_first_draw_first(shipped, sa
     seeds = [sample_seed(3, i) for i in range(4 * 4)]
     candidates = sampled.sample_tokens(given, mask, seeds)  # [16, T^3, D]
     picked = farthest_point_selection(candidates[:, torch.from_numpy(mask)], 4)
-    spread = SampledCompleter(shipped, sampled.sampler, oversample=4).sample(sdf, mask, k=4, seed=3)
+    spread = SampledCompleter(shipped, sampled.sampler, SamplingSettings(oversample=4)).sample(sdf, mask, k=4, seed=3)
     assert spread.seeds == tuple(seeds[i] for i in picked) and picked[0] == 0
     torch.testing.assert_close(spread.tokens, candidates[picked])
-    plain = SampledCompleter(shipped, sampled.sampler, oversample=1).sample(sdf, mask, k=4, seed=3)
+    plain = SampledCompleter(shipped, sampled.sampler, SamplingSettings(oversample=1)).sample(sdf, mask, k=4, seed=3)
     assert plain.seeds == tuple(seeds[:4])  # oversample 1: the first K draws, as drawn
     torch.testing.assert_close(plain.tokens[0], spread.tokens[0])  # sample 0 is the same either way
-    one = SampledCompleter(shipped, sampled.sampler, oversample=4).sample(sdf, mask, k=1, seed=3)
+    one = SampledCompleter(shipped, sampled.sampler, SamplingSettings(oversample=4)).sample(sdf, mask, k=1, seed=3)
     assert one.seeds == (seeds[0],)  # one sample draws one candidate
-    for bad in (0, 2.0, True):
-        with pytest.raises(ConfigError, match="oversample must be a positive integer"):
-            SampledCompleter(shipped, sampled.sampler, oversample=bad)
 
 
 def test_sample_zero_is_the_flow_from_the_slt_s_mean_and_the_others_are_draws_from_noise(shipped, sampled):
@@ -165,30 +165,24 @@ def test_sample_zero_is_the_flow_from_the_slt_s_mean_and_the_others_are_draws_fr
     mask_t = torch.from_numpy(mask)[None].expand(k, t)
     noise = sample_noise(seeds, (t, d))
     mean = shipped.predict_tokens(given, mask)
-    first = sampled.sampler.sample(given[None], mask_t[:1], noise[:1], DEFAULT_FIRST_STEPS,
-                                   DEFAULT_FIRST_TEMPERATURE, mean[None], DEFAULT_MEAN_TIME)
+    first = sampled.sampler.sample(given[None], mask_t[:1], noise[:1], DEFAULTS.first_steps,
+                                   DEFAULTS.first_temperature, mean[None], DEFAULTS.mean_time)
     torch.testing.assert_close(tokens[:1], first, atol=1e-5, rtol=0)
-    free = sampled.sampler.sample(given[None].expand(k, t, d), mask_t, noise, sampled.steps, sampled.temperature)
+    free = sampled.sampler.sample(given[None].expand(k, t, d), mask_t, noise, DEFAULTS.steps, DEFAULTS.temperature)
     torch.testing.assert_close(tokens[1:], free[1:], atol=1e-5, rtol=0)
     assert not torch.allclose(tokens[0], free[0], atol=1e-3)  # the mean start moves sample 0
     # mean_time 0: sample 0 is the free draw too
-    no_mean = SampledCompleter(shipped, sampled.sampler, mean_time=0.0)
+    no_mean = SampledCompleter(shipped, sampled.sampler, SamplingSettings(mean_time=0.0))
     torch.testing.assert_close(no_mean.sample_tokens(given, mask, seeds), free, atol=1e-5, rtol=0)
-    assert no_mean.settings["first_sample"] is None
-    assert sampled.settings["first_sample"] == FIRST_SAMPLE
-    for bad in ({"mean_time": 1.0}, {"mean_time": -0.1}):
-        with pytest.raises(ConfigError, match=r"mean_time must be in \[0, 1\)"):
-            SampledCompleter(shipped, sampled.sampler, **bad)
-    for bad in (0, 1.5, True):
-        with pytest.raises(ConfigError, match="first_steps must be a positive integer"):
-            SampledCompleter(shipped, sampled.sampler, first_steps=bad)
-    with pytest.raises(ConfigError, match="first_temperature must be >= 0"):
-        SampledCompleter(shipped, sampled.sampler, first_temperature=-0.1)
+    assert no_mean.report()["first_sample"] is None
+    assert sampled.report()["first_sample"] == FIRST_SAMPLE
     # sample 0's temperature is its own: the others' does not move it, its own does
-    hotter = SampledCompleter(shipped, sampled.sampler, temperature=0.9).sample_tokens(given, mask, seeds)
+    hotter = SampledCompleter(shipped, sampled.sampler, SamplingSettings(temperature=0.9))
+    hotter = hotter.sample_tokens(given, mask, seeds)
     torch.testing.assert_close(hotter[:1], tokens[:1], atol=1e-5, rtol=0)
     assert not torch.allclose(hotter[1:], tokens[1:], atol=1e-3)
-    own = SampledCompleter(shipped, sampled.sampler, first_temperature=0.9).sample_tokens(given, mask, seeds)
+    own = SampledCompleter(shipped, sampled.sampler, SamplingSettings(first_temperature=0.9))
+    own = own.sample_tokens(given, mask, seeds)
     assert not torch.allclose(own[:1], tokens[:1], atol=1e-3)
     torch.testing.assert_close(own[1:], tokens[1:], atol=1e-5, rtol=0)
 
@@ -239,8 +233,8 @@ def test_on_a_bimodal_toy_problem_the_sampler_draws_both_modes_and_the_slt_lands
     assert (drawn > 0.5 * a).sum() >= 10 and (drawn < -0.5 * a).sum() >= 10  # and both modes are drawn
     # sample 0's start from the regression's mean, part of the way along the path, still lands on a mode, at the
     # temperature of the others and at its own lower one (which draws the two modes less evenly)
-    for temperature in (1.0, DEFAULT_FIRST_TEMPERATURE):
-        from_mean = toy_outputs(models, n=64, mean_time=DEFAULT_MEAN_TIME, steps=DEFAULT_FIRST_STEPS,
+    for temperature in (1.0, DEFAULTS.first_temperature):
+        from_mean = toy_outputs(models, n=64, mean_time=DEFAULTS.mean_time, steps=DEFAULTS.first_steps,
                                 temperature=temperature)[1]
         assert (np.abs(np.abs(from_mean) - a) < 0.25 * a).mean() > 0.9, temperature
         assert (from_mean > 0.5 * a).sum() >= 5 and (from_mean < -0.5 * a).sum() >= 5, temperature
@@ -353,27 +347,64 @@ def test_complete_samples_at_temperature_zero_are_one_shape_and_the_report_says_
     assert reports["cold"]["first_sample"] is None
     assert reports["cold_mean"]["first_sample"] == FIRST_SAMPLE
     assert (reports["cold"]["temperature"], reports["cold"]["flow_steps"]) == (0.0, 3)
-    assert reports["cold"]["oversample"] == DEFAULT_OVERSAMPLE
+    assert reports["cold"]["oversample"] == DEFAULTS.oversample
     assert len({s["seed"] for s in reports["cold"]["samples"]}) == 3  # identical draws, yet three kept, not one thrice
-    assert (reports["warm"]["temperature"], reports["warm"]["flow_steps"]) == (DEFAULT_TEMPERATURE, 3)
+    assert (reports["warm"]["temperature"], reports["warm"]["flow_steps"]) == (DEFAULTS.temperature, 3)
     assert cli_main(["complete", str(shape), "--task", "half", "--samples", "2", "--sampler", str(sampler_file),
                      "-o", str(tmp_path / "text"), "--no-metrics", "--temperature", "0.25", "--flow-steps", "2"]) == 0
-    assert (f"temperature 0.25, 2 flow steps, {2 * DEFAULT_OVERSAMPLE} drawn, sample 0 from the SLT's mean at t "
-            f"{DEFAULT_MEAN_TIME:g} ({DEFAULT_FIRST_STEPS} steps, temperature {DEFAULT_FIRST_TEMPERATURE:g})"
+    assert (f"temperature 0.25, 2 flow steps, {2 * DEFAULTS.oversample} drawn, sample 0 from the SLT's mean at t "
+            f"{DEFAULTS.mean_time:g} ({DEFAULTS.first_steps} steps, temperature {DEFAULTS.first_temperature:g})"
             ) in capsys.readouterr().out
 
 
-def test_the_command_line_s_sampling_defaults_are_the_library_s():
-    from poclab.cli import common
+@pytest.mark.parametrize("name, bad, message", [
+    ("steps", 0, "steps must be a positive integer, got 0"),
+    ("oversample", 2.0, "oversample must be a positive integer"),
+    ("oversample", True, "oversample must be a positive integer"),
+    ("first_steps", 1.5, "first_steps must be a positive integer"),
+    ("temperature", -1, "temperature must be a number >= 0"),
+    ("temperature", float("nan"), "temperature must be a number >= 0"),
+    ("first_temperature", float("inf"), "first_temperature must be a number >= 0"),
+    ("first_temperature", "0.3", "first_temperature must be a number >= 0"),
+    ("mean_time", 1.0, r"mean_time must be in \[0, 1\), got 1.0; 0 draws sample 0 from noise alone"),
+    ("mean_time", -0.1, r"mean_time must be in \[0, 1\)"),
+    ("neighbour_time", 1.0, r"neighbour_time must be in \[0, 1\), got 1.0; 0 ignores the neighbour"),
+])
+def test_sampling_settings_out_of_range_are_refused_when_made(name, bad, message):
+    with pytest.raises(ConfigError, match=message):
+        SamplingSettings(**{name: bad})
 
-    assert (common.DEFAULT_TEMPERATURE, common.DEFAULT_FLOW_STEPS, common.DEFAULT_OVERSAMPLE,
-            common.DEFAULT_MEAN_TIME, common.DEFAULT_FIRST_STEPS, common.DEFAULT_FIRST_TEMPERATURE) == (
-        DEFAULT_TEMPERATURE, DEFAULT_STEPS, DEFAULT_OVERSAMPLE, DEFAULT_MEAN_TIME, DEFAULT_FIRST_STEPS,
-        DEFAULT_FIRST_TEMPERATURE)
-    sampled = SampledCompleter.from_checkpoints()
-    assert (sampled.temperature, sampled.steps, sampled.oversample, sampled.mean_time, sampled.first_steps,
-            sampled.first_temperature) == (DEFAULT_TEMPERATURE, DEFAULT_STEPS, DEFAULT_OVERSAMPLE,
-                                           DEFAULT_MEAN_TIME, DEFAULT_FIRST_STEPS, DEFAULT_FIRST_TEMPERATURE)
+
+def test_sampling_settings_are_frozen_floats_and_reported_as_the_reports_say(shipped):
+    assert DEFAULTS.steps == DEFAULT_STEPS  # the flow sampler's own default
+    settings = SamplingSettings(temperature=1, mean_time=0)
+    assert type(settings.temperature) is float and not settings.first_from_mean and DEFAULTS.first_from_mean
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        settings.steps = 3
+    assert settings.report(7) == {"temperature": 1.0, "flow_steps": DEFAULTS.steps, "oversample": DEFAULTS.oversample,
+                                  "neighbours": {"shapes": 7, "start_time": DEFAULTS.neighbour_time},
+                                  "first_sample": None}
+    assert DEFAULTS.report()["neighbours"] is None and DEFAULTS.report()["first_sample"] == FIRST_SAMPLE
+    with pytest.raises(ConfigError, match="settings must be a SamplingSettings"):
+        SampledCompleter(shipped, FlowSampler.from_slt(shipped.slt), {"steps": 2})
+
+
+def test_the_command_line_s_sampling_flags_set_the_library_s_settings():
+    from poclab.cli.common import sampling_settings
+
+    flags = dict.fromkeys(("temperature", "flow_steps", "oversample", "neighbour_time", "mean_time", "first_steps",
+                           "first_temperature"))
+    assert sampling_settings(argparse.Namespace(**flags)) == SamplingSettings()
+    given = sampling_settings(argparse.Namespace(**flags | {"flow_steps": 3, "first_temperature": 0.7}))
+    assert given == replace(SamplingSettings(), steps=3, first_temperature=0.7)
+
+
+def test_the_command_line_s_help_loads_no_torch():
+    code = ("import sys\nfrom poclab.cli import main\ntry:\n    main(['complete', '--help'])\n"
+            "except SystemExit:\n    pass\nprint('torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and "--first-temperature" in out.stdout, out.stderr
+    assert out.stdout.strip().splitlines()[-1] == "False"
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -417,8 +448,8 @@ def test_evaluate_with_samples_adds_the_sampler_rows_with_tmd(tmp_path, capsys):
         assert cd("sampler best of 2") <= cd("sampler") and cd("retrieval best of 2") <= cd("retrieval")
         assert rows[("sampler", task)]["metrics"]["tmd"] is not None
         assert rows[("SLT", task)]["metrics"]["tmd"] is None
-    assert report["sampling"] == {"temperature": DEFAULT_TEMPERATURE, "flow_steps": DEFAULT_STEPS,
-                                  "oversample": DEFAULT_OVERSAMPLE, "neighbours": None,
+    assert report["sampling"] == {"temperature": DEFAULTS.temperature, "flow_steps": DEFAULT_STEPS,
+                                  "oversample": DEFAULTS.oversample, "neighbours": None,
                                   "first_sample": FIRST_SAMPLE}
     assert cli_main(["evaluate", "--data", str(root), "--vae", str(pvae), "--checkpoint", str(slt),
                      "--samples", "0"]) == 2

@@ -48,8 +48,8 @@ def bench_sampler(sampled: SampledCompleter, repeats: int,
         targets["five_samples_neighbour_starts"] = TARGET_FIVE_SAMPLES_MS
     stages = {name: wall for name, (wall, _) in measured.items()}
     return {
-        "steps": sampled.steps,
-        "oversample": sampled.oversample,
+        "steps": sampled.settings.steps,
+        "oversample": sampled.settings.oversample,
         "median_ms": stages,
         "median_cpu_ms": {name: cpu for name, (_, cpu) in measured.items()},
         "targets_ms": targets,

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from poclab.complete.sampling_settings import SamplingSettings
 from poclab.errors import PoclabError, SDFError
 
 
@@ -105,46 +106,39 @@ def format_json(value, indent: int = 2, _depth: int = 0) -> str:
     return json.dumps(value)
 
 
-# poclab.models.sampler's DEFAULT_TEMPERATURE and DEFAULT_STEPS and poclab.complete.sampling's DEFAULT_OVERSAMPLE,
-# DEFAULT_NEIGHBOUR_TIME, DEFAULT_MEAN_TIME, DEFAULT_FIRST_STEPS and DEFAULT_FIRST_TEMPERATURE, written out so that
-# `poclab --help` does not load torch (tests/test_sampler.py keeps them equal).
-DEFAULT_TEMPERATURE = 0.5
-DEFAULT_FLOW_STEPS = 8
-DEFAULT_OVERSAMPLE = 4
-DEFAULT_NEIGHBOUR_TIME = 0.3
-DEFAULT_MEAN_TIME = 0.3
-DEFAULT_FIRST_STEPS = 4
-DEFAULT_FIRST_TEMPERATURE = 0.3
+# the library's defaults: its settings module loads no torch, so `poclab --help` stays quick
+SAMPLING_DEFAULTS = SamplingSettings()
 
 
 def add_sampling_arguments(parser) -> None:
     """``--temperature``, ``--flow-steps``, ``--oversample``, ``--neighbours``, ``--neighbour-time``,
     ``--mean-time``, ``--first-steps`` and ``--first-temperature``, the flow sampler's settings, for ``--samples``."""
     parser.add_argument("--temperature", type=float, metavar="T",
-                        help=f"with --samples: scale of the sampler's source noise (default {DEFAULT_TEMPERATURE}; "
+                        help=f"with --samples: scale of the sampler's source noise (default "
+                             f"{SAMPLING_DEFAULTS.temperature}; "
                              "0 makes every draw from noise the same, 1 draws from what the sampler learned)")
     parser.add_argument("--flow-steps", type=int, metavar="N",
                         help=f"with --samples: Euler steps per sample, sample 0's aside (default "
-                             f"{DEFAULT_FLOW_STEPS})")
+                             f"{SAMPLING_DEFAULTS.steps})")
     parser.add_argument("--oversample", type=int, metavar="M",
                         help=f"with --samples K > 1: draw M x K candidates and keep K spread ones (default "
-                             f"{DEFAULT_OVERSAMPLE}; 1 keeps the first K draws)")
+                             f"{SAMPLING_DEFAULTS.oversample}; 1 keeps the first K draws)")
     parser.add_argument("--neighbours", type=Path, metavar="DATA",
                         help="with --samples K > 1: start samples 1 to K-1 from the K-1 training shapes of this data "
                              "set nearest at the given tiles (neighbour starts; its latents are encoded once and "
                              "cached in DATA/cache)")
     parser.add_argument("--neighbour-time", type=float, metavar="T",
                         help=f"with --neighbours: the flow time in [0, 1) at which a neighbour start begins "
-                             f"(default {DEFAULT_NEIGHBOUR_TIME}; 0 ignores the neighbour, near 1 keeps it)")
+                             f"(default {SAMPLING_DEFAULTS.neighbour_time}; 0 ignores the neighbour, near 1 keeps it)")
     parser.add_argument("--mean-time", type=float, metavar="T",
                         help=f"with --samples: the flow time in [0, 1) at which sample 0 starts from the SLT's mean "
-                             f"(default {DEFAULT_MEAN_TIME}; 0 draws it from noise alone, with --flow-steps)")
+                             f"(default {SAMPLING_DEFAULTS.mean_time}; 0 draws it from noise alone, with --flow-steps)")
     parser.add_argument("--first-steps", type=int, metavar="N",
                         help=f"with --samples: sample 0's Euler steps from --mean-time (default "
-                             f"{DEFAULT_FIRST_STEPS})")
+                             f"{SAMPLING_DEFAULTS.first_steps})")
     parser.add_argument("--first-temperature", type=float, metavar="T",
                         help=f"with --samples: the temperature of sample 0's draw from --mean-time (default "
-                             f"{DEFAULT_FIRST_TEMPERATURE}; the other samples take --temperature)")
+                             f"{SAMPLING_DEFAULTS.first_temperature}; the other samples take --temperature)")
 
 
 def check_sampling_arguments(args) -> None:
@@ -182,18 +176,14 @@ def check_sampling_arguments(args) -> None:
                               f"(sample 0 then takes {other}); drop one of them")
 
 
-def sampling_settings(args) -> dict:
-    """The keyword arguments of ``SampledCompleter`` that ``--temperature``, ``--flow-steps``, ``--oversample``,
-    ``--neighbour-time``, ``--mean-time``, ``--first-steps`` and ``--first-temperature`` set (the neighbours themselves:
-    :func:`neighbour_index`)."""
-    return {"temperature": DEFAULT_TEMPERATURE if args.temperature is None else args.temperature,
-            "steps": DEFAULT_FLOW_STEPS if args.flow_steps is None else args.flow_steps,
-            "oversample": DEFAULT_OVERSAMPLE if args.oversample is None else args.oversample,
-            "neighbour_time": DEFAULT_NEIGHBOUR_TIME if args.neighbour_time is None else args.neighbour_time,
-            "mean_time": DEFAULT_MEAN_TIME if args.mean_time is None else args.mean_time,
-            "first_steps": DEFAULT_FIRST_STEPS if args.first_steps is None else args.first_steps,
-            "first_temperature": (DEFAULT_FIRST_TEMPERATURE if args.first_temperature is None
-                                  else args.first_temperature)}
+def sampling_settings(args) -> SamplingSettings:
+    """The sampler's settings that ``--temperature``, ``--flow-steps``, ``--oversample``, ``--neighbour-time``,
+    ``--mean-time``, ``--first-steps`` and ``--first-temperature`` set, the library's defaults where a flag is not
+    given (the neighbours themselves: :func:`neighbour_index`)."""
+    given = {"temperature": args.temperature, "steps": args.flow_steps, "oversample": args.oversample,
+             "neighbour_time": args.neighbour_time, "mean_time": args.mean_time, "first_steps": args.first_steps,
+             "first_temperature": args.first_temperature}
+    return SamplingSettings(**{name: value for name, value in given.items() if value is not None})
 
 
 def neighbour_index(completer, root: Path):

@@ -187,7 +187,7 @@ def run_samples(args: argparse.Namespace) -> int:
     k = check_sample_count(args.samples, config.resolution)  # before the shape is read (a mesh takes seconds)
     neighbours = None if args.neighbours is None else neighbour_index(
         completer, data_root(args.neighbours, config.resolution))
-    sampled = SampledCompleter.over(completer, args.sampler, **sampling_settings(args), neighbours=neighbours)
+    sampled = SampledCompleter.over(completer, args.sampler, sampling_settings(args), neighbours)
     shape = load_input(args, config.resolution)
     mask = task_mask(args.task, config.tiles_per_axis, args.seed)
     result = sampled.sample(shape.sdf, mask, k, seed=args.seed)
@@ -216,7 +216,7 @@ def run_samples(args: argparse.Namespace) -> int:
         "resolution": config.resolution,
         "tiles": config.n_tokens,
         "given_tiles": list(result.samples[0].given),
-        **sampled.settings,
+        **sampled.report(),
         "timings_ms": result.timings,
         "warnings": list(result.samples[0].warnings),
         "diversity": finite_or_none(diversity),
@@ -230,11 +230,12 @@ def run_samples(args: argparse.Namespace) -> int:
         return 0
     from_neighbours = sum(start is not None for start in result.starts)
     started = f", {from_neighbours} started from neighbours" if from_neighbours else ""
-    if sampled.mean_time > 0:
-        started += (f", sample 0 from the SLT's mean at t {sampled.mean_time:g} ({sampled.first_steps} steps, "
-                    f"temperature {sampled.first_temperature:g})")
+    settings = sampled.settings
+    if settings.first_from_mean:
+        started += (f", sample 0 from the SLT's mean at t {settings.mean_time:g} ({settings.first_steps} steps, "
+                    f"temperature {settings.first_temperature:g})")
     print(f"sampled {k} completions of {args.input} ({args.task}: {len(result.samples[0].given)} of "
-          f"{config.n_tokens} tiles given; temperature {sampled.temperature:g}, {sampled.steps} flow steps, "
+          f"{config.n_tokens} tiles given; temperature {settings.temperature:g}, {settings.steps} flow steps, "
           f"{sampled.candidate_count(k)} drawn{started}) -> "
           f"{args.out}/, {result.timings['total']:.0f} ms")
     for note in result.samples[0].warnings:

@@ -185,14 +185,14 @@ def run(args: argparse.Namespace) -> int:
             neighbour_root = data_root(args.neighbours, resolution)
             neighbours = index if index is not None and neighbour_root == pool_root else (
                 neighbour_index(completer, neighbour_root))
-        sampled = SampledCompleter.over(completer, args.sampler, **sampling_settings(args), neighbours=neighbours)
+        sampled = SampledCompleter.over(completer, args.sampler, sampling_settings(args), neighbours)
     report = evaluate(completer, records, config, retrieval_index=index, slt_ad=variants, sampled=sampled)
 
     searched = None if index is None else len(index.shape_ids)  # an index exists only with the baselines
     payload = report.to_json() | {
         "split": args.split, "data": str(root), "preset": completer.config.name, "keep_given": completer.keep_given,
         "runtime": completer.runtime,
-        "sampling": None if sampled is None else sampled.settings,
+        "sampling": None if sampled is None else sampled.report(),
         "retrieval_data": str(pool_root) if config.baselines else None,
         "retrieval_shapes": searched or 0,
     }

@@ -8,7 +8,8 @@ put somewhere, not averaged away.
 
 Sample k of seed s is drawn from its own generator (:func:`sample_seed`), so sample 0 of ``k=5`` is the sample of
 ``k=1`` (to float rounding: another batch size sums in another order), and the same seed and K give the same
-bytes. The draws of one call run as one batch through the sampler (sample 0 in a batch of its own).
+bytes. The draws of one call run as one batch through the sampler (sample 0 in a batch of its own). Every setting
+named below is a field of :class:`~poclab.complete.sampling_settings.SamplingSettings`.
 
 **Sample 0 starts from the SLT's mean.** Sample 0 is the one completion a user who asks for one gets, and the one
 the one-sample rows of ``poclab evaluate`` score. It begins at flow time ``mean_time`` on the straight path from its
@@ -54,13 +55,8 @@ from poclab.complete.completer import (
 from poclab.complete.retrieval_index import RetrievalIndex
 from poclab.complete.shape_input import check_grid, surface_mesh
 from poclab.models.masks import task_mask
-from poclab.models.sampler import DEFAULT_STEPS, DEFAULT_TEMPERATURE, FlowSampler, sample_noise
-
-DEFAULT_OVERSAMPLE = 4  # candidates drawn per kept sample when K > 1 (chosen by measurement: the model card)
-DEFAULT_NEIGHBOUR_TIME = 0.3  # the flow time at which neighbour starts begin (chosen by measurement: the model card)
-DEFAULT_MEAN_TIME = 0.3  # the flow time at which sample 0 starts from the SLT's mean (chosen by measurement)
-DEFAULT_FIRST_STEPS = 4  # the Euler steps of sample 0 from there (chosen by measurement: the model card)
-DEFAULT_FIRST_TEMPERATURE = 0.3  # the temperature of sample 0's draw from there (chosen by measurement)
+from poclab.complete.sampling_settings import SamplingSettings
+from poclab.models.sampler import FlowSampler, sample_noise
 
 # What one sample holds while the others are drawn: the completed grid (float32) and about as much again for its
 # mesh and the decoder's tiles; the memory check of :func:`check_sample_count` uses it.
@@ -138,99 +134,55 @@ class SampledCompleter:
 
     Args:
         completer: supplies the P-VAE, the configuration and the input checks; its SLT gives the mean completion
-            to compare the samples with (``sampled.completer.complete(sdf, mask)``).
+            to compare the samples with (``sampled.completer.complete(sdf, mask)``) and sample 0's start.
         sampler: a trained :class:`~poclab.models.sampler.FlowSampler` over that P-VAE's tokens.
-        steps: Euler steps per sample (:data:`~poclab.models.sampler.DEFAULT_STEPS`).
-        temperature: scale of the source noise (:meth:`~poclab.models.sampler.FlowSampler.sample`; 1 samples
-            the distribution the sampler learned, 0 is deterministic).
-        oversample: candidates drawn per kept sample when K > 1 (the module docstring); 1 keeps the first K draws.
+        settings: how the samples are drawn (:class:`~poclab.complete.sampling_settings.SamplingSettings`: steps,
+            temperatures, oversampling, start times).
         neighbours: the latents of training shapes for neighbour starts (the module docstring), or None. With
-            them, K samples are K draws (``oversample`` does not apply).
-        neighbour_time: the flow time in [0, 1) at which a neighbour start begins: 0 ignores the neighbour, near
-            1 keeps it nearly as it is.
-        mean_time: the flow time in [0, 1) at which sample 0 starts from the SLT's mean (the module docstring);
-            0 makes it a draw from noise alone, with ``steps``.
-        first_steps: sample 0's Euler steps from ``mean_time`` to 1 (when ``mean_time`` > 0).
-        first_temperature: the temperature of sample 0's draw from the SLT's mean (when ``mean_time`` > 0; a
-            draw from noise alone has ``temperature``).
+            them, K samples are K draws (``settings.oversample`` does not apply).
     """
 
-    def __init__(self, completer: Completer, sampler: FlowSampler, steps: int = DEFAULT_STEPS,
-                 temperature: float = DEFAULT_TEMPERATURE, oversample: int = DEFAULT_OVERSAMPLE,
-                 neighbours: RetrievalIndex | None = None, neighbour_time: float = DEFAULT_NEIGHBOUR_TIME,
-                 mean_time: float = DEFAULT_MEAN_TIME, first_steps: int = DEFAULT_FIRST_STEPS,
-                 first_temperature: float = DEFAULT_FIRST_TEMPERATURE) -> None:
-        if not isinstance(steps, int) or steps < 1:
-            raise ConfigError(f"steps must be a positive integer, got {steps!r}")
-        for name, value in (("the temperature", temperature), ("first_temperature", first_temperature)):
-            if not value >= 0:
-                raise ConfigError(f"{name} must be >= 0, got {value!r}")
-        if isinstance(oversample, bool) or not isinstance(oversample, int) or oversample < 1:
-            raise ConfigError(f"oversample must be a positive integer, got {oversample!r}; 1 keeps every draw")
-        if not 0 <= neighbour_time < 1:
-            raise ConfigError(f"neighbour_time must be in [0, 1), got {neighbour_time!r}")
-        if not 0 <= mean_time < 1:
-            raise ConfigError(f"mean_time must be in [0, 1), got {mean_time!r}; 0 draws sample 0 from noise alone")
-        if isinstance(first_steps, bool) or not isinstance(first_steps, int) or first_steps < 1:
-            raise ConfigError(f"first_steps must be a positive integer, got {first_steps!r}")
+    def __init__(self, completer: Completer, sampler: FlowSampler, settings: SamplingSettings = SamplingSettings(),
+                 neighbours: RetrievalIndex | None = None) -> None:
+        if not isinstance(settings, SamplingSettings):
+            raise ConfigError(f"settings must be a SamplingSettings, got {type(settings).__name__}; build one with "
+                              "SamplingSettings(steps=..., temperature=...)")
         self.completer = completer
         self.sampler = sampler.eval()
         self.config = completer.config
-        self.steps = steps
-        self.temperature = float(temperature)
-        self.oversample = oversample
+        self.settings = settings
         self.neighbours = neighbours
-        self.neighbour_time = float(neighbour_time)
-        self.mean_time = float(mean_time)
-        self.first_steps = first_steps
-        self.first_temperature = float(first_temperature)
 
     def candidate_count(self, k: int) -> int:
         """How many draws :meth:`sample` makes for ``k`` samples: ``oversample`` x K, or one for K = 1 (K with
         neighbour starts)."""
-        return k * self.oversample if k > 1 and self.neighbours is None else k
+        return k * self.settings.oversample if k > 1 and self.neighbours is None else k
 
     def with_neighbours(self, neighbours: RetrievalIndex | None) -> "SampledCompleter":
         """The same models and settings, with ``neighbours`` for neighbour starts (None: without them)."""
-        return SampledCompleter(self.completer, self.sampler, self.steps, self.temperature, self.oversample,
-                                neighbours, self.neighbour_time, self.mean_time, self.first_steps,
-                                self.first_temperature)
+        return SampledCompleter(self.completer, self.sampler, self.settings, neighbours)
 
-    @property
-    def settings(self) -> dict:
-        """How the samples are drawn, as the reports record it: ``temperature``, ``flow_steps``, ``oversample``,
-        ``neighbours`` (None, or the number of training shapes and the start time of neighbour starts) and
-        ``first_sample`` (the start time, steps and temperature of sample 0 from the SLT's mean; None: a draw from
-        noise)."""
-        neighbours = None if self.neighbours is None else {"shapes": len(self.neighbours.shape_ids),
-                                                           "start_time": self.neighbour_time}
-        first = None if self.mean_time == 0 else {"mean_time": self.mean_time, "flow_steps": self.first_steps,
-                                                  "temperature": self.first_temperature}
-        return {"temperature": self.temperature, "flow_steps": self.steps, "oversample": self.oversample,
-                "neighbours": neighbours, "first_sample": first}
+    def report(self) -> dict:
+        """How the samples are drawn, as the reports record it (:meth:`SamplingSettings.report`, with the number of
+        training shapes of the neighbour starts)."""
+        return self.settings.report(None if self.neighbours is None else len(self.neighbours.shape_ids))
 
     @classmethod
     def from_checkpoints(cls, pvae_path: str | Path | None = None, sampler_path: str | Path | None = None,
                          slt_path: str | Path | None = None, preset: str | None = None,
-                         steps: int = DEFAULT_STEPS, temperature: float = DEFAULT_TEMPERATURE,
-                         oversample: int = DEFAULT_OVERSAMPLE, neighbours: RetrievalIndex | None = None,
-                         neighbour_time: float = DEFAULT_NEIGHBOUR_TIME, mean_time: float = DEFAULT_MEAN_TIME,
-                         first_steps: int = DEFAULT_FIRST_STEPS,
-                         first_temperature: float = DEFAULT_FIRST_TEMPERATURE) -> "SampledCompleter":
+                         settings: SamplingSettings = SamplingSettings(),
+                         neighbours: RetrievalIndex | None = None) -> "SampledCompleter":
         """Load the P-VAE, the sampler and the SLT (the shipped tiny ones when a path is None).
 
         Raises:
             CheckpointError: as :meth:`Completer.from_checkpoints`, for the sampler file as for the SLT's.
         """
-        return cls.over(Completer.from_checkpoints(pvae_path, slt_path, preset), sampler_path, steps, temperature,
-                        oversample, neighbours, neighbour_time, mean_time, first_steps, first_temperature)
+        return cls.over(Completer.from_checkpoints(pvae_path, slt_path, preset), sampler_path, settings, neighbours)
 
     @classmethod
-    def over(cls, completer: Completer, sampler_path: str | Path | None = None, steps: int = DEFAULT_STEPS,
-             temperature: float = DEFAULT_TEMPERATURE, oversample: int = DEFAULT_OVERSAMPLE,
-             neighbours: RetrievalIndex | None = None, neighbour_time: float = DEFAULT_NEIGHBOUR_TIME,
-             mean_time: float = DEFAULT_MEAN_TIME, first_steps: int = DEFAULT_FIRST_STEPS,
-             first_temperature: float = DEFAULT_FIRST_TEMPERATURE) -> "SampledCompleter":
+    def over(cls, completer: Completer, sampler_path: str | Path | None = None,
+             settings: SamplingSettings = SamplingSettings(),
+             neighbours: RetrievalIndex | None = None) -> "SampledCompleter":
         """The sampler at ``sampler_path`` (None: the shipped one) over a loaded ``completer``'s P-VAE.
 
         Raises:
@@ -238,37 +190,36 @@ class SampledCompleter:
         """
         sampler = load_slt_over(completer.config, completer.pvae_path, checkpoint_path(sampler_path, "sampler"),
                                 kind="sampler")
-        return cls(completer, sampler.model, steps, temperature, oversample, neighbours, neighbour_time, mean_time,
-                   first_steps, first_temperature)
+        return cls(completer, sampler.model, settings, neighbours)
 
     @torch.no_grad()
     def sample_tokens(self, tokens: torch.Tensor, mask: np.ndarray, seeds: list[int],
                       starts: torch.Tensor | None = None) -> torch.Tensor:
         """Tokens [T^3, D] (read at the given tiles) and mask (T^3,) -> [len(seeds), T^3, D] sampled tokens.
 
-        Sample 0 starts from the SLT's mean at :attr:`mean_time`, at :attr:`first_temperature` (from noise alone,
-        at :attr:`temperature`, when it is 0); ``starts``
+        Sample 0 starts from the SLT's mean at ``settings.mean_time``, at ``settings.first_temperature`` (from
+        noise alone, at ``settings.temperature``, when the time is 0); ``starts``
         [len(seeds) - 1, T^3, D]: the neighbours' tokens that samples 1, 2, ... start from, at
-        :attr:`neighbour_time` (without them, those are draws from noise alone).
+        ``settings.neighbour_time`` (without them, those are draws from noise alone).
         """
-        k, (t, d) = len(seeds), tokens.shape
+        k, (t, d), s = len(seeds), tokens.shape, self.settings
         mask_t = torch.from_numpy(np.asarray(mask, bool))[None].expand(k, t)  # [K, T^3]
         noise = sample_noise(seeds, (t, d))  # [K, T^3, D]
-        others_time = 0.0 if starts is None else self.neighbour_time  # where samples 1, 2, ... begin
-        if self.mean_time == 0:  # sample 0 a draw from noise too: all K in one batch
+        others_time = 0.0 if starts is None else s.neighbour_time  # where samples 1, 2, ... begin
+        if not s.first_from_mean:  # sample 0 a draw from noise too: all K in one batch
             start, start_time = None, 0.0
             if starts is not None:
                 start = torch.cat([torch.zeros_like(starts[:1]), starts])  # [K, T^3, D]; row 0 unused at t0 = 0
                 start_time = torch.tensor([0.0] + [others_time] * (k - 1))
-            return self.sampler.sample(tokens[None].expand(k, t, d), mask_t, noise, self.steps, self.temperature,
+            return self.sampler.sample(tokens[None].expand(k, t, d), mask_t, noise, s.steps, s.temperature,
                                        start, start_time)
         mean = self.completer.predict_tokens(tokens, mask)  # [T^3, D], the SLT's one pass
-        first = self.sampler.sample(tokens[None], mask_t[:1], noise[:1], self.first_steps, self.first_temperature,
-                                    mean[None], self.mean_time)  # [1, T^3, D]
+        first = self.sampler.sample(tokens[None], mask_t[:1], noise[:1], s.first_steps, s.first_temperature,
+                                    mean[None], s.mean_time)  # [1, T^3, D]
         if k == 1:
             return first
-        others = self.sampler.sample(tokens[None].expand(k - 1, t, d), mask_t[1:], noise[1:], self.steps,
-                                     self.temperature, starts, others_time)  # [K - 1, T^3, D]
+        others = self.sampler.sample(tokens[None].expand(k - 1, t, d), mask_t[1:], noise[1:], s.steps,
+                                     s.temperature, starts, others_time)  # [K - 1, T^3, D]
         return torch.cat([first, others])
 
     def sample(self, sdf: np.ndarray, mask: np.ndarray, k: int = 5, seed: int = 0,

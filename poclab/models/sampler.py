@@ -29,7 +29,6 @@ from poclab.models.config import SLTConfig
 from poclab.models.slt import SLT, TokenEmbedding, check_tokens_and_mask, transformer_stack
 
 DEFAULT_STEPS = 8  # Euler steps of one sample (docs/performance.md measures the cost of each)
-DEFAULT_TEMPERATURE = 0.5  # the scale of the source noise that completions use (chosen by measurement: the model card)
 
 
 def time_encoding(t: torch.Tensor, width: int) -> torch.Tensor:
