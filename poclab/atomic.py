@@ -7,10 +7,6 @@ permissions a plain ``open`` would have given (``0o666`` less the umask; ``mkste
 and the file is then moved into place with ``os.replace``. A failure or an interrupt removes the temporary file,
 so a reader never sees half a file and no partial file is left behind. An error of the file system (a missing
 folder, a directory in the way, a full disk) names the target, not the temporary file.
-
-Caches too large for memory are written through a memory map (:func:`reserved_memmap`). A store into a mapped page
-that the disk has no room for raises no error: the process dies of SIGBUS ("Bus error"). So their disk space is
-reserved first, and a full disk is an ``OSError`` before any work, not a crash in the middle of it.
 """
 
 from __future__ import annotations
@@ -20,8 +16,6 @@ import os
 import tempfile
 from pathlib import Path
 from typing import BinaryIO, Callable
-
-import numpy as np
 
 
 def _read_umask() -> int:
@@ -44,7 +38,7 @@ def atomic_write(path: str | os.PathLike, write: Callable[[BinaryIO], object]) -
     try:
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=prefix, suffix=_TEMP_SUFFIX)
     except OSError as exc:
-        raise _about(exc, path) from None
+        raise about_target(exc, path) from None
     try:
         with os.fdopen(fd, "wb") as handle:
             write(handle)
@@ -57,7 +51,7 @@ def atomic_write(path: str | os.PathLike, write: Callable[[BinaryIO], object]) -
         # only the file system's own errors about the temporary file, not those of a file ``write`` reads or of
         # a writer that raises OSError without an error number
         ours = exc.errno is not None and (exc.filename is None or Path(exc.filename).name.startswith(prefix))
-        raise (_about(exc, path) if ours else exc) from None
+        raise (about_target(exc, path) if ours else exc) from None
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
@@ -89,38 +83,11 @@ def check_writable(path: str | os.PathLike) -> Path:
         with tempfile.TemporaryFile(dir=path.parent):  # can a new file be made there now?
             pass
     except OSError as exc:
-        raise _about(exc, path) from None
+        raise about_target(exc, path) from None
     return path
 
 
-def _about(exc: OSError, path: Path) -> OSError:
+def about_target(exc: OSError, path: Path) -> OSError:
     """The same kind of error, naming the target ``path`` instead of a temporary file."""
     return type(exc)(exc.errno, exc.strerror or str(exc), str(path))
 
-
-def reserved_memmap(path: str | os.PathLike, dtype, shape: tuple[int, ...]) -> np.memmap:
-    """A new .npy file at ``path`` of ``dtype`` and ``shape``, memory-mapped for writing, with its disk space
-    reserved (``posix_fallocate``) before it is returned.
-
-    Raises:
-        OSError: naming ``path``: the disk has no room for the whole file (with how much it needs), or it cannot
-            be made there. The file is removed again.
-    """
-    path = Path(path)
-    array = np.lib.format.open_memmap(path, mode="w+", dtype=dtype, shape=shape)  # a sparse file of full size
-    if not hasattr(os, "posix_fallocate"):  # macOS and Windows: no reservation (their file systems say ENOSPC)
-        return array
-    try:
-        with open(path, "r+b") as handle:
-            os.posix_fallocate(handle.fileno(), 0, os.fstat(handle.fileno()).st_size)
-    except OSError as exc:
-        if exc.errno in (errno.EOPNOTSUPP, errno.EINVAL):  # a file system that cannot reserve: write as before
-            return array
-        size = array.nbytes
-        del array
-        path.unlink(missing_ok=True)
-        if exc.errno == errno.ENOSPC:
-            raise OSError(errno.ENOSPC, f"no room on the disk for {size / 2**30:.2f} GiB; free some space or "
-                          "choose another cache folder", str(path)) from None
-        raise _about(exc, path) from None
-    return array

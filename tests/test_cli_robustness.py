@@ -13,7 +13,7 @@ import torch
 
 from completion_helpers import save_small_models, small_config
 from conftest import sphere_sdf_grid
-from poclab.atomic import atomic_write, check_writable, is_partial_write, reserved_memmap
+from poclab.atomic import atomic_write, check_writable, is_partial_write
 from poclab.cli import main
 from poclab.cli.common import format_json
 from poclab.errors import CheckpointError
@@ -74,32 +74,6 @@ def test_check_writable(tmp_path):
     (tmp_path / "file.obj").write_text("")
     with pytest.raises(NotADirectoryError, match="a part of the folder path is a file"):
         check_writable(tmp_path / "file.obj" / "r.json")
-
-
-def test_a_reserved_memmap_holds_its_disk_space_before_any_write(tmp_path):
-    # a plain open_memmap file is sparse: the disk runs out only when the pages are stored (and the process dies of
-    # SIGBUS); the reserved one has its blocks before anything is written
-    shape = (64, 1024, 64)  # 16 MiB of float32
-    sparse = np.lib.format.open_memmap(tmp_path / "plain.npy", mode="w+", dtype=np.float32, shape=shape)
-    reserved = reserved_memmap(tmp_path / "reserved.npy", np.float32, shape)
-    assert (tmp_path / "plain.npy").stat().st_blocks * 512 < sparse.nbytes // 2
-    assert (tmp_path / "reserved.npy").stat().st_blocks * 512 >= reserved.nbytes
-    reserved[3] = 1.5
-    reserved.flush()
-    del reserved
-    np.testing.assert_array_equal(np.load(tmp_path / "reserved.npy", mmap_mode="r")[3], 1.5)
-
-
-def test_a_reserved_memmap_on_a_full_disk_is_an_error_naming_the_file(tmp_path, monkeypatch):
-    def full(fd, offset, length):
-        raise OSError(errno.ENOSPC, "No space left on device")
-
-    monkeypatch.setattr("os.posix_fallocate", full)
-    target = tmp_path / "cache.npy"
-    with pytest.raises(OSError, match="no room on the disk for 1.00 GiB") as caught:
-        reserved_memmap(target, np.float32, (2**28,))
-    assert caught.value.errno == errno.ENOSPC and caught.value.filename == str(target)
-    assert not target.exists()  # the sparse file is removed again
 
 
 def test_evaluate_refuses_an_unwritable_output_before_evaluating(small_run, tmp_path, capsys):

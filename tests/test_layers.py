@@ -8,9 +8,9 @@ from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parent.parent / "poclab"
 # Lower numbers sit lower; a module may import its own layer or any lower one.
-LAYERS = {"errors": 0, "atomic": 0, "geometry": 1, "data": 2, "models": 3, "train": 4, "complete": 4,
-          "evaluate": 4, "bench": 4, "experiments": 5, "widgets": 6, "cli": 6, "grading": 6, "__main__": 7,
-          "__init__": 7}
+LAYERS = {"errors": 0, "atomic": 0, "mapped_cache": 0, "geometry": 1, "data": 2, "models": 3, "train": 4,
+          "complete": 4, "evaluate": 4, "bench": 4, "experiments": 5, "widgets": 6, "cli": 6, "grading": 6,
+          "__main__": 7, "__init__": 7}
 
 
 def modules() -> dict[str, Path]:

@@ -237,7 +237,8 @@ def test_on_a_bimodal_toy_problem_the_sampler_draws_both_modes_and_the_slt_lands
         from_mean = toy_outputs(models, n=64, mean_time=DEFAULTS.mean_time, steps=DEFAULTS.first_steps,
                                 temperature=temperature)[1]
         assert (np.abs(np.abs(from_mean) - a) < 0.25 * a).mean() > 0.9, temperature
-        assert (from_mean > 0.5 * a).sum() >= 5 and (from_mean < -0.5 * a).sum() >= 5, temperature
+        fewest = 10 if temperature == 1.0 else 5  # the lower temperature draws the two modes less evenly
+        assert (from_mean > 0.5 * a).sum() >= fewest and (from_mean < -0.5 * a).sum() >= fewest, temperature
     assert regression.dtype == drawn.dtype == np.float64 and torch.get_default_dtype() == torch.float32
 
 

@@ -20,9 +20,9 @@ import torch
 import torch.multiprocessing as mp
 import trimesh
 
-from poclab.atomic import reserved_memmap
 from poclab.cli import main as cli_main
 from poclab.geometry.sdf import mesh_to_sdf
+from poclab.mapped_cache import reserved_memmap
 from poclab.models.checkpoint import load_checkpoint
 from poclab.train import latent_cache
 from poclab.train.engine import LossLog

@@ -132,7 +132,8 @@ def add_sampling_arguments(parser) -> None:
                              f"(default {SAMPLING_DEFAULTS.neighbour_time}; 0 ignores the neighbour, near 1 keeps it)")
     parser.add_argument("--mean-time", type=float, metavar="T",
                         help=f"with --samples: the flow time in [0, 1) at which sample 0 starts from the SLT's mean "
-                             f"(default {SAMPLING_DEFAULTS.mean_time}; 0 draws it from noise alone, with --flow-steps)")
+                             f"(default {SAMPLING_DEFAULTS.mean_time}; 0 draws it from noise alone, "
+                             "with --flow-steps and --temperature)")
     parser.add_argument("--first-steps", type=int, metavar="N",
                         help=f"with --samples: sample 0's Euler steps from --mean-time (default "
                              f"{SAMPLING_DEFAULTS.first_steps})")

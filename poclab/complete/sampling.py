@@ -19,7 +19,8 @@ it is the one answer, not one of several). The mean says where the parts most li
 completion near it: on the bimodal toy problem (:mod:`poclab.train.bimodal_toy`) such a start still lands on a
 mode, not between them (``tests/test_sampler.py``). A free draw from noise alone strays further: where the given
 tiles say little, its parts can land anywhere (what each costs, task by task: the model card, "Sample 0 from the
-SLT's mean"). ``mean_time=0`` makes sample 0 a draw from noise alone, with ``steps`` like the others.
+SLT's mean"). ``mean_time=0`` makes sample 0 a draw from noise alone, with ``steps`` and ``temperature`` like the
+others.
 
 **Spread samples.** Independent draws can repeat one another: where a part's place is open, all K may put it in the
 same place or all leave it out. For K > 1 the completer therefore draws ``oversample`` x K candidates and keeps K of

@@ -15,7 +15,7 @@ from poclab.errors import ConfigError
 
 
 # what a value out of range is told besides its range
-HINTS = {"neighbour_time": "; 0 ignores the neighbour", "mean_time": "; 0 draws sample 0 from noise alone"}
+_HINTS = {"neighbour_time": "; 0 ignores the neighbour", "mean_time": "; 0 draws sample 0 from noise alone"}
 
 
 @dataclass(frozen=True)
@@ -35,7 +35,8 @@ class SamplingSettings:
             from noise alone, with ``steps`` and ``temperature``.
         first_steps: sample 0's Euler steps from ``mean_time`` to 1.
         first_temperature: the scale of sample 0's source noise when it starts from the mean: lower than the
-            others', since it is the one answer, not one of several.
+            others', since it is the one answer, not one of several. With ``mean_time`` 0 neither this nor
+            ``first_steps`` applies (the command line refuses them together).
     """
 
     steps: int = 8
@@ -56,7 +57,7 @@ class SamplingSettings:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not lowest <= value < below:
                 wanted = "a number >= 0" if below == math.inf else "in [0, 1)"
-                raise ConfigError(f"{name} must be {wanted}, got {value!r}{HINTS.get(name, '')}")
+                raise ConfigError(f"{name} must be {wanted}, got {value!r}{_HINTS.get(name, '')}")
             object.__setattr__(self, name, float(value))  # frozen: set once, here, as a float
 
     @property

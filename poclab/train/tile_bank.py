@@ -30,9 +30,9 @@ import numpy as np
 import trimesh
 from tqdm.auto import tqdm
 
-from poclab.atomic import reserved_memmap
 from poclab.errors import DatasetError
 from poclab.geometry.tile_sampling import normalized_grid_tiles, sample_surface_tiles
+from poclab.mapped_cache import reserved_memmap
 from poclab.train.cache_keys import cache_key, dataset_fingerprint
 from poclab.train.run_dir import NO_TRAINING_SHAPES
 

@@ -23,9 +23,9 @@ from typing import Sequence
 import numpy as np
 from tqdm.auto import tqdm
 
-from poclab.atomic import reserved_memmap
 from poclab.errors import DatasetError
 from poclab.geometry.tile_sampling import normalized_grid_tiles
+from poclab.mapped_cache import reserved_memmap
 from poclab.train.cache_keys import cache_key, dataset_fingerprint
 
 
@@ -51,6 +51,7 @@ def build_truth_tile_cache(
 
     Raises:
         DatasetError: ``records`` is empty, or a shape's grid is not ``resolution`` cubed.
+        OSError: the cache folder has no room for the cache (:func:`~poclab.mapped_cache.reserved_memmap`).
     """
     if len(records) == 0:
         raise DatasetError("no shapes to tile: the split is empty; pass a data set whose split holds shapes (--data)")
