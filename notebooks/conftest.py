@@ -15,12 +15,18 @@ compare the numbers in a text output with a tolerance, and everything else in it
   of the last printed digit.
 
 A cell's outputs still have to have the same kinds, in the same order, with the same words and layout.
+
+nbval stops each kernel at once, so a notebook's own clean-up of its temporary files (``TemporaryDirectory``) never
+runs: the kernels get a temporary folder of this test session's (``TMPDIR``), removed when the session ends.
 """
 
 from __future__ import annotations
 
 import math
+import os
 import re
+import shutil
+import tempfile
 from dataclasses import dataclass
 
 import nbformat
@@ -115,3 +121,12 @@ def _compare_numbers_within_tolerance(self, test, ref, skip_compare=None):
 
 
 IPyNbCell.compare_outputs = _compare_numbers_within_tolerance
+
+
+def pytest_configure(config) -> None:
+    config.notebook_tmp = tempfile.mkdtemp(prefix="poclab-nbval-")
+    os.environ["TMPDIR"] = config.notebook_tmp  # read by every kernel nbval starts from now on
+
+
+def pytest_unconfigure(config) -> None:
+    shutil.rmtree(getattr(config, "notebook_tmp", ""), ignore_errors=True)
