@@ -34,7 +34,7 @@ from test_checkpoint import small_config
 
 RESOLUTION = 32
 PAPER_E2E_BUDGET_S = 600  # the paper preset's end-to-end test on two CPU cores (measured: docs/training.md)
-PAPER_DISK_BYTES = 12 * 2**30  # its data set and checkpoints take some 9.1 GiB of tmp_path
+PAPER_DISK_BYTES = 12 * 2**30  # room for its data set and checkpoints, with a margin (docs/performance.md, "Disk")
 
 
 @pytest.fixture(scope="module")
